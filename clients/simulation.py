@@ -1,0 +1,177 @@
+"""Synthetic phone-like IMU data whose truth is known.
+
+Used by ``imu-aligner simulate`` and by the tests. Truth is generated as an attitude
+trajectory ``q_ned_from_body(t)``; the sensors are derived from it exactly:
+
+- gyro sample k = rotation vector of ``q(t_{k-1})* ⊗ q(t_k)`` / dt (the mean body rate over
+  the step the filter integrates), plus bias and white noise;
+- accelerometer = specific force ``C_b^n' (0, 0, -g)``, plus white noise;
+- magnetometer = ``C_b^n' m_ned`` plus the hard-iron offset and white noise, at its own rate.
+
+All vectors are produced in FRD and then expressed in the device frame (RFU by default,
+like a phone).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from service.core.rotations import (
+    euler_to_quat,
+    from_frd,
+    quat_conjugate,
+    quat_multiply,
+    quat_to_euler,
+    quat_to_matrix,
+)
+
+FloatArray = NDArray[np.float64]
+GRAVITY_M_S2 = 9.80665
+SCRIPTS = ("static", "pitch_step", "yaw_step", "tumble", "wave")
+
+
+@dataclass
+class SimulatedPhone:
+    """Noise and error model of a simulated phone (defaults: like the paper's Galaxy S5).
+
+    Attributes:
+        rate_hz: sample rate of accelerometer and gyroscope, Hz.
+        mag_rate_hz: magnetometer rate, Hz (rows in between are nil).
+        acc_noise_m_s2: 1-σ accelerometer noise; 0.0108 m/s² gives raw pitch σ ≈ 0.063°.
+        gyr_noise_rad_s: 1-σ gyro noise per sample, rad/s.
+        mag_noise_uT: 1-σ magnetometer noise per axis, µT.
+        gyro_bias_rad_s: constant gyro bias in the device frame, rad/s, (3,).
+        hard_iron_uT: hard-iron offset in the device frame, µT, (3,).
+        soft_iron: distortion applied before the offset: raw = S⁻¹·true + V (identity: none).
+        field_ned_uT: Earth field in NED, µT (default 50 µT, inclination 68°, as in Poland).
+        frame: device frame of the output.
+    """
+
+    rate_hz: float = 100.0
+    mag_rate_hz: float = 50.0
+    acc_noise_m_s2: float = 0.0108
+    gyr_noise_rad_s: float = 0.0025
+    mag_noise_uT: float = 0.3
+    gyro_bias_rad_s: FloatArray = field(default_factory=lambda: np.array([0.012, -0.018, 0.009]))
+    hard_iron_uT: FloatArray = field(default_factory=lambda: np.array([32.0, -18.5, 41.0]))
+    soft_iron_distortion: FloatArray = field(default_factory=lambda: np.eye(3))
+    field_ned_uT: FloatArray = field(
+        default_factory=lambda: 50.0 * np.array([math.cos(math.radians(68.0)), 0.0, math.sin(math.radians(68.0))])
+    )
+    frame: str = "RFU"
+
+
+@dataclass
+class Recording:
+    """A simulated recording: device-frame sensor arrays and the truth.
+
+    Attributes:
+        t_s: (N,) s. acc_m_s2, gyr_rad_s: (N, 3). mag_uT: (N, 3) with NaN rows (no sample).
+        truth_q: (N, 4) q_ned_from_body(FRD). truth_rpy_rad: (N, 3).
+    """
+
+    t_s: FloatArray
+    acc_m_s2: FloatArray
+    gyr_rad_s: FloatArray
+    mag_uT: FloatArray
+    truth_q: FloatArray
+    truth_rpy_rad: FloatArray
+    frame: str
+
+
+def _smoothstep(x: FloatArray) -> FloatArray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def script_attitude(script: str, step_time_s: float, base_rpy_deg: tuple[float, float, float] = (0.3, 0.46, 25.0)) -> Callable[[FloatArray], FloatArray]:
+    """Truth attitude ``q_ned_from_body(t)`` for a named script.
+
+    - ``static``: fixed at ``base_rpy_deg``.
+    - ``pitch_step``: +30° pitch over 1 s from ``step_time_s`` (the paper's second test).
+    - ``yaw_step``: +17° yaw over 1 s from ``step_time_s`` (the paper's third test, S3 phone).
+    - ``tumble``: slow rotations through all orientations (for magnetometer calibration).
+    - ``wave``: moderate continuous motion, as when a phone is held in the hand.
+    """
+    r0, p0, y0 = (math.radians(v) for v in base_rpy_deg)
+    half = step_time_s
+
+    def attitude(t: FloatArray) -> FloatArray:
+        t = np.asarray(t, dtype=np.float64)
+        roll = np.full_like(t, r0)
+        pitch = np.full_like(t, p0)
+        yaw = np.full_like(t, y0)
+        if script == "pitch_step":
+            pitch = pitch + math.radians(30.0) * _smoothstep(t - half)
+        elif script == "yaw_step":
+            yaw = yaw + math.radians(17.0) * _smoothstep(t - half)
+        elif script == "tumble":
+            roll = r0 + math.pi * np.sin(0.21 * t)
+            pitch = 1.35 * np.sin(0.53 * t + 0.4)
+            yaw = y0 + 0.8 * t
+        elif script == "wave":
+            roll = r0 + 0.35 * np.sin(1.1 * t)
+            pitch = p0 + 0.3 * np.sin(0.7 * t + 1.0)
+            yaw = y0 + 0.8 * np.sin(0.3 * t)
+        elif script != "static":
+            raise ValueError(f"unknown script {script!r}; expected one of {SCRIPTS}")
+        return euler_to_quat(roll, pitch, yaw)
+
+    return attitude
+
+
+def simulate(
+    phone: SimulatedPhone,
+    duration_s: float,
+    script: str = "static",
+    seed: int = 0,
+    t0_s: float = 0.0,
+    attitude: Callable[[FloatArray], FloatArray] | None = None,
+    step_time_s: float | None = None,
+) -> Recording:
+    """Generate ``duration_s`` seconds from ``t0_s`` (see the module docstring).
+
+    The script is evaluated at absolute time, so consecutive calls with increasing ``t0_s``
+    continue one trajectory; steps happen at ``step_time_s`` (default: half the duration).
+    """
+    rng = np.random.default_rng(seed)
+    dt = 1.0 / phone.rate_hz
+    n = max(int(round(duration_s * phone.rate_hz)), 1)
+    t = t0_s + dt * np.arange(n)
+    att = attitude or script_attitude(script, 0.5 * duration_s if step_time_s is None else step_time_s)
+    q = att(t)
+    q_prev = att(t - dt)
+    rel = quat_multiply(quat_conjugate(q_prev), q)
+    rel = np.where(rel[:, :1] < 0, -rel, rel)
+    angle = 2.0 * np.arctan2(np.linalg.norm(rel[:, 1:], axis=1), rel[:, 0])
+    sin_half = np.linalg.norm(rel[:, 1:], axis=1)
+    axis = np.where(sin_half[:, None] > 1e-15, rel[:, 1:] / np.maximum(sin_half[:, None], 1e-300), 0.0)
+    rate_frd = axis * (angle / dt)[:, None]
+
+    body_from_ned = np.transpose(quat_to_matrix(q), (0, 2, 1))
+    f_frd = body_from_ned @ np.array([0.0, 0.0, -GRAVITY_M_S2])
+    m_frd = body_from_ned @ phone.field_ned_uT
+
+    acc = from_frd(f_frd, phone.frame) + rng.normal(0.0, phone.acc_noise_m_s2, (n, 3))
+    gyr = from_frd(rate_frd, phone.frame) + phone.gyro_bias_rad_s + rng.normal(0.0, phone.gyr_noise_rad_s, (n, 3))
+    mag_dev = from_frd(m_frd, phone.frame) @ np.linalg.inv(phone.soft_iron_distortion).T
+    mag = mag_dev + phone.hard_iron_uT + rng.normal(0.0, phone.mag_noise_uT, (n, 3))
+    # magnetometer at its own rate: a row carries a sample when a new mag period starts
+    mag_period = max(int(round(phone.rate_hz / phone.mag_rate_hz)), 1)
+    sample_index = np.rint(t * phone.rate_hz).astype(np.int64)
+    no_sample = (sample_index % mag_period) != 0
+    mag[no_sample] = np.nan
+    return Recording(
+        t_s=t,
+        acc_m_s2=acc,
+        gyr_rad_s=gyr,
+        mag_uT=mag,
+        truth_q=q,
+        truth_rpy_rad=quat_to_euler(q),
+        frame=phone.frame,
+    )

@@ -1,0 +1,279 @@
+"""Pydantic v2 models of every message of PROTOCOL.md (v1).
+
+Arrays are held as numpy float64 arrays: the validators below check shape and finiteness
+with numpy, so a 4096-sample batch is validated at numpy speed, and every failure carries
+a protocol code (``bad_shape``, ``non_finite``, ``too_large``, ``non_monotonic_time``) and
+says which field, which index and what shape was expected.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic_core import PydanticCustomError
+
+MAX_SAMPLES = 4096
+DEVICE_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+FrameName = Literal["FRD", "FLU", "RFU"]
+StatusName = Literal["initializing", "aligning", "aligned", "degraded"]
+FloatArray = NDArray[np.float64]
+
+
+def _err(code: str, message: str) -> PydanticCustomError:
+    return PydanticCustomError(code, message)
+
+
+def as_float_array(value: Any, field: str, trailing: tuple[int, ...], allow_nil_rows: bool = False) -> FloatArray:
+    """Convert a decoded msgpack list to float64 of shape (N, *trailing).
+
+    With ``allow_nil_rows`` a row may be nil (None); it becomes a NaN row.
+
+    Raises:
+        PydanticCustomError: with type ``bad_request`` (not numbers), ``bad_shape``,
+            ``too_large`` or ``non_finite``.
+    """
+    if isinstance(value, np.ndarray):
+        arr = value.astype(np.float64, copy=False)
+    else:
+        if not isinstance(value, (list, tuple)):
+            raise _err("bad_request", f"{field}: expected an array, got {type(value).__name__}")
+        if allow_nil_rows and any(row is None for row in value):
+            nan_row = [math.nan] * (trailing[0] if trailing else 1)
+            value = [nan_row if row is None else row for row in value]
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (ValueError, TypeError):
+            raise _err("bad_shape", f"{field}: expected numbers of shape (N, {', '.join(map(str, trailing))}); rows are ragged or not numeric") from None
+        if arr.dtype == object:  # pragma: no cover - asarray with dtype float never yields object
+            raise _err("bad_request", f"{field}: not numeric")
+    expected_ndim = 1 + len(trailing)
+    if arr.ndim != expected_ndim or tuple(arr.shape[1:]) != trailing:
+        shape_txt = ", ".join(["N", *map(str, trailing)])
+        raise _err("bad_shape", f"{field}: expected shape ({shape_txt}), got {tuple(arr.shape)}")
+    if arr.shape[0] > MAX_SAMPLES:
+        raise _err("too_large", f"{field}: {arr.shape[0]} samples, at most {MAX_SAMPLES} per batch")
+    finite = np.isfinite(arr)
+    if allow_nil_rows:
+        rows_all_nan = np.all(np.isnan(arr), axis=tuple(range(1, arr.ndim)))
+        finite = finite | rows_all_nan.reshape((-1,) + (1,) * (arr.ndim - 1))
+    if not finite.all():
+        bad = np.argwhere(~finite)[0]
+        raise _err("non_finite", f"{field}[{', '.join(map(str, bad.tolist()))}] is not finite")
+    return arr
+
+
+class Message(BaseModel):
+    """Base: ``v`` must be 1, unknown keys are ignored (forward compatible)."""
+
+    model_config = ConfigDict(extra="ignore", arbitrary_types_allowed=True, frozen=False)
+    v: Literal[1]
+
+
+class RawBatch(Message):
+    """``imu/{device}/raw``: N samples of accelerometer, gyroscope, optional magnetometer."""
+
+    seq: Annotated[int, Field(ge=0, strict=True)]
+    t: FloatArray
+    acc: FloatArray
+    gyr: FloatArray
+    mag: FloatArray | None = None
+    frame: FrameName | None = None
+
+    @field_validator("t", mode="before")
+    @classmethod
+    def _t(cls, value: Any) -> FloatArray:
+        return as_float_array(value, "t", ())
+
+    @field_validator("acc", "gyr", mode="before")
+    @classmethod
+    def _vec(cls, value: Any, info: Any) -> FloatArray:
+        return as_float_array(value, info.field_name, (3,))
+
+    @field_validator("mag", mode="before")
+    @classmethod
+    def _mag(cls, value: Any) -> FloatArray | None:
+        if value is None:
+            return None
+        return as_float_array(value, "mag", (3,), allow_nil_rows=True)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> RawBatch:
+        n = self.t.shape[0]
+        if n < 1:
+            raise _err("bad_shape", "t: a batch needs at least one sample")
+        for name in ("acc", "gyr", "mag"):
+            arr = getattr(self, name)
+            if arr is not None and arr.shape[0] != n:
+                raise _err("bad_shape", f"{name}: {arr.shape[0]} rows but t has {n}")
+        if n > 1:
+            steps = np.diff(self.t)
+            if not (steps > 0).all():
+                i = int(np.argmax(steps <= 0))
+                raise _err("non_monotonic_time", f"t[{i + 1}] = {float(self.t[i + 1])} s is not after t[{i}] = {float(self.t[i])} s")
+        return self
+
+
+class DeviceInfo(Message):
+    """``imu/{device}/info``: model, frame, nominal rate and optional noise hints."""
+
+    model: str = ""
+    frame: FrameName = "RFU"
+    rate_hz: Annotated[float, Field(gt=0)] | None = None
+    acc_noise_m_s2: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    gyr_noise_rad_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    mag_noise_uT: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    filter: str | None = None
+    lat_deg: Annotated[float, Field(ge=-90, le=90)] | None = None
+    lon_deg: Annotated[float, Field(ge=-180, le=180)] | None = None
+    alt_m: float | None = None
+
+
+class AttitudeBatch(Message):
+    """``imu/{device}/attitude``: one row per (published) input sample."""
+
+    device: str
+    seq: int
+    t: list[float]
+    q: list[Annotated[list[float], Field(min_length=4, max_length=4)]]
+    rpy: list[Annotated[list[float], Field(min_length=3, max_length=3)]]
+    cov: list[Annotated[list[float], Field(min_length=9, max_length=9)]]
+    gyro_bias: Annotated[list[float], Field(min_length=3, max_length=3)]
+    gyro_bias_sigma: Annotated[list[float], Field(min_length=3, max_length=3)]
+    status: StatusName
+    flags: dict[str, bool]
+    filter: str
+
+    @model_validator(mode="after")
+    def _rows(self) -> AttitudeBatch:
+        m = len(self.t)
+        if not (len(self.q) == len(self.rpy) == len(self.cov) == m):
+            raise _err("bad_shape", "t, q, rpy and cov must have the same number of rows")
+        for key in ("mag_calibrated", "mag_used", "at_rest", "accel_disturbed", "mag_disturbed"):
+            if key not in self.flags:
+                raise _err("bad_request", f"flags: missing {key}")
+        return self
+
+
+class DeviceState(Message):
+    """Reply of ``imu/{device}/state``."""
+
+    device: str
+    t: float | None
+    q: list[float] | None
+    rpy: list[float] | None
+    cov: list[float] | None
+    gyro_bias: list[float] | None
+    gyro_bias_sigma: list[float] | None
+    status: StatusName
+    flags: dict[str, bool]
+    filter: str
+    aligned_at: float | None
+    time_to_align_s: float | None
+    samples: int
+    batches: int
+    rejected: int
+    gaps: int
+
+
+class CalibrationRecord(Message):
+    """Reply of ``imu/{device}/calibration``."""
+
+    device: str
+    status: Literal["none", "collecting", "calibrated"]
+    model: Literal["hard_iron", "ellipsoid"] | None = None
+    hard_iron_uT: list[float] | None = None
+    soft_iron: list[list[float]] | None = None
+    field_uT: float | None = None
+    residual_uT: float | None = None
+    coverage: float | None = None
+    samples: int | None = None
+    revision: int = 0
+    updated_unix_s: float | None = None
+    collecting: dict[str, float] | None = None
+
+
+CalibrationAction = Literal["start", "finish", "cancel", "reset", "set", "fit"]
+
+
+class CalibrationCommand(Message):
+    """Query payload on ``imu/{device}/calibration``."""
+
+    action: CalibrationAction
+    model: Literal["hard_iron", "ellipsoid"] | None = None
+    hard_iron_uT: FloatArray | None = None
+    soft_iron: FloatArray | None = None
+    field_uT: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    mag: FloatArray | None = None
+    store: bool = True
+
+    @field_validator("hard_iron_uT", mode="before")
+    @classmethod
+    def _offset(cls, value: Any) -> FloatArray | None:
+        if value is None:
+            return None
+        return as_float_array([value], "hard_iron_uT", (3,))[0]
+
+    @field_validator("soft_iron", mode="before")
+    @classmethod
+    def _matrix(cls, value: Any) -> FloatArray | None:
+        if value is None:
+            return None
+        return as_float_array(value, "soft_iron", (3,))
+
+    @field_validator("mag", mode="before")
+    @classmethod
+    def _mag(cls, value: Any) -> FloatArray | None:
+        if value is None:
+            return None
+        return as_float_array(value, "mag", (3,))
+
+    @model_validator(mode="after")
+    def _needs(self) -> CalibrationCommand:
+        if self.action == "set":
+            missing = [k for k in ("model", "hard_iron_uT", "field_uT") if getattr(self, k) is None]
+            if missing:
+                raise _err("bad_request", f"set: missing {', '.join(missing)}")
+            if self.soft_iron is None:
+                self.soft_iron = np.eye(3)
+            if self.soft_iron.shape != (3, 3):
+                raise _err("bad_shape", f"soft_iron: expected shape (3, 3), got {self.soft_iron.shape}")
+            if self.model == "hard_iron" and not np.allclose(self.soft_iron, np.eye(3)):
+                raise _err("bad_request", "set: model hard_iron needs soft_iron = identity; use model ellipsoid")
+            if abs(np.linalg.det(self.soft_iron)) < 1e-6:
+                raise _err("bad_request", "soft_iron: matrix is singular")
+        if self.action == "fit" and self.mag is None:
+            raise _err("bad_request", "fit: missing mag (float[N][3], µT)")
+        return self
+
+
+class ErrorMessage(Message):
+    """Error replies and Diagnostics: ``{"v": 1, "error", "message", ...context}``."""
+
+    model_config = ConfigDict(extra="allow")
+    error: str
+    message: str
+
+
+class ServiceStatus(Message):
+    """Reply of ``aligner/{instance}/status``."""
+
+    instance: str
+    version: str
+    uptime_s: float
+    devices: int
+    samples_in: int
+    batches_in: int
+    batches_rejected: int
+    batches_dropped: int
+    samples_per_s: float
+    per_device: dict[str, dict[str, int]] | None = None
+
+
+def valid_device(name: str) -> bool:
+    """Whether ``name`` is a protocol device name ``[A-Za-z0-9_.-]{1,64}``."""
+    return bool(DEVICE_RE.match(name))

@@ -1,0 +1,394 @@
+"""The one module that owns the bus: subscribers, queryables, publishers, liveliness.
+
+Threads:
+- zenoh's callback threads only enqueue (raw and info samples, calibration commands) or
+  answer read-only queries from snapshots; they never run numerics.
+- one worker thread owns every ``Device``: it drains commands first, then batches, runs
+  the core, writes the store and publishes. Single writer, no locks around filter state.
+
+Overload policy: the batch queue holds at most ``queue_batches`` batches; when full, the
+oldest queued batch is dropped whole (never half a batch), counted in ``batches_dropped``
+and reported to its device as an ``overloaded`` diagnostic.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from schemas.codec import ENCODING, decode, decode_map, encode, validate
+from schemas.errors import ProtocolError
+from schemas.messages import CalibrationCommand, DeviceInfo, RawBatch, valid_device
+from service import __version__
+from service.core.calibration import MagCalibration
+from service.core.device import Device, StoredCalibration, calibration_record, fit_and_gate
+from service.settings import ServiceSettings
+from service.store import CalibrationStore
+from service.zenoh_config import make_config
+
+log = logging.getLogger("imu_aligner")
+_ENC = zenoh.Encoding(ENCODING)
+
+
+class _RateLimiter:
+    """Token bucket per device for diagnostics."""
+
+    def __init__(self, per_s: float, burst: float) -> None:
+        self.per_s, self.burst = per_s, burst
+        self.tokens: dict[str, tuple[float, float]] = {}
+
+    def allow(self, key: str) -> bool:
+        now = time.monotonic()
+        tokens, last = self.tokens.get(key, (self.burst, now))
+        tokens = min(self.burst, tokens + (now - last) * self.per_s)
+        if tokens >= 1.0:
+            self.tokens[key] = (tokens - 1.0, now)
+            return True
+        self.tokens[key] = (tokens, now)
+        return False
+
+
+class AlignerService:
+    """The aligner: start, run until stopped, stop (twice is fine)."""
+
+    def __init__(self, settings: ServiceSettings, session: zenoh.Session | None = None) -> None:
+        self.settings = settings
+        self.defaults = settings.device_defaults()
+        self.devices: dict[str, Device] = {}
+        self.store = CalibrationStore(settings.store)
+        self._own_session = session is None
+        self._session = session
+        self._batches: collections.deque[tuple[str, bytes]] = collections.deque()
+        self._commands: collections.deque[tuple[str, Any]] = collections.deque()
+        self._cv = threading.Condition()
+        self._stop = threading.Event()
+        self._stopped = False
+        self._worker: threading.Thread | None = None
+        self._decl: list[Any] = []
+        self._publishers: dict[str, Any] = {}
+        self._snap_state: dict[str, dict[str, Any]] = {}
+        self._snap_calib: dict[str, dict[str, Any]] = {}
+        self._diag_limit = _RateLimiter(settings.diagnostics_per_s, max(settings.diagnostics_per_s, 5.0))
+        self.started_mono = time.monotonic()
+        self.counters = {"samples_in": 0, "batches_in": 0, "batches_rejected": 0, "batches_dropped": 0}
+        self._rate_window: collections.deque[tuple[float, int]] = collections.deque()
+        p = settings.imu_prefix
+        self.key_raw = f"{p}/*/raw"
+        self.key_info = f"{p}/*/info"
+        self.key_state = f"{p}/*/state"
+        self.key_calib = f"{p}/*/calibration"
+        self.key_status = f"{settings.aligner_prefix}/{settings.instance}/status"
+        self._load_store()
+
+    # ----- lifecycle -----------------------------------------------------------------
+    def _load_store(self) -> None:
+        for name, (stored, revision) in self.store.load_latest().items():
+            dev = self._device(name, log_new=False)
+            dev.set_calibration(stored, revision)
+            self._snap_calib[name] = dev.record()
+
+    def start(self) -> None:
+        """Open the session (unless given one) and declare everything."""
+        s = self.settings
+        if self._session is None:
+            self._session = zenoh.open(
+                make_config(
+                    mode=s.mode,
+                    listen=s.listen if s.listen else None,
+                    connect=s.connect if s.connect else None,
+                    config_file=s.zenoh_config,
+                )
+            )
+        sess = self._session
+        self._worker = threading.Thread(target=self._run, name="aligner-worker", daemon=True)
+        self._worker.start()
+        self._decl.append(sess.declare_subscriber(self.key_raw, self._on_raw))
+        self._decl.append(sess.declare_subscriber(self.key_info, self._on_info))
+        self._decl.append(sess.declare_queryable(self.key_state, self._on_state_query))
+        self._decl.append(sess.declare_queryable(self.key_calib, self._on_calib_query))
+        self._decl.append(sess.declare_queryable(self.key_status, self._on_status_query))
+        self._decl.append(sess.liveliness().declare_token(f"{s.aligner_prefix}/{s.instance}"))
+        log.info(
+            "imu-aligner %s started: instance=%s mode=%s listen=%s connect=%s store=%s devices_in_store=%d",
+            __version__, s.instance, s.mode, s.listen, s.connect, s.store, len(self.devices),
+        )
+
+    def stop(self) -> None:
+        """Undeclare, drain the worker, close the store and the session. Idempotent."""
+        if self._stopped:
+            return
+        self._stopped = True
+        for d in reversed(self._decl):
+            try:
+                d.undeclare()
+            except zenoh.ZError:  # already gone with a closed session
+                pass
+        self._decl.clear()
+        for pub in self._publishers.values():
+            try:
+                pub.undeclare()
+            except zenoh.ZError:
+                pass
+        self._stop.set()
+        with self._cv:
+            self._cv.notify_all()
+        if self._worker is not None:
+            self._worker.join(timeout=10)
+        self.store.close()
+        if self._own_session and self._session is not None:
+            self._session.close()
+        log.info("imu-aligner stopped: devices=%d batches_in=%d rejected=%d dropped=%d",
+                 len(self.devices), self.counters["batches_in"], self.counters["batches_rejected"], self.counters["batches_dropped"])
+
+    def wait(self) -> None:
+        """Block until ``stop`` is requested from another thread or a signal."""
+        self._stop.wait()
+
+    def request_stop(self) -> None:
+        """Ask ``wait`` to return (safe from a signal handler)."""
+        self._stop.set()
+
+    # ----- zenoh callbacks: enqueue only ---------------------------------------------
+    def _on_raw(self, sample: zenoh.Sample) -> None:
+        item = (str(sample.key_expr), sample.payload.to_bytes())
+        dropped = None
+        with self._cv:
+            if len(self._batches) >= self.settings.queue_batches:
+                dropped = self._batches.popleft()
+            self._batches.append(item)
+            self._cv.notify()
+        if dropped is not None:
+            self._commands.append(("dropped", dropped[0]))
+
+    def _on_info(self, sample: zenoh.Sample) -> None:
+        with self._cv:
+            self._commands.append(("info", (str(sample.key_expr), sample.payload.to_bytes())))
+            self._cv.notify()
+
+    def _device_of(self, key: str) -> str:
+        parts = key.split("/")
+        prefix_len = len(self.settings.imu_prefix.split("/"))
+        return "/".join(parts[prefix_len:-1])
+
+    def _matching(self, query_key: zenoh.KeyExpr, suffix: str, names: list[str]) -> list[str]:
+        p = self.settings.imu_prefix
+        return [n for n in names if query_key.intersects(zenoh.KeyExpr(f"{p}/{n}/{suffix}"))]
+
+    @staticmethod
+    def _is_literal(key: str) -> bool:
+        return "*" not in key and "$" not in key
+
+    def _reply_err(self, query: zenoh.Query, err: ProtocolError) -> None:
+        query.reply_err(encode(err.to_wire()), encoding=_ENC)
+
+    def _on_state_query(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        snaps = dict(self._snap_state)
+        names = self._matching(query.key_expr, "state", sorted(set(snaps) | set(self._snap_calib)))
+        if self._is_literal(key) and not names:
+            self._reply_err(query, ProtocolError("unknown_device", f"no device {self._device_of(key)!r} has streamed to this aligner", device=self._device_of(key)))
+            return
+        for name in names:
+            state = snaps.get(name)
+            if state is None:  # known from the store only: no stream yet
+                state = Device(name, self.defaults).state()
+            query.reply(f"{self.settings.imu_prefix}/{name}/state", encode(state), encoding=_ENC)
+
+    def _on_calib_query(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        payload = query.payload
+        if payload is not None and len(payload.to_bytes()) > 0:
+            if not self._is_literal(key):
+                self._reply_err(query, ProtocolError("bad_request", "calibration commands address one device; the key must not contain wildcards"))
+                return
+            with self._cv:
+                self._commands.append(("calib", (key, query, payload.to_bytes())))
+                self._cv.notify()
+            return
+        snaps = dict(self._snap_calib)
+        names = self._matching(query.key_expr, "calibration", sorted(set(snaps) | set(self._snap_state)))
+        if self._is_literal(key):
+            device = self._device_of(key)
+            if not valid_device(device):
+                self._reply_err(query, ProtocolError("bad_request", f"device name {device!r} must match [A-Za-z0-9_.-]{{1,64}}"))
+                return
+            if device not in names:
+                rec = calibration_record(device, None, 0, None)
+                query.reply(key, encode(rec), encoding=_ENC)
+                return
+        for name in names:
+            rec = snaps.get(name) or calibration_record(name, None, 0, None)
+            query.reply(f"{self.settings.imu_prefix}/{name}/calibration", encode(rec), encoding=_ENC)
+
+    def _on_status_query(self, query: zenoh.Query) -> None:
+        c = self.counters
+        now = time.monotonic()
+        window = list(self._rate_window)
+        recent = [n for ts, n in window if now - ts <= 5.0]
+        span = min(5.0, now - self.started_mono) or 1.0
+        status: dict[str, Any] = {
+            "v": 1,
+            "instance": self.settings.instance,
+            "version": __version__,
+            "uptime_s": now - self.started_mono,
+            "devices": len(self.devices),
+            "samples_in": c["samples_in"],
+            "batches_in": c["batches_in"],
+            "batches_rejected": c["batches_rejected"],
+            "batches_dropped": c["batches_dropped"],
+            "samples_per_s": sum(recent) / span,
+            "queue_batches": len(self._batches),
+        }
+        params = query.parameters
+        if params.get("devices") in ("true", "1", ""):
+            status["per_device"] = {
+                name: {"samples": s.get("samples", 0), "batches": s.get("batches", 0), "rejected": s.get("rejected", 0), "gaps": s.get("gaps", 0)}
+                for name, s in dict(self._snap_state).items()
+            }
+        query.reply(self.key_status, encode(status), encoding=_ENC)
+
+    # ----- worker --------------------------------------------------------------------
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._commands and not self._batches and not self._stop.is_set():
+                    self._cv.wait(0.5)
+                if self._stop.is_set() and not self._commands and not self._batches:
+                    return
+                command = self._commands.popleft() if self._commands else None
+                batch = None if command is not None else self._batches.popleft()
+            try:
+                if command is not None:
+                    self._handle_command(*command)
+                elif batch is not None:
+                    self._handle_batch(*batch)
+            except Exception:  # the worker must survive anything; the failure is logged
+                log.exception("internal error while handling %s", command[0] if command else "a batch")
+
+    def _device(self, name: str, log_new: bool = True) -> Device:
+        dev = self.devices.get(name)
+        if dev is None:
+            dev = Device(name, self.defaults)
+            self.devices[name] = dev
+            if log_new:
+                log.info("new device %s", name)
+        return dev
+
+    def _diagnose(self, device: str | None, err: ProtocolError, seq: int | None = None) -> None:
+        if device is None or not valid_device(device):
+            log.warning("rejected input on an invalid key: %s", err)
+            return
+        if not self._diag_limit.allow(device):
+            return
+        msg = err.to_wire()
+        msg["device"] = device
+        if seq is not None:
+            msg["seq"] = seq
+        dev = self.devices.get(device)
+        if dev is not None:
+            msg["rejected"] = dev.rejected
+        self._session.put(f"{self.settings.imu_prefix}/{device}/diagnostics", encode(msg), encoding=_ENC)  # type: ignore[union-attr]
+
+    def _handle_batch(self, key: str, payload: bytes) -> None:
+        name = self._device_of(key)
+        self.counters["batches_in"] += 1
+        seq: int | None = None
+        try:
+            if not valid_device(name):
+                raise ProtocolError("bad_request", f"device name {name!r} must match [A-Za-z0-9_.-]{{1,64}}")
+            obj = decode_map(payload)
+            if isinstance(obj.get("seq"), int):
+                seq = obj["seq"]
+            batch = validate(RawBatch, obj)
+            dev = self._device(name)
+            att = dev.process(batch)
+        except ProtocolError as err:
+            self.counters["batches_rejected"] += 1
+            if valid_device(name):
+                self._device(name).reject()
+                self._snap_state[name] = self.devices[name].state()
+            self._diagnose(name, err, seq)
+            return
+        n = len(batch.t)
+        self.counters["samples_in"] += n
+        now = time.monotonic()
+        self._rate_window.append((now, n))
+        while self._rate_window and now - self._rate_window[0][0] > 5.0:
+            self._rate_window.popleft()
+        pub = self._publishers.get(name)
+        if pub is None:
+            pub = self._session.declare_publisher(f"{self.settings.imu_prefix}/{name}/attitude", encoding=_ENC)  # type: ignore[union-attr]
+            self._publishers[name] = pub
+        pub.put(encode(att))
+        self._snap_state[name] = dev.state()
+        if dev.collect is not None:
+            self._snap_calib[name] = dev.record()
+
+    def _handle_command(self, kind: str, arg: Any) -> None:
+        if kind == "info":
+            key, payload = arg
+            name = self._device_of(key)
+            try:
+                if not valid_device(name):
+                    raise ProtocolError("bad_request", f"device name {name!r} must match [A-Za-z0-9_.-]{{1,64}}")
+                info = decode(DeviceInfo, payload)
+                self._device(name).apply_info(info)
+            except ProtocolError as err:
+                self._diagnose(name, err)
+        elif kind == "dropped":
+            name = self._device_of(arg)
+            self.counters["batches_dropped"] += 1
+            self._diagnose(name, ProtocolError("overloaded", "the aligner's queue was full; the oldest queued batch was dropped whole"))
+        elif kind == "calib":
+            key, query, payload = arg
+            try:
+                rec = self._calibration_command(self._device_of(key), payload)
+                query.reply(key, encode(rec), encoding=_ENC)
+            except ProtocolError as err:
+                self._reply_err(query, err)
+            finally:
+                query.drop()
+
+    def _calibration_command(self, name: str, payload: bytes) -> dict[str, Any]:
+        if not valid_device(name):
+            raise ProtocolError("bad_request", f"device name {name!r} must match [A-Za-z0-9_.-]{{1,64}}")
+        cmd = decode(CalibrationCommand, payload)
+        dev = self._device(name, log_new=False)
+        gates = self.defaults.gates
+        if cmd.action == "start":
+            dev.collect, dev.collect_n = [], 0
+        elif cmd.action == "cancel":
+            dev.collect, dev.collect_n = None, 0
+        elif cmd.action == "finish":
+            if dev.collect is None:
+                raise ProtocolError("bad_request", "finish without start: send {\"action\": \"start\"} and turn the device first", device=name)
+            cal = fit_and_gate(dev.collected(), gates)
+            self._store(dev, cal, "command")
+            dev.collect, dev.collect_n = None, 0
+        elif cmd.action == "reset":
+            self._store(dev, None, "reset")
+        elif cmd.action == "set":
+            # the model validator guarantees these fields for "set"
+            cal = MagCalibration(model=str(cmd.model), hard_iron_uT=np.asarray(cmd.hard_iron_uT), soft_iron=np.asarray(cmd.soft_iron), field_uT=float(cmd.field_uT or 0.0))
+            self._store(dev, cal, "set")
+        elif cmd.action == "fit":
+            cal = fit_and_gate(np.asarray(cmd.mag), gates)  # "fit" always carries mag (validator)
+            if cmd.store:
+                self._store(dev, cal, "fit")
+            else:
+                rec = calibration_record(name, StoredCalibration(cal, dev.revision, time.time(), "fit"), dev.revision, None)
+                rec["stored"] = False
+                return rec
+        rec = dev.record()
+        self._snap_calib[name] = rec
+        return rec
+
+    def _store(self, dev: Device, cal: MagCalibration | None, source: str) -> None:
+        stored, revision = self.store.store(dev.name, cal, source)  # committed before the reply
+        dev.set_calibration(stored, revision)

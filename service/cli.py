@@ -1,0 +1,273 @@
+"""``imu-aligner``: serve, simulate, replay, watch, query, calibrate."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from schemas.codec import decode_map, encode
+from service.settings import DEFAULT_LISTEN, ServiceSettings
+from service.zenoh_config import make_config
+
+log = logging.getLogger("imu_aligner")
+
+
+def _client_session(args: argparse.Namespace) -> zenoh.Session:
+    return zenoh.open(make_config(mode=args.mode, connect=args.connect, config_file=args.zenoh_config))
+
+
+def _add_client_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", help=f"zenoh endpoint to connect to (default {DEFAULT_LISTEN}); repeatable")
+    p.add_argument("--mode", default="client", choices=["client", "peer"], help="zenoh session mode (default client)")
+    p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE", help="zenoh json5 config file (options given here override it)")
+    p.add_argument("--prefix", default="imu", help="device key prefix (default imu)")
+
+
+def _fix_client(args: argparse.Namespace) -> None:
+    if args.connect is None and args.zenoh_config is None:
+        args.connect = [DEFAULT_LISTEN]
+
+
+# ----- serve ---------------------------------------------------------------------------
+def _settings_from_args(args: argparse.Namespace) -> ServiceSettings:
+    settings = ServiceSettings.from_file(args.settings) if args.settings else ServiceSettings()
+    data = settings.model_dump()
+    for name in ("mode", "listen", "connect", "zenoh_config", "store", "instance", "imu_prefix", "aligner_prefix", "queue_batches"):
+        value = getattr(args, name)
+        if value is not None:
+            data[name] = value
+    for name in ("acc_noise_m_s2", "gyr_noise_rad_s", "mag_noise_uT", "default_filter", "default_frame", "max_gap_s", "init_window_s"):
+        value = getattr(args, name)
+        if value is not None:
+            data["filter"][name] = value
+    if args.zenoh_config is not None and args.listen is None:
+        data["listen"] = []  # the file decides
+    return ServiceSettings.model_validate(data)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    """Run the aligner until SIGINT/SIGTERM."""
+    from service.bus import AlignerService
+
+    settings = _settings_from_args(args)
+    service = AlignerService(settings)
+    signal.signal(signal.SIGTERM, lambda *_: service.request_stop())
+    signal.signal(signal.SIGINT, lambda *_: service.request_stop())
+    service.start()
+    extra: list[threading.Thread] = []
+    stop = threading.Event()
+    watch_sub = None
+    if args.simulate:
+        from clients.publish import format_attitude_row, run_simulated_fleet
+
+        session = service._session  # the simulated phones share the aligner's own session
+        assert session is not None  # noqa: S101 - set by start()
+        latest: dict[str, dict[str, Any]] = {}
+        watch_sub = session.declare_subscriber(f"{settings.imu_prefix}/*/attitude", lambda s: latest.__setitem__(str(s.key_expr), decode_map(s.payload.to_bytes())))
+
+        def printer() -> None:
+            while not stop.wait(1.0):
+                for key in sorted(latest):
+                    print(format_attitude_row(latest[key]), flush=True)
+
+        extra.append(threading.Thread(target=run_simulated_fleet, args=(session, settings.imu_prefix, args.simulate, args.simulate_rate, 10, args.simulate_script, None, stop), daemon=True))
+        extra.append(threading.Thread(target=printer, daemon=True))
+        for th in extra:
+            th.start()
+    try:
+        service.wait()
+    finally:
+        stop.set()
+        for th in extra:
+            th.join(timeout=5)
+        if watch_sub is not None:
+            watch_sub.undeclare()
+        service.stop()
+    return 0
+
+
+# ----- simulate / replay ---------------------------------------------------------------
+def cmd_simulate(args: argparse.Namespace) -> int:
+    """Stream N simulated phones."""
+    from clients.publish import run_simulated_fleet
+
+    _fix_client(args)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    with _client_session(args) as session:
+        time.sleep(0.3)  # let the session learn its subscribers before the first put
+        run_simulated_fleet(session, args.prefix, args.devices, args.rate, args.batch, args.script, args.duration, stop, args.name_prefix, args.step_at)
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Publish a real recording as RawBatches."""
+    from clients.publish import publish_log
+    from clients.recordings import load_recording
+
+    _fix_client(args)
+    rec = load_recording(args.path)
+    device = args.device or "".join(c if c.isalnum() or c in "_.-" else "_" for c in rec.name)[:64]
+    speed = None if args.as_fast_as_possible else args.speed
+    with _client_session(args) as session:
+        time.sleep(0.3)
+        session.put(f"{args.prefix}/{device}/info", encode({"v": 1, "model": rec.name, "frame": rec.frame}))
+        n = publish_log(session, f"{args.prefix}/{device}/raw", rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, args.batch, speed, frame=rec.frame)
+        time.sleep(0.2)
+    print(f"replayed {rec.name} as {device}: {len(rec.t_s)} samples in {n} batches ({rec.t_s[-1] - rec.t_s[0]:.1f} s of data)")
+    return 0
+
+
+# ----- watch / query / calibrate -------------------------------------------------------
+def cmd_watch(args: argparse.Namespace) -> int:
+    """Print attitude as it arrives."""
+    from clients.publish import format_attitude_row
+
+    _fix_client(args)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    count = [0]
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        print(format_attitude_row(decode_map(sample.payload.to_bytes())), flush=True)
+        count[0] += 1
+        if args.count and count[0] >= args.count:
+            stop.set()
+
+    with _client_session(args) as session:
+        sub = session.declare_subscriber(f"{args.prefix}/{args.device}/attitude", on_sample)
+        stop.wait(args.timeout if args.timeout else None)
+        sub.undeclare()
+    return 0 if count[0] > 0 or not args.count else 1
+
+
+def _print_replies(replies: Any) -> int:
+    status = 0
+    got = 0
+    for reply in replies:
+        got += 1
+        if reply.ok is not None:
+            print(json.dumps({"key": str(reply.ok.key_expr), **decode_map(reply.ok.payload.to_bytes())}, indent=None, default=str))
+        else:
+            print(json.dumps({"error_reply": decode_map(reply.err.payload.to_bytes())}), file=sys.stderr)
+            status = 2
+    if got == 0:
+        print("no reply (is the aligner running and reachable?)", file=sys.stderr)
+        return 3
+    return status
+
+
+def cmd_query(args: argparse.Namespace) -> int:
+    """Query state, calibration or status; prints one JSON line per reply."""
+    _fix_client(args)
+    if args.what == "status":
+        selector = f"{args.aligner_prefix}/{args.target or '*'}/status" + ("?devices=true" if args.devices else "")
+    else:
+        selector = f"{args.prefix}/{args.target or '*'}/{args.what}"
+    with _client_session(args) as session:
+        return _print_replies(session.get(selector, timeout=args.timeout))
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    """Send a calibration command."""
+    _fix_client(args)
+    with _client_session(args) as session:
+        payload = encode({"v": 1, "action": args.action})
+        return _print_replies(session.get(f"{args.prefix}/{args.device}/calibration", payload=payload, timeout=args.timeout))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (subcommands each with --help)."""
+    parser = argparse.ArgumentParser(prog="imu-aligner", description="Attitude alignment service for IMUs and phones over Eclipse Zenoh.")
+    parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("serve", help="run the aligner", description="Run the aligner. Default: embedded zenoh router on tcp/127.0.0.1:7447, multicast scouting off, SQLite store in the user's data directory.")
+    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", help=f"endpoint to listen on (default {DEFAULT_LISTEN}); repeatable")
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", help="endpoint to connect to (e.g. a zenohd router); repeatable")
+    p.add_argument("--mode", default=None, choices=["router", "peer", "client"], help="zenoh mode (default router)")
+    p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE", help="zenoh json5 config (zenoh's own format); options given here override it")
+    p.add_argument("--settings", type=Path, default=None, metavar="FILE", help="settings file (.json or .toml), see README")
+    p.add_argument("--store", type=Path, default=None, metavar="PATH", help="SQLite calibration store path")
+    p.add_argument("--instance", default=None, help="instance name in aligner/{instance} (default: host name)")
+    p.add_argument("--imu-prefix", default=None, help="device key prefix (default imu)")
+    p.add_argument("--aligner-prefix", default=None, help="service key prefix (default aligner)")
+    p.add_argument("--queue-batches", type=int, default=None, help="bounded batch queue size (default 10000)")
+    p.add_argument("--acc-noise-m-s2", dest="acc_noise_m_s2", type=float, default=None, help="default accelerometer noise, 1-σ per sample, m/s²")
+    p.add_argument("--gyr-noise-rad-s", dest="gyr_noise_rad_s", type=float, default=None, help="default gyroscope noise, 1-σ per sample, rad/s")
+    p.add_argument("--mag-noise-uT", dest="mag_noise_uT", type=float, default=None, help="default magnetometer noise, 1-σ per sample, µT")
+    p.add_argument("--default-filter", default=None, choices=["paper"], help="estimator for devices that do not choose (default paper)")
+    p.add_argument("--default-frame", default=None, choices=["FRD", "FLU", "RFU"], help="body frame when neither batch nor DeviceInfo says (default RFU)")
+    p.add_argument("--max-gap-s", type=float, default=None, help="time gap that degrades and re-initialises, s (default 0.5)")
+    p.add_argument("--init-window-s", type=float, default=None, help="initial stationary gyro-drift window, s (default 0.5)")
+    p.add_argument("--simulate", type=int, default=0, metavar="N", help="also run N simulated phones in this process and print their attitude once a second")
+    p.add_argument("--simulate-rate", type=float, default=100.0, metavar="HZ", help="rate of the simulated phones (default 100 Hz)")
+    p.add_argument("--simulate-script", default="wave", help="motion of the simulated phones: static, pitch_step, yaw_step, tumble, wave (default wave)")
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("simulate", help="stream simulated phones", description="Stream N simulated phone-like devices as RawBatches.")
+    _add_client_options(p)
+    p.add_argument("--devices", type=int, default=1, help="number of devices (default 1)")
+    p.add_argument("--rate", type=float, default=100.0, help="sample rate, Hz (default 100)")
+    p.add_argument("--batch", type=int, default=10, help="samples per batch (default 10)")
+    p.add_argument("--script", default="static", help="static, pitch_step (30°), yaw_step (17°), tumble, wave (default static)")
+    p.add_argument("--step-at", type=float, default=10.0, help="time of the scripted step, s (default 10)")
+    p.add_argument("--duration", type=float, default=None, help="seconds to stream (default: until interrupted)")
+    p.add_argument("--name-prefix", default="sim", help="device names are PREFIX0, PREFIX1, ... (default sim)")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("replay", help="publish a real recording", description="Publish a BROAD .npz, a tyrex folder or an x-io .csv as RawBatches.")
+    _add_client_options(p)
+    p.add_argument("path", type=Path, help="recording path")
+    p.add_argument("--device", default=None, help="device name (default: from the file name)")
+    p.add_argument("--speed", type=float, default=1.0, help="replay speed factor (default 1 = real time)")
+    p.add_argument("--as-fast-as-possible", action="store_true", help="do not pace by sample time")
+    p.add_argument("--batch", type=int, default=10, help="samples per batch (default 10)")
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("watch", help="print attitude as it arrives", description="Print roll, pitch, yaw (degrees, 1-σ) and status for DEVICE or * (all).")
+    _add_client_options(p)
+    p.add_argument("device", nargs="?", default="*", help="device name or * (default *)")
+    p.add_argument("--count", type=int, default=0, help="exit after this many messages (default: never)")
+    p.add_argument("--timeout", type=float, default=0, help="exit after this many seconds (default: never)")
+    p.set_defaults(func=cmd_watch)
+
+    p = sub.add_parser("query", help="query state, calibration or status", description="Query and print the replies as JSON lines.")
+    _add_client_options(p)
+    p.add_argument("what", choices=["state", "calibration", "status"])
+    p.add_argument("target", nargs="?", default=None, help="device (state, calibration) or instance (status); default *")
+    p.add_argument("--devices", action="store_true", help="status: include per-device counters")
+    p.add_argument("--aligner-prefix", default="aligner", help="service key prefix (default aligner)")
+    p.add_argument("--timeout", type=float, default=5.0, help="query timeout, s (default 5)")
+    p.set_defaults(func=cmd_query)
+
+    p = sub.add_parser("calibrate", help="send a calibration command", description="Send start, finish, cancel or reset for DEVICE and print the reply.")
+    _add_client_options(p)
+    p.add_argument("device")
+    p.add_argument("action", choices=["start", "finish", "cancel", "reset"])
+    p.add_argument("--timeout", type=float, default=10.0, help="query timeout, s (default 10)")
+    p.set_defaults(func=cmd_calibrate)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``imu-aligner`` console script."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO), format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

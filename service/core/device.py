@@ -1,0 +1,382 @@
+"""Per-device pipeline: frames, calibration, the estimator, alignment state, counters.
+
+Pure: no zenoh, no SQLite. The service shell feeds it validated batches and commands and
+publishes what it returns.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from schemas.errors import ProtocolError
+from schemas.messages import DeviceInfo, RawBatch
+from service.core.calibration import COVERAGE_REGIONS, FitError, MagCalibration, apply_calibration, coverage, fit_hard_iron, region_index
+from service.core.paper_filter import PaperFilter, PaperFilterParams
+from service.core.rotations import FRD_FROM_FRAME, euler_to_quat
+
+FloatArray = NDArray[np.float64]
+FILTERS = ("paper",)
+
+
+@dataclass
+class AlignmentThresholds:
+    """When ``status`` becomes ``aligned`` (PROTOCOL.md), all from the published covariance.
+
+    Attributes:
+        roll_pitch_sigma_deg: 1-σ of roll and pitch below this, degrees.
+        yaw_sigma_deg: 1-σ of yaw below this (ignored without a calibrated magnetometer), degrees.
+        gyro_bias_sigma_deg_s: 1-σ of each gyro-bias component below this, °/s.
+        pitch_guard_deg: |pitch| above this reports ``degraded`` (Euler singularity at ±90°), degrees.
+    """
+
+    roll_pitch_sigma_deg: float = 0.1
+    yaw_sigma_deg: float = 2.0
+    gyro_bias_sigma_deg_s: float = 0.05
+    pitch_guard_deg: float = 80.0
+
+
+@dataclass
+class CalibrationGates:
+    """Quality gates a fit must pass before ``finish`` stores it.
+
+    Attributes:
+        min_samples: fewer collected samples → ``insufficient_data``.
+        min_coverage: share of the 120 equal-area regions that must be covered.
+        max_fit_error: residual / field strength above this → ``poor_fit``.
+        field_range_uT: plausible Earth-field strengths, µT (the geomagnetic field is 22-67 µT).
+        max_collect_samples: the collection buffer keeps at most this many samples.
+    """
+
+    min_samples: int = 100
+    min_coverage: float = 0.25
+    max_fit_error: float = 0.08
+    field_range_uT: tuple[float, float] = (15.0, 100.0)
+    max_collect_samples: int = 60000
+
+
+@dataclass
+class DeviceDefaults:
+    """Service-wide defaults for every device (overridden by DeviceInfo hints)."""
+
+    filter_params: PaperFilterParams = field(default_factory=PaperFilterParams)
+    thresholds: AlignmentThresholds = field(default_factory=AlignmentThresholds)
+    gates: CalibrationGates = field(default_factory=CalibrationGates)
+    frame: str = "RFU"
+    filter: str = "paper"
+
+
+@dataclass
+class StoredCalibration:
+    """A calibration as stored: the model plus revision bookkeeping."""
+
+    calibration: MagCalibration
+    revision: int
+    updated_unix_s: float
+    source: str = "command"
+
+
+def calibration_record(device: str, stored: StoredCalibration | None, revision: int, collecting: dict[str, float] | None) -> dict[str, Any]:
+    """The wire CalibrationRecord map for a device."""
+    if stored is None:
+        rec: dict[str, Any] = {"v": 1, "device": device, "status": "collecting" if collecting else "none", "revision": revision}
+    else:
+        cal = stored.calibration
+        rec = {
+            "v": 1,
+            "device": device,
+            "status": "collecting" if collecting else "calibrated",
+            "model": cal.model,
+            "hard_iron_uT": cal.hard_iron_uT.tolist(),
+            "soft_iron": cal.soft_iron.tolist(),
+            "field_uT": cal.field_uT,
+            "residual_uT": cal.residual_uT,
+            "coverage": cal.coverage,
+            "samples": cal.samples,
+            "revision": stored.revision,
+            "updated_unix_s": stored.updated_unix_s,
+            "source": stored.source,
+        }
+    if collecting:
+        rec["collecting"] = collecting
+    return rec
+
+
+def candidate_metrics(cal: MagCalibration) -> dict[str, Any]:
+    """Metrics of a fit, for error replies."""
+    return {
+        "model": cal.model,
+        "hard_iron_uT": cal.hard_iron_uT.tolist(),
+        "field_uT": cal.field_uT,
+        "residual_uT": cal.residual_uT,
+        "fit_error": cal.residual_uT / cal.field_uT if cal.field_uT > 0 else math.inf,
+        "coverage": cal.coverage,
+        "samples": cal.samples,
+    }
+
+
+def fit_and_gate(mag_raw_uT: FloatArray, gates: CalibrationGates) -> MagCalibration:
+    """Fit the hard-iron model and apply the quality gates.
+
+    Raises:
+        ProtocolError: ``insufficient_data`` or ``poor_fit`` with the candidate's metrics.
+    """
+    n = int(mag_raw_uT.shape[0])
+    if n < gates.min_samples:
+        raise ProtocolError("insufficient_data", f"{n} magnetometer samples, at least {gates.min_samples} needed; keep turning the device", samples=n)
+    try:
+        cal = fit_hard_iron(mag_raw_uT)
+    except FitError as exc:
+        raise ProtocolError("insufficient_data", str(exc), samples=n) from None
+    metrics = candidate_metrics(cal)
+    lo, hi = gates.field_range_uT
+    if cal.coverage < gates.min_coverage:
+        empty = COVERAGE_REGIONS - int(round(cal.coverage * COVERAGE_REGIONS))
+        raise ProtocolError(
+            "poor_fit",
+            f"coverage {cal.coverage:.2f} below {gates.min_coverage:.2f} ({empty} of {COVERAGE_REGIONS} sphere regions empty); turn the device through all orientations, including upside down",
+            **metrics,
+        )
+    if metrics["fit_error"] > gates.max_fit_error:
+        raise ProtocolError("poor_fit", f"fit error {100 * metrics['fit_error']:.1f} % above {100 * gates.max_fit_error:.1f} %; move away from metal and magnets and collect again", **metrics)
+    if not lo <= cal.field_uT <= hi:
+        raise ProtocolError("poor_fit", f"field strength {cal.field_uT:.1f} µT outside the plausible {lo:.0f}-{hi:.0f} µT", **metrics)
+    return cal
+
+
+class Device:
+    """Everything the aligner keeps for one device."""
+
+    def __init__(self, name: str, defaults: DeviceDefaults) -> None:
+        self.name = name
+        self.defaults = defaults
+        self.info: DeviceInfo | None = None
+        self.frame = defaults.frame
+        self.filter_name = defaults.filter
+        self.filter = PaperFilter(replace(defaults.filter_params))
+        self.calibration: StoredCalibration | None = None
+        self.revision = 0
+        self.collect: list[FloatArray] | None = None
+        self.collect_n = 0
+        self.samples = 0
+        self.batches = 0
+        self.rejected = 0
+        self.gaps = 0
+        self.last_seq: int | None = None
+        self.last_t: float | None = None
+        self.streamed = False
+        self._restart_alignment()
+
+    def _restart_alignment(self) -> None:
+        self.first_t: float | None = None
+        self.aligned_at: float | None = None
+        self.degraded_latched = False
+        self.latest: dict[str, Any] | None = None
+        self.status = "initializing"
+        self.flags = self._flags(False, False, False, False)
+
+    # ----- configuration -------------------------------------------------------------
+    def apply_info(self, info: DeviceInfo) -> None:
+        """Take a DeviceInfo: frame, noise hints (R, Q), estimator choice."""
+        if info.filter is not None and info.filter not in FILTERS:
+            raise ProtocolError("bad_request", f"filter {info.filter!r} is not offered; choose one of {list(FILTERS)}", field="filter")
+        self.info = info
+        self.frame = info.frame
+        params = self.filter.params
+        if info.acc_noise_m_s2 is not None:
+            params.acc_noise_m_s2 = info.acc_noise_m_s2
+        if info.gyr_noise_rad_s is not None:
+            params.gyr_noise_rad_s = info.gyr_noise_rad_s
+        if info.mag_noise_uT is not None:
+            params.mag_noise_uT = info.mag_noise_uT
+        if info.filter is not None:
+            self.filter_name = info.filter
+
+    def set_calibration(self, stored: StoredCalibration | None, revision: int) -> None:
+        """Apply a stored calibration (None: forget it)."""
+        self.calibration = stored
+        self.revision = revision
+
+    # ----- streaming -----------------------------------------------------------------
+    def check_order(self, batch: RawBatch) -> bool:
+        """Reject out-of-order batches before any state changes; True when it is a restart."""
+        restart = batch.seq == 0 and self.last_seq is not None
+        if not restart and self.last_t is not None and float(batch.t[0]) <= self.last_t:
+            raise ProtocolError(
+                "out_of_order",
+                f"first sample time {float(batch.t[0])} s is not after the last accepted {self.last_t} s (seq {self.last_seq}); a device restart must send seq 0",
+                seq=batch.seq,
+                device=self.name,
+            )
+        return restart
+
+    def process(self, batch: RawBatch) -> dict[str, Any]:
+        """Run one validated, in-order batch; returns the AttitudeBatch map."""
+        restart = self.check_order(batch)
+        if restart:
+            self.filter.reset(keep_drift=False)
+            self._restart_alignment()
+        elif self.last_seq is not None and batch.seq > self.last_seq + 1:
+            self.gaps += batch.seq - self.last_seq - 1
+        frame = batch.frame or self.frame
+        m = FRD_FROM_FRAME[frame]
+        t = batch.t
+        acc_frd = batch.acc @ m.T
+        gyr_frd = batch.gyr @ m.T
+        mag_frd = None
+        if batch.mag is not None:
+            if self.collect is not None:
+                self._collect(batch.mag)
+            mag_dev = apply_calibration(batch.mag, self.calibration.calibration) if self.calibration else batch.mag
+            mag_frd = mag_dev @ m.T
+        out = self.filter.process(t, acc_frd, gyr_frd, mag_frd)
+        if self.first_t is None:
+            self.first_t = float(t[0])
+        n = len(t)
+        self.samples += n
+        self.batches += 1
+        self.last_seq = batch.seq
+        self.last_t = float(t[-1])
+        self.streamed = True
+
+        thr = self.defaults.thresholds
+        mag_calibrated = self.calibration is not None
+        sig = np.sqrt(out.var_rad2)
+        ok = (np.degrees(sig[:, 0]) < thr.roll_pitch_sigma_deg) & (np.degrees(sig[:, 1]) < thr.roll_pitch_sigma_deg)
+        if mag_calibrated:
+            ok &= np.degrees(sig[:, 2]) < thr.yaw_sigma_deg
+        ok &= np.degrees(out.bias_sigma_rad_s.max(axis=1)) < thr.gyro_bias_sigma_deg_s
+        ok &= ~out.initializing
+        guard = np.abs(out.rpy_rad[:, 1]) > math.radians(thr.pitch_guard_deg)
+        ok &= ~guard
+        # walk the rows so that aligned_at is exact to the sample; the batch reports the last
+        status = self.status
+        for r, a, g, i, tk in zip(out.restarted.tolist(), ok.tolist(), guard.tolist(), out.initializing.tolist(), t.tolist()):
+            status = self._row_status(r, a, g, i, tk)
+        self.status = status
+
+        at_rest = bool(np.all(np.linalg.norm(gyr_frd - out.bias_rad_s, axis=1) < self.filter.params.rest_gyro_std_rad_s) and not out.accel_disturbed.any())
+        self.flags = self._flags(mag_calibrated, bool(out.mag_used.any()), at_rest, bool(out.accel_disturbed.any()))
+        cov = np.zeros((n, 9))
+        cov[:, 0], cov[:, 4], cov[:, 8] = out.var_rad2[:, 0], out.var_rad2[:, 1], out.var_rad2[:, 2]
+        q = euler_to_quat(out.rpy_rad[:, 0], out.rpy_rad[:, 1], out.rpy_rad[:, 2])
+        # bias back into the input frame: m is a signed permutation, so σ maps by |m|
+        bias_in = m.T @ out.bias_rad_s[-1]
+        bias_sigma_in = np.abs(m.T) @ out.bias_sigma_rad_s[-1]
+        att = {
+            "v": 1,
+            "device": self.name,
+            "seq": batch.seq,
+            "t": t.tolist(),
+            "q": q.tolist(),
+            "rpy": out.rpy_rad.tolist(),
+            "cov": cov.tolist(),
+            "gyro_bias": bias_in.tolist(),
+            "gyro_bias_sigma": bias_sigma_in.tolist(),
+            "status": status,
+            "flags": self.flags,
+            "filter": self.filter_name,
+        }
+        self.latest = {
+            "t": float(t[-1]),
+            "q": att["q"][-1],
+            "rpy": att["rpy"][-1],
+            "cov": att["cov"][-1],
+            "gyro_bias": att["gyro_bias"],
+            "gyro_bias_sigma": att["gyro_bias_sigma"],
+        }
+        return att
+
+    def _row_status(self, restarted: bool, ok: bool, guard: bool, initializing: bool, t: float) -> str:
+        if restarted:
+            self.degraded_latched = True
+        if guard:
+            return "degraded"
+        if ok:
+            self.degraded_latched = False
+            if self.aligned_at is None:
+                self.aligned_at = t
+            return "aligned"
+        if self.degraded_latched:
+            return "degraded"
+        return "initializing" if initializing else "aligning"
+
+    @staticmethod
+    def _flags(mag_calibrated: bool, mag_used: bool, at_rest: bool, accel_disturbed: bool) -> dict[str, bool]:
+        return {
+            "mag_calibrated": mag_calibrated,
+            "mag_used": mag_used,
+            "at_rest": at_rest,
+            "accel_disturbed": accel_disturbed,
+            "mag_disturbed": False,
+        }
+
+    def reject(self) -> None:
+        """Count a rejected batch (it changes nothing else)."""
+        self.rejected += 1
+
+    # ----- calibration collection ----------------------------------------------------
+    def _collect(self, mag_raw_uT: FloatArray) -> None:
+        rows = mag_raw_uT[np.all(np.isfinite(mag_raw_uT), axis=1)]
+        if rows.size == 0 or self.collect is None:
+            return
+        self.collect.append(rows.copy())
+        self.collect_n += len(rows)
+        limit = self.defaults.gates.max_collect_samples
+        if self.collect_n > limit:
+            # keep every other sample: the spread over the sphere survives, memory stays bounded
+            merged = np.concatenate(self.collect)[::2]
+            self.collect = [merged]
+            self.collect_n = len(merged)
+
+    def collected(self) -> FloatArray:
+        """The samples collected since ``start``, µT, raw device frame, (N, 3)."""
+        if not self.collect:
+            return np.empty((0, 3))
+        return np.concatenate(self.collect)
+
+    def collecting_progress(self) -> dict[str, float] | None:
+        """``collecting`` map: samples and coverage so far (coverage around a provisional fit)."""
+        if self.collect is None:
+            return None
+        samples = self.collected()
+        cov = 0.0
+        empty: list[int] = []
+        if len(samples) >= 10:
+            try:
+                centre = fit_hard_iron(samples).hard_iron_uT
+            except FitError:
+                centre = samples.mean(axis=0)
+            cov = coverage(samples, centre)
+            hit = set(np.unique(region_index(samples - centre)).tolist())
+            empty = [r for r in range(COVERAGE_REGIONS) if r not in hit]
+        return {"samples": float(len(samples)), "coverage": cov, "regions": float(COVERAGE_REGIONS), "empty_regions": float(len(empty))}
+
+    def record(self) -> dict[str, Any]:
+        """The CalibrationRecord map."""
+        return calibration_record(self.name, self.calibration, self.revision, self.collecting_progress())
+
+    def state(self) -> dict[str, Any]:
+        """The DeviceState map."""
+        latest = self.latest or {"t": None, "q": None, "rpy": None, "cov": None, "gyro_bias": None, "gyro_bias_sigma": None}
+        tta = None
+        if self.aligned_at is not None and self.first_t is not None:
+            tta = self.aligned_at - self.first_t
+        return {
+            "v": 1,
+            "device": self.name,
+            **latest,
+            "status": self.status,
+            "flags": self.flags,
+            "filter": self.filter_name,
+            "aligned_at": self.aligned_at,
+            "time_to_align_s": tta,
+            "samples": self.samples,
+            "batches": self.batches,
+            "rejected": self.rejected,
+            "gaps": self.gaps,
+        }

@@ -1,0 +1,121 @@
+"""Service settings: a pydantic record, loadable from a JSON or TOML file, CLI overrides on top."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import socket
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from service.core.device import AlignmentThresholds, CalibrationGates, DeviceDefaults
+from service.core.paper_filter import PaperFilterParams
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+
+
+def default_store_path() -> Path:
+    """``$XDG_DATA_HOME/imu-aligner/calibrations.sqlite3`` (``~/.local/share`` by default)."""
+    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(base) / "imu-aligner" / "calibrations.sqlite3"
+
+
+def default_instance() -> str:
+    """Host name, restricted to the characters a key chunk may safely carry."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname())[:64] or "aligner"
+
+
+class FilterSettings(BaseModel):
+    """Filter defaults (DeviceInfo noise hints override the three noise values per device)."""
+
+    model_config = ConfigDict(extra="forbid")
+    default_filter: Literal["paper"] = "paper"
+    default_frame: Literal["FRD", "FLU", "RFU"] = "RFU"
+    acc_noise_m_s2: float = Field(0.02, gt=0)
+    gyr_noise_rad_s: float = Field(0.005, gt=0)
+    mag_noise_uT: float = Field(0.5, gt=0)
+    bias_prior_deg_s: float = Field(1.0, gt=0)
+    bias_random_walk_rad_s2: float = Field(1e-4, gt=0)
+    init_window_s: float = Field(0.5, ge=0)
+    rest_gyro_std_rad_s: float = Field(0.02, gt=0)
+    accel_disturbance_m_s2: float = Field(1.0, gt=0)
+    max_gap_s: float = Field(0.5, gt=0)
+    aligned_roll_pitch_sigma_deg: float = Field(0.1, gt=0)
+    aligned_yaw_sigma_deg: float = Field(2.0, gt=0)
+    aligned_gyro_bias_sigma_deg_s: float = Field(0.05, gt=0)
+    pitch_guard_deg: float = Field(80.0, gt=0, le=90)
+
+
+class CalibrationSettings(BaseModel):
+    """Quality gates for ``finish`` (see ``CalibrationGates``)."""
+
+    model_config = ConfigDict(extra="forbid")
+    min_samples: int = Field(100, ge=4)
+    min_coverage: float = Field(0.25, ge=0, le=1)
+    max_fit_error: float = Field(0.08, gt=0)
+    min_field_uT: float = Field(15.0, gt=0)
+    max_field_uT: float = Field(100.0, gt=0)
+    max_collect_samples: int = Field(60000, ge=100)
+
+
+class ServiceSettings(BaseModel):
+    """Everything ``imu-aligner serve`` can be told."""
+
+    model_config = ConfigDict(extra="forbid")
+    mode: Literal["router", "peer", "client"] = "router"
+    listen: list[str] = Field(default_factory=lambda: [DEFAULT_LISTEN])
+    connect: list[str] = Field(default_factory=list)
+    zenoh_config: Path | None = None
+    imu_prefix: str = "imu"
+    aligner_prefix: str = "aligner"
+    instance: str = Field(default_factory=default_instance)
+    store: Path = Field(default_factory=default_store_path)
+    queue_batches: int = Field(10000, ge=1)
+    diagnostics_per_s: float = Field(20.0, gt=0)
+    filter: FilterSettings = Field(default_factory=FilterSettings)
+    calibration: CalibrationSettings = Field(default_factory=CalibrationSettings)
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> ServiceSettings:
+        """Load a ``.json`` or ``.toml`` settings file."""
+        p = Path(path)
+        text = p.read_text(encoding="utf-8")
+        data = tomllib.loads(text) if p.suffix == ".toml" else json.loads(text)
+        return cls.model_validate(data)
+
+    def device_defaults(self) -> DeviceDefaults:
+        """The core's per-device defaults from these settings."""
+        f, c = self.filter, self.calibration
+        return DeviceDefaults(
+            filter_params=PaperFilterParams(
+                acc_noise_m_s2=f.acc_noise_m_s2,
+                gyr_noise_rad_s=f.gyr_noise_rad_s,
+                mag_noise_uT=f.mag_noise_uT,
+                bias_prior_rad_s=math.radians(f.bias_prior_deg_s),
+                bias_random_walk_rad_s2=f.bias_random_walk_rad_s2,
+                init_window_s=f.init_window_s,
+                rest_gyro_std_rad_s=f.rest_gyro_std_rad_s,
+                accel_disturbance_m_s2=f.accel_disturbance_m_s2,
+                max_gap_s=f.max_gap_s,
+            ),
+            thresholds=AlignmentThresholds(
+                roll_pitch_sigma_deg=f.aligned_roll_pitch_sigma_deg,
+                yaw_sigma_deg=f.aligned_yaw_sigma_deg,
+                gyro_bias_sigma_deg_s=f.aligned_gyro_bias_sigma_deg_s,
+                pitch_guard_deg=f.pitch_guard_deg,
+            ),
+            gates=CalibrationGates(
+                min_samples=c.min_samples,
+                min_coverage=c.min_coverage,
+                max_fit_error=c.max_fit_error,
+                field_range_uT=(c.min_field_uT, c.max_field_uT),
+                max_collect_samples=c.max_collect_samples,
+            ),
+            frame=f.default_frame,
+            filter=f.default_filter,
+        )

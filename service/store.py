@@ -1,0 +1,128 @@
+"""Durable calibration store: SQLite in WAL mode, one row per stored revision.
+
+History is kept; the latest revision of a device applies. A ``reset`` is stored as a
+revision whose model is NULL (a tombstone), so revisions never repeat. Every write is one
+transaction committed with ``synchronous=FULL`` before the caller replies, so a stored
+calibration survives ``kill -9`` and power loss alike.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from service.core.calibration import MagCalibration
+from service.core.device import StoredCalibration
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS calibrations (
+    device TEXT NOT NULL,
+    revision INTEGER NOT NULL,
+    model TEXT,                 -- NULL: the calibration was reset at this revision
+    hard_iron_uT TEXT,          -- JSON float[3]
+    soft_iron TEXT,             -- JSON float[3][3]
+    field_uT REAL,
+    residual_uT REAL,
+    coverage REAL,
+    samples INTEGER,
+    source TEXT NOT NULL,
+    updated_unix_s REAL NOT NULL,
+    PRIMARY KEY (device, revision)
+);
+"""
+
+
+class CalibrationStore:
+    """SQLite calibration store. Thread-safe; writes are serialised by a lock."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.execute("PRAGMA busy_timeout=5000")
+        self._db.executescript(SCHEMA)
+
+    def close(self) -> None:
+        """Close the database (idempotent)."""
+        with self._lock:
+            if self._db is not None:
+                self._db.close()
+                self._db = None  # type: ignore[assignment]
+
+    def store(self, device: str, cal: MagCalibration | None, source: str) -> tuple[StoredCalibration | None, int]:
+        """Store a new revision (``cal`` None: a reset); returns (stored, revision)."""
+        now = time.time()
+        with self._lock:
+            cur = self._db.cursor()
+            cur.execute("BEGIN IMMEDIATE")
+            try:
+                row = cur.execute("SELECT COALESCE(MAX(revision), 0) FROM calibrations WHERE device = ?", (device,)).fetchone()
+                revision = int(row[0]) + 1
+                if cal is None:
+                    cur.execute(
+                        "INSERT INTO calibrations (device, revision, source, updated_unix_s) VALUES (?, ?, ?, ?)",
+                        (device, revision, source, now),
+                    )
+                else:
+                    cur.execute(
+                        "INSERT INTO calibrations VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                        (
+                            device,
+                            revision,
+                            cal.model,
+                            json.dumps(cal.hard_iron_uT.tolist()),
+                            json.dumps(cal.soft_iron.tolist()),
+                            cal.field_uT,
+                            cal.residual_uT,
+                            cal.coverage,
+                            cal.samples,
+                            source,
+                            now,
+                        ),
+                    )
+                cur.execute("COMMIT")
+            except BaseException:
+                cur.execute("ROLLBACK")
+                raise
+        stored = None if cal is None else StoredCalibration(cal, revision, now, source)
+        return stored, revision
+
+    def load_latest(self) -> dict[str, tuple[StoredCalibration | None, int]]:
+        """Latest revision of every device: device → (stored or None after a reset, revision)."""
+        with self._lock:
+            rows = self._db.execute(
+                """SELECT c.* FROM calibrations c
+                   JOIN (SELECT device, MAX(revision) AS r FROM calibrations GROUP BY device) m
+                   ON c.device = m.device AND c.revision = m.r"""
+            ).fetchall()
+        return {row[0]: (_row_to_stored(row), int(row[1])) for row in rows}
+
+    def history(self, device: str) -> list[tuple[StoredCalibration | None, int]]:
+        """All revisions of a device, newest first."""
+        with self._lock:
+            rows = self._db.execute("SELECT * FROM calibrations WHERE device = ? ORDER BY revision DESC", (device,)).fetchall()
+        return [(_row_to_stored(r), int(r[1])) for r in rows]
+
+
+def _row_to_stored(row: tuple) -> StoredCalibration | None:  # type: ignore[type-arg]
+    device, revision, model, hard, soft, field_uT, residual, cov, samples, source, updated = row
+    if model is None:
+        return None
+    cal = MagCalibration(
+        model=model,
+        hard_iron_uT=np.array(json.loads(hard), dtype=np.float64),
+        soft_iron=np.array(json.loads(soft), dtype=np.float64),
+        field_uT=float(field_uT),
+        residual_uT=float(residual or 0.0),
+        coverage=float(cov or 0.0),
+        samples=int(samples or 0),
+    )
+    return StoredCalibration(cal, int(revision), float(updated), source)
