@@ -120,7 +120,7 @@ def run_simulated_fleet(
     """
     phones = [simulated_phone(i, rate_hz) for i in range(devices)]
     names = [f"{name_prefix}{i}" for i in range(devices)]
-    pubs = [session.declare_publisher(f"{prefix}/{n}/raw", encoding=_ENC) for n in names]
+    pubs = [session.declare_publisher(f"{prefix}/{n}/raw", encoding=_ENC, congestion_control=zenoh.CongestionControl.BLOCK) for n in names]
     for n, ph in zip(names, phones):
         session.put(f"{prefix}/{n}/info", encode(device_info(ph)), encoding=_ENC)
     seqs = [0] * devices

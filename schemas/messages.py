@@ -216,6 +216,8 @@ class CalibrationCommand(Message):
     def _offset(cls, value: Any) -> FloatArray | None:
         if value is None:
             return None
+        if not isinstance(value, (list, tuple)) or len(value) != 3:
+            raise _err("bad_shape", f"hard_iron_uT: expected float[3], got {value!r:.60}")
         return as_float_array([value], "hard_iron_uT", (3,))[0]
 
     @field_validator("soft_iron", mode="before")
@@ -223,7 +225,10 @@ class CalibrationCommand(Message):
     def _matrix(cls, value: Any) -> FloatArray | None:
         if value is None:
             return None
-        return as_float_array(value, "soft_iron", (3,))
+        matrix = as_float_array(value, "soft_iron", (3,))
+        if matrix.shape != (3, 3):
+            raise _err("bad_shape", f"soft_iron: expected float[3][3], got shape {matrix.shape}")
+        return matrix
 
     @field_validator("mag", mode="before")
     @classmethod
@@ -240,8 +245,6 @@ class CalibrationCommand(Message):
                 raise _err("bad_request", f"set: missing {', '.join(missing)}")
             if self.soft_iron is None:
                 self.soft_iron = np.eye(3)
-            if self.soft_iron.shape != (3, 3):
-                raise _err("bad_shape", f"soft_iron: expected shape (3, 3), got {self.soft_iron.shape}")
             if self.model == "hard_iron" and not np.allclose(self.soft_iron, np.eye(3)):
                 raise _err("bad_request", "set: model hard_iron needs soft_iron = identity; use model ellipsoid")
             if abs(np.linalg.det(self.soft_iron)) < 1e-6:

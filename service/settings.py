@@ -56,7 +56,7 @@ class CalibrationSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     min_samples: int = Field(100, ge=4)
-    min_coverage: float = Field(0.25, ge=0, le=1)
+    min_coverage: float = Field(0.6, ge=0, le=1)
     max_fit_error: float = Field(0.08, gt=0)
     min_field_uT: float = Field(15.0, gt=0)
     max_field_uT: float = Field(100.0, gt=0)

@@ -53,7 +53,7 @@ class CalibrationGates:
     """
 
     min_samples: int = 100
-    min_coverage: float = 0.25
+    min_coverage: float = 0.6
     max_fit_error: float = 0.08
     field_range_uT: tuple[float, float] = (15.0, 100.0)
     max_collect_samples: int = 60000
@@ -257,6 +257,8 @@ class Device:
         status = self.status
         for r, a, g, i, tk in zip(out.restarted.tolist(), ok.tolist(), guard.tolist(), out.initializing.tolist(), t.tolist()):
             status = self._row_status(r, a, g, i, tk)
+        if out.restarted.any():
+            status = "degraded"  # the batch that held the gap or the failure says so, whatever follows
         self.status = status
 
         at_rest = bool(np.all(np.linalg.norm(gyr_frd - out.bias_rad_s, axis=1) < self.filter.params.rest_gyro_std_rad_s) and not out.accel_disturbed.any())

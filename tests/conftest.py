@@ -1,0 +1,140 @@
+"""Fixtures: free loopback ports, the real service as a subprocess, real client sessions."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from schemas.codec import decode_map
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data"
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_for(predicate: Callable[[], Any], timeout_s: float = 10.0, interval_s: float = 0.02, what: str = "condition") -> Any:
+    """Poll ``predicate`` until it returns something truthy; fail the test after the deadline."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(interval_s)
+
+
+def client_config(endpoint: str) -> zenoh.Config:
+    """Client-mode config, multicast scouting off, connected to ``endpoint`` only."""
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"client"')
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    return cfg
+
+
+class ServiceProcess:
+    """``imu-aligner serve`` in a subprocess on its own port and store."""
+
+    def __init__(self, tmp: Path, store: Path | None = None, extra: list[str] | None = None) -> None:
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.store = store or (tmp / "calibrations.sqlite3")
+        self.log = tmp / f"serve-{self.port}.log"
+        self.extra = extra or []
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> ServiceProcess:
+        cmd = [sys.executable, "-m", "service.cli", "serve", "--listen", self.endpoint, "--store", str(self.store), "--instance", "test", *self.extra]
+        self._log_file = self.log.open("ab")
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=self._log_file, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        wait_for(lambda: "started" in self.log.read_text(errors="replace") or self.proc.poll() is not None, 20, what="service start")  # type: ignore[union-attr]
+        if self.proc.poll() is not None:
+            raise AssertionError(f"service exited: {self.log.read_text()}")
+        return self
+
+    def kill9(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(10)
+
+    def stop(self) -> int | None:
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self._log_file.close()
+        return self.proc.returncode
+
+    def output(self) -> str:
+        return self.log.read_text(errors="replace")
+
+
+@pytest.fixture
+def service(tmp_path: Path) -> Iterator[ServiceProcess]:
+    """A running aligner subprocess; stopped in ``finally``."""
+    svc = ServiceProcess(tmp_path).start()
+    try:
+        yield svc
+    finally:
+        svc.stop()
+
+
+@pytest.fixture
+def client(service: ServiceProcess) -> Iterator[zenoh.Session]:
+    """A client session connected to the service."""
+    session = zenoh.open(client_config(service.endpoint))
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def get_replies(session: zenoh.Session, selector: str, payload: bytes | None = None, timeout_s: float = 10.0) -> list[tuple[str, bool, dict[str, Any]]]:
+    """All replies of a query: (key, ok, decoded map)."""
+    out = []
+    for reply in session.get(selector, payload=payload, timeout=timeout_s):
+        if reply.ok is not None:
+            out.append((str(reply.ok.key_expr), True, decode_map(reply.ok.payload.to_bytes())))
+        else:
+            out.append(("", False, decode_map(reply.err.payload.to_bytes())))
+    return out
+
+
+class Collector:
+    """Subscriber that keeps every decoded message per key."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.messages: dict[str, list[dict[str, Any]]] = {}
+        self.sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        self.messages.setdefault(str(sample.key_expr), []).append(decode_map(sample.payload.to_bytes()))
+
+    def rows(self, key: str) -> int:
+        return sum(len(m["t"]) for m in self.messages.get(key, []))
+
+    def close(self) -> None:
+        self.sub.undeclare()

@@ -1,0 +1,60 @@
+"""Hard-iron least squares (paper eq. 4-9) and the quality gates, against synthetic truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from schemas.errors import ProtocolError
+from service.core.calibration import COVERAGE_REGIONS, FitError, apply_calibration, coverage, fit_hard_iron, region_index
+from service.core.device import CalibrationGates, fit_and_gate
+
+
+def _sphere(n: int, rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=(n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def test_hard_iron_fit_recovers_offset_and_field_from_200_noisy_samples() -> None:
+    """200 samples over the sphere, 0.4 µT noise, 400 µT offset as on the Nexus 5: offset and B within 0.5 µT."""
+    rng = np.random.default_rng(7)
+    offset = np.array([57.8, -73.7, 411.1])
+    field = 47.0
+    raw = offset + field * _sphere(200, rng) + rng.normal(0.0, 0.4, (200, 3))
+    cal = fit_hard_iron(raw)
+    assert np.max(np.abs(cal.hard_iron_uT - offset)) < 0.5
+    assert abs(cal.field_uT - field) < 0.5
+    assert 0.2 < cal.residual_uT < 0.6  # the noise, seen through |·|
+    assert cal.coverage > 0.7
+    assert np.allclose(np.linalg.norm(apply_calibration(raw, cal), axis=1).mean(), field, atol=0.5)
+
+
+def test_degenerate_samples_are_refused() -> None:
+    """Samples on a circle (a device turned about one axis only) cannot determine the sphere."""
+    angles = np.linspace(0, 2 * np.pi, 100)
+    raw = np.stack([30 * np.cos(angles), 30 * np.sin(angles), np.zeros_like(angles)], axis=1) + 10.0
+    with pytest.raises(FitError):
+        fit_hard_iron(raw)
+
+
+def test_regions_are_equal_area() -> None:
+    """Uniform directions fill the 120 regions evenly (equal area), so coverage is meaningful."""
+    rng = np.random.default_rng(1)
+    counts = np.bincount(region_index(_sphere(240000, rng)), minlength=COVERAGE_REGIONS)
+    assert counts.min() > 0.9 * 2000 and counts.max() < 1.1 * 2000
+
+
+def test_half_sphere_is_a_poor_fit_and_few_samples_insufficient() -> None:
+    """Gates: a hemisphere sweep is refused as poor_fit with its coverage; 50 samples are insufficient."""
+    rng = np.random.default_rng(3)
+    d = _sphere(2000, rng)
+    d = d[d[:, 2] > 0.0]  # the upper half only
+    raw = 20.0 + 50.0 * d + rng.normal(0, 0.3, d.shape)
+    with pytest.raises(ProtocolError) as err:
+        fit_and_gate(raw, CalibrationGates())
+    assert err.value.code == "poor_fit"
+    assert err.value.context["coverage"] < 0.6
+    assert coverage(raw, np.full(3, 20.0)) <= 0.55
+    with pytest.raises(ProtocolError) as err2:
+        fit_and_gate(raw[:50], CalibrationGates())
+    assert err2.value.code == "insufficient_data"

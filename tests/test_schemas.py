@@ -1,0 +1,124 @@
+"""Codec and models without a bus: golden bytes and the error code of every rejection."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+
+from schemas.codec import decode, encode
+from schemas.errors import ProtocolError
+from schemas.messages import AttitudeBatch, CalibrationCommand, CalibrationRecord, DeviceInfo, DeviceState, ErrorMessage, RawBatch, ServiceStatus
+
+GOOD: dict[str, Any] = {
+    "v": 1,
+    "seq": 3,
+    "t": [0.0, 0.01],
+    "acc": [[0.0, 0.0, 9.81], [0.0, 0.1, 9.8]],
+    "gyr": [[0.001, 0.0, 0.0], [0.0, 0.002, 0.0]],
+    "mag": [None, [20.0, 5.0, -40.0]],
+}
+
+
+def test_golden_bytes_of_a_raw_batch() -> None:
+    """The wire format is pinned: a RawBatch map encodes to exactly these bytes (float64, str keys)."""
+    msg = {"v": 1, "seq": 0, "t": [0.5], "acc": [[0.0, 0.0, 9.81]], "gyr": [[0.0, 0.0, 0.0]], "mag": [None]}
+    assert encode(msg).hex() == (
+        "86a17601a3736571"
+        "00a174"
+        "91cb3fe0000000000000"
+        "a3616363"
+        "9193cb0000000000000000cb0000000000000000cb40239eb851eb851f"
+        "a3677972"
+        "9193cb0000000000000000cb0000000000000000cb0000000000000000"
+        "a36d6167"
+        "91c0"
+    )
+
+
+def test_golden_bytes_of_an_error_map() -> None:
+    """Error replies and diagnostics: {"v": 1, "error", "message", ...context}."""
+    err = ProtocolError("non_finite", "gyr[0, 2] is not finite", seq=7)
+    assert encode(err.to_wire()) == bytes.fromhex("84a17601a56572726f72aa6e6f6e5f66696e697465a76d657373616765b7677972"
+                                                   "5b302c20325d206973206e6f742066696e697465a373657107")
+
+
+def test_valid_batch_decodes_with_nil_mag_rows() -> None:
+    """Nil magnetometer rows become NaN rows; unknown keys are ignored (forward compatible)."""
+    b = decode(RawBatch, msgpack.packb({**GOOD, "future_key": {"x": 1}}))
+    assert b.t.shape == (2,) and b.acc.shape == (2, 3)
+    assert b.mag is not None and np.isnan(b.mag[0]).all() and b.mag[1, 2] == -40.0
+
+
+@pytest.mark.parametrize(
+    ("change", "code", "words"),
+    [
+        ({"t": [0.0, 0.0]}, "non_monotonic_time", "t[1]"),
+        ({"t": [0.02, 0.01]}, "non_monotonic_time", "not after"),
+        ({"acc": [[0.0, 0.0], [0.0, 0.0]]}, "bad_shape", "expected shape (N, 3)"),
+        ({"acc": [[0.0, 0.0, 9.8]]}, "bad_shape", "1 rows but t has 2"),
+        ({"gyr": [[0.0, 0.0, float("nan")], [0.0, 0.0, 0.0]]}, "non_finite", "gyr[0, 2]"),
+        ({"acc": [[0.0, 0.0, float("inf")], [0.0, 0.0, 9.8]]}, "non_finite", "acc[0, 2]"),
+        ({"mag": [[1.0, 2.0], None]}, "bad_shape", "mag"),
+        ({"seq": -1}, "bad_request", "seq"),
+        ({"seq": "one"}, "bad_request", "seq"),
+        ({"v": 2}, "bad_request", "v"),
+        ({"frame": "XYZ"}, "bad_request", "frame"),
+        ({"t": []}, "bad_shape", "at least one sample"),
+        ({"t": [0.001 * i for i in range(4097)]}, "too_large", "at most 4096"),
+        ({"acc": "lots"}, "bad_request", "expected an array"),
+    ],
+)
+def test_every_rejection_maps_to_its_code_and_says_what_was_wrong(change: dict[str, Any], code: str, words: str) -> None:
+    """Each malformed batch gets the protocol code and a message naming the field/index/shape."""
+    with pytest.raises(ProtocolError) as err:
+        decode(RawBatch, msgpack.packb({**GOOD, **change}))
+    assert err.value.code == code
+    assert words in err.value.message
+
+
+def test_missing_key_and_undecodable_payloads() -> None:
+    """A missing required key is bad_request; bytes that are not a msgpack map are decode_error."""
+    with pytest.raises(ProtocolError) as err:
+        decode(RawBatch, msgpack.packb({k: v for k, v in GOOD.items() if k != "gyr"}))
+    assert err.value.code == "bad_request" and "gyr" in err.value.message
+    for payload in (b"\xc1\x00", b"", msgpack.packb([1, 2, 3]), b"\x92\x01"):
+        with pytest.raises(ProtocolError) as err2:
+            decode(RawBatch, payload)
+        assert err2.value.code == "decode_error"
+
+
+def test_calibration_command_validation() -> None:
+    """set needs model, hard_iron_uT and field_uT; a hard_iron model with a soft-iron matrix is refused."""
+    ok = decode(CalibrationCommand, msgpack.packb({"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": [1, 2, 3], "field_uT": 48.0}))
+    assert ok.soft_iron is not None and np.allclose(ok.soft_iron, np.eye(3))
+    bad = [
+        ({"v": 1, "action": "set", "model": "hard_iron"}, "bad_request"),
+        ({"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": [1, 2], "field_uT": 48.0}, "bad_shape"),
+        ({"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": [1, 2, 3], "field_uT": 48.0, "soft_iron": [[2, 0, 0], [0, 1, 0], [0, 0, 1]]}, "bad_request"),
+        ({"v": 1, "action": "explode"}, "bad_request"),
+        ({"v": 1, "action": "fit"}, "bad_request"),
+        ({"v": 1, "action": "fit", "mag": [[1, 2, float("nan")]]}, "non_finite"),
+    ]
+    for payload, code in bad:
+        with pytest.raises(ProtocolError) as err:
+            decode(CalibrationCommand, msgpack.packb(payload))
+        assert err.value.code == code, payload
+
+
+def test_outgoing_models_accept_what_the_service_sends() -> None:
+    """The service's own maps validate against the models (used by the bus tests on real replies)."""
+    from service.core.device import Device, DeviceDefaults
+
+    dev = Device("phone-1", DeviceDefaults())
+    batch = decode(RawBatch, msgpack.packb(GOOD))
+    att = dev.process(batch)
+    AttitudeBatch.model_validate(att)
+    DeviceState.model_validate(dev.state())
+    CalibrationRecord.model_validate(dev.record())
+    ErrorMessage.model_validate(ProtocolError("poor_fit", "x", coverage=0.1).to_wire())
+    DeviceInfo.model_validate({"v": 1, "model": "Nexus 5", "frame": "RFU", "rate_hz": 200.0})
+    ServiceStatus.model_validate({"v": 1, "instance": "a", "version": "0", "uptime_s": 1.0, "devices": 1, "samples_in": 2, "batches_in": 1, "batches_rejected": 0, "batches_dropped": 0, "samples_per_s": 2.0})
+    assert len(att["t"]) == 2 and len(att["cov"][0]) == 9

@@ -1,0 +1,214 @@
+"""The service from the outside: ``imu-aligner serve`` in a subprocess, real zenoh clients."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import zenoh
+
+from clients.publish import device_info, raw_batches, simulated_phone
+from clients.simulation import simulate
+from schemas.codec import encode
+from schemas.messages import AttitudeBatch, CalibrationRecord, DeviceState, ErrorMessage, ServiceStatus
+from tests.conftest import Collector, ServiceProcess, client_config, get_replies, wait_for
+
+ENC = zenoh.Encoding("application/msgpack")
+BLOCK = zenoh.CongestionControl.BLOCK  # a plain put drops under load; the tests must not
+
+
+def _ready(session: zenoh.Session) -> None:
+    wait_for(lambda: get_replies(session, "aligner/test/status", timeout_s=1.0), 10, what="status reply")
+
+
+def _stream(session: zenoh.Session, device: str, rec: Any, batch: int = 10, seq0: int = 0) -> int:
+    session.put(f"imu/{device}/info", encode(device_info(simulated_phone(0, 100.0))), encoding=ENC)
+    n = 0
+    for msg in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, batch, seq0):
+        session.put(f"imu/{device}/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
+        n += 1
+    return n
+
+
+def test_three_devices_stream_at_once_and_each_gets_every_row(service: ServiceProcess, client: zenoh.Session) -> None:
+    """Three devices publishing concurrently each get one AttitudeBatch per batch with one row per sample."""
+    _ready(client)
+    att = Collector(client, "imu/*/attitude")
+    recs = {f"phone{i}": simulate(simulated_phone(i, 100.0), 3.0, "wave", seed=i) for i in range(3)}
+    threads = [threading.Thread(target=_stream, args=(client, name, rec)) for name, rec in recs.items()]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    for name, rec in recs.items():
+        key = f"imu/{name}/attitude"
+        wait_for(lambda key=key: att.rows(key) == 300, 15, what=f"300 rows on {key}")
+        msgs = att.messages[key]
+        assert [m["seq"] for m in msgs] == list(range(30))
+        assert np.allclose(np.concatenate([m["t"] for m in msgs]), rec.t_s)
+        for m in msgs:
+            AttitudeBatch.model_validate(m)
+        assert msgs[-1]["filter"] == "paper" and msgs[0]["status"] == "initializing"
+    att.close()
+    states = get_replies(client, "imu/*/state")
+    assert sorted(k for k, ok, _ in states if ok) == [f"imu/phone{i}/state" for i in range(3)]
+    for _, _, st in states:
+        DeviceState.model_validate(st)
+        assert st["samples"] == 300 and st["batches"] == 30 and st["rejected"] == 0 and st["gaps"] == 0
+    (key, ok, status), = get_replies(client, "aligner/test/status?devices=true")
+    ServiceStatus.model_validate(status)
+    assert ok and status["devices"] == 3 and status["samples_in"] == 900 and status["batches_rejected"] == 0
+    assert set(status["per_device"]) == {"phone0", "phone1", "phone2"}
+    tokens = [str(r.ok.key_expr) for r in client.liveliness().get("aligner/*", timeout=5) if r.ok is not None]
+    assert tokens == ["aligner/test"]
+
+
+def _command(session: zenoh.Session, device: str, payload: dict[str, Any]) -> tuple[bool, dict[str, Any]]:
+    (_, ok, body), = get_replies(session, f"imu/{device}/calibration", payload=msgpack.packb(payload))
+    return ok, body
+
+
+def test_calibration_on_a_rotating_device_survives_kill_9(tmp_path: Path) -> None:
+    """start → tumbling stream → finish stores an offset within 1 µT of the truth; a kill -9 and restart keep it;
+    imu/*/calibration answers for every device the aligner knows."""
+    svc = ServiceProcess(tmp_path).start()
+    session = zenoh.open(client_config(svc.endpoint))
+    try:
+        _ready(session)
+        phone = simulated_phone(5, 100.0)
+        ok, rec = _command(session, "tumbler", {"v": 1, "action": "start"})
+        assert ok and rec["status"] == "collecting"
+        tumble = simulate(phone, 60.0, "tumble", seed=3)
+        n = _stream(session, "tumbler", tumble, batch=50)
+        _stream(session, "plain", simulate(simulated_phone(1, 100.0), 1.0, "static", seed=1))
+        wait_for(lambda: get_replies(session, "imu/tumbler/state")[0][2]["batches"] == n, 20, what="all tumble batches")
+        progress = get_replies(session, "imu/tumbler/calibration")[0][2]
+        assert progress["status"] == "collecting" and progress["collecting"]["samples"] > 1000 and progress["collecting"]["coverage"] > 0.6
+        ok, rec = _command(session, "tumbler", {"v": 1, "action": "finish"})
+        assert ok, rec
+        CalibrationRecord.model_validate(rec)
+        assert rec["status"] == "calibrated" and rec["model"] == "hard_iron" and rec["revision"] == 1
+        offset_err = np.abs(np.array(rec["hard_iron_uT"]) - phone.hard_iron_uT)
+        assert offset_err.max() < 1.0, offset_err
+        assert abs(rec["field_uT"] - 50.0) < 1.0
+        ok, prov = _command(session, "provisioned", {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": [1.0, 2.0, 3.0], "field_uT": 45.0})
+        assert ok and prov["revision"] == 1 and prov["status"] == "calibrated"
+
+        everyone = {k: body for k, ok, body in get_replies(session, "imu/*/calibration") if ok}
+        assert set(everyone) == {"imu/tumbler/calibration", "imu/plain/calibration", "imu/provisioned/calibration"}
+        assert everyone["imu/plain/calibration"]["status"] == "none"
+
+        svc.kill9()
+        session.close()
+        svc2 = ServiceProcess(tmp_path, store=svc.store)
+        svc2.start()
+        session = zenoh.open(client_config(svc2.endpoint))
+        _ready(session)
+        (_, ok, after), = get_replies(session, "imu/tumbler/calibration")
+        assert ok and after["status"] == "calibrated" and after["revision"] == 1
+        assert np.allclose(after["hard_iron_uT"], rec["hard_iron_uT"])
+        assert {k for k, ok, _ in get_replies(session, "imu/*/calibration") if ok} == {"imu/tumbler/calibration", "imu/provisioned/calibration"}
+        # the calibration applies to the stream after the restart
+        _stream(session, "tumbler", simulate(phone, 1.0, "static", seed=9))
+        wait_for(lambda: get_replies(session, "imu/tumbler/state")[0][2]["flags"]["mag_calibrated"], 10, what="calibrated stream")
+        svc2.stop()
+    finally:
+        session.close()
+        svc.stop()
+
+
+BAD_BATCHES: list[tuple[str, bytes]] = [
+    ("decode_error", b"\xc1not msgpack"),
+    ("decode_error", msgpack.packb([1, 2, 3])),
+    ("bad_request", msgpack.packb({"v": 1, "seq": 1, "t": [1.0], "acc": [[0, 0, 9.8]]})),
+    ("bad_request", msgpack.packb({"v": 2, "seq": 1, "t": [1.0], "acc": [[0, 0, 9.8]], "gyr": [[0, 0, 0]]})),
+    ("bad_shape", msgpack.packb({"v": 1, "seq": 1, "t": [1.0, 1.1], "acc": [[0, 0, 9.8]], "gyr": [[0, 0, 0], [0, 0, 0]]})),
+    ("bad_shape", msgpack.packb({"v": 1, "seq": 1, "t": [1.0], "acc": [[0, 0]], "gyr": [[0, 0, 0]]})),
+    ("non_finite", msgpack.packb({"v": 1, "seq": 1, "t": [1.0], "acc": [[0, 0, float("nan")]], "gyr": [[0, 0, 0]]})),
+    ("non_monotonic_time", msgpack.packb({"v": 1, "seq": 1, "t": [1.0, 0.9], "acc": [[0, 0, 9.8]] * 2, "gyr": [[0, 0, 0]] * 2})),
+    ("too_large", msgpack.packb({"v": 1, "seq": 1, "t": [0.001 * i for i in range(5000)], "acc": [[0, 0, 9.8]] * 5000, "gyr": [[0, 0, 0]] * 5000})),
+]
+
+
+def test_every_bad_input_gets_its_diagnostic_and_other_devices_keep_streaming(service: ServiceProcess, client: zenoh.Session) -> None:
+    """Each rejection case: a diagnostic with its code on imu/{device}/diagnostics, counted, no state change;
+    a good device streaming at the same time loses nothing."""
+    _ready(client)
+    diags = Collector(client, "imu/*/diagnostics")
+    att = Collector(client, "imu/*/attitude")
+    good = simulate(simulated_phone(2, 100.0), 4.0, "static", seed=2)
+    stop = threading.Event()
+
+    def stream_good() -> None:
+        for msg in raw_batches(good.t_s, good.acc_m_s2, good.gyr_rad_s, good.mag_uT, 10):
+            client.put("imu/good/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
+            time.sleep(0.005)
+            if stop.is_set():
+                return
+
+    th = threading.Thread(target=stream_good)
+    th.start()
+    # one accepted batch first, so that out_of_order has something to be out of order with
+    client.put("imu/bad/raw", msgpack.packb({"v": 1, "seq": 0, "t": [5.0], "acc": [[0, 0, 9.8]], "gyr": [[0, 0, 0]]}), encoding=ENC)
+    wait_for(lambda: att.rows("imu/bad/attitude") == 1, 10, what="first bad-device row")
+    cases = [*BAD_BATCHES, ("out_of_order", msgpack.packb({"v": 1, "seq": 1, "t": [4.0], "acc": [[0, 0, 9.8]], "gyr": [[0, 0, 0]]}))]
+    for _, payload in cases:
+        client.put("imu/bad/raw", payload, encoding=ENC, congestion_control=BLOCK)
+    wait_for(lambda: len(diags.messages.get("imu/bad/diagnostics", [])) == len(cases), 10, what="one diagnostic per bad batch")
+    codes = [d["error"] for d in diags.messages["imu/bad/diagnostics"]]
+    assert codes == [c for c, _ in cases]
+    for d in diags.messages["imu/bad/diagnostics"]:
+        ErrorMessage.model_validate(d)
+        assert d["device"] == "bad" and d["message"]
+    # a device restart (seq 0) with an earlier time is accepted and re-initialises
+    client.put("imu/bad/raw", msgpack.packb({"v": 1, "seq": 0, "t": [1.0], "acc": [[0, 0, 9.8]], "gyr": [[0, 0, 0]]}), encoding=ENC)
+    wait_for(lambda: att.rows("imu/bad/attitude") == 2, 10, what="restart accepted")
+    th.join()
+    wait_for(lambda: att.rows("imu/good/attitude") == len(good.t_s), 15, what="every good row")
+    assert "imu/good/diagnostics" not in diags.messages
+    (_, _, bad_state), = get_replies(client, "imu/bad/state")
+    assert bad_state["rejected"] == len(cases) and bad_state["batches"] == 2
+    (_, _, good_state), = get_replies(client, "imu/good/state")
+    assert good_state["rejected"] == 0 and good_state["samples"] == len(good.t_s)
+    (_, _, status), = get_replies(client, "aligner/test/status")
+    assert status["batches_rejected"] == len(cases)
+    assert "Traceback" not in service.output()
+    diags.close()
+    att.close()
+
+
+def test_bad_queries_get_error_replies_not_silence(service: ServiceProcess, client: zenoh.Session) -> None:
+    """Unknown device state → unknown_device; bad command payloads → their codes; unknown calibration → status none."""
+    _ready(client)
+    (_, ok, body), = get_replies(client, "imu/nobody/state")
+    assert not ok and body["error"] == "unknown_device"
+    (_, ok, body), = get_replies(client, "imu/nobody/calibration")
+    assert ok and body["status"] == "none" and body["revision"] == 0
+    assert get_replies(client, "imu/*/state") == []
+    for payload, code in [
+        (b"\xc1", "decode_error"),
+        (msgpack.packb({"v": 1, "action": "bogus"}), "bad_request"),
+        (msgpack.packb({"v": 1, "action": "finish"}), "bad_request"),
+        (msgpack.packb({"v": 1, "action": "fit", "mag": [[1.0, 2.0, 3.0]] * 10}), "insufficient_data"),
+        (msgpack.packb({"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": [1, 2]}), "bad_shape"),
+    ]:
+        (_, ok, body), = get_replies(client, "imu/nobody/calibration", payload=payload)
+        assert not ok and body["error"] == code, (payload, body)
+    (_, ok, body), = get_replies(client, "imu/*/calibration", payload=msgpack.packb({"v": 1, "action": "reset"}))
+    assert not ok and body["error"] == "bad_request"
+    # fit from payload, without storing: a record with the metrics, nothing stored
+    rng = np.random.default_rng(4)
+    d = rng.normal(size=(300, 3))
+    mag = 10.0 + 47.0 * d / np.linalg.norm(d, axis=1, keepdims=True)
+    (_, ok, body), = get_replies(client, "imu/nobody/calibration", payload=msgpack.packb({"v": 1, "action": "fit", "mag": mag.tolist(), "store": False}))
+    assert ok and body["stored"] is False and np.allclose(body["hard_iron_uT"], 10.0, atol=0.1)
+    (_, ok, body), = get_replies(client, "imu/nobody/calibration")
+    assert body["status"] == "none"
+    (_, ok, body), = get_replies(client, "imu/nobody/calibration", payload=msgpack.packb({"v": 1, "action": "fit", "mag": mag.tolist()}))
+    assert ok and body["status"] == "calibrated" and body["revision"] == 1
+    (_, ok, body), = get_replies(client, "imu/nobody/calibration", payload=msgpack.packb({"v": 1, "action": "reset"}))
+    assert ok and body["status"] == "none" and body["revision"] == 2
