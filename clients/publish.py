@@ -37,7 +37,7 @@ def raw_batches(
             rows = mag_uT[sl]
             present = np.all(np.isfinite(rows), axis=1)
             if present.any():
-                msg["mag"] = [r if p else None for r, p in zip(rows.tolist(), present.tolist())]
+                msg["mag"] = [r if p else None for r, p in zip(rows.tolist(), present.tolist(), strict=True)]
         if frame is not None:
             msg["frame"] = frame
         yield msg
@@ -121,8 +121,8 @@ def run_simulated_fleet(
     phones = [simulated_phone(i, rate_hz) for i in range(devices)]
     names = [f"{name_prefix}{i}" for i in range(devices)]
     pubs = [session.declare_publisher(f"{prefix}/{n}/raw", encoding=_ENC, congestion_control=zenoh.CongestionControl.BLOCK) for n in names]
-    for n, ph in zip(names, phones):
-        session.put(f"{prefix}/{n}/info", encode(device_info(ph)), encoding=_ENC)
+    for name, ph in zip(names, phones, strict=True):
+        session.put(f"{prefix}/{name}/info", encode(device_info(ph)), encoding=_ENC)
     seqs = [0] * devices
     chunk_s = 2.0
     wall0 = time.monotonic()
@@ -130,10 +130,7 @@ def run_simulated_fleet(
     try:
         while not stop.is_set() and (duration_s is None or t_chunk < duration_s):
             length = chunk_s if duration_s is None else min(chunk_s, duration_s - t_chunk)
-            recs = [
-                simulate(ph, length, script, seed=i * 7919 + int(t_chunk * 10), t0_s=t_chunk, step_time_s=step_time_s)
-                for i, ph in enumerate(phones)
-            ]
+            recs = [simulate(ph, length, script, seed=i * 7919 + int(t_chunk * 10), t0_s=t_chunk, step_time_s=step_time_s) for i, ph in enumerate(phones)]
             n = len(recs[0].t_s)
             for start in range(0, n, batch_size):
                 if stop.is_set():
@@ -159,7 +156,4 @@ def format_attitude_row(att: dict[str, Any]) -> str:
     c = att["cov"][-1]
     sr, sp, sy = (math.degrees(math.sqrt(max(c[i], 0.0))) for i in (0, 4, 8))
     flags = ",".join(k for k, v in att["flags"].items() if v) or "-"
-    return (
-        f"{att['device']:<16} t={att['t'][-1]:9.3f} s  roll {r:8.3f}° ±{sr:.3f}°  pitch {p:8.3f}° ±{sp:.3f}°  "
-        f"yaw {y:8.3f}° ±{sy:.3f}°  {att['status']:<12} [{flags}]"
-    )
+    return f"{att['device']:<16} t={att['t'][-1]:9.3f} s  roll {r:8.3f}° ±{sr:.3f}°  pitch {p:8.3f}° ±{sp:.3f}°  yaw {y:8.3f}° ±{sy:.3f}°  {att['status']:<12} [{flags}]"

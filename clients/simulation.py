@@ -60,9 +60,7 @@ class SimulatedPhone:
     gyro_bias_rad_s: FloatArray = field(default_factory=lambda: np.array([0.012, -0.018, 0.009]))
     hard_iron_uT: FloatArray = field(default_factory=lambda: np.array([32.0, -18.5, 41.0]))
     soft_iron_distortion: FloatArray = field(default_factory=lambda: np.eye(3))
-    field_ned_uT: FloatArray = field(
-        default_factory=lambda: 50.0 * np.array([math.cos(math.radians(68.0)), 0.0, math.sin(math.radians(68.0))])
-    )
+    field_ned_uT: FloatArray = field(default_factory=lambda: 50.0 * np.array([math.cos(math.radians(68.0)), 0.0, math.sin(math.radians(68.0))]))
     frame: str = "RFU"
 
 
@@ -141,8 +139,8 @@ def simulate(
     """
     rng = np.random.default_rng(seed)
     dt = 1.0 / phone.rate_hz
-    n = max(int(round(duration_s * phone.rate_hz)), 1)
-    t = t0_s + dt * np.arange(n)
+    n = max(round(duration_s * phone.rate_hz), 1)
+    t: FloatArray = t0_s + dt * np.arange(n, dtype=np.float64)
     att = attitude or script_attitude(script, 0.5 * duration_s if step_time_s is None else step_time_s)
     q = att(t)
     q_prev = att(t - dt)
@@ -162,7 +160,7 @@ def simulate(
     mag_dev = from_frd(m_frd, phone.frame) @ np.linalg.inv(phone.soft_iron_distortion).T
     mag = mag_dev + phone.hard_iron_uT + rng.normal(0.0, phone.mag_noise_uT, (n, 3))
     # magnetometer at its own rate: a row carries a sample when a new mag period starts
-    mag_period = max(int(round(phone.rate_hz / phone.mag_rate_hz)), 1)
+    mag_period = max(round(phone.rate_hz / phone.mag_rate_hz), 1)
     sample_index = np.rint(t * phone.rate_hz).astype(np.int64)
     no_sample = (sample_index % mag_period) != 0
     mag[no_sample] = np.nan

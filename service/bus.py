@@ -116,7 +116,13 @@ class AlignerService:
         self._decl.append(sess.liveliness().declare_token(f"{s.aligner_prefix}/{s.instance}"))
         log.info(
             "imu-aligner %s started: instance=%s mode=%s listen=%s connect=%s store=%s devices_in_store=%d",
-            __version__, s.instance, s.mode, s.listen, s.connect, s.store, len(self.devices),
+            __version__,
+            s.instance,
+            s.mode,
+            s.listen,
+            s.connect,
+            s.store,
+            len(self.devices),
         )
 
     def stop(self) -> None:
@@ -143,8 +149,9 @@ class AlignerService:
         self.store.close()
         if self._own_session and self._session is not None:
             self._session.close()
-        log.info("imu-aligner stopped: devices=%d batches_in=%d rejected=%d dropped=%d",
-                 len(self.devices), self.counters["batches_in"], self.counters["batches_rejected"], self.counters["batches_dropped"])
+        log.info(
+            "imu-aligner stopped: devices=%d batches_in=%d rejected=%d dropped=%d", len(self.devices), self.counters["batches_in"], self.counters["batches_rejected"], self.counters["batches_dropped"]
+        )
 
     def wait(self) -> None:
         """Block until ``stop`` is requested from another thread or a signal."""
@@ -248,8 +255,7 @@ class AlignerService:
         params = query.parameters
         if params.get("devices") in ("true", "1", ""):
             status["per_device"] = {
-                name: {"samples": s.get("samples", 0), "batches": s.get("batches", 0), "rejected": s.get("rejected", 0), "gaps": s.get("gaps", 0)}
-                for name, s in dict(self._snap_state).items()
+                name: {"samples": s.get("samples", 0), "batches": s.get("batches", 0), "rejected": s.get("rejected", 0), "gaps": s.get("gaps", 0)} for name, s in dict(self._snap_state).items()
             }
         query.reply(self.key_status, encode(status), encoding=_ENC)
 
@@ -367,7 +373,7 @@ class AlignerService:
             dev.collect, dev.collect_n = None, 0
         elif cmd.action == "finish":
             if dev.collect is None:
-                raise ProtocolError("bad_request", "finish without start: send {\"action\": \"start\"} and turn the device first", device=name)
+                raise ProtocolError("bad_request", 'finish without start: send {"action": "start"} and turn the device first', device=name)
             cal = fit_and_gate(dev.collected(), gates)
             self._store(dev, cal, "command")
             dev.collect, dev.collect_n = None, 0

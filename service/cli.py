@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import signal
 import sys
 import threading
@@ -194,7 +193,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("serve", help="run the aligner", description="Run the aligner. Default: embedded zenoh router on tcp/127.0.0.1:7447, multicast scouting off, SQLite store in the user's data directory.")
+    p = sub.add_parser(
+        "serve", help="run the aligner", description="Run the aligner. Default: embedded zenoh router on tcp/127.0.0.1:7447, multicast scouting off, SQLite store in the user's data directory."
+    )
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", help=f"endpoint to listen on (default {DEFAULT_LISTEN}); repeatable")
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", help="endpoint to connect to (e.g. a zenohd router); repeatable")
     p.add_argument("--mode", default=None, choices=["router", "peer", "client"], help="zenoh mode (default router)")

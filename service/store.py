@@ -113,7 +113,7 @@ class CalibrationStore:
 
 
 def _row_to_stored(row: tuple) -> StoredCalibration | None:  # type: ignore[type-arg]
-    device, revision, model, hard, soft, field_uT, residual, cov, samples, source, updated = row
+    _device, revision, model, hard, soft, field_uT, residual, cov, samples, source, updated = row
     if model is None:
         return None
     cal = MagCalibration(

@@ -118,7 +118,7 @@ def get_replies(session: zenoh.Session, selector: str, payload: bytes | None = N
     for reply in session.get(selector, payload=payload, timeout=timeout_s):
         if reply.ok is not None:
             out.append((str(reply.ok.key_expr), True, decode_map(reply.ok.payload.to_bytes())))
-        else:
+        elif reply.err is not None:
             out.append(("", False, decode_map(reply.err.payload.to_bytes())))
     return out
 

@@ -26,23 +26,14 @@ def test_golden_bytes_of_a_raw_batch() -> None:
     """The wire format is pinned: a RawBatch map encodes to exactly these bytes (float64, str keys)."""
     msg = {"v": 1, "seq": 0, "t": [0.5], "acc": [[0.0, 0.0, 9.81]], "gyr": [[0.0, 0.0, 0.0]], "mag": [None]}
     assert encode(msg).hex() == (
-        "86a17601a3736571"
-        "00a174"
-        "91cb3fe0000000000000"
-        "a3616363"
-        "9193cb0000000000000000cb0000000000000000cb40239eb851eb851f"
-        "a3677972"
-        "9193cb0000000000000000cb0000000000000000cb0000000000000000"
-        "a36d6167"
-        "91c0"
+        "86a17601a373657100a17491cb3fe0000000000000a36163639193cb0000000000000000cb0000000000000000cb40239eb851eb851fa36779729193cb0000000000000000cb0000000000000000cb0000000000000000a36d616791c0"
     )
 
 
 def test_golden_bytes_of_an_error_map() -> None:
     """Error replies and diagnostics: {"v": 1, "error", "message", ...context}."""
     err = ProtocolError("non_finite", "gyr[0, 2] is not finite", seq=7)
-    assert encode(err.to_wire()) == bytes.fromhex("84a17601a56572726f72aa6e6f6e5f66696e697465a76d657373616765b7677972"
-                                                   "5b302c20325d206973206e6f742066696e697465a373657107")
+    assert encode(err.to_wire()) == bytes.fromhex("84a17601a56572726f72aa6e6f6e5f66696e697465a76d657373616765b76779725b302c20325d206973206e6f742066696e697465a373657107")
 
 
 def test_valid_batch_decodes_with_nil_mag_rows() -> None:
@@ -120,5 +111,7 @@ def test_outgoing_models_accept_what_the_service_sends() -> None:
     CalibrationRecord.model_validate(dev.record())
     ErrorMessage.model_validate(ProtocolError("poor_fit", "x", coverage=0.1).to_wire())
     DeviceInfo.model_validate({"v": 1, "model": "Nexus 5", "frame": "RFU", "rate_hz": 200.0})
-    ServiceStatus.model_validate({"v": 1, "instance": "a", "version": "0", "uptime_s": 1.0, "devices": 1, "samples_in": 2, "batches_in": 1, "batches_rejected": 0, "batches_dropped": 0, "samples_per_s": 2.0})
+    ServiceStatus.model_validate(
+        {"v": 1, "instance": "a", "version": "0", "uptime_s": 1.0, "devices": 1, "samples_in": 2, "batches_in": 1, "batches_rejected": 0, "batches_dropped": 0, "samples_per_s": 2.0}
+    )
     assert len(att["t"]) == 2 and len(att["cov"][0]) == 9

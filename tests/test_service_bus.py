@@ -46,7 +46,7 @@ def test_three_devices_stream_at_once_and_each_gets_every_row(service: ServicePr
         th.join()
     for name, rec in recs.items():
         key = f"imu/{name}/attitude"
-        wait_for(lambda key=key: att.rows(key) == 300, 15, what=f"300 rows on {key}")
+        wait_for(lambda k=key: att.rows(k) == 300, 15, what=f"300 rows on {key}")  # type: ignore[misc]
         msgs = att.messages[key]
         assert [m["seq"] for m in msgs] == list(range(30))
         assert np.allclose(np.concatenate([m["t"] for m in msgs]), rec.t_s)
@@ -59,7 +59,7 @@ def test_three_devices_stream_at_once_and_each_gets_every_row(service: ServicePr
     for _, _, st in states:
         DeviceState.model_validate(st)
         assert st["samples"] == 300 and st["batches"] == 30 and st["rejected"] == 0 and st["gaps"] == 0
-    (key, ok, status), = get_replies(client, "aligner/test/status?devices=true")
+    ((key, ok, status),) = get_replies(client, "aligner/test/status?devices=true")
     ServiceStatus.model_validate(status)
     assert ok and status["devices"] == 3 and status["samples_in"] == 900 and status["batches_rejected"] == 0
     assert set(status["per_device"]) == {"phone0", "phone1", "phone2"}
@@ -68,7 +68,7 @@ def test_three_devices_stream_at_once_and_each_gets_every_row(service: ServicePr
 
 
 def _command(session: zenoh.Session, device: str, payload: dict[str, Any]) -> tuple[bool, dict[str, Any]]:
-    (_, ok, body), = get_replies(session, f"imu/{device}/calibration", payload=msgpack.packb(payload))
+    ((_, ok, body),) = get_replies(session, f"imu/{device}/calibration", payload=msgpack.packb(payload))
     return ok, body
 
 
@@ -108,7 +108,7 @@ def test_calibration_on_a_rotating_device_survives_kill_9(tmp_path: Path) -> Non
         svc2.start()
         session = zenoh.open(client_config(svc2.endpoint))
         _ready(session)
-        (_, ok, after), = get_replies(session, "imu/tumbler/calibration")
+        ((_, ok, after),) = get_replies(session, "imu/tumbler/calibration")
         assert ok and after["status"] == "calibrated" and after["revision"] == 1
         assert np.allclose(after["hard_iron_uT"], rec["hard_iron_uT"])
         assert {k for k, ok, _ in get_replies(session, "imu/*/calibration") if ok} == {"imu/tumbler/calibration", "imu/provisioned/calibration"}
@@ -170,11 +170,11 @@ def test_every_bad_input_gets_its_diagnostic_and_other_devices_keep_streaming(se
     th.join()
     wait_for(lambda: att.rows("imu/good/attitude") == len(good.t_s), 15, what="every good row")
     assert "imu/good/diagnostics" not in diags.messages
-    (_, _, bad_state), = get_replies(client, "imu/bad/state")
+    ((_, _, bad_state),) = get_replies(client, "imu/bad/state")
     assert bad_state["rejected"] == len(cases) and bad_state["batches"] == 2
-    (_, _, good_state), = get_replies(client, "imu/good/state")
+    ((_, _, good_state),) = get_replies(client, "imu/good/state")
     assert good_state["rejected"] == 0 and good_state["samples"] == len(good.t_s)
-    (_, _, status), = get_replies(client, "aligner/test/status")
+    ((_, _, status),) = get_replies(client, "aligner/test/status")
     assert status["batches_rejected"] == len(cases)
     assert "Traceback" not in service.output()
     diags.close()
@@ -184,9 +184,9 @@ def test_every_bad_input_gets_its_diagnostic_and_other_devices_keep_streaming(se
 def test_bad_queries_get_error_replies_not_silence(service: ServiceProcess, client: zenoh.Session) -> None:
     """Unknown device state → unknown_device; bad command payloads → their codes; unknown calibration → status none."""
     _ready(client)
-    (_, ok, body), = get_replies(client, "imu/nobody/state")
+    ((_, ok, body),) = get_replies(client, "imu/nobody/state")
     assert not ok and body["error"] == "unknown_device"
-    (_, ok, body), = get_replies(client, "imu/nobody/calibration")
+    ((_, ok, body),) = get_replies(client, "imu/nobody/calibration")
     assert ok and body["status"] == "none" and body["revision"] == 0
     assert get_replies(client, "imu/*/state") == []
     for payload, code in [
@@ -196,19 +196,19 @@ def test_bad_queries_get_error_replies_not_silence(service: ServiceProcess, clie
         (msgpack.packb({"v": 1, "action": "fit", "mag": [[1.0, 2.0, 3.0]] * 10}), "insufficient_data"),
         (msgpack.packb({"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": [1, 2]}), "bad_shape"),
     ]:
-        (_, ok, body), = get_replies(client, "imu/nobody/calibration", payload=payload)
+        ((_, ok, body),) = get_replies(client, "imu/nobody/calibration", payload=payload)
         assert not ok and body["error"] == code, (payload, body)
-    (_, ok, body), = get_replies(client, "imu/*/calibration", payload=msgpack.packb({"v": 1, "action": "reset"}))
+    ((_, ok, body),) = get_replies(client, "imu/*/calibration", payload=msgpack.packb({"v": 1, "action": "reset"}))
     assert not ok and body["error"] == "bad_request"
     # fit from payload, without storing: a record with the metrics, nothing stored
     rng = np.random.default_rng(4)
     d = rng.normal(size=(300, 3))
     mag = 10.0 + 47.0 * d / np.linalg.norm(d, axis=1, keepdims=True)
-    (_, ok, body), = get_replies(client, "imu/nobody/calibration", payload=msgpack.packb({"v": 1, "action": "fit", "mag": mag.tolist(), "store": False}))
+    ((_, ok, body),) = get_replies(client, "imu/nobody/calibration", payload=msgpack.packb({"v": 1, "action": "fit", "mag": mag.tolist(), "store": False}))
     assert ok and body["stored"] is False and np.allclose(body["hard_iron_uT"], 10.0, atol=0.1)
-    (_, ok, body), = get_replies(client, "imu/nobody/calibration")
+    ((_, ok, body),) = get_replies(client, "imu/nobody/calibration")
     assert body["status"] == "none"
-    (_, ok, body), = get_replies(client, "imu/nobody/calibration", payload=msgpack.packb({"v": 1, "action": "fit", "mag": mag.tolist()}))
+    ((_, ok, body),) = get_replies(client, "imu/nobody/calibration", payload=msgpack.packb({"v": 1, "action": "fit", "mag": mag.tolist()}))
     assert ok and body["status"] == "calibrated" and body["revision"] == 1
-    (_, ok, body), = get_replies(client, "imu/nobody/calibration", payload=msgpack.packb({"v": 1, "action": "reset"}))
+    ((_, ok, body),) = get_replies(client, "imu/nobody/calibration", payload=msgpack.packb({"v": 1, "action": "reset"}))
     assert ok and body["status"] == "none" and body["revision"] == 2

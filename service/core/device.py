@@ -135,7 +135,7 @@ def fit_and_gate(mag_raw_uT: FloatArray, gates: CalibrationGates) -> MagCalibrat
     metrics = candidate_metrics(cal)
     lo, hi = gates.field_range_uT
     if cal.coverage < gates.min_coverage:
-        empty = COVERAGE_REGIONS - int(round(cal.coverage * COVERAGE_REGIONS))
+        empty = COVERAGE_REGIONS - round(cal.coverage * COVERAGE_REGIONS)
         raise ProtocolError(
             "poor_fit",
             f"coverage {cal.coverage:.2f} below {gates.min_coverage:.2f} ({empty} of {COVERAGE_REGIONS} sphere regions empty); turn the device through all orientations, including upside down",
@@ -255,7 +255,7 @@ class Device:
         ok &= ~guard
         # walk the rows so that aligned_at is exact to the sample; the batch reports the last
         status = self.status
-        for r, a, g, i, tk in zip(out.restarted.tolist(), ok.tolist(), guard.tolist(), out.initializing.tolist(), t.tolist()):
+        for r, a, g, i, tk in zip(out.restarted.tolist(), ok.tolist(), guard.tolist(), out.initializing.tolist(), t.tolist(), strict=True):
             status = self._row_status(r, a, g, i, tk)
         if out.restarted.any():
             status = "degraded"  # the batch that held the gap or the failure says so, whatever follows

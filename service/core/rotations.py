@@ -119,7 +119,7 @@ def quat_to_matrix(q: FloatArray) -> FloatArray:
     """Unit quaternion(s) (..., 4) to rotation matrices (..., 3, 3) with the same meaning."""
     q = np.asarray(q, dtype=np.float64)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    m = np.empty(q.shape[:-1] + (3, 3))
+    m = np.empty((*q.shape[:-1], 3, 3))
     m[..., 0, 0] = 1 - 2 * (y * y + z * z)
     m[..., 0, 1] = 2 * (x * y - w * z)
     m[..., 0, 2] = 2 * (x * z + w * y)
@@ -153,7 +153,7 @@ def matrix_to_quat(m: FloatArray) -> FloatArray:
             out[i] = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s]
     out /= np.linalg.norm(out, axis=1, keepdims=True)
     out = np.where(out[:, :1] < 0.0, -out, out)
-    return out.reshape(m.shape[:-2] + (4,))
+    return out.reshape((*m.shape[:-2], 4))
 
 
 def quat_from_rotvec(rotvec_rad: FloatArray) -> FloatArray:

@@ -1,0 +1,120 @@
+"""The CLI as a user runs it (real subprocesses), and real recordings through the stream."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from clients.recordings import android_mag_bias_uT, load_recording
+from tests.conftest import DATA, ROOT, ServiceProcess, get_replies, wait_for
+
+CLI = [sys.executable, "-m", "service.cli"]
+TYREX_CALIB = DATA / "tyrex" / "calib_mag_Nexus5_d1"
+needs_data = pytest.mark.skipif(not TYREX_CALIB.exists(), reason="../shared/data is not beside the project")
+
+
+def run_cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*CLI, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, check=False)
+
+
+@pytest.mark.parametrize("sub", ["serve", "simulate", "replay", "watch", "query", "calibrate"])
+def test_every_subcommand_has_help(sub: str) -> None:
+    """``imu-aligner SUB --help`` exits 0 and documents its options."""
+    res = run_cli(sub, "--help")
+    assert res.returncode == 0 and "usage: imu-aligner " + sub in res.stdout
+    assert "--connect" in res.stdout
+
+
+def test_simulate_watch_query_calibrate_through_the_cli(service: ServiceProcess) -> None:
+    """simulate streams, watch prints degrees with 1-σ, query prints JSON replies, calibrate sends commands."""
+    ep = service.endpoint
+    sim = run_cli("simulate", "--connect", ep, "--devices", "2", "--rate", "100", "--duration", "2", "--script", "static")
+    assert sim.returncode == 0, sim.stderr
+    res = run_cli("query", "state", "--connect", ep)
+    lines = [json.loads(x) for x in res.stdout.splitlines()]
+    assert res.returncode == 0 and sorted(x["device"] for x in lines) == ["sim0", "sim1"]
+    assert all(x["samples"] == 200 for x in lines)
+    status = json.loads(run_cli("query", "status", "test", "--devices", "--connect", ep).stdout)
+    assert status["instance"] == "test" and set(status["per_device"]) == {"sim0", "sim1"}
+    res = run_cli("calibrate", "sim0", "start", "--connect", ep)
+    assert res.returncode == 0 and json.loads(res.stdout)["status"] == "collecting"
+    res = run_cli("calibrate", "sim0", "finish", "--connect", ep)
+    assert res.returncode == 2 and json.loads(res.stderr)["error_reply"]["error"] == "insufficient_data"
+    res = run_cli("query", "state", "nobody", "--connect", ep)
+    assert res.returncode == 2 and "unknown_device" in res.stderr
+    # watch: start it, then stream, and read its lines
+    with subprocess.Popen([*CLI, "watch", "sim1", "--count", "3", "--timeout", "30", "--connect", ep], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as watch:
+        try:
+            wait_for(lambda: run_cli("simulate", "--connect", ep, "--devices", "2", "--duration", "1", "--script", "static", "--name-prefix", "sim").returncode == 0, 10, what="second stream")
+            out, _ = watch.communicate(timeout=30)
+        finally:
+            watch.kill()
+    rows = [x for x in out.splitlines() if x.startswith("sim1")]
+    assert len(rows) == 3 and "roll" in rows[0] and "°" in rows[0] and "±" in rows[0]
+
+
+@needs_data
+def test_tyrex_calibration_through_the_stream_matches_android(service: ServiceProcess) -> None:
+    """Real Nexus 5 data: start, ``imu-aligner replay`` the calibration recording, finish; the stored
+    hard-iron offset is within 3 µT of Android's own bias estimate (its last row in magnetometer.txt)."""
+    import zenoh
+
+    from tests.conftest import client_config
+
+    session = zenoh.open(client_config(service.endpoint))
+    try:
+        wait_for(lambda: get_replies(session, "aligner/test/status", timeout_s=1.0), 10, what="service")
+        ((_, ok, _),) = get_replies(session, "imu/nexus5/calibration", payload=msgpack.packb({"v": 1, "action": "start"}))
+        assert ok
+        res = run_cli("replay", str(TYREX_CALIB), "--device", "nexus5", "--as-fast-as-possible", "--batch", "50", "--connect", service.endpoint, timeout=120)
+        assert res.returncode == 0, res.stderr
+        rec = load_recording(TYREX_CALIB)
+        wait_for(lambda: get_replies(session, "imu/nexus5/state")[0][2].get("samples") == len(rec.t_s), 30, what="whole recording processed")
+        ((_, ok, cal),) = get_replies(session, "imu/nexus5/calibration", payload=msgpack.packb({"v": 1, "action": "finish"}))
+        assert ok, cal
+        android = android_mag_bias_uT(TYREX_CALIB)[-1]
+        err = np.abs(np.array(cal["hard_iron_uT"]) - android)
+        assert err.max() < 3.0, (cal["hard_iron_uT"], android)
+        assert cal["samples"] == int(np.isfinite(rec.mag_uT[:, 0]).sum())
+        assert 30.0 < cal["field_uT"] < 60.0
+    finally:
+        session.close()
+
+
+@needs_data
+@pytest.mark.parametrize(
+    ("path", "frame", "rate_hz"),
+    [
+        ("broad/01_undisturbed_slow_rotation_A.npz", "FLU", 285.714),
+        ("tyrex/Thibaud_Nexus5_NoDist_Texting", "RFU", 200.0),
+        ("xio/sensor_data.csv", "FLU", 100.0),
+    ],
+)
+def test_recording_readers_give_si_units_on_one_time_line(path: str, frame: str, rate_hz: float) -> None:
+    """Readers: strictly increasing time, |acc| ≈ g at rest-ish on average, gyro in rad/s, mag rows nil between samples."""
+    rec = load_recording(DATA / path)
+    assert rec.frame == frame
+    assert np.all(np.diff(rec.t_s) > 0)
+    assert abs(1.0 / np.median(np.diff(rec.t_s)) - rate_hz) < 0.05 * rate_hz
+    assert 9.0 < np.median(np.linalg.norm(rec.acc_m_s2, axis=1)) < 10.6
+    assert np.percentile(np.abs(rec.gyr_rad_s), 99) < 20.0  # rad/s, not °/s
+    has_mag = np.isfinite(rec.mag_uT[:, 0])
+    assert has_mag.sum() > 100
+    if path.startswith(("tyrex", "xio")):
+        assert has_mag.mean() < 0.5  # the magnetometer runs slower: nil rows in between
+
+
+def test_readme_starts_with_the_two_commands() -> None:
+    """The README's first commands are the serve-with-simulation line and the test line that .ci/run calls."""
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    ci = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
+    blocks = [b.split("```")[0].strip() for b in readme.split("```bash")[1:3]]
+    assert "imu-aligner serve --simulate" in blocks[0]
+    assert blocks[1].splitlines()[-1] in ci
+    assert isinstance(Path, type)
