@@ -16,11 +16,13 @@ from numpy.typing import NDArray
 from schemas.errors import ProtocolError
 from schemas.messages import DeviceInfo, RawBatch
 from service.core.calibration import COVERAGE_REGIONS, FitError, MagCalibration, apply_calibration, coverage, fit_hard_iron, region_index
+from service.core.mekf import Mekf, MekfParams
 from service.core.paper_filter import PaperFilter, PaperFilterParams
 from service.core.rotations import FRD_FROM_FRAME, euler_to_quat
 
 FloatArray = NDArray[np.float64]
-FILTERS = ("paper",)
+FILTERS = ("paper", "mekf")
+Estimator = PaperFilter | Mekf
 
 
 @dataclass
@@ -64,6 +66,7 @@ class DeviceDefaults:
     """Service-wide defaults for every device (overridden by DeviceInfo hints)."""
 
     filter_params: PaperFilterParams = field(default_factory=PaperFilterParams)
+    mekf_params: MekfParams = field(default_factory=MekfParams)
     thresholds: AlignmentThresholds = field(default_factory=AlignmentThresholds)
     gates: CalibrationGates = field(default_factory=CalibrationGates)
     frame: str = "RFU"
@@ -148,6 +151,28 @@ def fit_and_gate(mag_raw_uT: FloatArray, gates: CalibrationGates) -> MagCalibrat
     return cal
 
 
+def make_filter(name: str, defaults: DeviceDefaults | None = None, info: DeviceInfo | None = None) -> Estimator:
+    """A fresh estimator by name, with the defaults and a DeviceInfo's noise hints applied."""
+    d = defaults or DeviceDefaults()
+    params: PaperFilterParams | MekfParams
+    if name == "paper":
+        params = replace(d.filter_params)
+    elif name == "mekf":
+        params = replace(d.mekf_params)
+    else:
+        raise ProtocolError("bad_request", f"filter {name!r} is not offered; choose one of {list(FILTERS)}", field="filter")
+    if info is not None:
+        if info.acc_noise_m_s2 is not None:
+            params.acc_noise_m_s2 = info.acc_noise_m_s2
+        if info.gyr_noise_rad_s is not None:
+            params.gyr_noise_rad_s = info.gyr_noise_rad_s
+        if info.mag_noise_uT is not None:
+            params.mag_noise_uT = info.mag_noise_uT
+    if isinstance(params, PaperFilterParams):
+        return PaperFilter(params)
+    return Mekf(params)
+
+
 class Device:
     """Everything the aligner keeps for one device."""
 
@@ -157,7 +182,7 @@ class Device:
         self.info: DeviceInfo | None = None
         self.frame = defaults.frame
         self.filter_name = defaults.filter
-        self.filter = PaperFilter(replace(defaults.filter_params))
+        self.filter: Estimator = make_filter(self.filter_name, defaults)
         self.calibration: StoredCalibration | None = None
         self.revision = 0
         self.collect: list[FloatArray] | None = None
@@ -181,25 +206,33 @@ class Device:
 
     # ----- configuration -------------------------------------------------------------
     def apply_info(self, info: DeviceInfo) -> None:
-        """Take a DeviceInfo: frame, noise hints (R, Q), estimator choice."""
-        if info.filter is not None and info.filter not in FILTERS:
-            raise ProtocolError("bad_request", f"filter {info.filter!r} is not offered; choose one of {list(FILTERS)}", field="filter")
+        """Take a DeviceInfo: frame, noise hints (R, Q), estimator choice.
+
+        A new estimator or new noise hints start the estimator again (alignment restarts);
+        the same DeviceInfo repeated changes nothing.
+        """
+        name = info.filter if info.filter is not None else self.filter_name
+        if name not in FILTERS:
+            raise ProtocolError("bad_request", f"filter {name!r} is not offered; choose one of {list(FILTERS)}", field="filter")
+        changed = self.info is None or name != self.filter_name or info.model_dump(exclude={"model", "rate_hz"}) != self.info.model_dump(exclude={"model", "rate_hz"})
         self.info = info
         self.frame = info.frame
-        params = self.filter.params
-        if info.acc_noise_m_s2 is not None:
-            params.acc_noise_m_s2 = info.acc_noise_m_s2
-        if info.gyr_noise_rad_s is not None:
-            params.gyr_noise_rad_s = info.gyr_noise_rad_s
-        if info.mag_noise_uT is not None:
-            params.mag_noise_uT = info.mag_noise_uT
-        if info.filter is not None:
-            self.filter_name = info.filter
+        if changed:
+            self.filter_name = name
+            self.filter = make_filter(name, self.defaults, info)
+            self._apply_reference()
+            self._restart_alignment()
 
     def set_calibration(self, stored: StoredCalibration | None, revision: int) -> None:
         """Apply a stored calibration (None: forget it)."""
         self.calibration = stored
         self.revision = revision
+        self._apply_reference()
+
+    def _apply_reference(self) -> None:
+        if isinstance(self.filter, Mekf):
+            # the calibrated field strength is the reference of the disturbance detector
+            self.filter.mag_ref_norm_uT = self.calibration.calibration.field_uT if self.calibration else None
 
     # ----- streaming -----------------------------------------------------------------
     def check_order(self, batch: RawBatch) -> bool:
@@ -251,7 +284,11 @@ class Device:
             ok &= np.degrees(sig[:, 2]) < thr.yaw_sigma_deg
         ok &= np.degrees(out.bias_sigma_rad_s.max(axis=1)) < thr.gyro_bias_sigma_deg_s
         ok &= ~out.initializing
-        guard = np.abs(out.rpy_rad[:, 1]) > math.radians(thr.pitch_guard_deg)
+        if isinstance(self.filter, PaperFilter):
+            # Euler angles in the state: meaningless near pitch ±90°
+            guard = np.abs(out.rpy_rad[:, 1]) > math.radians(thr.pitch_guard_deg)
+        else:
+            guard = np.zeros(n, dtype=bool)
         ok &= ~guard
         # walk the rows so that aligned_at is exact to the sample; the batch reports the last
         status = self.status
@@ -261,11 +298,18 @@ class Device:
             status = "degraded"  # the batch that held the gap or the failure says so, whatever follows
         self.status = status
 
-        at_rest = bool(np.all(np.linalg.norm(gyr_frd - out.bias_rad_s, axis=1) < self.filter.params.rest_gyro_std_rad_s) and not out.accel_disturbed.any())
-        self.flags = self._flags(mag_calibrated, bool(out.mag_used.any()), at_rest, bool(out.accel_disturbed.any()))
-        cov = np.zeros((n, 9))
-        cov[:, 0], cov[:, 4], cov[:, 8] = out.var_rad2[:, 0], out.var_rad2[:, 1], out.var_rad2[:, 2]
-        q = euler_to_quat(out.rpy_rad[:, 0], out.rpy_rad[:, 1], out.rpy_rad[:, 2])
+        if out.at_rest is not None:
+            at_rest = out.at_rest
+        else:
+            rest_rate = self.defaults.filter_params.rest_gyro_std_rad_s
+            at_rest = bool(np.all(np.linalg.norm(gyr_frd - out.bias_rad_s, axis=1) < rest_rate) and not out.accel_disturbed.any())
+        self.flags = self._flags(mag_calibrated, bool(out.mag_used.any()), at_rest, bool(out.accel_disturbed.any()), out.mag_disturbed)
+        if out.cov_rad2 is not None:
+            cov = out.cov_rad2.reshape(n, 9)
+        else:
+            cov = np.zeros((n, 9))
+            cov[:, 0], cov[:, 4], cov[:, 8] = out.var_rad2[:, 0], out.var_rad2[:, 1], out.var_rad2[:, 2]
+        q = out.q if out.q is not None else euler_to_quat(out.rpy_rad[:, 0], out.rpy_rad[:, 1], out.rpy_rad[:, 2])
         # bias back into the input frame: m is a signed permutation, so σ maps by |m|
         bias_in = m.T @ out.bias_rad_s[-1]
         bias_sigma_in = np.abs(m.T) @ out.bias_sigma_rad_s[-1]
@@ -308,13 +352,13 @@ class Device:
         return "initializing" if initializing else "aligning"
 
     @staticmethod
-    def _flags(mag_calibrated: bool, mag_used: bool, at_rest: bool, accel_disturbed: bool) -> dict[str, bool]:
+    def _flags(mag_calibrated: bool, mag_used: bool, at_rest: bool, accel_disturbed: bool, mag_disturbed: bool = False) -> dict[str, bool]:
         return {
             "mag_calibrated": mag_calibrated,
             "mag_used": mag_used,
             "at_rest": at_rest,
             "accel_disturbed": accel_disturbed,
-            "mag_disturbed": False,
+            "mag_disturbed": mag_disturbed,
         }
 
     def reject(self) -> None:

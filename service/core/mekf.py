@@ -12,7 +12,8 @@ and ``δb``. With ``C = C(q)``:
                  F = [[I, -C dt], [0, I]]
                  Q = diag((σ_g² dt² + (k_sf |ω| dt)²) I, q_b² dt I)
                  P ← F P Fᵀ + Q
-    accelerometer  z = f / |f|,  h = Cᵀ (0, 0, -1),  H = [Cᵀ [e]×, 0],  e = (0, 0, -1)
+    accelerometer  a = LP_τ(C f) in NED (updated every sample, rotated with every correction),
+                 z = a / |a|,  h = e = (0, 0, -1),  H = [[e]×, 0]
     magnetometer   heading of C m in NED: z = -atan2(m_n,E, m_n,N) is δθ_z: H = [0 0 1 | 0 0 0]
                  (yaw only: a disturbed field can never tilt roll and pitch)
     at rest      z = ω (the raw gyro): H = [0, I]   (tightens the bias)
@@ -20,10 +21,15 @@ and ``δb``. With ``C = C(q)``:
     reset        q ← exp(δθ) ⊗ q, b ← b + δb
 
 Noise by evidence, not by fixed thresholds alone:
-- Linear acceleration is coloured noise. Its variance is tracked from the innovation
-  ``|f - Cᵀ(0,0,-g)|²`` (fast attack, slow release), and a coloured noise of variance σ² and
-  correlation time τ is equivalent to a white noise of per-sample variance ``σ² · 2τ/dt``;
-  that is the R the accelerometer gets. A tap raises R at once; a still device gets σ_a² back.
+- Why a low-passed accelerometer in NED: linear acceleration is the derivative of a velocity
+  that stays bounded for anything held or worn, so its low-pass over τ is at most about
+  ``v/τ``, while a tilt error passes the low-pass unchanged (the idea of VQF, Laidig & Seel
+  2023, here as a Kalman measurement). Its noise is coloured (correlation time ≈ τ); a
+  coloured noise of variance σ² and correlation time τ is equivalent to a white noise of
+  per-sample variance ``σ² · 2τ/dt``, which is the R it gets. σ² comes from the evidence:
+  the linear-acceleration variance ``|f - Cᵀ(0,0,-g)|²`` (fast attack, slow release), capped
+  at ``(acc_lp_velocity_m_s/τ)²``; at rest it is the sensor noise alone, so a still device
+  converges at once and a tapped one is de-weighted at once.
 - The magnetometer's heading error after calibration is also slowly varying (residual
   calibration, local fields); it enters the same way (``mag_heading_sys_rad``, ``mag_tau_s``).
 - Magnetic disturbance: field strength and dip angle are compared with a reference (the
@@ -44,7 +50,7 @@ from numpy.typing import NDArray
 
 from service.core.measurements import heading_from_mag, tilt_from_accel
 from service.core.paper_filter import BatchOutput
-from service.core.rotations import euler_to_quat
+from service.core.rotations import euler_to_quat, quat_to_euler
 
 FloatArray = NDArray[np.float64]
 GRAVITY_M_S2 = 9.80665
@@ -52,20 +58,38 @@ GRAVITY_M_S2 = 9.80665
 
 @dataclass
 class MekfParams:
-    """Settings of the ``mekf`` estimator (1-σ values)."""
+    """Settings of the ``mekf`` estimator (1-σ values; rates per sample).
+
+    Attributes:
+        acc_noise_m_s2, gyr_noise_rad_s, mag_noise_uT: white sensor noise.
+        gyr_scale_error: scale-factor and axis-misalignment error of the gyro, as a fraction of
+            the rate (MEMS gyros: 0.5-3 %); it dominates the attitude error in fast motion.
+        bias_prior_rad_s: gyro-bias 1-σ before any evidence.
+        bias_random_walk_rad_s2: bias instability, rad/s per √s.
+        acc_lp_tau_s: low-pass time constant of the NED specific force, s.
+        acc_lp_velocity_m_s: velocity scale that bounds what linear acceleration leaves after
+            the low-pass, m/s.
+        acc_release_s: release time of the linear-acceleration evidence, s.
+        mag_heading_sys_rad, mag_tau_s: slowly varying heading error of the (calibrated)
+            magnetometer and its correlation time.
+        mag_norm_limit, mag_dip_limit_rad: disturbance limits on field strength (fraction of
+            the reference) and dip angle.
+        mag_new_field_s: a steady new field becomes the reference after this long, s.
+        rest_gyr_rad_s, rest_acc_m_s2, rest_rate_rad_s, rest_min_s, rest_tau_s: rest detection.
+        max_gap_s: a gap between samples longer than this re-initialises the attitude, s.
+    """
 
     acc_noise_m_s2: float = 0.02
     gyr_noise_rad_s: float = 0.005
     mag_noise_uT: float = 0.5
-    gyr_scale_error: float = 0.01
-    bias_prior_rad_s: float = math.radians(1.0)
-    bias_random_walk_rad_s2: float = 2e-4
-    acc_tau_s: float = 0.5
-    acc_lp_tau_s: float = 0.0
-    acc_lp_velocity_m_s: float = 0.3
+    gyr_scale_error: float = 0.02
+    bias_prior_rad_s: float = math.radians(5.0)
+    bias_random_walk_rad_s2: float = 2e-5
+    acc_lp_tau_s: float = 1.0
+    acc_lp_velocity_m_s: float = 0.1
     acc_release_s: float = 1.0
     mag_heading_sys_rad: float = math.radians(1.0)
-    mag_tau_s: float = 2.0
+    mag_tau_s: float = 10.0
     mag_norm_limit: float = 0.12
     mag_dip_limit_rad: float = math.radians(8.0)
     mag_new_field_s: float = 20.0
@@ -79,17 +103,22 @@ class MekfParams:
 
 @dataclass
 class MekfState:
-    """Snapshot of the filter."""
+    """Snapshot of the filter (nominal state, covariance and the detectors' memories)."""
 
     q: FloatArray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
     bias: FloatArray = field(default_factory=lambda: np.zeros(3))
     p: FloatArray = field(default_factory=lambda: np.zeros((6, 6)))
     initialised: bool = False
+    yaw_known: bool = False
+    keep_bias: bool = False
     last_t: float | None = None
     acc_var: float = 0.0
+    acc_lp_n: FloatArray = field(default_factory=lambda: np.array([0.0, 0.0, -GRAVITY_M_S2]))
     gyr_lp: FloatArray = field(default_factory=lambda: np.zeros(3))
     acc_lp: FloatArray = field(default_factory=lambda: np.zeros(3))
     rest_since: float | None = None
+    at_rest: bool = False
+    mag_disturbed: bool = False
     mag_ref_norm: float = 0.0
     mag_ref_dip: float = 0.0
     mag_ref_n: int = 0
@@ -97,11 +126,18 @@ class MekfState:
     mag_cand_dip: float = 0.0
     mag_cand_since: float | None = None
     mag_last_t: float | None = None
-    acc_lp_n: FloatArray = field(default_factory=lambda: np.array([0.0, 0.0, -GRAVITY_M_S2]))
 
 
 def _skew(v: FloatArray) -> FloatArray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+E_DOWN = np.array([0.0, 0.0, -1.0])  # unit specific force of a device at rest, NED
+SKEW_E = _skew(E_DOWN)
+EYE3 = np.eye(3)
+H_ACC = np.hstack([SKEW_E, np.zeros((3, 3))])
+H_REST = np.hstack([np.zeros((3, 3)), EYE3])
+H_YAW = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0]])
 
 
 def _quat_mul(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -148,13 +184,7 @@ def euler_jacobian(q: FloatArray) -> FloatArray:
     yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
     cy, sy = math.cos(yaw), math.sin(yaw)
     # E⁻¹ for E = [[cy cp, -sy, 0], [sy cp, cy, 0], [-sp, 0, 1]]
-    return np.array(
-        [
-            [cy / cp, sy / cp, 0.0],
-            [-sy, cy, 0.0],
-            [cy * sp / cp, sy * sp / cp, 1.0],
-        ]
-    )
+    return np.array([[cy / cp, sy / cp, 0.0], [-sy, cy, 0.0], [cy * sp / cp, sy * sp / cp, 1.0]])
 
 
 class Mekf:
@@ -165,7 +195,7 @@ class Mekf:
     def __init__(self, params: MekfParams | None = None, mag_ref_norm_uT: float | None = None) -> None:
         self.params = params or MekfParams()
         self.state = MekfState()
-        self._fixed_ref = mag_ref_norm_uT
+        self.mag_ref_norm_uT = mag_ref_norm_uT
 
     def reset(self, keep_drift: bool = False) -> None:
         """Forget the attitude; with ``keep_drift`` keep the bias estimate and its variance."""
@@ -174,43 +204,46 @@ class Mekf:
         if keep_drift and old.initialised:
             self.state.bias = old.bias.copy()
             self.state.p[3:, 3:] = old.p[3:, 3:]
-            self._keep_bias = True
+            self.state.keep_bias = True
         self.state.mag_ref_norm, self.state.mag_ref_dip, self.state.mag_ref_n = old.mag_ref_norm, old.mag_ref_dip, old.mag_ref_n
 
     # ------------------------------------------------------------------------------
     def _initialise(self, t: float, f: FloatArray, m: FloatArray | None) -> None:
         p, s = self.params, self.state
         roll, pitch = tilt_from_accel(f[None, :])
-        yaw = 0.0
-        var_yaw = math.pi**2
+        yaw, var_yaw = 0.0, math.pi**2
         if m is not None:
             yaw = float(heading_from_mag(m[None, :], roll, pitch)[0])
-            var_yaw = p.mag_heading_sys_rad**2 * 4.0 + (p.mag_noise_uT / 20.0) ** 2
+            var_yaw = 4.0 * p.mag_heading_sys_rad**2 + (p.mag_noise_uT / 20.0) ** 2
         s.q = euler_to_quat(roll, pitch, np.array([yaw]))[0]
         var_tilt = (p.acc_noise_m_s2**2 + 0.25) / GRAVITY_M_S2**2  # one sample, allowing 0.5 m/s² of motion
         e = np.linalg.inv(euler_jacobian(s.q))
-        keep = getattr(self, "_keep_bias", False)
-        pbb = s.p[3:, 3:].copy()
+        pbb = s.p[3:, 3:].copy() if s.keep_bias else EYE3 * p.bias_prior_rad_s**2
         s.p = np.zeros((6, 6))
         s.p[:3, :3] = e @ np.diag([var_tilt, var_tilt, var_yaw]) @ e.T
-        s.p[3:, 3:] = pbb if keep else np.eye(3) * p.bias_prior_rad_s**2
-        self._keep_bias = False
+        s.p[3:, 3:] = pbb
+        s.keep_bias = False
         s.acc_var = 0.25
         s.acc_lp = f.copy()
+        s.acc_lp_n = _dcm(s.q) @ f
         s.gyr_lp = np.zeros(3)
         s.initialised = True
+        s.yaw_known = m is not None
         s.last_t = t
-        self._yaw_known = m is not None
 
     def _update(self, h: FloatArray, y: FloatArray, r: FloatArray, frozen: slice | None = None) -> FloatArray:
-        """Kalman update; states in ``frozen`` get zero gain (a Schmidt "consider" update:
-        their uncertainty is accounted for in S, but this measurement never moves them)."""
+        """Kalman update; returns the attitude correction δθ.
+
+        States in ``frozen`` get zero gain (a Schmidt "consider" update: their uncertainty
+        enters S, but this measurement never moves them); the Joseph form stays exact for
+        any gain.
+        """
         s = self.state
         ph = s.p @ h.T  # P Hᵀ
         sk = h @ ph + r  # S = H P Hᵀ + R
         k = np.linalg.solve(sk, ph.T).T  # K = P Hᵀ S⁻¹
         if frozen is not None:
-            k[frozen] = 0.0  # the Joseph form below stays exact for any gain
+            k[frozen] = 0.0
         dx = k @ y  # δx = K y
         ikh = np.eye(6) - k @ h
         s.p = ikh @ s.p @ ikh.T + k @ r @ k.T  # P = (I-KH) P (I-KH)ᵀ + K R Kᵀ
@@ -218,6 +251,59 @@ class Mekf:
         s.q /= math.sqrt(float(s.q @ s.q))
         s.bias = s.bias + dx[3:]
         return dx[:3]
+
+    def _predict(self, dt: float, w_raw: FloatArray) -> None:
+        p, s = self.params, self.state
+        w = w_raw - s.bias
+        c = _dcm(s.q)
+        s.q = _quat_mul(s.q, _quat_exp(w * dt))  # exact rotation over dt, no small-angle shortcut
+        s.q /= math.sqrt(float(s.q @ s.q))
+        wn = math.sqrt(float(w @ w))
+        q_th = p.gyr_noise_rad_s**2 * dt * dt + (p.gyr_scale_error * wn * dt) ** 2
+        pp = s.p
+        cdt = c * dt
+        # P = F P Fᵀ + Q with F = [[I, -C dt], [0, I]], by blocks
+        pbb = pp[3:, 3:]
+        ptb = pp[:3, 3:] - cdt @ pbb
+        pp[:3, :3] = pp[:3, :3] - cdt @ pp[3:, :3] - pp[:3, 3:] @ cdt.T + cdt @ pbb @ cdt.T + q_th * EYE3
+        pp[:3, 3:] = ptb
+        pp[3:, :3] = ptb.T
+        pp[3:, 3:] = pbb + (p.bias_random_walk_rad_s2**2 * dt) * EYE3
+
+    def _detect_rest(self, t: float, dt: float, w_raw: FloatArray, f: FloatArray) -> None:
+        p, s = self.params, self.state
+        alpha = min(dt / p.rest_tau_s, 1.0)
+        s.gyr_lp += alpha * (w_raw - s.gyr_lp)
+        s.acc_lp += alpha * (f - s.acc_lp)
+        # still: the gyro is steady *and* its mean is explained by the bias (a slow, smooth
+        # rotation is steady too, but its mean exceeds the bias uncertainty)
+        bias_sigma = math.sqrt(max(float(np.max(np.diag(s.p)[3:])), 0.0))
+        steady = float(np.max(np.abs(w_raw - s.gyr_lp))) < p.rest_gyr_rad_s and float(np.max(np.abs(f - s.acc_lp))) < p.rest_acc_m_s2
+        still = steady and float(np.max(np.abs(s.gyr_lp - s.bias))) < p.rest_rate_rad_s + 3.0 * bias_sigma
+        if not still:
+            s.rest_since = None
+        elif s.rest_since is None:
+            s.rest_since = t
+        s.at_rest = s.rest_since is not None and t - s.rest_since >= p.rest_min_s
+
+    def _accel(self, dt: float, f: FloatArray) -> bool:
+        """Gravity from the low-passed NED specific force; returns whether the device accelerates."""
+        p, s = self.params, self.state
+        c = _dcm(s.q)
+        resid = f + GRAVITY_M_S2 * c[2, :]  # f - Cᵀ (0, 0, -g)
+        e2 = float(resid @ resid)
+        release = math.exp(-dt / p.acc_release_s)
+        s.acc_var = max(e2, s.acc_var * release + (1.0 - release) * e2)  # fast attack, slow release
+        lin_var = 0.0 if s.at_rest else max(s.acc_var - p.acc_noise_m_s2**2, 0.0)
+        tau = p.acc_lp_tau_s
+        s.acc_lp_n += min(dt / tau, 1.0) * (c @ f - s.acc_lp_n)
+        norm = math.sqrt(float(s.acc_lp_n @ s.acc_lp_n))
+        if norm > 1e-3:
+            lp_var = p.acc_noise_m_s2**2 * dt / (2.0 * tau) + min(lin_var, (p.acc_lp_velocity_m_s / tau) ** 2)
+            r = lp_var / GRAVITY_M_S2**2 * (2.0 * tau / max(dt, 1e-4))  # coloured → white per sample
+            dth = self._update(H_ACC, s.acc_lp_n / norm - E_DOWN, r * EYE3)
+            s.acc_lp_n = _dcm(_quat_exp(dth)) @ s.acc_lp_n  # the low-pass lives in the corrected frame
+        return lin_var > 0.25  # more than 0.5 m/s² of linear acceleration
 
     def process(
         self,
@@ -229,23 +315,19 @@ class Mekf:
         """Run over one batch (same contract as ``PaperFilter.process``)."""
         p = self.params
         n = len(t_s)
-        out_rpy = np.empty((n, 3))
+        out_q = np.empty((n, 4))
         out_cov = np.empty((n, 3, 3))
         out_bias = np.empty((n, 3))
         out_bsig = np.empty((n, 3))
         initializing = np.zeros(n, dtype=bool)
         restarted = np.zeros(n, dtype=bool)
-        disturbed_acc = np.zeros(n, dtype=bool)
+        accel_disturbed = np.zeros(n, dtype=bool)
         mag_used = np.zeros(n, dtype=bool)
-        self.mag_disturbed = getattr(self, "mag_disturbed", False)
-        self.at_rest = getattr(self, "at_rest", False)
         has_mag = np.zeros(n, dtype=bool) if mag_frd_uT is None else np.all(np.isfinite(mag_frd_uT), axis=1)
-        g2 = GRAVITY_M_S2**2
-        q_b2 = p.bias_random_walk_rad_s2**2
-        eye3 = np.eye(3)
+        times = t_s.tolist()
         for k in range(n):
             s = self.state
-            tk = float(t_s[k])
+            tk = times[k]
             f = acc_frd_m_s2[k]
             w_raw = gyr_frd_rad_s[k]
             m = mag_frd_uT[k] if (mag_frd_uT is not None and has_mag[k]) else None
@@ -258,157 +340,90 @@ class Mekf:
                 s = self.state
                 initializing[k] = True
             else:
-                dt = tk - float(s.last_t if s.last_t is not None else tk)
+                dt = tk - (s.last_t if s.last_t is not None else tk)
                 s.last_t = tk
-                # ---- prediction
-                w = w_raw - s.bias
-                c = _dcm(s.q)
-                s.q = _quat_mul(s.q, _quat_exp(w * dt))
-                s.q /= math.sqrt(float(s.q @ s.q))
-                wn = math.sqrt(float(w @ w))
-                q_th = p.gyr_noise_rad_s**2 * dt * dt + (p.gyr_scale_error * wn * dt) ** 2
-                pp = s.p
-                cdt = c * dt
-                # F P Fᵀ with F = [[I, -C dt], [0, I]], written out by blocks
-                a = pp[:3, :3] - cdt @ pp[3:, :3] - pp[:3, 3:] @ cdt.T + cdt @ pp[3:, 3:] @ cdt.T
-                bblk = pp[:3, 3:] - cdt @ pp[3:, 3:]
-                pp[:3, :3] = a + q_th * eye3
-                pp[:3, 3:] = bblk
-                pp[3:, :3] = bblk.T
-                pp[3:, 3:] += q_b2 * dt * eye3
-
-                # ---- rest detection (low-pass deviations over rest_tau_s)
-                alpha = min(dt / p.rest_tau_s, 1.0)
-                s.gyr_lp += alpha * (w_raw - s.gyr_lp)
-                s.acc_lp += alpha * (f - s.acc_lp)
-                # still: the gyro is steady *and* its mean is explained by the bias (a slow, smooth
-                # rotation is steady too, but its mean exceeds the bias uncertainty)
-                bias_sigma = math.sqrt(max(float(np.max(np.diag(s.p)[3:])), 0.0))
-                steady = float(np.max(np.abs(w_raw - s.gyr_lp))) < p.rest_gyr_rad_s and float(np.max(np.abs(f - s.acc_lp))) < p.rest_acc_m_s2
-                still = steady and float(np.max(np.abs(s.gyr_lp - s.bias))) < p.rest_rate_rad_s + 3.0 * bias_sigma
-                if still:
-                    if s.rest_since is None:
-                        s.rest_since = tk
-                else:
-                    s.rest_since = None
-                self.at_rest = s.rest_since is not None and tk - s.rest_since >= p.rest_min_s
-
-                # ---- accelerometer: gravity direction, R from the evidence
-                c = _dcm(s.q)
-                g_pred = -c[2, :]  # Cᵀ (0, 0, -1): the expected unit specific force
-                fn = math.sqrt(float(f @ f))
-                resid = f - GRAVITY_M_S2 * g_pred
-                e2 = float(resid @ resid)
-                release = math.exp(-dt / p.acc_release_s)
-                s.acc_var = max(e2, s.acc_var * release + (1 - release) * e2)
-                lin_var = max(s.acc_var - p.acc_noise_m_s2**2, 0.0)
-                if self.at_rest:
-                    lin_var = 0.0
-                r_acc = (p.acc_noise_m_s2**2 + lin_var * (2.0 * p.acc_tau_s / max(dt, 1e-4))) / g2
-                disturbed_acc[k] = lin_var > 0.25  # > 0.5 m/s² of linear acceleration
-                if p.acc_lp_tau_s > 0.0:
-                    # gravity from the low-passed specific force in NED: linear acceleration of a
-                    # device whose velocity stays bounded averages out (VQF's idea), the tilt does not
-                    s.acc_lp_n += min(dt / p.acc_lp_tau_s, 1.0) * (c @ f - s.acc_lp_n)
-                    ln = math.sqrt(float(s.acc_lp_n @ s.acc_lp_n))
-                    if ln > 1e-3:
-                        h = np.zeros((3, 6))
-                        h[:, :3] = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])  # [e]×, e = (0,0,-1)
-                        # what survives the low-pass: white sensor noise (×dt/2τ) and a share of the
-                        # linear-acceleration variance seen in the evidence (acc_lp_share²)
-                        # linear-acceleration variance seen in the evidence, bounded by what a device whose
-                        # velocity stays within acc_lp_velocity_m_s can leave after a low-pass of τ
-                        lp_lin = min(lin_var, (p.acc_lp_velocity_m_s / p.acc_lp_tau_s) ** 2)
-                        lp_var = p.acc_noise_m_s2**2 * dt / (2.0 * p.acc_lp_tau_s) + lp_lin
-                        r_lp = lp_var / g2 * (2.0 * p.acc_lp_tau_s / max(dt, 1e-4))
-                        dth = self._update(h, s.acc_lp_n / ln - np.array([0.0, 0.0, -1.0]), r_lp * eye3)
-                        s.acc_lp_n = _dcm(_quat_exp(dth)) @ s.acc_lp_n
-                elif fn > 1e-3:
-                    z = f / fn
-                    h = np.zeros((3, 6))
-                    h[:, :3] = c.T @ np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])  # Cᵀ [e]×, e = (0,0,-1)
-                    self._update(h, z - g_pred, r_acc * eye3)
-
-                # ---- rest: the gyro reads its bias
-                if self.at_rest:
-                    h = np.zeros((3, 6))
-                    h[:, 3:] = eye3
-                    self._update(h, w_raw - s.bias, (p.gyr_noise_rad_s**2) * eye3)
-
-            # ---- magnetometer: heading only
-            if m is not None and s.initialised and not initializing[k]:
-                mag_used[k] = self._mag_update(tk, m)
-
-            c_rpy = self._euler_cov()
-            q = s.q
-            w, x, y, z = q
-            out_rpy[k, 0] = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-            out_rpy[k, 1] = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-            out_rpy[k, 2] = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-            out_cov[k] = c_rpy
+                self._predict(dt, w_raw)
+                self._detect_rest(tk, dt, w_raw, f)
+                accel_disturbed[k] = self._accel(dt, f)
+                if s.at_rest:
+                    self._update(H_REST, w_raw - s.bias, p.gyr_noise_rad_s**2 * EYE3)  # the gyro reads its bias
+                if m is not None:
+                    mag_used[k] = self._mag_update(tk, m)
+            j = euler_jacobian(s.q)
+            out_q[k] = s.q
+            out_cov[k] = j @ s.p[:3, :3] @ j.T
             out_bias[k] = s.bias
             out_bsig[k] = np.sqrt(np.maximum(np.diag(s.p)[3:], 0.0))
             if not (np.all(np.isfinite(s.q)) and np.all(np.isfinite(s.p))):
                 self.reset(keep_drift=False)
                 restarted[k] = True
-        self.last_cov = out_cov
         return BatchOutput(
-            rpy_rad=out_rpy,
+            rpy_rad=quat_to_euler(out_q),
             var_rad2=np.stack([out_cov[:, 0, 0], out_cov[:, 1, 1], out_cov[:, 2, 2]], axis=1),
             bias_rad_s=out_bias,
             bias_sigma_rad_s=out_bsig,
             initializing=initializing,
             restarted=restarted,
-            accel_disturbed=disturbed_acc,
+            accel_disturbed=accel_disturbed,
             mag_used=mag_used,
+            q=np.where(out_q[:, :1] < 0.0, -out_q, out_q),
+            cov_rad2=out_cov,
+            at_rest=self.state.at_rest,
+            mag_disturbed=self.state.mag_disturbed,
         )
 
-    def _euler_cov(self) -> FloatArray:
-        j = euler_jacobian(self.state.q)
-        return j @ self.state.p[:3, :3] @ j.T
-
     def _mag_update(self, t: float, m: FloatArray) -> bool:
+        """Heading from the field, yaw only; returns whether the field was used."""
         p, s = self.params, self.state
-        c = _dcm(s.q)
-        mn = c @ m
+        mn = _dcm(s.q) @ m
         norm = math.sqrt(float(mn @ mn))
         horiz = math.hypot(mn[0], mn[1])
         dip = math.atan2(mn[2], horiz)
         dt_mag = t - s.mag_last_t if s.mag_last_t is not None else 0.02
         s.mag_last_t = t
-        if s.mag_ref_n == 0 and self._fixed_ref:
-            s.mag_ref_norm, s.mag_ref_dip, s.mag_ref_n = self._fixed_ref, dip, 1
+        if s.mag_ref_n == 0 and self.mag_ref_norm_uT:
+            s.mag_ref_norm, s.mag_ref_dip, s.mag_ref_n = self.mag_ref_norm_uT, dip, 1
         if s.mag_ref_n < 50:
             # learn the reference from the first samples (the dip needs the tilt, which we have)
             s.mag_ref_n += 1
-            s.mag_ref_norm += (norm - s.mag_ref_norm) / s.mag_ref_n if not self._fixed_ref else 0.0
+            if not self.mag_ref_norm_uT:
+                s.mag_ref_norm += (norm - s.mag_ref_norm) / s.mag_ref_n
             s.mag_ref_dip += (dip - s.mag_ref_dip) / s.mag_ref_n
         disturbed = abs(norm - s.mag_ref_norm) > p.mag_norm_limit * s.mag_ref_norm or abs(dip - s.mag_ref_dip) > p.mag_dip_limit_rad
         if disturbed:
             # a new field that stays steady long enough becomes the reference
-            steady = s.mag_cand_since is not None and abs(norm - s.mag_cand_norm) < p.mag_norm_limit * 0.5 * s.mag_cand_norm and abs(dip - s.mag_cand_dip) < p.mag_dip_limit_rad * 0.5
+            steady = (
+                s.mag_cand_since is not None
+                and abs(norm - s.mag_cand_norm) < 0.5 * p.mag_norm_limit * s.mag_cand_norm
+                and abs(dip - s.mag_cand_dip) < 0.5 * p.mag_dip_limit_rad
+            )
             if not steady:
                 s.mag_cand_norm, s.mag_cand_dip, s.mag_cand_since = norm, dip, t
-            elif t - s.mag_cand_since > p.mag_new_field_s:
+            elif s.mag_cand_since is not None and t - s.mag_cand_since > p.mag_new_field_s:
                 s.mag_ref_norm, s.mag_ref_dip = s.mag_cand_norm, s.mag_cand_dip
                 s.mag_cand_since = None
                 disturbed = False
         else:
             s.mag_cand_since = None
-        self.mag_disturbed = disturbed
+        s.mag_disturbed = disturbed
         if disturbed or horiz < 1e-6:
             return False
-        y = np.array([-math.atan2(mn[1], mn[0])])
-        r = (p.mag_noise_uT / horiz) ** 2 + p.mag_heading_sys_rad**2 * (2.0 * p.mag_tau_s / max(dt_mag, 1e-3))
-        h = np.zeros((1, 6))
-        h[0, 2] = 1.0
-        if not getattr(self, "_yaw_known", True):
-            # first heading: take it as it is
+        y = np.array([-math.atan2(mn[1], mn[0])])  # heading of the field in NED is -δθ_z
+        white = 2.0 * p.mag_tau_s / max(dt_mag, 1e-3)
+        r_white = (p.mag_noise_uT / horiz) ** 2
+        h2 = horiz * horiz
+        h = np.array([[-mn[0] * mn[2] / h2, -mn[1] * mn[2] / h2, 1.0, 0.0, 0.0, 0.0]])
+        r = r_white + p.mag_heading_sys_rad**2 * white
+        if not s.yaw_known:
+            # first heading: take it as it is, with the variance of one measurement
             s.q = _quat_mul(_quat_exp(np.array([0.0, 0.0, float(y[0])])), s.q)
             s.p[2, :] = 0.0
             s.p[:, 2] = 0.0
-            s.p[2, 2] = float(r) / (2.0 * p.mag_tau_s / max(dt_mag, 1e-3))
-            self._yaw_known = True
+            s.p[2, 2] = r / white
+            s.yaw_known = True
             return True
-        self._update(h, y, np.array([[r]]), frozen=slice(0, 2))  # never tilt roll/pitch from the field
+        # heading of the field depends on the tilt too: dψ = δθ_z - (m_N δθ_x + m_E δθ_y) m_D / h²;
+        # that enters S (tilt uncertainty makes the heading less certain), but the gain on tilt
+        # is frozen: a field never tilts roll and pitch
+        self._update(h, y, np.array([[r]]), frozen=slice(0, 2))
         return True

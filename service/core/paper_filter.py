@@ -115,6 +115,10 @@ class BatchOutput:
     restarted: NDArray[np.bool_]
     accel_disturbed: NDArray[np.bool_]
     mag_used: NDArray[np.bool_]
+    q: FloatArray | None = None
+    cov_rad2: FloatArray | None = None
+    at_rest: bool | None = None
+    mag_disturbed: bool = False
 
 
 def _wrap(a: float) -> float:

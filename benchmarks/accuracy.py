@@ -1,0 +1,254 @@
+"""Accuracy benchmark: our estimators and the peers on BROAD and the tyrex texting trial.
+
+    python benchmarks/accuracy.py [--data ../shared/data] [--quick] [--no-service]
+
+Prints, per recording and estimator, BROAD's metric (total, heading and inclination RMSE, °),
+and for our estimators the covariance consistency: the share of (sample, axis) pairs whose
+true roll/pitch/yaw error lies within 2σ of the published covariance (ideal ≈ 95 %) and the
+mean NEES of the 3-D error (ideal 3). Peers (optional: ``pip install vqf imufusion ahrs``):
+VQF, x-io Fusion (imufusion) and ahrs' Madgwick (gain 0.1), each with its defaults.
+
+Frames: our output is ``q_ned_from_frd``; BROAD truth is sensor → ENU, tyrex truth is phone
+(RFU) → world (≈ ENU). VQF's earth frame is ENU; Fusion's and ahrs' Madgwick's are NWU.
+Tyrex: ``t_qualisys = t_phone + timeAlignment.txt``; estimates are sampled at the truth times
+(nearest sample), and one constant rotation phone → marker, fitted on the first 10 s only,
+is removed before scoring. The phone's raw streams are used: uncalibrated gyroscope, and the
+magnetometer corrected by the hard-iron offset Android itself started from (first bias row).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from clients.recordings import SensorLog, android_mag_bias_uT, load_broad, load_tyrex  # noqa: E402
+from service.core.device import make_filter  # noqa: E402
+from service.core.rotations import (  # noqa: E402
+    FRD_FROM_FRAME,
+    euler_to_quat,
+    matrix_to_quat,
+    quat_conjugate,
+    quat_multiply,
+    quat_to_euler,
+    wrap_angle,
+)
+
+BROAD_TRIALS = (
+    "01_undisturbed_slow_rotation_A",
+    "06_undisturbed_fast_rotation_A",
+    "10_undisturbed_slow_translation_A",
+    "21_undisturbed_fast_combined",
+    "24_disturbed_tapping_A",
+    "32_disturbed_attached_magnet_1cm",
+)
+TYREX = "tyrex/Thibaud_Nexus5_NoDist_Texting"
+ENU_FROM_NED = matrix_to_quat(np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]))
+ENU_FROM_NWU = matrix_to_quat(np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]))
+OURS = ("paper", "mekf")
+PEERS = ("vqf", "imufusion", "madgwick")
+
+
+@dataclass
+class Trial:
+    """A recording with truth: ``truth_q`` is sensor → ENU at ``truth_t``; ``mask`` selects the scored samples."""
+
+    name: str
+    log: SensorLog
+    truth_t: np.ndarray
+    truth_q: np.ndarray
+    mask: np.ndarray
+    fit_first_s: float | None  # fit one constant body-side rotation on the first seconds
+
+
+def load_trials(data: Path, quick: bool) -> list[Trial]:
+    """BROAD trials (truth at the sensor's own samples) and the tyrex texting trial."""
+    trials = []
+    for name in BROAD_TRIALS[:2] if quick else BROAD_TRIALS:
+        path = data / "broad" / f"{name}.npz"
+        d = np.load(path)
+        log = load_broad(path)
+        trials.append(Trial(name[:2] + "_" + name.split("_", 2)[2][:18], log, log.t_s, d["truth_quat_wxyz"].astype(np.float64), d["movement"] == 1, None))
+    folder = data / TYREX
+    if folder.exists():
+        log = load_tyrex(folder)
+        log.mag_uT = log.mag_uT - android_mag_bias_uT(folder)[0]
+        tq = np.load(folder / "truth_qualisys.npz")
+        offset = float((folder / "timeAlignment.txt").read_text().split()[0])
+        truth_t = tq["t_s"] - offset  # in phone time
+        truth_q = matrix_to_quat(tq["world_from_body"].astype(np.float64))
+        inside = (truth_t >= log.t_s[0]) & (truth_t <= log.t_s[-1])
+        trials.append(Trial("tyrex_texting", log, truth_t[inside], truth_q[inside], np.ones(int(inside.sum()), dtype=bool), 10.0))
+    return trials
+
+
+def run_ours(name: str, log: SensorLog) -> tuple[np.ndarray, np.ndarray, float]:
+    """Our estimator over the whole log: (q sensor → ENU (N, 4), rpy covariance (N, 3, 3), µs/sample)."""
+    m = FRD_FROM_FRAME[log.frame]
+    est = make_filter(name)
+    t0 = time.perf_counter()
+    out = est.process(log.t_s, log.acc_m_s2 @ m.T, log.gyr_rad_s @ m.T, log.mag_uT @ m.T)
+    us = (time.perf_counter() - t0) / len(log.t_s) * 1e6
+    q = out.q if out.q is not None else euler_to_quat(out.rpy_rad[:, 0], out.rpy_rad[:, 1], out.rpy_rad[:, 2])
+    cov = out.cov_rad2 if out.cov_rad2 is not None else np.einsum("ni,ij->nij", out.var_rad2, np.eye(3))
+    return to_enu_sensor(q, log.frame), cov, us
+
+
+def to_enu_sensor(q_ned_frd: np.ndarray, frame: str) -> np.ndarray:
+    """``q_ned_from_frd`` → ``q_enu_from_sensor`` for a sensor whose axes are ``frame``."""
+    frd_from_sensor = matrix_to_quat(FRD_FROM_FRAME[frame])
+    return quat_multiply(quat_multiply(ENU_FROM_NED[None], q_ned_frd), frd_from_sensor[None])
+
+
+def held_mag(mag: np.ndarray) -> np.ndarray:
+    """Magnetometer with nil rows filled by the last sample (for peers that need one per sample)."""
+    out = mag.copy()
+    first = np.flatnonzero(np.isfinite(mag[:, 0]))[0]
+    out[:first] = mag[first]
+    for i in range(first + 1, len(out)):
+        if not np.isfinite(out[i, 0]):
+            out[i] = out[i - 1]
+    return out
+
+
+def run_peer(name: str, log: SensorLog) -> tuple[np.ndarray, float] | None:
+    """A peer with its defaults: (q sensor → ENU, µs/sample), or None when not installed."""
+    dt = float(np.median(np.diff(log.t_s)))
+    gyr, acc, mag = np.ascontiguousarray(log.gyr_rad_s), np.ascontiguousarray(log.acc_m_s2), np.ascontiguousarray(held_mag(log.mag_uT))
+    try:
+        t0 = time.perf_counter()
+        if name == "vqf":
+            from vqf import VQF
+
+            q = VQF(dt).updateBatch(gyr, acc, mag)["quat9D"]
+        elif name == "imufusion":
+            import imufusion
+
+            ahrs = imufusion.Ahrs()
+            ahrs.set_settings(imufusion.AhrsSettings(sample_rate=1.0 / dt))
+            ahrs.set_sample_period(dt)
+            g_deg, a_g = np.degrees(gyr), acc / 9.80665
+            q = np.empty((len(gyr), 4))
+            for i in range(len(gyr)):
+                ahrs.update(g_deg[i], a_g[i], mag[i])
+                q[i] = ahrs.get_quaternion()
+            q = quat_multiply(ENU_FROM_NWU[None], q)
+        elif name == "madgwick":
+            from ahrs.filters import Madgwick
+
+            q = quat_multiply(ENU_FROM_NWU[None], Madgwick(gyr=gyr, acc=acc, mag=mag, frequency=1.0 / dt, gain=0.1).Q)
+        else:
+            raise ValueError(name)
+    except ImportError:
+        return None
+    return q, (time.perf_counter() - t0) / len(gyr) * 1e6
+
+
+def average_quat(qs: np.ndarray) -> np.ndarray:
+    """Mean rotation of unit quaternions (principal eigenvector of Σ q qᵀ)."""
+    vals, vecs = np.linalg.eigh(qs.T @ qs)
+    q = vecs[:, -1]
+    return q if q[0] >= 0 else -q
+
+
+def score(trial: Trial, q_est_enu: np.ndarray, cov: np.ndarray | None = None) -> dict[str, float]:
+    """BROAD's metric (+ consistency when ``cov`` is given), at the truth times."""
+    idx = np.clip(np.searchsorted(trial.log.t_s, trial.truth_t), 0, len(trial.log.t_s) - 1)
+    q = q_est_enu[idx]
+    truth = trial.truth_q
+    if trial.fit_first_s is not None:
+        first = (trial.truth_t - trial.truth_t[0]) <= trial.fit_first_s
+        body = quat_multiply(quat_conjugate(q[first]), truth[first])  # q ⊗ c = truth on the first 10 s
+        body = body * np.where(body[:, :1] < 0, -1.0, 1.0)
+        q = quat_multiply(q, average_quat(body)[None])
+    err = quat_multiply(q, quat_conjugate(truth))
+    ok = trial.mask & np.all(np.isfinite(err), axis=1)
+    w, z = np.abs(err[:, 0]), err[:, 3]
+    total = 2.0 * np.arccos(np.clip(w, 0.0, 1.0))
+    heading = 2.0 * np.arctan2(np.abs(z), w)
+    incl = 2.0 * np.arccos(np.clip(np.sqrt(err[:, 0] ** 2 + z**2), 0.0, 1.0))
+    rms = lambda a: float(np.degrees(np.sqrt(np.mean(a[ok] ** 2))))  # noqa: E731
+    result = {"total": rms(total), "heading": rms(heading), "incl": rms(incl)}
+    if cov is not None:
+        # true and estimated roll/pitch/yaw of body FRD in NED
+        frd_from_sensor = matrix_to_quat(FRD_FROM_FRAME[trial.log.frame])
+        ned = lambda qe: quat_multiply(quat_multiply(quat_conjugate(ENU_FROM_NED)[None], qe), quat_conjugate(frd_from_sensor)[None])  # noqa: E731
+        e_rpy = wrap_angle(quat_to_euler(ned(q)) - quat_to_euler(ned(truth)))
+        c = cov[idx]
+        far = np.abs(quat_to_euler(ned(truth))[:, 1]) < math.radians(75.0)  # Euler covariance is singular at ±90° pitch
+        use = ok & far & np.all(np.isfinite(c.reshape(len(c), -1)), axis=1)
+        sig = np.sqrt(np.maximum(np.stack([c[:, 0, 0], c[:, 1, 1], c[:, 2, 2]], axis=1), 1e-30))
+        result["in2sigma"] = float(np.mean(np.abs(e_rpy[use]) <= 2.0 * sig[use])) * 100.0
+        nees = np.einsum("ni,nij,nj->n", e_rpy[use], np.linalg.inv(c[use] + 1e-18 * np.eye(3)), e_rpy[use])
+        result["nees"] = float(np.mean(nees))
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
+    parser.add_argument("--quick", action="store_true", help="two BROAD trials only")
+    parser.add_argument("--no-service", action="store_true", help="skip the replay through a running aligner")
+    args = parser.parse_args()
+    trials = load_trials(args.data, args.quick)
+    names = [*OURS, *PEERS, "android"]
+    table: dict[str, dict[str, dict[str, float]]] = {n: {} for n in names}
+    speed: dict[str, list[float]] = {n: [] for n in names}
+    for trial in trials:
+        for name in OURS:
+            q, cov, us = run_ours(name, trial.log)
+            table[name][trial.name] = score(trial, q, cov)
+            speed[name].append(us)
+        for name in PEERS:
+            res = run_peer(name, trial.log)
+            if res is not None:
+                table[name][trial.name] = score(trial, res[0])
+                speed[name].append(res[1])
+        if trial.name == "tyrex_texting":
+            rv = np.loadtxt(args.data / TYREX / "rotation-vector.txt")
+            q_android = np.stack([rv[:, 4], rv[:, 1], rv[:, 2], rv[:, 3]], axis=1)
+            idx = np.clip(np.searchsorted(rv[:, 0], trial.log.t_s), 0, len(rv) - 1)
+            table["android"][trial.name] = score(trial, q_android[idx])
+        print(f"done {trial.name}", file=sys.stderr, flush=True)
+    print_table(trials, table, speed)
+    broad = [t.name for t in trials if t.name != "tyrex_texting"]
+    for name in names:
+        vals = [table[name][t]["total"] for t in broad if t in table[name]]
+        if vals:
+            print(f"mean total RMSE over {len(vals)} BROAD trials, {name:9s}: {np.mean(vals):6.2f}°")
+    if "vqf" in table and table["vqf"]:
+        ratios = [table["mekf"][t]["total"] / table["vqf"][t]["total"] for t in broad]
+        print(f"mekf / vqf per BROAD trial: {' '.join(f'{r:.2f}' for r in ratios)} (max {max(ratios):.2f})")
+    if not args.no_service:
+        from benchmarks.service_replay import compare_service_offline
+
+        compare_service_offline(trials[:2], score, run_ours)
+
+
+def print_table(trials: list[Trial], table: dict[str, dict[str, dict[str, float]]], speed: dict[str, list[float]]) -> None:
+    """One row per (recording, estimator): total / heading / inclination RMSE, consistency."""
+    print(f"{'recording':24s} {'estimator':10s} {'total °':>8s} {'heading °':>10s} {'incl °':>8s} {'in 2σ %':>8s} {'NEES':>7s}")
+    for trial in trials:
+        for name, rows in table.items():
+            r = rows.get(trial.name)
+            if r is None:
+                continue
+            extra = f"{r['in2sigma']:8.1f} {r['nees']:7.2f}" if "in2sigma" in r else f"{'':8s} {'':7s}"
+            print(f"{trial.name:24s} {name:10s} {r['total']:8.2f} {r['heading']:10.2f} {r['incl']:8.2f} {extra}")
+    print("cost per sample (this machine, one core): " + ", ".join(f"{n} {np.mean(v):.1f} µs" for n, v in speed.items() if v))
+
+
+if __name__ == "__main__":
+    main()
+
+
+__all__: list[Any] = ["score", "load_trials", "run_ours"]
