@@ -24,7 +24,6 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -155,7 +154,7 @@ def run_peer(name: str, log: SensorLog) -> tuple[np.ndarray, float] | None:
 
 def average_quat(qs: np.ndarray) -> np.ndarray:
     """Mean rotation of unit quaternions (principal eigenvector of Σ q qᵀ)."""
-    vals, vecs = np.linalg.eigh(qs.T @ qs)
+    _, vecs = np.linalg.eigh(qs.T @ qs)
     q = vecs[:, -1]
     return q if q[0] >= 0 else -q
 
@@ -225,7 +224,7 @@ def main() -> None:
         vals = [table[name][t]["total"] for t in broad if t in table[name]]
         if vals:
             print(f"mean total RMSE over {len(vals)} BROAD trials, {name:9s}: {np.mean(vals):6.2f}°")
-    if "vqf" in table and table["vqf"]:
+    if table.get("vqf"):
         ratios = [table["mekf"][t]["total"] / table["vqf"][t]["total"] for t in broad]
         print(f"mekf / vqf per BROAD trial: {' '.join(f'{r:.2f}' for r in ratios)} (max {max(ratios):.2f})")
     if not args.no_service:
@@ -249,6 +248,3 @@ def print_table(trials: list[Trial], table: dict[str, dict[str, dict[str, float]
 
 if __name__ == "__main__":
     main()
-
-
-__all__: list[Any] = ["score", "load_trials", "run_ours"]

@@ -295,6 +295,16 @@ class Mekf:
         release = math.exp(-dt / p.acc_release_s)
         s.acc_var = max(e2, s.acc_var * release + (1.0 - release) * e2)  # fast attack, slow release
         lin_var = 0.0 if s.at_rest else max(s.acc_var - p.acc_noise_m_s2**2, 0.0)
+        if s.at_rest:
+            # at rest there is no linear acceleration: each sample is an unbiased, white
+            # measurement of the gravity direction (and the low-pass follows it)
+            s.acc_lp_n = c @ f
+            fn = math.sqrt(float(f @ f))
+            h_body = np.hstack([c.T @ SKEW_E, np.zeros((3, 3))])  # h = Cᵀ e: ∂h/∂δθ = Cᵀ [e]×
+            r = p.acc_noise_m_s2**2 / GRAVITY_M_S2**2
+            dth = self._update(h_body, f / fn - c.T @ E_DOWN, r * EYE3)
+            s.acc_lp_n = _dcm(_quat_exp(dth)) @ s.acc_lp_n
+            return False
         tau = p.acc_lp_tau_s
         s.acc_lp_n += min(dt / tau, 1.0) * (c @ f - s.acc_lp_n)
         norm = math.sqrt(float(s.acc_lp_n @ s.acc_lp_n))
@@ -392,11 +402,7 @@ class Mekf:
         disturbed = abs(norm - s.mag_ref_norm) > p.mag_norm_limit * s.mag_ref_norm or abs(dip - s.mag_ref_dip) > p.mag_dip_limit_rad
         if disturbed:
             # a new field that stays steady long enough becomes the reference
-            steady = (
-                s.mag_cand_since is not None
-                and abs(norm - s.mag_cand_norm) < 0.5 * p.mag_norm_limit * s.mag_cand_norm
-                and abs(dip - s.mag_cand_dip) < 0.5 * p.mag_dip_limit_rad
-            )
+            steady = s.mag_cand_since is not None and abs(norm - s.mag_cand_norm) < 0.5 * p.mag_norm_limit * s.mag_cand_norm and abs(dip - s.mag_cand_dip) < 0.5 * p.mag_dip_limit_rad
             if not steady:
                 s.mag_cand_norm, s.mag_cand_dip, s.mag_cand_since = norm, dip, t
             elif s.mag_cand_since is not None and t - s.mag_cand_since > p.mag_new_field_s:

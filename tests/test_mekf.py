@@ -1,0 +1,113 @@
+"""The ``mekf`` estimator: synthetic truth through pitch ±90°, static alignment, and
+regression thresholds on the BROAD recordings (motion-capture truth)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clients.simulation import SimulatedPhone, simulate
+from schemas.messages import DeviceInfo, RawBatch
+from service.core.calibration import MagCalibration
+from service.core.device import Device, DeviceDefaults, StoredCalibration
+from service.core.mekf import Mekf, MekfParams
+from service.core.rotations import euler_to_quat, quat_angle, quat_conjugate, quat_multiply, to_frd
+from tests.conftest import DATA
+
+S5 = SimulatedPhone()
+
+
+def _hinted(phone: SimulatedPhone) -> MekfParams:
+    return MekfParams(acc_noise_m_s2=phone.acc_noise_m_s2, gyr_noise_rad_s=phone.gyr_noise_rad_s, mag_noise_uT=phone.mag_noise_uT)
+
+
+def test_rotation_through_pitch_plus_minus_90_deg_stays_within_1_deg() -> None:
+    """A phone pitched smoothly through +90° and -90° and back (gimbal lock for Euler filters): after
+    the 5 s start the quaternion error stays below 1°."""
+    amp = math.radians(120.0)
+
+    def attitude(t: np.ndarray) -> np.ndarray:
+        return euler_to_quat(np.zeros_like(t), np.zeros_like(t), np.full_like(t, math.radians(30.0)))
+
+    def through_the_pole(t: np.ndarray) -> np.ndarray:
+        # rotate about body y (pitch) by ±120°: passes both poles; a smooth sine keeps the rate moderate
+        angle = amp * np.sin(2 * np.pi * t / 20.0) * np.clip(t / 5.0, 0.0, 1.0)
+        q_pitch = np.stack([np.cos(angle / 2), np.zeros_like(t), np.sin(angle / 2), np.zeros_like(t)], axis=1)
+        return quat_multiply(attitude(t), q_pitch)
+
+    rec = simulate(S5, 60.0, seed=21, attitude=through_the_pole)
+    f = Mekf(_hinted(S5))
+    mag = rec.mag_uT - S5.hard_iron_uT
+    out = f.process(rec.t_s, to_frd(rec.acc_m_s2, rec.frame), to_frd(rec.gyr_rad_s, rec.frame), to_frd(mag, rec.frame))
+    assert out.q is not None
+    err = np.degrees(quat_angle(quat_multiply(out.q, quat_conjugate(rec.truth_q))))
+    pitch = np.degrees(np.abs(np.arcsin(np.clip(2 * (rec.truth_q[:, 0] * rec.truth_q[:, 2] - rec.truth_q[:, 3] * rec.truth_q[:, 1]), -1, 1))))
+    assert pitch.max() > 89.0  # the trajectory really goes through the poles
+    assert err[int(5 * S5.rate_hz) :].max() < 1.0
+
+
+def test_static_alignment_under_1_s_with_honest_covariance() -> None:
+    """Static S5-like phone, calibrated: aligned in under 1 s, and the true error lies within the published 3σ."""
+    rec = simulate(S5, 4.0, "static", seed=22)
+    dev = Device("d", DeviceDefaults())
+    dev.apply_info(DeviceInfo(v=1, frame="RFU", acc_noise_m_s2=S5.acc_noise_m_s2, gyr_noise_rad_s=S5.gyr_noise_rad_s, mag_noise_uT=S5.mag_noise_uT, filter="mekf"))
+    dev.set_calibration(StoredCalibration(MagCalibration("hard_iron", S5.hard_iron_uT.copy(), np.eye(3), 50.0), 1, 0.0), 1)
+    for i, start in enumerate(range(0, len(rec.t_s), 10)):
+        sl = slice(start, start + 10)
+        att = dev.process(RawBatch(v=1, seq=i, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], mag=rec.mag_uT[sl], frame=rec.frame))
+    state = dev.state()
+    assert att["filter"] == "mekf" and state["status"] == "aligned"
+    assert state["time_to_align_s"] is not None and state["time_to_align_s"] < 1.0
+    cov = np.array(att["cov"][-1]).reshape(3, 3)
+    err = np.array(att["rpy"][-1]) - rec.truth_rpy_rad[-1]
+    assert np.all(np.abs(err) <= 3 * np.sqrt(np.diag(cov)))
+    assert np.allclose(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_a_disturbed_field_never_tilts_roll_and_pitch() -> None:
+    """A strong field disturbance (a magnet): roll and pitch stay as accurate as without any magnetometer."""
+    rec = simulate(S5, 30.0, "wave", seed=23)
+    mag = rec.mag_uT - S5.hard_iron_uT
+    bad = mag.copy()
+    bad[len(bad) // 3 :] += np.array([60.0, -40.0, 30.0])  # a magnet stuck on the case after 10 s
+    runs = {}
+    for label, m in (("none", None), ("bad", bad)):
+        f = Mekf(_hinted(S5))
+        out = f.process(rec.t_s, to_frd(rec.acc_m_s2, rec.frame), to_frd(rec.gyr_rad_s, rec.frame), None if m is None else to_frd(m, rec.frame))
+        runs[label] = (out, np.degrees(np.abs(out.rpy_rad[:, :2] - rec.truth_rpy_rad[:, :2])).max(axis=0))
+        if label == "bad":
+            assert out.mag_disturbed
+    assert np.all(runs["bad"][1] <= runs["none"][1] + 0.05)
+
+
+BROAD = DATA / "broad"
+# Total RMSE (°) and share of errors within 2σ (%) reached when this test was written
+# (benchmarks/accuracy.py); the RMSE must stay below 1.1 × these, the consistency must not
+# fall more than 4 points. The consistency is below the 90-98 % goal on the fast trials: see
+# the README's accuracy section.
+REACHED = {
+    "01_undisturbed_slow_rotation_A": (1.99, 48.0),
+    "06_undisturbed_fast_rotation_A": (3.86, 57.0),
+    "10_undisturbed_slow_translation_A": (0.65, 95.0),
+    "21_undisturbed_fast_combined": (4.64, 54.0),
+    "24_disturbed_tapping_A": (1.30, 89.0),
+    "32_disturbed_attached_magnet_1cm": (1.92, 84.0),
+}
+
+
+@pytest.mark.skipif(not BROAD.exists(), reason="../shared/data is not beside the project")
+@pytest.mark.parametrize("trial", sorted(REACHED))
+def test_broad_regression(trial: str) -> None:
+    """BROAD's metric (total RMSE over the motion phases) stays below 1.1 × what we reached, and
+    the covariance stays at least as consistent (share of errors within 2σ)."""
+    from benchmarks.accuracy import load_trials, run_ours, score
+
+    (t,) = [x for x in load_trials(Path(DATA), quick=False) if trial.startswith(x.name[:2] + "_")]
+    q, cov, _ = run_ours("mekf", t.log)
+    result = score(t, q, cov)
+    rmse, floor = REACHED[trial]
+    assert result["total"] < 1.1 * rmse, result
+    assert result["in2sigma"] >= floor, result
