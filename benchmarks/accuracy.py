@@ -181,7 +181,7 @@ def score(trial: Trial, q_est_enu: np.ndarray, cov: np.ndarray | None = None) ->
         # true and estimated roll/pitch/yaw of body FRD in NED
         frd_from_sensor = matrix_to_quat(FRD_FROM_FRAME[trial.log.frame])
         ned = lambda qe: quat_multiply(quat_multiply(quat_conjugate(ENU_FROM_NED)[None], qe), quat_conjugate(frd_from_sensor)[None])  # noqa: E731
-        e_rpy = wrap_angle(quat_to_euler(ned(q)) - quat_to_euler(ned(truth)))
+        e_rpy = np.asarray(wrap_angle(quat_to_euler(ned(q)) - quat_to_euler(ned(truth))))
         c = cov[idx]
         far = np.abs(quat_to_euler(ned(truth))[:, 1]) < math.radians(75.0)  # Euler covariance is singular at ±90° pitch
         use = ok & far & np.all(np.isfinite(c.reshape(len(c), -1)), axis=1)
