@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import sys
 import threading
 import time
 from typing import Any
@@ -95,6 +96,9 @@ class AlignerService:
 
     def start(self) -> None:
         """Open the session (unless given one) and declare everything."""
+        # zenoh's callback threads and the worker share the GIL; the default 5 ms switch
+        # interval would add up to 5 ms of latency to every batch
+        sys.setswitchinterval(0.0005)
         s = self.settings
         if self._session is None:
             self._session = zenoh.open(

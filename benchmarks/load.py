@@ -1,0 +1,279 @@
+"""Load benchmark: D devices × R Hz × B samples per batch through the aligner, against the bus.
+
+    python benchmarks/load.py                       # the sweep: devices 1, 10, 100, 1000 × batch 1, 10, 50
+    python benchmarks/load.py --devices 100 --batch 1 --rate 200 --duration 5
+    python benchmarks/load.py --overload            # overload and recovery
+
+Three processes: the aligner (``imu-aligner serve``, or the pass-through), the load
+generator and the receiver (one process, two zenoh sessions, so that send and receive times
+share a clock), all on tcp/127.0.0.1. The generator publishes pre-encoded RawBatches paced in
+real time with congestion control BLOCK; the receiver subscribes to ``imu/*/attitude``.
+
+Reported per run: offered and sustained samples/s in, attitude rows/s out, loss (by ``seq``),
+latency put → AttitudeBatch receipt (p50, p99, max), the server's CPU seconds per 1,000
+samples (from /proc), its resident memory and the growth per device. The same load is run
+against a pass-through (a process that only decodes each RawBatch and re-puts it) so that
+each figure has the bus's own ceiling beside it, measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _config(mode: str, endpoint: str, listen: bool) -> Any:
+    import zenoh
+
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("listen/endpoints" if listen else "connect/endpoints", json.dumps([endpoint]))
+    return cfg
+
+
+def passthrough_main(endpoint: str) -> None:
+    """The bus's ceiling: decode every RawBatch (msgpack) and re-put it as the device's attitude."""
+    import zenoh
+
+    session = zenoh.open(_config("router", endpoint, listen=True))
+    pubs: dict[str, Any] = {}
+
+    def on_raw(sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        msg = msgpack.unpackb(sample.payload.to_bytes())
+        out_key = key[: -len("raw")] + "attitude"
+        pub = pubs.get(out_key)
+        if pub is None:
+            pub = pubs[out_key] = session.declare_publisher(out_key)
+        pub.put(msgpack.packb({"v": 1, "seq": msg["seq"], "t": msg["t"]}))
+
+    sub = session.declare_subscriber("imu/*/raw", on_raw)
+    sys.stdout.write("started\n")
+    sys.stdout.flush()
+    sys.stdin.read()  # until the parent closes our stdin
+    sub.undeclare()
+    session.close()
+
+
+def _proc_cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+def _proc_rss_kb(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+@dataclass
+class Result:
+    server: str
+    devices: int
+    batch: int
+    rate_hz: float
+    offered_sps: float
+    sent_sps: float
+    rows_sps: float
+    loss: float
+    p50_ms: float
+    p99_ms: float
+    max_ms: float
+    cpu_us_per_sample: float
+    rss_mb: float
+    kb_per_device: float
+    dropped: int
+
+
+def _payloads(devices: int, batch: int, rate_hz: float, duration_s: float) -> tuple[list[list[bytes]], int]:
+    """Pre-encoded RawBatches per device: realistic static phone data, increasing t and seq."""
+    from clients.publish import raw_batches, simulated_phone
+    from clients.simulation import simulate
+
+    n = int(duration_s * rate_hz)
+    base = simulate(simulated_phone(0, rate_hz), duration_s, "wave", seed=1)
+    out = []
+    for d in range(devices):
+        rows = [msgpack.packb(m) for m in raw_batches(base.t_s[:n], base.acc_m_s2[:n], base.gyr_rad_s[:n], base.mag_uT[:n], batch)]
+        out.append(rows)
+        if d == 0:
+            per_device = len(rows)
+    return out, per_device
+
+
+def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: float, extra: list[str] | None = None) -> Result:
+    """One run against ``server`` ("aligner" or "passthrough")."""
+    import zenoh
+
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    tmp = tempfile.mkdtemp()
+    if server == "aligner":
+        cmd = [sys.executable, "-m", "service.cli", "--log-level", "WARNING", "serve", "--listen", endpoint, "--store", f"{tmp}/c.sqlite3", "--instance", "load", *(extra or [])]
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.PIPE)
+    else:
+        proc = subprocess.Popen([sys.executable, __file__, "--passthrough", endpoint], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    payloads, per_device = _payloads(devices, batch, rate_hz, duration_s)
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            pub_s = zenoh.open(_config("client", endpoint, listen=False))
+            break
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+    sub_s = zenoh.open(_config("client", endpoint, listen=False))
+    if server == "aligner":
+        while not list(sub_s.get("aligner/load/status", timeout=1.0)):
+            time.sleep(0.1)
+    rss_empty = _proc_rss_kb(proc.pid)
+    sent_at = np.zeros((devices, per_device))
+    recv_at = np.zeros((devices, per_device))
+    rows = [0]
+    lock = threading.Lock()
+
+    def on_att(sample: zenoh.Sample) -> None:
+        now = time.perf_counter()
+        key = str(sample.key_expr)
+        d = int(key.split("/")[1][3:])
+        msg = msgpack.unpackb(sample.payload.to_bytes())
+        recv_at[d, msg["seq"]] = now
+        with lock:
+            rows[0] += len(msg["t"])
+
+    sub = sub_s.declare_subscriber("imu/*/attitude", on_att)
+    pubs = [pub_s.declare_publisher(f"imu/dev{d}/raw", congestion_control=zenoh.CongestionControl.BLOCK) for d in range(devices)]
+    time.sleep(0.5)
+    cpu0 = _proc_cpu_s(proc.pid)
+    period = batch / rate_hz
+    t0 = time.perf_counter()
+    for k in range(per_device):
+        due = t0 + k * period
+        wait = due - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        for d in range(devices):
+            sent_at[d, k] = time.perf_counter()
+            pubs[d].put(payloads[d][k])
+    send_s = time.perf_counter() - t0
+    # wait for the tail, at most 10 s after the last put
+    last = time.perf_counter()
+    while time.perf_counter() - last < 10.0:
+        got = int(np.count_nonzero(recv_at))
+        if got == devices * per_device:
+            break
+        time.sleep(0.05)
+    elapsed = max(float(np.max(recv_at)) - t0, send_s)
+    cpu1 = _proc_cpu_s(proc.pid)
+    rss = _proc_rss_kb(proc.pid)
+    dropped = 0
+    if server == "aligner":
+        for r in sub_s.get("aligner/load/status", timeout=2.0):
+            if r.ok is not None:
+                dropped = int(msgpack.unpackb(r.ok.payload.to_bytes())["batches_dropped"])
+    sub.undeclare()
+    for p in pubs:
+        p.undeclare()
+    pub_s.close()
+    sub_s.close()
+    proc.stdin.close()  # type: ignore[union-attr]
+    proc.terminate()
+    proc.wait(20)
+    ok = recv_at > 0
+    lat = (recv_at - sent_at)[ok] * 1e3
+    samples = devices * per_device * batch
+    return Result(
+        server=server,
+        devices=devices,
+        batch=batch,
+        rate_hz=rate_hz,
+        offered_sps=devices * rate_hz,
+        sent_sps=samples / send_s,
+        rows_sps=rows[0] / elapsed,
+        loss=1.0 - float(ok.mean()),
+        p50_ms=float(np.percentile(lat, 50)) if lat.size else float("nan"),
+        p99_ms=float(np.percentile(lat, 99)) if lat.size else float("nan"),
+        max_ms=float(lat.max()) if lat.size else float("nan"),
+        cpu_us_per_sample=(cpu1 - cpu0) / max(samples, 1) * 1e6,
+        rss_mb=rss / 1024.0,
+        kb_per_device=(rss - rss_empty) / devices,
+        dropped=dropped,
+    )
+
+
+def _row(r: Result) -> str:
+    return (
+        f"{r.server:11s} {r.devices:5d} {r.batch:5d} {r.offered_sps:10.0f} {r.sent_sps:10.0f} {r.rows_sps:10.0f} {100 * r.loss:6.2f} "
+        f"{r.p50_ms:8.2f} {r.p99_ms:8.2f} {r.max_ms:8.1f} {r.cpu_us_per_sample:9.2f} {r.rss_mb:7.1f} {r.kb_per_device:8.1f} {r.dropped:7d}"
+    )
+
+
+HEADER = (
+    f"{'server':11s} {'dev':>5s} {'batch':>5s} {'offered/s':>10s} {'sent/s':>10s} {'rows/s':>10s} {'loss%':>6s} "
+    f"{'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'cpu µs/s':>9s} {'RSS MB':>7s} {'KB/dev':>8s} {'dropped':>7s}"
+)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--passthrough", metavar="ENDPOINT", help=argparse.SUPPRESS)
+    parser.add_argument("--devices", type=int, nargs="*", default=[1, 10, 100, 1000])
+    parser.add_argument("--batch", type=int, nargs="*", default=[1, 10, 50])
+    parser.add_argument("--rate", type=float, default=200.0, help="per-device sample rate, Hz (default 200)")
+    parser.add_argument("--duration", type=float, default=5.0, help="seconds of load per run (default 5)")
+    parser.add_argument("--filter", default="paper", choices=["paper", "mekf"])
+    parser.add_argument("--overload", action="store_true", help="run the overload/recovery scenario instead of the sweep")
+    args = parser.parse_args()
+    if args.passthrough:
+        passthrough_main(args.passthrough)
+        return
+    mp.set_start_method("spawn")
+    extra = ["--default-filter", args.filter]
+    if args.overload:
+        overload(args, extra)
+        return
+    print(f"rate {args.rate:.0f} Hz per device, {args.duration:.0f} s per run, filter {args.filter}; cpu µs/s = server CPU µs per sample")
+    print(HEADER)
+    for devices in args.devices:
+        for batch in args.batch:
+            for server in ("passthrough", "aligner"):
+                print(_row(run_load(server, devices, batch, args.rate, args.duration, extra)), flush=True)
+
+
+def overload(args: argparse.Namespace, extra: list[str]) -> None:
+    """Offer more than the aligner can take with a small queue; then report drops and recovery."""
+    print("overload: 1000 devices × 200 Hz × batch 1 for 3 s with --queue-batches 2000 (drop oldest, whole batches)")
+    print(HEADER)
+    print(_row(run_load("aligner", 1000, 1, 200.0, 3.0, [*extra, "--queue-batches", "2000"])), flush=True)
+
+
+if __name__ == "__main__":
+    main()
