@@ -195,9 +195,14 @@ class CalibrationRecord(Message):
     revision: int = 0
     updated_unix_s: float | None = None
     collecting: dict[str, float] | None = None
+    source: str | None = None
+    fit: str | None = None
+    fit_error: float | None = None
+    accuracy: int | None = None
+    history: list[dict[str, Any]] | None = None
 
 
-CalibrationAction = Literal["start", "finish", "cancel", "reset", "set", "fit"]
+CalibrationAction = Literal["start", "finish", "cancel", "reset", "set", "fit", "rollback"]
 
 
 class CalibrationCommand(Message):
@@ -210,6 +215,8 @@ class CalibrationCommand(Message):
     field_uT: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
     mag: FloatArray | None = None
     store: bool = True
+    fit: Literal["hard_iron", "diagonal", "ellipsoid"] | None = None
+    revision: Annotated[int, Field(ge=1, strict=True)] | None = None
 
     @field_validator("hard_iron_uT", mode="before")
     @classmethod
@@ -251,6 +258,8 @@ class CalibrationCommand(Message):
                 raise _err("bad_request", "soft_iron: matrix is singular")
         if self.action == "fit" and self.mag is None:
             raise _err("bad_request", "fit: missing mag (float[N][3], µT)")
+        if self.action == "rollback" and self.revision is None:
+            raise _err("bad_request", "rollback: missing revision (int ≥ 1)")
         return self
 
 

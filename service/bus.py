@@ -233,8 +233,12 @@ class AlignerService:
                 rec = calibration_record(device, None, 0, None)
                 query.reply(key, encode(rec), encoding=_ENC)
                 return
+        history = query.parameters.get("history") in ("true", "1", "")
         for name in names:
             rec = snaps.get(name) or calibration_record(name, None, 0, None)
+            if history:
+                # a short read under the store's lock; revisions are never rewritten
+                rec = {**rec, "history": [calibration_record(name, stored, revision, None) for stored, revision in self.store.history(name)]}
             query.reply(f"{self.settings.imu_prefix}/{name}/calibration", encode(rec), encoding=_ENC)
 
     def _on_status_query(self, query: zenoh.Query) -> None:
@@ -378,7 +382,7 @@ class AlignerService:
         elif cmd.action == "finish":
             if dev.collect is None:
                 raise ProtocolError("bad_request", 'finish without start: send {"action": "start"} and turn the device first', device=name)
-            cal = fit_and_gate(dev.collected(), gates)
+            cal = fit_and_gate(dev.collected(), gates, cmd.fit)
             self._store(dev, cal, "command")
             dev.collect, dev.collect_n = None, 0
         elif cmd.action == "reset":
@@ -388,13 +392,18 @@ class AlignerService:
             cal = MagCalibration(model=str(cmd.model), hard_iron_uT=np.asarray(cmd.hard_iron_uT), soft_iron=np.asarray(cmd.soft_iron), field_uT=float(cmd.field_uT or 0.0))
             self._store(dev, cal, "set")
         elif cmd.action == "fit":
-            cal = fit_and_gate(np.asarray(cmd.mag), gates)  # "fit" always carries mag (validator)
+            cal = fit_and_gate(np.asarray(cmd.mag), gates, cmd.fit)  # "fit" always carries mag (validator)
             if cmd.store:
                 self._store(dev, cal, "fit")
             else:
                 rec = calibration_record(name, StoredCalibration(cal, dev.revision, time.time(), "fit"), dev.revision, None)
                 rec["stored"] = False
                 return rec
+        elif cmd.action == "rollback":
+            old = self.store.revision(name, int(cmd.revision or 0))
+            if old is None:
+                raise ProtocolError("bad_request", f"device {name!r} has no stored calibration at revision {cmd.revision}", device=name, revision=cmd.revision)
+            self._store(dev, old.calibration, "rollback")
         rec = dev.record()
         self._snap_calib[name] = rec
         return rec

@@ -58,6 +58,7 @@ class CalibrationSettings(BaseModel):
     min_samples: int = Field(100, ge=4)
     min_coverage: float = Field(0.6, ge=0, le=1)
     max_fit_error: float = Field(0.08, gt=0)
+    min_accuracy: int = Field(2, ge=0, le=3)
     min_field_uT: float = Field(15.0, gt=0)
     max_field_uT: float = Field(100.0, gt=0)
     max_collect_samples: int = Field(60000, ge=100)
@@ -113,6 +114,7 @@ class ServiceSettings(BaseModel):
                 min_samples=c.min_samples,
                 min_coverage=c.min_coverage,
                 max_fit_error=c.max_fit_error,
+                min_accuracy=c.min_accuracy,
                 field_range_uT=(c.min_field_uT, c.max_field_uT),
                 max_collect_samples=c.max_collect_samples,
             ),

@@ -105,6 +105,12 @@ class CalibrationStore:
             ).fetchall()
         return {row[0]: (_row_to_stored(row), int(row[1])) for row in rows}
 
+    def revision(self, device: str, revision: int) -> StoredCalibration | None:
+        """One stored revision (None: a reset, or no such revision)."""
+        with self._lock:
+            row = self._db.execute("SELECT * FROM calibrations WHERE device = ? AND revision = ?", (device, revision)).fetchone()
+        return None if row is None else _row_to_stored(row)
+
     def history(self, device: str) -> list[tuple[StoredCalibration | None, int]]:
         """All revisions of a device, newest first."""
         with self._lock:

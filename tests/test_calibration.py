@@ -58,3 +58,42 @@ def test_half_sphere_is_a_poor_fit_and_few_samples_insufficient() -> None:
     with pytest.raises(ProtocolError) as err2:
         fit_and_gate(raw[:50], CalibrationGates())
     assert err2.value.code == "insufficient_data"
+
+
+@pytest.mark.parametrize(
+    ("truth_model", "distortion"),
+    [
+        ("hard_iron", np.eye(3)),
+        ("diagonal", np.diag([1.12, 0.92, 1.0])),
+        ("ellipsoid", np.array([[1.08, 0.06, -0.03], [0.06, 0.95, 0.04], [-0.03, 0.04, 1.02]])),
+    ],
+)
+def test_each_model_is_recovered_and_chosen_by_the_evidence(truth_model: str, distortion: np.ndarray) -> None:
+    """Hard iron, diagonal and full soft iron with 0.3 µT noise: offset within 0.5 µT, soft-iron
+    matrix within 1 % (normalised to det 1), and the information criterion picks the true model."""
+    from service.core.calibration import fit_best, fit_model_name
+
+    rng = np.random.default_rng(11)
+    offset = np.array([20.0, -35.0, 12.0])
+    raw = (48.0 * _sphere(600, rng)) @ np.linalg.inv(distortion).T + offset + rng.normal(0.0, 0.3, (600, 3))
+    cal, bic = fit_best(raw)
+    assert fit_model_name(cal) == truth_model, bic
+    assert np.max(np.abs(cal.hard_iron_uT - offset)) < 0.5
+    expected = distortion / np.cbrt(np.linalg.det(distortion))
+    assert np.max(np.abs(cal.soft_iron - expected)) < 0.01
+    assert np.allclose(cal.soft_iron, cal.soft_iron.T)
+    calibrated = apply_calibration(raw, cal)
+    assert abs(np.linalg.norm(calibrated, axis=1).mean() - cal.field_uT) < 0.1  # the calibrated field has the fitted strength
+
+
+def test_poor_fit_names_the_empty_regions_and_accuracy_levels() -> None:
+    """A refusal says which regions to turn through; accuracy levels follow the documented table."""
+    from service.core.calibration import accuracy_level
+
+    rng = np.random.default_rng(12)
+    d = _sphere(3000, rng)
+    raw = 10.0 + 45.0 * d[d[:, 2] > 0.0] + rng.normal(0, 0.3, (int((d[:, 2] > 0).sum()), 3))
+    with pytest.raises(ProtocolError) as err:
+        fit_and_gate(raw, CalibrationGates())
+    assert "uncovered regions" in err.value.message and len(err.value.context["empty_regions"]) >= 55
+    assert [accuracy_level(0.01, 0.9), accuracy_level(0.04, 0.7), accuracy_level(0.08, 0.5), accuracy_level(0.2, 0.9)] == [3, 2, 1, 0]

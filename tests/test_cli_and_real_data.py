@@ -62,7 +62,8 @@ def test_simulate_watch_query_calibrate_through_the_cli(service: ServiceProcess)
 @needs_data
 def test_tyrex_calibration_through_the_stream_matches_android(service: ServiceProcess) -> None:
     """Real Nexus 5 data: start, ``imu-aligner replay`` the calibration recording, finish; the stored
-    hard-iron offset is within 3 µT of Android's own bias estimate (its last row in magnetometer.txt)."""
+    hard-iron offset is within 1.5 µT of Android's own bias estimate (its last row in magnetometer.txt),
+    with accuracy level 2 or better (the foundation asked for 3 µT, the calibration issue for 1.5 µT)."""
     import zenoh
 
     from tests.conftest import client_config
@@ -80,7 +81,8 @@ def test_tyrex_calibration_through_the_stream_matches_android(service: ServicePr
         assert ok, cal
         android = android_mag_bias_uT(TYREX_CALIB)[-1]
         err = np.abs(np.array(cal["hard_iron_uT"]) - android)
-        assert err.max() < 3.0, (cal["hard_iron_uT"], android)
+        assert err.max() < 1.5, (cal["hard_iron_uT"], android)
+        assert cal["accuracy"] >= 2 and cal["fit_error"] < 0.05
         assert cal["samples"] == int(np.isfinite(rec.mag_uT[:, 0]).sum())
         assert 30.0 < cal["field_uT"] < 60.0
     finally:

@@ -212,3 +212,42 @@ def test_bad_queries_get_error_replies_not_silence(service: ServiceProcess, clie
     assert ok and body["status"] == "calibrated" and body["revision"] == 1
     ((_, ok, body),) = get_replies(client, "imu/nobody/calibration", payload=msgpack.packb({"v": 1, "action": "reset"}))
     assert ok and body["status"] == "none" and body["revision"] == 2
+
+
+def test_history_rollback_and_refusal_survive_kill_9(tmp_path: Path) -> None:
+    """Revisions are kept newest first (``?history=true``); a refused fit keeps the previous
+    calibration; rollback re-applies an old revision as a new one; all of it survives kill -9."""
+    svc = ServiceProcess(tmp_path).start()
+    session = zenoh.open(client_config(svc.endpoint))
+    try:
+        _ready(session)
+        rng = np.random.default_rng(8)
+        d = rng.normal(size=(800, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        ok, first = _command(session, "dev", {"v": 1, "action": "fit", "mag": (np.array([5.0, 6.0, 7.0]) + 47.0 * d).tolist()})
+        assert ok and first["revision"] == 1 and first["source"] == "fit"
+        ok, second = _command(session, "dev", {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": [9.0, 9.0, 9.0], "field_uT": 47.0})
+        assert ok and second["revision"] == 2
+        half = np.array([1.0, 1.0, 1.0]) + 47.0 * d[d[:, 2] > 0]
+        ok, refused = _command(session, "dev", {"v": 1, "action": "fit", "mag": half.tolist()})
+        assert not ok and refused["error"] == "poor_fit" and refused["coverage"] < 0.6 and "uncovered" in refused["message"]
+        ((_, _, current),) = get_replies(session, "imu/dev/calibration")
+        assert current["revision"] == 2 and current["hard_iron_uT"] == [9.0, 9.0, 9.0]
+        ok, rolled = _command(session, "dev", {"v": 1, "action": "rollback", "revision": 1})
+        assert ok and rolled["revision"] == 3 and rolled["source"] == "rollback"
+        assert np.allclose(rolled["hard_iron_uT"], first["hard_iron_uT"])
+        ok, missing = _command(session, "dev", {"v": 1, "action": "rollback", "revision": 99})
+        assert not ok and missing["error"] == "bad_request"
+        svc.kill9()
+        session.close()
+        svc2 = ServiceProcess(tmp_path, store=svc.store).start()
+        session = zenoh.open(client_config(svc2.endpoint))
+        _ready(session)
+        ((_, ok, rec),) = get_replies(session, "imu/dev/calibration?history=true")
+        assert ok and rec["revision"] == 3
+        assert [h["revision"] for h in rec["history"]] == [3, 2, 1]
+        assert [h["source"] for h in rec["history"]] == ["rollback", "set", "fit"]
+        svc2.stop()
+    finally:
+        session.close()
+        svc.stop()

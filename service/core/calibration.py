@@ -129,3 +129,131 @@ def calibration_metrics(mag_raw_uT: FloatArray, cal: MagCalibration) -> tuple[fl
 def identity_calibration() -> MagCalibration:
     """No calibration: raw field passes through unchanged (``mag_calibrated`` is false)."""
     return MagCalibration(model="hard_iron", hard_iron_uT=np.zeros(3), soft_iron=np.eye(3), field_uT=0.0)
+
+
+FIT_MODELS = ("hard_iron", "diagonal", "ellipsoid")
+
+
+def _soft_iron_from_quadric(m: FloatArray) -> tuple[FloatArray, float]:
+    """For ``(x - V)ᵀ M (x - V) = 1`` with M symmetric positive definite: ``W = sqrtm(M)`` scaled to
+    det 1 and the field strength B, so that ``|W (x - V)| = B`` on the ellipsoid.
+
+    Normalising det W = 1 keeps the calibrated field at the ellipsoid's mean radius
+    (geometric mean of its semi-axes), the fitted strength.
+    """
+    vals, vecs = np.linalg.eigh(0.5 * (m + m.T))
+    if np.any(vals <= 0):
+        raise FitError("the samples do not lie on an ellipsoid (the fitted quadric is not positive definite)")
+    root = vecs @ np.diag(np.sqrt(vals)) @ vecs.T
+    det_root = float(np.prod(np.sqrt(vals)))
+    scale = det_root ** (-1.0 / 3.0)  # B: geometric mean of the semi-axes 1/sqrt(vals)
+    return root / det_root ** (1.0 / 3.0), scale
+
+
+def fit_ellipsoid(mag_raw_uT: FloatArray, diagonal: bool = False) -> MagCalibration:
+    """Ellipsoid fit: 10 parameters (full soft iron) or 7 (``diagonal``: axis scale factors only).
+
+    Quadric ``xᵀ A x + bᵀ x = 1`` in the centred samples, solved by linear least squares
+    (the algebraic fit of NXP AN4246 / Ozyagcilar 2012); then ``V = -A⁻¹ b / 2``,
+    ``M = A / (1 + Vᵀ A V)``, and ``W`` from :func:`_soft_iron_from_quadric`. The soft-iron
+    matrix is symmetric and normalised (det 1), so the calibrated field has the fitted strength.
+
+    Raises:
+        FitError: too few samples, degenerate spread, or not an ellipsoid.
+    """
+    raw = np.asarray(mag_raw_uT, dtype=np.float64)
+    need = 7 if diagonal else 10
+    if raw.ndim != 2 or raw.shape[1] != 3 or raw.shape[0] < need + 2:
+        raise FitError(f"need at least {need + 2} samples of shape (N, 3), got {raw.shape}")
+    centre = raw.mean(axis=0)
+    scale = float(np.sqrt(np.mean(np.sum((raw - centre) ** 2, axis=1))))
+    x = (raw - centre) / scale  # centred and scaled: a well-conditioned design matrix
+    px, py, pz = x[:, 0], x[:, 1], x[:, 2]
+    if diagonal:
+        design = np.stack([px * px, py * py, pz * pz, px, py, pz], axis=1)
+    else:
+        design = np.stack([px * px, py * py, pz * pz, 2 * px * py, 2 * px * pz, 2 * py * pz, px, py, pz], axis=1)
+    coef, _, rank, sv = np.linalg.lstsq(design, np.ones(len(x)), rcond=None)
+    if rank < design.shape[1] or sv[-1] < 1e-8 * sv[0]:
+        raise FitError("samples are degenerate for an ellipsoid fit; turn the device through more orientations")
+    if diagonal:
+        a = np.diag(coef[:3])
+        b = coef[3:6]
+    else:
+        a = np.array([[coef[0], coef[3], coef[4]], [coef[3], coef[1], coef[5]], [coef[4], coef[5], coef[2]]])
+        b = coef[6:9]
+    try:
+        v_local = -0.5 * np.linalg.solve(a, b)
+    except np.linalg.LinAlgError:
+        raise FitError("singular quadric; turn the device through more orientations") from None
+    k = 1.0 + float(v_local @ a @ v_local)
+    if k <= 0:
+        raise FitError("the samples do not lie on an ellipsoid")
+    w, field_local = _soft_iron_from_quadric(a / k)
+    hard_iron = centre + scale * v_local
+    cal = MagCalibration(
+        model="ellipsoid",
+        hard_iron_uT=hard_iron,
+        soft_iron=w,
+        field_uT=field_local * scale,
+        extra={"fit": 7.0 if diagonal else 10.0},
+    )
+    residual, cov = calibration_metrics(raw, cal)
+    return MagCalibration(cal.model, cal.hard_iron_uT, cal.soft_iron, cal.field_uT, residual, cov, int(raw.shape[0]), cal.extra)
+
+
+def fit_model(mag_raw_uT: FloatArray, model: str) -> MagCalibration:
+    """Fit one named model: ``hard_iron`` (4), ``diagonal`` (7) or ``ellipsoid`` (10 parameters)."""
+    if model == "hard_iron":
+        return fit_hard_iron(mag_raw_uT)
+    if model == "diagonal":
+        return fit_ellipsoid(mag_raw_uT, diagonal=True)
+    if model == "ellipsoid":
+        return fit_ellipsoid(mag_raw_uT, diagonal=False)
+    raise ValueError(f"unknown fit model {model!r}; expected one of {FIT_MODELS}")
+
+
+def fit_model_name(cal: MagCalibration) -> str:
+    """The fit that produced a calibration: hard_iron, diagonal or ellipsoid."""
+    if cal.model == "hard_iron":
+        return "hard_iron"
+    return "diagonal" if np.allclose(cal.soft_iron, np.diag(np.diag(cal.soft_iron))) else "ellipsoid"
+
+
+def fit_best(mag_raw_uT: FloatArray) -> tuple[MagCalibration, dict[str, float]]:
+    """Fit all three models and keep the one the evidence supports.
+
+    More parameters are accepted only where they lower the residual by more than noise
+    explains: the Bayesian information criterion ``n ln(RSS/n) + k ln n`` over the residuals
+    ``|calibrated| - B`` (µT) picks the model. Returns the choice and every model's BIC.
+    """
+    n = len(mag_raw_uT)
+    fits: dict[str, MagCalibration] = {}
+    bic: dict[str, float] = {}
+    for name, k in (("hard_iron", 4), ("diagonal", 7), ("ellipsoid", 10)):
+        try:
+            cal = fit_model(mag_raw_uT, name)
+        except FitError:
+            continue
+        fits[name] = cal
+        bic[name] = n * float(np.log(max(cal.residual_uT, 1e-9) ** 2)) + k * float(np.log(n))
+    if not fits:
+        raise FitError("no model fits these samples; turn the device through all orientations")
+    best = min(bic, key=lambda m: bic[m])
+    return fits[best], bic
+
+
+def accuracy_level(fit_error: float, cov: float) -> int:
+    """Android-like accuracy 0-3 from fit error (residual / field) and sphere coverage.
+
+    3 (high): fit error ≤ 3 % and coverage ≥ 0.75; 2 (medium): ≤ 5 % and ≥ 0.6;
+    1 (low): ≤ 10 % and ≥ 0.4; 0 (unreliable) otherwise. (MotionCal calls a fit good below
+    ≈ 3.5 % fit error with a small sphere gap.)
+    """
+    if fit_error <= 0.03 and cov >= 0.75:
+        return 3
+    if fit_error <= 0.05 and cov >= 0.6:
+        return 2
+    if fit_error <= 0.10 and cov >= 0.4:
+        return 1
+    return 0

@@ -15,7 +15,19 @@ from numpy.typing import NDArray
 
 from schemas.errors import ProtocolError
 from schemas.messages import DeviceInfo, RawBatch
-from service.core.calibration import COVERAGE_REGIONS, FitError, MagCalibration, apply_calibration, coverage, fit_hard_iron, region_index
+from service.core.calibration import (
+    COVERAGE_REGIONS,
+    FitError,
+    MagCalibration,
+    accuracy_level,
+    apply_calibration,
+    coverage,
+    fit_best,
+    fit_hard_iron,
+    fit_model,
+    fit_model_name,
+    region_index,
+)
 from service.core.mekf import Mekf, MekfParams
 from service.core.paper_filter import PaperFilter, PaperFilterParams
 from service.core.rotations import FRD_FROM_FRAME, euler_to_quat
@@ -50,6 +62,7 @@ class CalibrationGates:
         min_samples: fewer collected samples → ``insufficient_data``.
         min_coverage: share of the 120 equal-area regions that must be covered.
         max_fit_error: residual / field strength above this → ``poor_fit``.
+        min_accuracy: accuracy level (0-3, ``calibration.accuracy_level``) a stored fit needs.
         field_range_uT: plausible Earth-field strengths, µT (the geomagnetic field is 22-67 µT).
         max_collect_samples: the collection buffer keeps at most this many samples.
     """
@@ -57,6 +70,7 @@ class CalibrationGates:
     min_samples: int = 100
     min_coverage: float = 0.6
     max_fit_error: float = 0.08
+    min_accuracy: int = 2
     field_range_uT: tuple[float, float] = (15.0, 100.0)
     max_collect_samples: int = 60000
 
@@ -103,6 +117,9 @@ def calibration_record(device: str, stored: StoredCalibration | None, revision: 
             "revision": stored.revision,
             "updated_unix_s": stored.updated_unix_s,
             "source": stored.source,
+            "fit": fit_model_name(cal),
+            "fit_error": cal.residual_uT / cal.field_uT if cal.field_uT > 0 else None,
+            "accuracy": accuracy_level(cal.residual_uT / cal.field_uT, cal.coverage) if cal.field_uT > 0 and cal.samples > 0 else None,
         }
     if collecting:
         rec["collecting"] = collecting
@@ -111,44 +128,75 @@ def calibration_record(device: str, stored: StoredCalibration | None, revision: 
 
 def candidate_metrics(cal: MagCalibration) -> dict[str, Any]:
     """Metrics of a fit, for error replies."""
+    fit_error = cal.residual_uT / cal.field_uT if cal.field_uT > 0 else math.inf
     return {
         "model": cal.model,
+        "fit": fit_model_name(cal),
         "hard_iron_uT": cal.hard_iron_uT.tolist(),
+        "soft_iron": cal.soft_iron.tolist(),
         "field_uT": cal.field_uT,
         "residual_uT": cal.residual_uT,
-        "fit_error": cal.residual_uT / cal.field_uT if cal.field_uT > 0 else math.inf,
+        "fit_error": fit_error,
         "coverage": cal.coverage,
+        "accuracy": accuracy_level(fit_error, cal.coverage),
         "samples": cal.samples,
     }
 
 
-def fit_and_gate(mag_raw_uT: FloatArray, gates: CalibrationGates) -> MagCalibration:
-    """Fit the hard-iron model and apply the quality gates.
+def fit_and_gate(mag_raw_uT: FloatArray, gates: CalibrationGates, model: str | None = None) -> MagCalibration:
+    """Fit (the model the evidence supports, or ``model`` when forced) and apply the quality gates.
 
     Raises:
-        ProtocolError: ``insufficient_data`` or ``poor_fit`` with the candidate's metrics.
+        ProtocolError: ``insufficient_data`` or ``poor_fit`` with the candidate's metrics and
+            what to do about it.
     """
     n = int(mag_raw_uT.shape[0])
     if n < gates.min_samples:
         raise ProtocolError("insufficient_data", f"{n} magnetometer samples, at least {gates.min_samples} needed; keep turning the device", samples=n)
     try:
-        cal = fit_hard_iron(mag_raw_uT)
+        cal = fit_best(mag_raw_uT)[0] if model is None else fit_model(mag_raw_uT, model)
     except FitError as exc:
         raise ProtocolError("insufficient_data", str(exc), samples=n) from None
     metrics = candidate_metrics(cal)
     lo, hi = gates.field_range_uT
     if cal.coverage < gates.min_coverage:
-        empty = COVERAGE_REGIONS - round(cal.coverage * COVERAGE_REGIONS)
+        hit = set(np.unique(region_index(mag_raw_uT - cal.hard_iron_uT)).tolist())
+        empty = [r for r in range(COVERAGE_REGIONS) if r not in hit]
         raise ProtocolError(
             "poor_fit",
-            f"coverage {cal.coverage:.2f} below {gates.min_coverage:.2f} ({empty} of {COVERAGE_REGIONS} sphere regions empty); turn the device through all orientations, including upside down",
+            f"coverage {cal.coverage:.2f} below {gates.min_coverage:.2f} ({len(empty)} of {COVERAGE_REGIONS} sphere regions empty); "
+            f"turn the device through the uncovered regions: {describe_regions(empty)}",
+            empty_regions=empty,
             **metrics,
         )
     if metrics["fit_error"] > gates.max_fit_error:
         raise ProtocolError("poor_fit", f"fit error {100 * metrics['fit_error']:.1f} % above {100 * gates.max_fit_error:.1f} %; move away from metal and magnets and collect again", **metrics)
     if not lo <= cal.field_uT <= hi:
         raise ProtocolError("poor_fit", f"field strength {cal.field_uT:.1f} µT outside the plausible {lo:.0f}-{hi:.0f} µT", **metrics)
+    if metrics["accuracy"] < gates.min_accuracy:
+        raise ProtocolError(
+            "poor_fit",
+            f"accuracy level {metrics['accuracy']} below {gates.min_accuracy} (fit error {100 * metrics['fit_error']:.1f} %, coverage {cal.coverage:.2f}); turn the device through more orientations, away from metal",
+            **metrics,
+        )
     return cal
+
+
+def describe_regions(regions: list[int]) -> str:
+    """Human words for sphere regions (device-frame directions of the field): which bands and sides are empty."""
+    from service.core.calibration import COVERAGE_BANDS, COVERAGE_SECTORS
+
+    if not regions:
+        return "none"
+    bands = sorted({r // COVERAGE_SECTORS for r in regions})
+    words = []
+    for b in bands:
+        z_lo = -1.0 + 2.0 * b / COVERAGE_BANDS
+        z_hi = z_lo + 2.0 / COVERAGE_BANDS
+        sectors = [r % COVERAGE_SECTORS for r in regions if r // COVERAGE_SECTORS == b]
+        lon = ", ".join(f"{-180 + 30 * sct:+d}..{-150 + 30 * sct:+d}°" for sct in sectors)
+        words.append(f"field z/|B| in [{z_lo:+.1f}, {z_hi:+.1f}] at azimuths {lon}")
+    return "; ".join(words)
 
 
 def make_filter(name: str, defaults: DeviceDefaults | None = None, info: DeviceInfo | None = None) -> Estimator:
