@@ -128,6 +128,7 @@ class DeviceInfo(Message):
     gyr_noise_rad_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
     mag_noise_uT: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
     filter: str | None = None
+    auto_calibration: bool | None = None
     lat_deg: Annotated[float, Field(ge=-90, le=90)] | None = None
     lon_deg: Annotated[float, Field(ge=-180, le=180)] | None = None
     alt_m: float | None = None

@@ -340,8 +340,12 @@ class AlignerService:
             pub = self._session.declare_publisher(f"{self.settings.imu_prefix}/{name}/attitude", encoding=_ENC)  # type: ignore[union-attr]
             self._publishers[name] = pub
         pub.put(encode(att))
+        if dev.pending_auto is not None:
+            cal, dev.pending_auto = dev.pending_auto, None
+            self._store(dev, cal, "auto")
+            log.info("device %s: automatic calibration stored as revision %d (residual %.2f µT, coverage %.2f)", name, dev.revision, cal.residual_uT, cal.coverage)
         self._snap_state[name] = dev.state()
-        if dev.collect is not None:
+        if dev.collect is not None or dev.auto:
             self._snap_calib[name] = dev.record()
 
     def _handle_command(self, kind: str, arg: Any) -> None:

@@ -49,6 +49,8 @@ def _settings_from_args(args: argparse.Namespace) -> ServiceSettings:
         value = getattr(args, name)
         if value is not None:
             data["filter"][name] = value
+    if args.auto_calibration:
+        data["calibration"]["auto"] = True
     if args.zenoh_config is not None and args.listen is None:
         data["listen"] = []  # the file decides
     return ServiceSettings.model_validate(data)
@@ -213,6 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--default-frame", default=None, choices=["FRD", "FLU", "RFU"], help="body frame when neither batch nor DeviceInfo says (default RFU)")
     p.add_argument("--max-gap-s", type=float, default=None, help="time gap that degrades and re-initialises, s (default 0.5)")
     p.add_argument("--init-window-s", type=float, default=None, help="initial stationary gyro-drift window, s (default 0.5)")
+    p.add_argument("--auto-calibration", action="store_true", default=None, help="automatic magnetometer calibration for every device (default off; DeviceInfo auto_calibration per device)")
     p.add_argument("--simulate", type=int, default=0, metavar="N", help="also run N simulated phones in this process and print their attitude once a second")
     p.add_argument("--simulate-rate", type=float, default=100.0, metavar="HZ", help="rate of the simulated phones (default 100 Hz)")
     p.add_argument("--simulate-script", default="wave", help="motion of the simulated phones: static, pitch_step, yaw_step, tumble, wave (default wave)")

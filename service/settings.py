@@ -62,6 +62,12 @@ class CalibrationSettings(BaseModel):
     min_field_uT: float = Field(15.0, gt=0)
     max_field_uT: float = Field(100.0, gt=0)
     max_collect_samples: int = Field(60000, ge=100)
+    auto: bool = False
+    auto_per_region: int = Field(4, ge=1)
+    auto_refit_samples: int = Field(200, ge=10)
+    auto_improvement: float = Field(0.7, gt=0, le=1)
+    auto_max_age_s: float = Field(120.0, gt=0)
+    auto_misfit_s: float = Field(5.0, gt=0)
 
 
 class ServiceSettings(BaseModel):
@@ -117,6 +123,12 @@ class ServiceSettings(BaseModel):
                 min_accuracy=c.min_accuracy,
                 field_range_uT=(c.min_field_uT, c.max_field_uT),
                 max_collect_samples=c.max_collect_samples,
+                auto=c.auto,
+                auto_per_region=c.auto_per_region,
+                auto_refit_samples=c.auto_refit_samples,
+                auto_improvement=c.auto_improvement,
+                auto_max_age_s=c.auto_max_age_s,
+                auto_misfit_s=c.auto_misfit_s,
             ),
             frame=f.default_frame,
             filter=f.default_filter,

@@ -97,3 +97,34 @@ def test_poor_fit_names_the_empty_regions_and_accuracy_levels() -> None:
         fit_and_gate(raw, CalibrationGates())
     assert "uncovered regions" in err.value.message and len(err.value.context["empty_regions"]) >= 55
     assert [accuracy_level(0.01, 0.9), accuracy_level(0.04, 0.7), accuracy_level(0.08, 0.5), accuracy_level(0.2, 0.9)] == [3, 2, 1, 0]
+
+
+def test_automatic_calibration_finds_the_offset_and_follows_a_magnet() -> None:
+    """Auto calibration on a tumbling phone proposes the true offset (within 1 µT); after a magnet
+    is stuck to the case (+30 µT hard iron) it proposes the new offset, because the old one no
+    longer fits the live field."""
+    from clients.simulation import SimulatedPhone, simulate
+    from schemas.messages import RawBatch
+    from service.core.device import Device, DeviceDefaults, StoredCalibration
+
+    phone = SimulatedPhone()
+    dev = Device("auto", DeviceDefaults())
+    dev.auto = True
+    stored = []
+
+    def stream(rec: object, seq0: int) -> None:
+        for i, start in enumerate(range(0, len(rec.t_s), 50)):  # type: ignore[attr-defined]
+            sl = slice(start, start + 50)
+            dev.process(RawBatch(v=1, seq=seq0 + i, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], mag=rec.mag_uT[sl], frame=rec.frame))  # type: ignore[attr-defined]
+            if dev.pending_auto is not None:
+                stored.append(dev.pending_auto)
+                dev.set_calibration(StoredCalibration(dev.pending_auto, len(stored), 0.0, "auto"), len(stored))
+                dev.pending_auto = None
+
+    stream(simulate(phone, 60.0, "tumble", seed=31), 0)
+    assert stored and np.max(np.abs(stored[-1].hard_iron_uT - phone.hard_iron_uT)) < 1.0
+    n_before = len(stored)
+    magnet = SimulatedPhone(hard_iron_uT=phone.hard_iron_uT + np.array([30.0, 0.0, -10.0]))
+    stream(simulate(magnet, 90.0, "tumble", seed=32, t0_s=61.0), 2000)
+    assert len(stored) > n_before
+    assert np.max(np.abs(stored[-1].hard_iron_uT - magnet.hard_iron_uT)) < 1.0

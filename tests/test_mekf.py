@@ -111,3 +111,33 @@ def test_broad_regression(trial: str) -> None:
     rmse, floor = REACHED[trial]
     assert result["total"] < 1.1 * rmse, result
     assert result["in2sigma"] >= floor, result
+
+
+@pytest.mark.skipif(not BROAD.exists(), reason="../shared/data is not beside the project")
+def test_broad_32_magnet_is_flagged_and_handling_lowers_the_heading_error() -> None:
+    """BROAD trial 32 (a magnet 1 cm from the sensor): the disturbance is flagged for a good part
+    of the run, and the heading error while flagged is lower than the same run's with the
+    disturbance handling off (limits so wide that nothing is ever flagged)."""
+    from benchmarks.accuracy import load_trials, to_enu_sensor
+    from service.core.rotations import FRD_FROM_FRAME
+
+    (t,) = [x for x in load_trials(Path(DATA), quick=False) if x.name.startswith("32")]
+    m = FRD_FROM_FRAME[t.log.frame]
+    heading: dict[str, np.ndarray] = {}
+    flagged = np.zeros(len(t.log.t_s), dtype=bool)
+    for label, params in (("on", MekfParams()), ("off", MekfParams(mag_norm_limit=1e9, mag_dip_limit_rad=1e9))):
+        f = Mekf(params)
+        qs = []
+        for start in range(0, len(t.log.t_s), 50):
+            sl = slice(start, start + 50)
+            out = f.process(t.log.t_s[sl], t.log.acc_m_s2[sl] @ m.T, t.log.gyr_rad_s[sl] @ m.T, t.log.mag_uT[sl] @ m.T)
+            assert out.q is not None
+            qs.append(out.q)
+            if label == "on":
+                flagged[sl] = out.mag_disturbed
+        e = quat_multiply(to_enu_sensor(np.concatenate(qs), t.log.frame), quat_conjugate(t.truth_q))
+        heading[label] = np.degrees(2 * np.arctan2(np.abs(e[:, 3]), np.abs(e[:, 0])))
+    use = flagged & np.isfinite(heading["on"])
+    assert use.mean() > 0.2
+    rms = {k: float(np.sqrt(np.mean(v[use] ** 2))) for k, v in heading.items()}
+    assert rms["on"] < 0.7 * rms["off"], rms

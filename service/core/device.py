@@ -63,6 +63,13 @@ class CalibrationGates:
         min_coverage: share of the 120 equal-area regions that must be covered.
         max_fit_error: residual / field strength above this → ``poor_fit``.
         min_accuracy: accuracy level (0-3, ``calibration.accuracy_level``) a stored fit needs.
+        auto: automatic calibration for every device (DeviceInfo ``auto_calibration`` per device).
+        auto_per_region: the automatic buffer keeps the newest this-many samples per sphere region.
+        auto_refit_samples: refit after this many new samples entered the buffer.
+        auto_improvement: a new automatic fit is stored only when its residual on the buffer is
+            below this share of the current calibration's residual on the same buffer.
+        auto_max_age_s: buffered samples older than this are stale and dropped, s.
+        auto_misfit_s: a live-residual rise sustained this long makes every buffered sample stale, s.
         field_range_uT: plausible Earth-field strengths, µT (the geomagnetic field is 22-67 µT).
         max_collect_samples: the collection buffer keeps at most this many samples.
     """
@@ -73,6 +80,12 @@ class CalibrationGates:
     min_accuracy: int = 2
     field_range_uT: tuple[float, float] = (15.0, 100.0)
     max_collect_samples: int = 60000
+    auto: bool = False
+    auto_per_region: int = 4
+    auto_refit_samples: int = 200
+    auto_improvement: float = 0.7
+    auto_max_age_s: float = 120.0
+    auto_misfit_s: float = 5.0
 
 
 @dataclass
@@ -176,7 +189,8 @@ def fit_and_gate(mag_raw_uT: FloatArray, gates: CalibrationGates, model: str | N
     if metrics["accuracy"] < gates.min_accuracy:
         raise ProtocolError(
             "poor_fit",
-            f"accuracy level {metrics['accuracy']} below {gates.min_accuracy} (fit error {100 * metrics['fit_error']:.1f} %, coverage {cal.coverage:.2f}); turn the device through more orientations, away from metal",
+            f"accuracy level {metrics['accuracy']} below {gates.min_accuracy} (fit error {100 * metrics['fit_error']:.1f} %, "
+            f"coverage {cal.coverage:.2f}); turn the device through more orientations, away from metal",
             **metrics,
         )
     return cal
@@ -242,6 +256,15 @@ class Device:
         self.last_seq: int | None = None
         self.last_t: float | None = None
         self.streamed = False
+        self.auto = defaults.gates.auto
+        self.auto_buffer: dict[int, list[tuple[float, FloatArray]]] = {}
+        self.auto_new = 0
+        self.auto_centre: FloatArray | None = None
+        self.auto_last_t: float | None = None
+        self.auto_live_residual: float | None = None
+        self.auto_misfit_since: float | None = None
+        self.auto_flushed = False
+        self.pending_auto: MagCalibration | None = None
         self._restart_alignment()
 
     def _restart_alignment(self) -> None:
@@ -265,6 +288,8 @@ class Device:
         changed = self.info is None or name != self.filter_name or info.model_dump(exclude={"model", "rate_hz"}) != self.info.model_dump(exclude={"model", "rate_hz"})
         self.info = info
         self.frame = info.frame
+        if info.auto_calibration is not None:
+            self.auto = info.auto_calibration
         if changed:
             self.filter_name = name
             self.filter = make_filter(name, self.defaults, info)
@@ -275,6 +300,7 @@ class Device:
         """Apply a stored calibration (None: forget it)."""
         self.calibration = stored
         self.revision = revision
+        self.auto_live_residual, self.auto_misfit_since, self.auto_flushed = None, None, False
         self._apply_reference()
 
     def _apply_reference(self) -> None:
@@ -312,6 +338,8 @@ class Device:
         if batch.mag is not None:
             if self.collect is not None:
                 self._collect(batch.mag)
+            if self.auto:
+                self._auto_collect(batch.t, batch.mag)
             mag_dev = apply_calibration(batch.mag, self.calibration.calibration) if self.calibration else batch.mag
             mag_frd = mag_dev @ m.T
         out = self.filter.process(t, acc_frd, gyr_frd, mag_frd)
@@ -426,6 +454,95 @@ class Device:
             merged = np.concatenate(self.collect)[::2]
             self.collect = [merged]
             self.collect_n = len(merged)
+
+    def _auto_collect(self, t_s: FloatArray, mag_raw_uT: FloatArray) -> None:
+        """Automatic calibration: keep a spread buffer (newest samples per sphere region, so stale
+        ones are replaced) and propose a refit when it is clearly better than the current one.
+
+        The proposal goes to ``pending_auto``; the service stores it (source ``auto``).
+        """
+        present = np.all(np.isfinite(mag_raw_uT), axis=1)
+        rows, times = mag_raw_uT[present], t_s[present]
+        if rows.size == 0:
+            return
+        g = self.defaults.gates
+        if self.calibration is not None and self._field_changed(times, rows):
+            # the live field no longer fits the current calibration (a magnet on the case):
+            # every buffered sample is stale, collect afresh around the new field
+            self.auto_buffer, self.auto_centre = {}, None
+        if self.auto_centre is None:
+            self.auto_centre = rows.mean(axis=0) if self.calibration is None or self.auto_misfit_since is not None else self.calibration.calibration.hard_iron_uT
+        self._auto_bucket(times, rows)
+        self.auto_new += len(rows)
+        if self.auto_new < g.auto_refit_samples:
+            return
+        self.auto_new = 0
+        oldest = float(times[-1]) - g.auto_max_age_s
+        self.auto_buffer = {r: [e for e in b if e[0] >= oldest] for r, b in self.auto_buffer.items()}
+        samples = self._auto_samples()
+        if len(samples) < g.min_samples:
+            return
+        try:
+            centre = fit_hard_iron(samples).hard_iron_uT
+        except FitError:
+            return
+        if float(np.max(np.abs(centre - self.auto_centre))) > 1.0:
+            # regions are directions around the offset: when the offset estimate moves, sort again
+            self.auto_centre = centre
+            entries = [e for b in self.auto_buffer.values() for e in b]
+            self.auto_buffer = {}
+            self._auto_bucket(np.array([e[0] for e in entries]), np.array([e[1] for e in entries]))
+            samples = self._auto_samples()
+        try:
+            cand = fit_and_gate(samples, g)
+        except ProtocolError:
+            return
+        if self.calibration is not None:
+            from service.core.calibration import calibration_metrics
+
+            current_residual, _ = calibration_metrics(samples, self.calibration.calibration)
+            if cand.residual_uT >= g.auto_improvement * current_residual:
+                return  # not clearly better: the current calibration still fits the live field
+        self.pending_auto = cand
+
+    def _field_changed(self, times: FloatArray, rows: FloatArray) -> bool:
+        """A sustained residual rise of the current calibration on the live field.
+
+        The live residual ``| |calibrated| - B |`` is averaged over ``auto_misfit_s``; when it
+        stays above ``max(3 × stored residual, stored residual + 2 µT)`` for that long, True
+        (once per rise).
+        """
+        g = self.defaults.gates
+        cal = self.calibration.calibration  # type: ignore[union-attr]
+        live = np.abs(np.linalg.norm(apply_calibration(rows, cal), axis=1) - cal.field_uT)
+        dt = float(times[-1] - self.auto_last_t) if self.auto_last_t is not None else 0.0
+        self.auto_last_t = float(times[-1])
+        a = min(max(dt, 0.0) / g.auto_misfit_s, 1.0) if self.auto_live_residual is not None else 1.0
+        prev = self.auto_live_residual if self.auto_live_residual is not None else float(live.mean())
+        self.auto_live_residual = prev + a * (float(live.mean()) - prev)
+        limit = max(3.0 * cal.residual_uT, cal.residual_uT + 2.0)
+        if self.auto_live_residual <= limit:
+            self.auto_misfit_since = None
+            return False
+        if self.auto_misfit_since is None:
+            self.auto_misfit_since = float(times[-1])
+            return False
+        if float(times[-1]) - self.auto_misfit_since >= g.auto_misfit_s and not self.auto_flushed:
+            self.auto_flushed = True
+            return True
+        return False
+
+    def _auto_bucket(self, times: FloatArray, rows: FloatArray) -> None:
+        per_region = self.defaults.gates.auto_per_region
+        for t, row, region in zip(times.tolist(), rows, region_index(rows - self.auto_centre).tolist(), strict=True):
+            bucket = self.auto_buffer.setdefault(region, [])
+            bucket.append((t, row))
+            if len(bucket) > per_region:
+                del bucket[0]  # the stalest sample of this region goes
+
+    def _auto_samples(self) -> FloatArray:
+        rows = [e[1] for bucket in self.auto_buffer.values() for e in bucket]
+        return np.array(rows) if rows else np.empty((0, 3))
 
     def collected(self) -> FloatArray:
         """The samples collected since ``start``, µT, raw device frame, (N, 3)."""
