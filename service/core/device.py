@@ -534,7 +534,8 @@ class Device:
 
     def _auto_bucket(self, times: FloatArray, rows: FloatArray) -> None:
         per_region = self.defaults.gates.auto_per_region
-        for t, row, region in zip(times.tolist(), rows, region_index(rows - self.auto_centre).tolist(), strict=True):
+        centre = self.auto_centre if self.auto_centre is not None else rows.mean(axis=0)
+        for t, row, region in zip(times.tolist(), rows, region_index(rows - centre).tolist(), strict=True):
             bucket = self.auto_buffer.setdefault(region, [])
             bucket.append((t, row))
             if len(bucket) > per_region:
