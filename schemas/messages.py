@@ -195,7 +195,7 @@ class CalibrationRecord(Message):
     samples: int | None = None
     revision: int = 0
     updated_unix_s: float | None = None
-    collecting: dict[str, float] | None = None
+    collecting: dict[str, Any] | None = None
     source: str | None = None
     fit: str | None = None
     fit_error: float | None = None

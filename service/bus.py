@@ -386,7 +386,8 @@ class AlignerService:
         elif cmd.action == "finish":
             if dev.collect is None:
                 raise ProtocolError("bad_request", 'finish without start: send {"action": "start"} and turn the device first', device=name)
-            cal = fit_and_gate(dev.collected(), gates, cmd.fit)
+            both = dev.collected_with_acc()
+            cal = fit_and_gate(both[:, :3], gates, cmd.fit, acc_m_s2=both[:, 3:], location=dev.location())
             self._store(dev, cal, "command")
             dev.collect, dev.collect_n = None, 0
         elif cmd.action == "reset":
@@ -396,7 +397,7 @@ class AlignerService:
             cal = MagCalibration(model=str(cmd.model), hard_iron_uT=np.asarray(cmd.hard_iron_uT), soft_iron=np.asarray(cmd.soft_iron), field_uT=float(cmd.field_uT or 0.0))
             self._store(dev, cal, "set")
         elif cmd.action == "fit":
-            cal = fit_and_gate(np.asarray(cmd.mag), gates, cmd.fit)  # "fit" always carries mag (validator)
+            cal = fit_and_gate(np.asarray(cmd.mag), gates, cmd.fit, location=dev.location())  # "fit" always carries mag (validator)
             if cmd.store:
                 self._store(dev, cal, "fit")
             else:

@@ -59,6 +59,8 @@ class CalibrationSettings(BaseModel):
     min_coverage: float = Field(0.6, ge=0, le=1)
     max_fit_error: float = Field(0.08, gt=0)
     min_accuracy: int = Field(2, ge=0, le=3)
+    max_wmm_field_error: float = Field(0.25, gt=0)
+    max_wmm_inclination_error_deg: float = Field(10.0, gt=0)
     min_field_uT: float = Field(15.0, gt=0)
     max_field_uT: float = Field(100.0, gt=0)
     max_collect_samples: int = Field(60000, ge=100)
@@ -121,6 +123,8 @@ class ServiceSettings(BaseModel):
                 min_coverage=c.min_coverage,
                 max_fit_error=c.max_fit_error,
                 min_accuracy=c.min_accuracy,
+                max_wmm_field_error=c.max_wmm_field_error,
+                max_wmm_inclination_error_deg=c.max_wmm_inclination_error_deg,
                 field_range_uT=(c.min_field_uT, c.max_field_uT),
                 max_collect_samples=c.max_collect_samples,
                 auto=c.auto,

@@ -128,3 +128,28 @@ def test_automatic_calibration_finds_the_offset_and_follows_a_magnet() -> None:
     stream(simulate(magnet, 90.0, "tumble", seed=32, t0_s=61.0), 2000)
     assert len(stored) > n_before
     assert np.max(np.abs(stored[-1].hard_iron_uT - magnet.hard_iron_uT)) < 1.0
+
+
+def test_world_magnetic_model_expectation_and_gates() -> None:
+    """The WMM (pygeomag) gives the field at Olsztyn (≈ 50.9 µT, dip ≈ 69.4°); a fit of a 50.9 µT,
+    69°-dip field there passes; the same fit claimed at the equator is refused as poor_fit."""
+    from service.core.geomag import expected_field
+
+    wmm = expected_field(53.78, 20.49, 120.0, 2026.95)
+    assert 49.5 < wmm.field_uT < 52.5 and 68.0 < wmm.inclination_deg < 71.0
+    rng = np.random.default_rng(13)
+    # device attitudes spread over the sphere; field and gravity rotated together
+    q = rng.normal(size=(800, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    from service.core.rotations import quat_to_matrix
+
+    body_from_ned = np.transpose(quat_to_matrix(q), (0, 2, 1))
+    dip = np.radians(wmm.inclination_deg)
+    field_ned = wmm.field_uT * np.array([np.cos(dip), 0.0, np.sin(dip)])
+    mag = body_from_ned @ field_ned + np.array([10.0, -20.0, 5.0]) + rng.normal(0, 0.3, (800, 3))
+    acc = body_from_ned @ np.array([0.0, 0.0, -9.80665])  # specific force at rest: "up"
+    cal = fit_and_gate(mag, CalibrationGates(), acc_m_s2=acc, location=(53.78, 20.49, 120.0))
+    assert abs(cal.extra["field_error_uT"]) < 0.5 and abs(cal.extra["inclination_error_deg"]) < 0.5
+    with pytest.raises(ProtocolError) as err:
+        fit_and_gate(mag, CalibrationGates(), acc_m_s2=acc, location=(0.0, -30.0, 0.0))
+    assert err.value.code == "poor_fit" and "World Magnetic Model" in err.value.message

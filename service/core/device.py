@@ -63,6 +63,9 @@ class CalibrationGates:
         min_coverage: share of the 120 equal-area regions that must be covered.
         max_fit_error: residual / field strength above this → ``poor_fit``.
         min_accuracy: accuracy level (0-3, ``calibration.accuracy_level``) a stored fit needs.
+        max_wmm_field_error: where the location is known, the fitted strength may differ from the
+            WMM's by at most this share.
+        max_wmm_inclination_error_deg: and the measured inclination from the WMM's by this, degrees.
         auto: automatic calibration for every device (DeviceInfo ``auto_calibration`` per device).
         auto_per_region: the automatic buffer keeps the newest this-many samples per sphere region.
         auto_refit_samples: refit after this many new samples entered the buffer.
@@ -78,6 +81,8 @@ class CalibrationGates:
     min_coverage: float = 0.6
     max_fit_error: float = 0.08
     min_accuracy: int = 2
+    max_wmm_field_error: float = 0.25
+    max_wmm_inclination_error_deg: float = 10.0
     field_range_uT: tuple[float, float] = (15.0, 100.0)
     max_collect_samples: int = 60000
     auto: bool = False
@@ -110,7 +115,7 @@ class StoredCalibration:
     source: str = "command"
 
 
-def calibration_record(device: str, stored: StoredCalibration | None, revision: int, collecting: dict[str, float] | None) -> dict[str, Any]:
+def calibration_record(device: str, stored: StoredCalibration | None, revision: int, collecting: dict[str, Any] | None) -> dict[str, Any]:
     """The wire CalibrationRecord map for a device."""
     if stored is None:
         rec: dict[str, Any] = {"v": 1, "device": device, "status": "collecting" if collecting else "none", "revision": revision}
@@ -134,6 +139,7 @@ def calibration_record(device: str, stored: StoredCalibration | None, revision: 
             "fit_error": cal.residual_uT / cal.field_uT if cal.field_uT > 0 else None,
             "accuracy": accuracy_level(cal.residual_uT / cal.field_uT, cal.coverage) if cal.field_uT > 0 and cal.samples > 0 else None,
         }
+        rec.update({k: v for k, v in cal.extra.items() if k != "fit"})
     if collecting:
         rec["collecting"] = collecting
     return rec
@@ -156,8 +162,41 @@ def candidate_metrics(cal: MagCalibration) -> dict[str, Any]:
     }
 
 
-def fit_and_gate(mag_raw_uT: FloatArray, gates: CalibrationGates, model: str | None = None) -> MagCalibration:
+def field_checks(cal: MagCalibration, acc_m_s2: FloatArray | None, mag_raw_uT: FloatArray, location: tuple[float, float, float] | None) -> dict[str, float]:
+    """Inclination of the calibrated field (from the accelerometer's "up" where the device was
+    nearly still) and, where the location is known, the World Magnetic Model's expectation."""
+    out: dict[str, float] = {}
+    if acc_m_s2 is not None and len(acc_m_s2) == len(mag_raw_uT):
+        m = apply_calibration(mag_raw_uT, cal)
+        an = np.linalg.norm(acc_m_s2, axis=1)
+        still = np.abs(an - 9.80665) < 0.5
+        if still.sum() >= 10:
+            up = acc_m_s2[still] / an[still][:, None]
+            mm = m[still] / np.linalg.norm(m[still], axis=1)[:, None]
+            out["inclination_deg"] = float(np.degrees(np.median(np.arcsin(np.clip(-np.sum(up * mm, axis=1), -1.0, 1.0)))))
+    if location is not None:
+        from service.core.geomag import expected_field
+
+        wmm = expected_field(*location)
+        out["wmm_field_uT"] = wmm.field_uT
+        out["wmm_inclination_deg"] = wmm.inclination_deg
+        out["field_error_uT"] = cal.field_uT - wmm.field_uT
+        if "inclination_deg" in out:
+            out["inclination_error_deg"] = out["inclination_deg"] - wmm.inclination_deg
+    return out
+
+
+def fit_and_gate(
+    mag_raw_uT: FloatArray,
+    gates: CalibrationGates,
+    model: str | None = None,
+    acc_m_s2: FloatArray | None = None,
+    location: tuple[float, float, float] | None = None,
+) -> MagCalibration:
     """Fit (the model the evidence supports, or ``model`` when forced) and apply the quality gates.
+
+    With ``acc_m_s2`` (the accelerometer of each sample) the calibrated field's inclination is
+    measured; with ``location`` both strength and inclination are checked against the WMM.
 
     Raises:
         ProtocolError: ``insufficient_data`` or ``poor_fit`` with the candidate's metrics and
@@ -186,6 +225,22 @@ def fit_and_gate(mag_raw_uT: FloatArray, gates: CalibrationGates, model: str | N
         raise ProtocolError("poor_fit", f"fit error {100 * metrics['fit_error']:.1f} % above {100 * gates.max_fit_error:.1f} %; move away from metal and magnets and collect again", **metrics)
     if not lo <= cal.field_uT <= hi:
         raise ProtocolError("poor_fit", f"field strength {cal.field_uT:.1f} µT outside the plausible {lo:.0f}-{hi:.0f} µT", **metrics)
+    checks = field_checks(cal, acc_m_s2, mag_raw_uT, location)
+    metrics.update(checks)
+    if "field_error_uT" in checks and abs(checks["field_error_uT"]) > gates.max_wmm_field_error * checks["wmm_field_uT"]:
+        raise ProtocolError(
+            "poor_fit",
+            f"field strength {cal.field_uT:.1f} µT is {checks['field_error_uT']:+.1f} µT from the World Magnetic Model's {checks['wmm_field_uT']:.1f} µT here; "
+            "a local disturbance (metal, magnets, a vehicle) or a wrong location",
+            **metrics,
+        )
+    if "inclination_error_deg" in checks and abs(checks["inclination_error_deg"]) > gates.max_wmm_inclination_error_deg:
+        raise ProtocolError(
+            "poor_fit",
+            f"inclination {checks['inclination_deg']:.1f}° is {checks['inclination_error_deg']:+.1f}° from the World Magnetic Model's {checks['wmm_inclination_deg']:.1f}°; "
+            "calibrate away from metal and magnets",
+            **metrics,
+        )
     if metrics["accuracy"] < gates.min_accuracy:
         raise ProtocolError(
             "poor_fit",
@@ -193,7 +248,7 @@ def fit_and_gate(mag_raw_uT: FloatArray, gates: CalibrationGates, model: str | N
             f"coverage {cal.coverage:.2f}); turn the device through more orientations, away from metal",
             **metrics,
         )
-    return cal
+    return replace(cal, extra={**cal.extra, **checks})
 
 
 def describe_regions(regions: list[int]) -> str:
@@ -304,9 +359,12 @@ class Device:
         self._apply_reference()
 
     def _apply_reference(self) -> None:
+        # the calibrated field strength is the reference of the disturbance detector
+        field_uT = self.calibration.calibration.field_uT if self.calibration else None
         if isinstance(self.filter, Mekf):
-            # the calibrated field strength is the reference of the disturbance detector
-            self.filter.mag_ref_norm_uT = self.calibration.calibration.field_uT if self.calibration else None
+            self.filter.mag_ref_norm_uT = field_uT
+        else:
+            self.filter.state.mag_ref_norm = field_uT
 
     # ----- streaming -----------------------------------------------------------------
     def check_order(self, batch: RawBatch) -> bool:
@@ -337,7 +395,7 @@ class Device:
         mag_frd = None
         if batch.mag is not None:
             if self.collect is not None:
-                self._collect(batch.mag)
+                self._collect(batch.mag, batch.acc)
             if self.auto:
                 self._auto_collect(batch.t, batch.mag)
             mag_dev = apply_calibration(batch.mag, self.calibration.calibration) if self.calibration else batch.mag
@@ -442,12 +500,12 @@ class Device:
         self.rejected += 1
 
     # ----- calibration collection ----------------------------------------------------
-    def _collect(self, mag_raw_uT: FloatArray) -> None:
-        rows = mag_raw_uT[np.all(np.isfinite(mag_raw_uT), axis=1)]
-        if rows.size == 0 or self.collect is None:
+    def _collect(self, mag_raw_uT: FloatArray, acc_m_s2: FloatArray) -> None:
+        present = np.all(np.isfinite(mag_raw_uT), axis=1)
+        if not present.any() or self.collect is None:
             return
-        self.collect.append(rows.copy())
-        self.collect_n += len(rows)
+        self.collect.append(np.hstack([mag_raw_uT[present], acc_m_s2[present]]))
+        self.collect_n += int(present.sum())
         limit = self.defaults.gates.max_collect_samples
         if self.collect_n > limit:
             # keep every other sample: the spread over the sphere survives, memory stays bounded
@@ -547,11 +605,21 @@ class Device:
 
     def collected(self) -> FloatArray:
         """The samples collected since ``start``, µT, raw device frame, (N, 3)."""
+        return self.collected_with_acc()[:, :3]
+
+    def collected_with_acc(self) -> FloatArray:
+        """Collected magnetometer rows with the accelerometer of the same sample: (N, 6), µT and m/s²."""
         if not self.collect:
-            return np.empty((0, 3))
+            return np.empty((0, 6))
         return np.concatenate(self.collect)
 
-    def collecting_progress(self) -> dict[str, float] | None:
+    def location(self) -> tuple[float, float, float] | None:
+        """(lat °, lon °, alt m) from DeviceInfo, when the device said."""
+        if self.info is None or self.info.lat_deg is None or self.info.lon_deg is None:
+            return None
+        return self.info.lat_deg, self.info.lon_deg, self.info.alt_m or 0.0
+
+    def collecting_progress(self) -> dict[str, Any] | None:
         """``collecting`` map: samples and coverage so far (coverage around a provisional fit)."""
         if self.collect is None:
             return None
@@ -566,7 +634,7 @@ class Device:
             cov = coverage(samples, centre)
             hit = set(np.unique(region_index(samples - centre)).tolist())
             empty = [r for r in range(COVERAGE_REGIONS) if r not in hit]
-        return {"samples": float(len(samples)), "coverage": cov, "regions": float(COVERAGE_REGIONS), "empty_regions": float(len(empty))}
+        return {"samples": len(samples), "coverage": cov, "regions": COVERAGE_REGIONS, "empty": empty}
 
     def record(self) -> dict[str, Any]:
         """The CalibrationRecord map."""

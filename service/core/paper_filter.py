@@ -34,6 +34,8 @@ Departures from the print, each deliberate:
 - The yaw measurement uses the same sample's accelerometer tilt (eq. 16 as printed). It and
   the tilt measurement are skipped while the specific-force magnitude departs from g by more
   than ``accel_disturbance_m_s2`` (a shaken device), and flagged ``accel_disturbed``.
+- Not in the paper: the yaw measurement is also skipped while the field's strength or dip
+  departs from its reference (``mag_disturbed``); the yaw variance then grows by Q alone.
 """
 
 from __future__ import annotations
@@ -65,6 +67,8 @@ class PaperFilterParams:
         rest_gyro_std_rad_s: max per-axis gyro std over the window to count as at rest, rad/s.
         accel_disturbance_m_s2: | |f| - g | above which accelerometer angles are not used, m/s².
         max_gap_s: a gap between samples longer than this re-initialises the angles, s.
+        mag_norm_limit, mag_dip_limit_rad: magnetic disturbance limits: field strength (share
+            of the reference: the calibrated strength, else learned) and dip angle (learned).
     """
 
     acc_noise_m_s2: float = 0.02
@@ -76,6 +80,8 @@ class PaperFilterParams:
     rest_gyro_std_rad_s: float = 0.02
     accel_disturbance_m_s2: float = 1.0
     max_gap_s: float = 0.5
+    mag_norm_limit: float = 0.12
+    mag_dip_limit_rad: float = math.radians(8.0)
 
 
 @dataclass
@@ -95,6 +101,8 @@ class PaperFilterState:
     init_sum: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     init_sumsq: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     last_t: float | None = None
+    mag_ref_norm: float | None = None
+    mag_ref_dip: float | None = None
 
 
 @dataclass
@@ -136,11 +144,12 @@ class PaperFilter:
     def __init__(self, params: PaperFilterParams | None = None) -> None:
         self.params = params or PaperFilterParams()
         self.state = PaperFilterState()
+        self.mag_disturbed = False
 
     def reset(self, keep_drift: bool = False) -> None:
         """Forget the attitude; with ``keep_drift`` keep the drift estimate and its variance."""
         old = self.state
-        self.state = PaperFilterState()
+        self.state = PaperFilterState(mag_ref_norm=old.mag_ref_norm, mag_ref_dip=old.mag_ref_dip)
         if keep_drift and old.init_done:
             self.state.drift = list(old.drift)
             self.state.p11 = list(old.p11)
@@ -178,7 +187,23 @@ class PaperFilter:
             b_v = np.sqrt(np.maximum(np.sum(mag * mag, axis=1) - b_h * b_h, 0.0))
             # heading noise: field noise over the horizontal field, plus roll error tilting it
             var_yaw_m = (p.mag_noise_uT / b_h) ** 2 + (b_v / b_h) ** 2 * sig_roll**2
-            use_mag = has_mag & ~disturbed
+            # magnetic disturbance (a departure from this addition to the paper): field strength,
+            # and dip = angle between the field and the horizontal, from the accelerometer's "up"
+            norm = np.linalg.norm(mag, axis=1)
+            up = -acc_frd_m_s2 / np.maximum(acc_norm, 1e-9)[:, None]  # specific force points up at rest
+            dip = np.arcsin(np.clip(-np.sum(up * mag, axis=1) / np.maximum(norm, 1e-9), -1.0, 1.0))
+            s = self.state
+            learn = has_mag & ~disturbed
+            if s.mag_ref_norm is None and learn.any():
+                s.mag_ref_norm = float(np.median(norm[learn]))
+            if s.mag_ref_dip is None and learn.any():
+                s.mag_ref_dip = float(np.median(dip[learn]))
+            if s.mag_ref_norm is not None and s.mag_ref_dip is not None:
+                mag_bad = (np.abs(norm - s.mag_ref_norm) > p.mag_norm_limit * s.mag_ref_norm) | (np.abs(dip - s.mag_ref_dip) > p.mag_dip_limit_rad)
+            else:
+                mag_bad = np.zeros(n, dtype=bool)
+            self.mag_disturbed = bool((mag_bad & has_mag).any())
+            use_mag = has_mag & ~disturbed & ~mag_bad
         else:
             yaw_m = np.zeros(n)
             var_yaw_m = np.zeros(n)
@@ -280,6 +305,7 @@ class PaperFilter:
             restarted=restarted,
             accel_disturbed=disturbed,
             mag_used=use_mag,
+            mag_disturbed=self.mag_disturbed,
         )
 
     def _update_angle(self, i: int, z: float, r: float, wrap: bool) -> None:

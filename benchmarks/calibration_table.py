@@ -1,0 +1,64 @@
+"""Magnetometer calibration figures: every fit model on synthetic truth and on the real Nexus 5.
+
+    python benchmarks/calibration_table.py
+
+Synthetic: 600 samples over the sphere, 0.3 µT noise, offset (20, -35, 12) µT, three kinds of
+distortion (none, diagonal, full soft iron). Real: tyrex ``calib_mag_Nexus5_d1``, offset error
+against Android's own final bias estimate (no truth for the matrix there). ``chosen`` marks
+the model the information criterion picks.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from clients.recordings import android_mag_bias_uT, load_recording  # noqa: E402
+from service.core.calibration import FIT_MODELS, accuracy_level, fit_best, fit_model, fit_model_name  # noqa: E402
+
+DISTORTIONS = {
+    "synthetic hard iron": np.eye(3),
+    "synthetic diagonal": np.diag([1.12, 0.92, 1.0]),
+    "synthetic full soft iron": np.array([[1.08, 0.06, -0.03], [0.06, 0.95, 0.04], [-0.03, 0.04, 1.02]]),
+}
+
+
+def main() -> None:
+    rng = np.random.default_rng(11)
+    offset = np.array([20.0, -35.0, 12.0])
+    print(f"{'data set':28s} {'model':10s} {'chosen':6s} {'offset err µT':>13s} {'matrix err %':>12s} {'residual µT':>11s} {'fit err %':>9s} {'coverage':>8s} {'accuracy':>8s}")
+    for name, distortion in DISTORTIONS.items():
+        d = rng.normal(size=(600, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        raw = (48.0 * d) @ np.linalg.inv(distortion).T + offset + rng.normal(0.0, 0.3, (600, 3))
+        expected = distortion / np.cbrt(np.linalg.det(distortion))
+        chosen = fit_model_name(fit_best(raw)[0])
+        for model in FIT_MODELS:
+            cal = fit_model(raw, model)
+            fe = cal.residual_uT / cal.field_uT
+            print(
+                f"{name:28s} {model:10s} {'yes' if model == chosen else '':6s} {np.abs(cal.hard_iron_uT - offset).max():13.3f} "
+                f"{100 * np.abs(cal.soft_iron - expected).max():12.2f} {cal.residual_uT:11.3f} {100 * fe:9.2f} {cal.coverage:8.2f} {accuracy_level(fe, cal.coverage):8d}"
+            )
+    folder = ROOT.parent / "shared" / "data" / "tyrex" / "calib_mag_Nexus5_d1"
+    if folder.exists():
+        rec = load_recording(folder)
+        mag = rec.mag_uT[np.isfinite(rec.mag_uT[:, 0])]
+        android = android_mag_bias_uT(folder)[-1]
+        chosen = fit_model_name(fit_best(mag)[0])
+        for model in FIT_MODELS:
+            cal = fit_model(mag, model)
+            fe = cal.residual_uT / cal.field_uT
+            print(
+                f"{'tyrex Nexus 5 (vs Android)':28s} {model:10s} {'yes' if model == chosen else '':6s} {np.abs(cal.hard_iron_uT - android).max():13.3f} "
+                f"{'n/a':>12s} {cal.residual_uT:11.3f} {100 * fe:9.2f} {cal.coverage:8.2f} {accuracy_level(fe, cal.coverage):8d}"
+            )
+
+
+if __name__ == "__main__":
+    main()
