@@ -79,6 +79,8 @@ class AlignerService:
         self.started_mono = time.monotonic()
         self.counters = {"samples_in": 0, "batches_in": 0, "batches_rejected": 0, "batches_dropped": 0}
         self._rate_window: collections.deque[tuple[float, int]] = collections.deque()
+        self._dropped: dict[str, int] = {}
+        self._dropped_reported = time.monotonic()
         p = settings.imu_prefix
         self.key_raw = f"{p}/*/raw"
         self.key_info = f"{p}/*/info"
@@ -140,16 +142,20 @@ class AlignerService:
             except zenoh.ZError:  # already gone with a closed session
                 pass
         self._decl.clear()
+        self._stop.set()
+        with self._cv:
+            abandoned = len(self._batches)
+            self._batches.clear()  # no new input now; queued batches are not processed after stop
+            self._cv.notify_all()
+        if self._worker is not None:
+            self._worker.join(timeout=10)  # the batch in hand finishes, with its publisher still declared
         for pub in self._publishers.values():
             try:
                 pub.undeclare()
             except zenoh.ZError:
                 pass
-        self._stop.set()
-        with self._cv:
-            self._cv.notify_all()
-        if self._worker is not None:
-            self._worker.join(timeout=10)
+        if abandoned:
+            log.info("stopping: %d queued batches not processed", abandoned)
         self.store.close()
         if self._own_session and self._session is not None:
             self._session.close()
@@ -168,14 +174,16 @@ class AlignerService:
     # ----- zenoh callbacks: enqueue only ---------------------------------------------
     def _on_raw(self, sample: zenoh.Sample) -> None:
         item = (str(sample.key_expr), sample.payload.to_bytes())
-        dropped = None
         with self._cv:
             if len(self._batches) >= self.settings.queue_batches:
-                dropped = self._batches.popleft()
+                # overload: the oldest queued batch goes, whole; counted here, reported by the
+                # worker once a second per device (never one message per drop: that would feed
+                # the overload)
+                key, _ = self._batches.popleft()
+                self.counters["batches_dropped"] += 1
+                self._dropped[key] = self._dropped.get(key, 0) + 1
             self._batches.append(item)
             self._cv.notify()
-        if dropped is not None:
-            self._commands.append(("dropped", dropped[0]))
 
     def _on_info(self, sample: zenoh.Sample) -> None:
         with self._cv:
@@ -271,12 +279,19 @@ class AlignerService:
     def _run(self) -> None:
         while True:
             with self._cv:
-                while not self._commands and not self._batches and not self._stop.is_set():
-                    self._cv.wait(0.5)
+                if not self._commands and not self._batches and not self._stop.is_set():
+                    self._cv.wait(0.25)
                 if self._stop.is_set() and not self._commands and not self._batches:
                     return
                 command = self._commands.popleft() if self._commands else None
-                batch = None if command is not None else self._batches.popleft()
+                batch = None if command is not None or not self._batches else self._batches.popleft()
+                dropped = None
+                if self._dropped and time.monotonic() - self._dropped_reported >= 1.0:
+                    dropped, self._dropped = self._dropped, {}
+                    self._dropped_reported = time.monotonic()
+            if dropped:
+                for key, count in dropped.items():
+                    self._diagnose(self._device_of(key), ProtocolError("overloaded", f"the aligner's queue was full; {count} of this device's oldest queued batches were dropped whole", dropped=count))
             try:
                 if command is not None:
                     self._handle_command(*command)
@@ -359,10 +374,6 @@ class AlignerService:
                 self._device(name).apply_info(info)
             except ProtocolError as err:
                 self._diagnose(name, err)
-        elif kind == "dropped":
-            name = self._device_of(arg)
-            self.counters["batches_dropped"] += 1
-            self._diagnose(name, ProtocolError("overloaded", "the aligner's queue was full; the oldest queued batch was dropped whole"))
         elif kind == "calib":
             key, query, payload = arg
             try:

@@ -251,3 +251,41 @@ def test_history_rollback_and_refusal_survive_kill_9(tmp_path: Path) -> None:
     finally:
         session.close()
         svc.stop()
+
+
+def test_overload_drops_oldest_whole_batches_counts_them_and_recovers(tmp_path: Path) -> None:
+    """A queue of 4 batches flooded with 4096-sample batches: the oldest queued batches are dropped
+    whole (every published AttitudeBatch has all 4096 rows), counted in the status, reported as
+    one aggregated ``overloaded`` diagnostic per second; then the backlog drains to zero and a
+    later batch is processed normally."""
+    svc = ServiceProcess(tmp_path, extra=["--queue-batches", "4"]).start()
+    session = zenoh.open(client_config(svc.endpoint))
+    try:
+        _ready(session)
+        att = Collector(session, "imu/flood/attitude")
+        diags = Collector(session, "imu/flood/diagnostics")
+        rec = simulate(simulated_phone(3, 200.0), 4096 * 60 / 200.0, "static", seed=4)
+        n = 0
+        for msg in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 4096):
+            session.put("imu/flood/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
+            n += 1
+
+        def settled() -> dict[str, Any] | None:
+            st = get_replies(session, "aligner/test/status")[0][2]
+            return st if st["batches_in"] + st["batches_dropped"] == n and st["queue_batches"] == 0 else None
+
+        status = wait_for(settled, 120, what="every batch either processed or dropped, backlog zero")
+        assert status["batches_dropped"] > 0
+        wait_for(lambda: att.rows("imu/flood/attitude") == 4096 * status["batches_in"], 30, what="every accepted batch published")
+        assert all(len(m["t"]) == 4096 for m in att.messages["imu/flood/attitude"])
+        # the drop diagnostics are aggregated: far fewer messages than drops, with the counts adding up
+        session.put("imu/flood/raw", encode(next(raw_batches(rec.t_s[-1:] + 1.0, rec.acc_m_s2[-1:], rec.gyr_rad_s[-1:], None, 1, n))), encoding=ENC)
+        wait_for(lambda: att.rows("imu/flood/attitude") == 4096 * status["batches_in"] + 1, 30, what="a normal batch after the flood")
+        wait_for(lambda: sum(d.get("dropped", 0) for d in diags.messages.get("imu/flood/diagnostics", [])) == status["batches_dropped"], 10, what="drop counts reported")
+        overloaded = [d for d in diags.messages["imu/flood/diagnostics"] if d["error"] == "overloaded"]
+        assert 1 <= len(overloaded) < status["batches_dropped"] or status["batches_dropped"] == 1
+        att.close()
+        diags.close()
+    finally:
+        session.close()
+        svc.stop()
