@@ -51,19 +51,27 @@ def main() -> None:
         err = cal.hard_iron_uT - offset
         print(f"  hard-iron fit, 200 samples, 0.4 µT noise, offset {offset.tolist()} µT:")
         print(f"    offset error {np.abs(err).max():.3f} µT (max axis), field error {cal.field_uT - 47.0:+.3f} µT, residual {cal.residual_uT:.3f} µT")
-    times = []
-    for seed in range(10):
-        rec = simulate(phone, 4.0, "static", seed=100 + seed)
-        dev = Device("d", DeviceDefaults())
-        p = dev.filter.params
-        p.acc_noise_m_s2, p.gyr_noise_rad_s, p.mag_noise_uT = phone.acc_noise_m_s2, phone.gyr_noise_rad_s, phone.mag_noise_uT
-        dev.set_calibration(StoredCalibration(MagCalibration("hard_iron", phone.hard_iron_uT.copy(), np.eye(3), 50.0), 1, 0.0), 1)
-        for start in range(0, len(rec.t_s), 10):
-            sl = slice(start, start + 10)
-            dev.process(RawBatch(v=1, seq=start // 10, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], mag=rec.mag_uT[sl], frame=rec.frame))
-        times.append(dev.state()["time_to_align_s"])
-    print(f"  time to aligned (static, calibrated, 10 runs): {min(times):.2f}-{max(times):.2f} s")
+    from schemas.messages import DeviceInfo
 
+    for name in ("paper", "mekf"):
+        times = []
+        for seed in range(10):
+            rec = simulate(phone, 4.0, "static", seed=100 + seed)
+            dev = Device("d", DeviceDefaults())
+            hints = DeviceInfo(v=1, frame="RFU", acc_noise_m_s2=phone.acc_noise_m_s2, gyr_noise_rad_s=phone.gyr_noise_rad_s, mag_noise_uT=phone.mag_noise_uT, filter=name)
+            dev.apply_info(hints)
+            dev.set_calibration(StoredCalibration(MagCalibration("hard_iron", phone.hard_iron_uT.copy(), np.eye(3), 50.0), 1, 0.0), 1)
+            for start in range(0, len(rec.t_s), 10):
+                sl = slice(start, start + 10)
+                dev.process(RawBatch(v=1, seq=start // 10, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], mag=rec.mag_uT[sl], frame=rec.frame))
+            times.append(dev.state()["time_to_align_s"])
+        print(f"  time to aligned, {name} (static, calibrated, 10 runs): {min(times):.2f}-{max(times):.2f} s")
+    # the classic method: average N stationary samples until the same 1-σ thresholds hold
+    sig_tilt_deg = float(np.degrees(phone.acc_noise_m_s2 / 9.80665))
+    sig_bias_deg_s = float(np.degrees(phone.gyr_noise_rad_s))
+    sig_yaw_deg = float(np.degrees(phone.mag_noise_uT / np.hypot(phone.field_ned_uT[0], phone.field_ned_uT[1])))
+    n = max((sig_tilt_deg / 0.1) ** 2, (sig_bias_deg_s / 0.05) ** 2, (sig_yaw_deg / 2.0) ** 2)
+    print(f"  time to the same thresholds by classic averaging (white noise only): {np.ceil(n) / phone.rate_hz:.2f} s ({int(np.ceil(n))} samples)")
 
 if __name__ == "__main__":
     main()
