@@ -73,5 +73,6 @@ def main() -> None:
     n = max((sig_tilt_deg / 0.1) ** 2, (sig_bias_deg_s / 0.05) ** 2, (sig_yaw_deg / 2.0) ** 2)
     print(f"  time to the same thresholds by classic averaging (white noise only): {np.ceil(n) / phone.rate_hz:.2f} s ({int(np.ceil(n))} samples)")
 
+
 if __name__ == "__main__":
     main()
