@@ -37,6 +37,13 @@ log = logging.getLogger("imu_aligner")
 _ENC = zenoh.Encoding(ENCODING)
 
 
+def _warm_up_kernels() -> None:
+    from service.core.mekf import Mekf
+
+    f = Mekf()
+    f.process(np.array([0.0, 0.01]), np.array([[0.0, 0.0, -9.81]] * 2), np.zeros((2, 3)), np.array([[20.0, 0.0, 40.0]] * 2))
+
+
 class _RateLimiter:
     """Token bucket per device for diagnostics."""
 
@@ -112,6 +119,8 @@ class AlignerService:
                 )
             )
         sess = self._session
+        # compile (first run on a machine) or load (later) the mekf kernel off the hot path
+        threading.Thread(target=_warm_up_kernels, name="kernel-warm-up", daemon=True).start()
         self._worker = threading.Thread(target=self._run, name="aligner-worker", daemon=True)
         self._worker.start()
         self._decl.append(sess.declare_subscriber(self.key_raw, self._on_raw))

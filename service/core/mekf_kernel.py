@@ -1,0 +1,476 @@
+"""The ``mekf`` recursion, compiled with numba: one call runs a whole batch.
+
+This is the only implementation of the filter's per-sample steps; ``service.core.mekf``
+holds its settings and state and documents the design. Everything here is plain arrays so
+that numba compiles it (``cache=True``: compiled once per machine, then loaded).
+
+State arrays (owned by ``MekfState``):
+    q (4)            ned_from_body quaternion w, x, y, z
+    bias (3)         gyro bias, rad/s, FRD
+    p (6, 6)         covariance of (δθ in NED, δb)
+    acc_lp_n (3)     low-passed specific force in NED, m/s²
+    gyr_lp, acc_lp   rest detector low-passes (body)
+    sc (N_SCALARS)   the scalars below, by index; NaN means "none"
+Params: ``PARAMS`` names, in order, the float array the kernel takes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+GRAVITY_M_S2 = 9.80665
+
+# scalar slots of the state
+INITIALISED, YAW_KNOWN, KEEP_BIAS, LAST_T, ACC_VAR, REST_SINCE, AT_REST, MAG_DISTURBED = range(8)
+MAG_REF_NORM, MAG_REF_DIP, MAG_REF_N, MAG_CAND_NORM, MAG_CAND_DIP, MAG_CAND_SINCE, MAG_LAST_T, FIXED_REF = range(8, 16)
+N_SCALARS = 16
+
+PARAMS = (
+    "acc_noise_m_s2",
+    "gyr_noise_rad_s",
+    "mag_noise_uT",
+    "gyr_scale_error",
+    "bias_prior_rad_s",
+    "bias_random_walk_rad_s2",
+    "acc_lp_tau_s",
+    "acc_lp_velocity_m_s",
+    "acc_release_s",
+    "mag_heading_sys_rad",
+    "mag_tau_s",
+    "mag_norm_limit",
+    "mag_dip_limit_rad",
+    "mag_new_field_s",
+    "rest_gyr_rad_s",
+    "rest_acc_m_s2",
+    "rest_rate_rad_s",
+    "rest_min_s",
+    "rest_tau_s",
+    "max_gap_s",
+)
+(
+    P_ACC,
+    P_GYR,
+    P_MAG,
+    P_KSF,
+    P_BPRIOR,
+    P_BRW,
+    P_LPTAU,
+    P_LPVEL,
+    P_RELEASE,
+    P_MAGSYS,
+    P_MAGTAU,
+    P_MAGNORM,
+    P_MAGDIP,
+    P_MAGNEW,
+    P_RESTGYR,
+    P_RESTACC,
+    P_RESTRATE,
+    P_RESTMIN,
+    P_RESTTAU,
+    P_MAXGAP,
+) = range(len(PARAMS))
+
+
+def new_scalars() -> np.ndarray:
+    """A fresh scalar block: nothing initialised, no times, no references."""
+    sc = np.zeros(N_SCALARS)
+    for i in (LAST_T, REST_SINCE, MAG_CAND_SINCE, MAG_LAST_T):
+        sc[i] = math.nan
+    return sc
+
+
+@njit(cache=True)
+def _mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b for small matrices (loops: numba's ``@`` would need SciPy's BLAS)."""
+    n, m, k = a.shape[0], b.shape[1], a.shape[1]
+    out = np.zeros((n, m))
+    for i in range(n):
+        for j in range(m):
+            acc = 0.0
+            for m_ in range(k):
+                acc += a[i, m_] * b[m_, j]
+            out[i, j] = acc
+    return out
+
+
+@njit(cache=True)
+def _mv(a: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """a @ v for a small matrix and a vector."""
+    out = np.zeros(a.shape[0])
+    for i in range(a.shape[0]):
+        acc = 0.0
+        for m_ in range(a.shape[1]):
+            acc += a[i, m_] * v[m_]
+        out[i] = acc
+    return out
+
+
+@njit(cache=True)
+def _inv(s: np.ndarray) -> np.ndarray:
+    """Inverse of a 1×1 or a symmetric positive definite 3×3 matrix (the innovation covariance)."""
+    out = np.zeros_like(s)
+    if s.shape[0] == 1:
+        out[0, 0] = 1.0 / s[0, 0]
+        return out
+    a, b, c = s[0, 0], s[0, 1], s[0, 2]
+    d, e, f = s[1, 0], s[1, 1], s[1, 2]
+    g, h, i = s[2, 0], s[2, 1], s[2, 2]
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    out[0, 0], out[0, 1], out[0, 2] = (e * i - f * h) / det, (c * h - b * i) / det, (b * f - c * e) / det
+    out[1, 0], out[1, 1], out[1, 2] = (f * g - d * i) / det, (a * i - c * g) / det, (c * d - a * f) / det
+    out[2, 0], out[2, 1], out[2, 2] = (d * h - e * g) / det, (b * g - a * h) / det, (a * e - b * d) / det
+    return out
+
+
+@njit(cache=True)
+def _dcm(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    c = np.empty((3, 3))
+    c[0, 0] = 1 - 2 * (y * y + z * z)
+    c[0, 1] = 2 * (x * y - w * z)
+    c[0, 2] = 2 * (x * z + w * y)
+    c[1, 0] = 2 * (x * y + w * z)
+    c[1, 1] = 1 - 2 * (x * x + z * z)
+    c[1, 2] = 2 * (y * z - w * x)
+    c[2, 0] = 2 * (x * z - w * y)
+    c[2, 1] = 2 * (y * z + w * x)
+    c[2, 2] = 1 - 2 * (x * x + y * y)
+    return c
+
+
+@njit(cache=True)
+def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.empty(4)
+    out[0] = a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3]
+    out[1] = a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2]
+    out[2] = a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1]
+    out[3] = a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0]
+    return out
+
+
+@njit(cache=True)
+def _qexp(v0: float, v1: float, v2: float) -> np.ndarray:
+    out = np.empty(4)
+    angle = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if angle < 1e-12:
+        out[0], out[1], out[2], out[3] = 1.0, 0.5 * v0, 0.5 * v1, 0.5 * v2
+    else:
+        s = math.sin(0.5 * angle) / angle
+        out[0], out[1], out[2], out[3] = math.cos(0.5 * angle), s * v0, s * v1, s * v2
+    return out
+
+
+@njit(cache=True)
+def _normalise(q: np.ndarray) -> None:
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    for i in range(4):
+        q[i] /= n
+
+
+@njit(cache=True)
+def euler_e(q: np.ndarray) -> np.ndarray:
+    """E with ω_NED = E (φ̇, θ̇, ψ̇) for ZYX Euler angles; J = ∂(φ, θ, ψ)/∂δθ = E⁻¹."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    sp = max(-1.0, min(1.0, 2.0 * (w * y - z * x)))
+    cp = math.sqrt(max(1.0 - sp * sp, 0.0))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    e = np.zeros((3, 3))
+    e[0, 0], e[0, 1] = cy * cp, -sy
+    e[1, 0], e[1, 1] = sy * cp, cy
+    e[2, 0], e[2, 2] = -sp, 1.0
+    return e
+
+
+@njit(cache=True)
+def euler_j(q: np.ndarray) -> np.ndarray:
+    """J = E⁻¹ (singular at pitch ±90°, where the Euler angles are; cos θ is floored at 1e-6)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    sp = max(-1.0, min(1.0, 2.0 * (w * y - z * x)))
+    cp = max(math.sqrt(max(1.0 - sp * sp, 0.0)), 1e-6)
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    j = np.zeros((3, 3))
+    j[0, 0], j[0, 1] = cy / cp, sy / cp
+    j[1, 0], j[1, 1] = -sy, cy
+    j[2, 0], j[2, 1], j[2, 2] = cy * sp / cp, sy * sp / cp, 1.0
+    return j
+
+
+@njit(cache=True)
+def _update(q: np.ndarray, bias: np.ndarray, p: np.ndarray, h: np.ndarray, y: np.ndarray, r: np.ndarray, freeze_tilt: bool) -> np.ndarray:
+    """Kalman update with the Joseph form; returns δθ. ``freeze_tilt``: zero gain on δθ_x, δθ_y
+    (a Schmidt "consider" update; the Joseph form stays exact for any gain)."""
+    ph = _mm(p, h.T.copy())  # P Hᵀ
+    s = _mm(h, ph) + r  # S = H P Hᵀ + R
+    k = _mm(ph, _inv(s))  # K = P Hᵀ S⁻¹
+    if freeze_tilt:
+        k[0, :] = 0.0
+        k[1, :] = 0.0
+    dx = _mv(k, y)  # δx = K y
+    ikh = np.eye(6) - _mm(k, h)
+    p[:, :] = _mm(_mm(ikh, p), ikh.T.copy()) + _mm(_mm(k, r), k.T.copy())  # P = (I-KH) P (I-KH)ᵀ + K R Kᵀ
+    q[:] = _qmul(_qexp(dx[0], dx[1], dx[2]), q)  # reset: q ← exp(δθ) ⊗ q
+    _normalise(q)
+    for i in range(3):
+        bias[i] += dx[3 + i]
+    return dx[:3].copy()
+
+
+@njit(cache=True)
+def _rotate(v: np.ndarray, dth: np.ndarray) -> None:
+    v[:] = _mv(_dcm(_qexp(dth[0], dth[1], dth[2])), v.copy())
+
+
+@njit(cache=True)
+def _initialise(
+    par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray, acc_lp_n: np.ndarray, gyr_lp: np.ndarray, acc_lp: np.ndarray, t: float, f: np.ndarray, m: np.ndarray, has_m: bool
+) -> None:
+    roll = math.atan2(-f[1], -f[2])  # paper eq. 2, corrected (measurements.tilt_from_accel)
+    pitch = math.atan2(f[0], math.sqrt(f[1] * f[1] + f[2] * f[2]))  # paper eq. 1, corrected
+    yaw, var_yaw = 0.0, math.pi**2
+    if has_m:
+        sr, cr, spt, cpt = math.sin(roll), math.cos(roll), math.sin(pitch), math.cos(pitch)
+        x_h = m[0] * cpt + m[1] * spt * sr + m[2] * spt * cr
+        y_h = m[1] * cr - m[2] * sr
+        yaw = math.atan2(-y_h, x_h)  # paper eq. 10, corrected (AN4248)
+        var_yaw = 4.0 * par[P_MAGSYS] ** 2 + (par[P_MAG] / 20.0) ** 2
+    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
+    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+    q[0] = cr * cp * cy + sr * sp * sy
+    q[1] = sr * cp * cy - cr * sp * sy
+    q[2] = cr * sp * cy + sr * cp * sy
+    q[3] = cr * cp * sy - sr * sp * cy
+    var_tilt = (par[P_ACC] ** 2 + 0.25) / GRAVITY_M_S2**2  # one sample, allowing 0.5 m/s² of motion
+    e = euler_e(q)
+    d = np.zeros((3, 3))
+    d[0, 0], d[1, 1], d[2, 2] = var_tilt, var_tilt, var_yaw
+    pbb = p[3:, 3:].copy()
+    p[:, :] = 0.0
+    p[:3, :3] = _mm(_mm(e, d), e.T.copy())
+    if sc[KEEP_BIAS] > 0:
+        p[3:, 3:] = pbb
+    else:
+        for i in range(3):
+            p[3 + i, 3 + i] = par[P_BPRIOR] ** 2
+    sc[KEEP_BIAS] = 0.0
+    sc[ACC_VAR] = 0.25
+    acc_lp[:] = f
+    acc_lp_n[:] = _mv(_dcm(q), f)
+    gyr_lp[:] = 0.0
+    sc[INITIALISED] = 1.0
+    sc[YAW_KNOWN] = 1.0 if has_m else 0.0
+    sc[LAST_T] = t
+
+
+@njit(cache=True)
+def _reset(sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np.ndarray, keep_drift: bool) -> None:
+    keep = keep_drift and sc[INITIALISED] > 0
+    refs = sc[MAG_REF_NORM], sc[MAG_REF_DIP], sc[MAG_REF_N], sc[FIXED_REF]
+    for i in range(len(sc)):
+        sc[i] = 0.0
+    sc[LAST_T] = sc[REST_SINCE] = sc[MAG_CAND_SINCE] = sc[MAG_LAST_T] = math.nan
+    sc[MAG_REF_NORM], sc[MAG_REF_DIP], sc[MAG_REF_N], sc[FIXED_REF] = refs
+    q[:] = 0.0
+    q[0] = 1.0
+    p[:3, :] = 0.0
+    p[:, :3] = 0.0
+    if keep:
+        sc[KEEP_BIAS] = 1.0
+    else:
+        bias[:] = 0.0
+        p[:, :] = 0.0
+
+
+@njit(cache=True)
+def _mag(par: np.ndarray, sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np.ndarray, t: float, m: np.ndarray) -> bool:
+    """Heading from the field, yaw only; returns whether the field was used."""
+    mn = _mv(_dcm(q), m)
+    norm = math.sqrt(mn[0] * mn[0] + mn[1] * mn[1] + mn[2] * mn[2])
+    horiz = math.hypot(mn[0], mn[1])
+    dip = math.atan2(mn[2], horiz)
+    dt_mag = 0.02 if math.isnan(sc[MAG_LAST_T]) else t - sc[MAG_LAST_T]
+    sc[MAG_LAST_T] = t
+    if sc[MAG_REF_N] == 0 and sc[FIXED_REF] > 0:
+        sc[MAG_REF_NORM], sc[MAG_REF_DIP], sc[MAG_REF_N] = sc[FIXED_REF], dip, 1.0
+    if sc[MAG_REF_N] < 50:
+        # learn the reference from the first samples (the dip needs the tilt, which we have)
+        sc[MAG_REF_N] += 1.0
+        if sc[FIXED_REF] <= 0:
+            sc[MAG_REF_NORM] += (norm - sc[MAG_REF_NORM]) / sc[MAG_REF_N]
+        sc[MAG_REF_DIP] += (dip - sc[MAG_REF_DIP]) / sc[MAG_REF_N]
+    disturbed = abs(norm - sc[MAG_REF_NORM]) > par[P_MAGNORM] * sc[MAG_REF_NORM] or abs(dip - sc[MAG_REF_DIP]) > par[P_MAGDIP]
+    if disturbed:
+        # a new field that stays steady long enough becomes the reference
+        steady = not math.isnan(sc[MAG_CAND_SINCE]) and abs(norm - sc[MAG_CAND_NORM]) < 0.5 * par[P_MAGNORM] * sc[MAG_CAND_NORM] and abs(dip - sc[MAG_CAND_DIP]) < 0.5 * par[P_MAGDIP]
+        if not steady:
+            sc[MAG_CAND_NORM], sc[MAG_CAND_DIP], sc[MAG_CAND_SINCE] = norm, dip, t
+        elif t - sc[MAG_CAND_SINCE] > par[P_MAGNEW]:
+            sc[MAG_REF_NORM], sc[MAG_REF_DIP] = sc[MAG_CAND_NORM], sc[MAG_CAND_DIP]
+            sc[MAG_CAND_SINCE] = math.nan
+            disturbed = False
+    else:
+        sc[MAG_CAND_SINCE] = math.nan
+    sc[MAG_DISTURBED] = 1.0 if disturbed else 0.0
+    if disturbed or horiz < 1e-6:
+        return False
+    y = np.array([-math.atan2(mn[1], mn[0])])  # heading of the field in NED is -δθ_z
+    white = 2.0 * par[P_MAGTAU] / max(dt_mag, 1e-3)  # the slowly varying heading error as white noise per sample
+    r = (par[P_MAG] / horiz) ** 2 + par[P_MAGSYS] ** 2 * white
+    if sc[YAW_KNOWN] == 0:
+        # first heading: take it as it is, with the variance of one measurement
+        q[:] = _qmul(_qexp(0.0, 0.0, y[0]), q)
+        p[2, :] = 0.0
+        p[:, 2] = 0.0
+        p[2, 2] = r / white
+        sc[YAW_KNOWN] = 1.0
+        return True
+    # dψ = δθ_z - (m_N δθ_x + m_E δθ_y) m_D / h²: the tilt uncertainty enters S, but the gain
+    # on tilt is frozen: a field never tilts roll and pitch
+    h2 = horiz * horiz
+    h = np.zeros((1, 6))
+    h[0, 0], h[0, 1], h[0, 2] = -mn[0] * mn[2] / h2, -mn[1] * mn[2] / h2, 1.0
+    rr = np.array([[r]])
+    _update(q, bias, p, h, y, rr, True)
+    return True
+
+
+@njit(cache=True)
+def run_batch(
+    par: np.ndarray,
+    sc: np.ndarray,
+    q: np.ndarray,
+    bias: np.ndarray,
+    p: np.ndarray,
+    acc_lp_n: np.ndarray,
+    gyr_lp: np.ndarray,
+    acc_lp: np.ndarray,
+    t_s: np.ndarray,
+    acc: np.ndarray,
+    gyr: np.ndarray,
+    mag: np.ndarray,
+    has_mag: np.ndarray,
+    out_q: np.ndarray,
+    out_cov: np.ndarray,
+    out_bias: np.ndarray,
+    out_bsig: np.ndarray,
+    flags: np.ndarray,
+) -> None:
+    """One batch. ``flags`` (N, 4) bool: initializing, restarted, accel_disturbed, mag_used."""
+    n = t_s.shape[0]
+    skew_e = np.zeros((3, 3))  # [e]× for e = (0, 0, -1): the unit specific force at rest, NED
+    skew_e[0, 1], skew_e[1, 0] = 1.0, -1.0
+    h_acc = np.zeros((3, 6))
+    h_acc[:, :3] = skew_e
+    h_rest = np.zeros((3, 6))
+    for i in range(3):
+        h_rest[i, 3 + i] = 1.0
+    eye3 = np.eye(3)
+    g2 = GRAVITY_M_S2**2
+    for k in range(n):
+        tk = t_s[k]
+        f = acc[k]
+        w_raw = gyr[k]
+        if sc[INITIALISED] > 0 and not math.isnan(sc[LAST_T]) and tk - sc[LAST_T] > par[P_MAXGAP]:
+            _reset(sc, q, bias, p, True)  # the gyro cannot bridge a gap: keep only the bias
+            flags[k, 1] = True
+        if sc[INITIALISED] == 0:
+            _initialise(par, sc, q, p, acc_lp_n, gyr_lp, acc_lp, tk, f, mag[k], has_mag[k])
+            flags[k, 0] = True
+        else:
+            dt = tk - sc[LAST_T]
+            sc[LAST_T] = tk
+            # ---- prediction: q ← q ⊗ exp((ω - b) dt), exact for any angle
+            w0, w1, w2 = w_raw[0] - bias[0], w_raw[1] - bias[1], w_raw[2] - bias[2]
+            c = _dcm(q)
+            q[:] = _qmul(q, _qexp(w0 * dt, w1 * dt, w2 * dt))
+            _normalise(q)
+            wn = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+            q_th = par[P_GYR] ** 2 * dt * dt + (par[P_KSF] * wn * dt) ** 2
+            # P = F P Fᵀ + Q, F = [[I, -C dt], [0, I]], by blocks
+            cdt = c * dt
+            pbb = p[3:, 3:].copy()
+            cdt_t = cdt.T.copy()
+            ptb = p[:3, 3:] - _mm(cdt, pbb)
+            ptt = p[:3, :3] - _mm(cdt, p[3:, :3].copy()) - _mm(p[:3, 3:].copy(), cdt_t) + _mm(_mm(cdt, pbb), cdt_t) + q_th * eye3
+            p[:3, :3] = ptt
+            p[:3, 3:] = ptb
+            p[3:, :3] = ptb.T
+            p[3:, 3:] = pbb + (par[P_BRW] ** 2 * dt) * eye3
+            # ---- rest: the gyro steady *and* its mean explained by the bias
+            alpha = min(dt / par[P_RESTTAU], 1.0)
+            steady = True
+            bias_sigma = math.sqrt(max(max(p[3, 3], p[4, 4]), p[5, 5]))
+            for i in range(3):
+                gyr_lp[i] += alpha * (w_raw[i] - gyr_lp[i])
+                acc_lp[i] += alpha * (f[i] - acc_lp[i])
+            for i in range(3):
+                if abs(w_raw[i] - gyr_lp[i]) >= par[P_RESTGYR] or abs(f[i] - acc_lp[i]) >= par[P_RESTACC]:
+                    steady = False
+                if abs(gyr_lp[i] - bias[i]) >= par[P_RESTRATE] + 3.0 * bias_sigma:
+                    steady = False
+            if not steady:
+                sc[REST_SINCE] = math.nan
+            elif math.isnan(sc[REST_SINCE]):
+                sc[REST_SINCE] = tk
+            at_rest = not math.isnan(sc[REST_SINCE]) and tk - sc[REST_SINCE] >= par[P_RESTMIN]
+            sc[AT_REST] = 1.0 if at_rest else 0.0
+            # ---- accelerometer
+            c = _dcm(q)
+            e2 = 0.0
+            for i in range(3):
+                d = f[i] + GRAVITY_M_S2 * c[2, i]  # f - Cᵀ (0, 0, -g)
+                e2 += d * d
+            release = math.exp(-dt / par[P_RELEASE])
+            sc[ACC_VAR] = max(e2, sc[ACC_VAR] * release + (1.0 - release) * e2)  # fast attack, slow release
+            lin_var = 0.0 if at_rest else max(sc[ACC_VAR] - par[P_ACC] ** 2, 0.0)
+            fn = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+            if at_rest and fn > 1e-3:
+                # no linear acceleration: each sample is a white measurement of the gravity direction
+                acc_lp_n[:] = _mv(c, f)
+                h_body = np.zeros((3, 6))
+                h_body[:, :3] = _mm(c.T.copy(), skew_e)  # h = Cᵀ e: ∂h/∂δθ = Cᵀ [e]×
+                expected = np.array([-c[2, 0], -c[2, 1], -c[2, 2]])
+                r = par[P_ACC] ** 2 / g2
+                dth = _update(q, bias, p, h_body, f / fn - expected, r * eye3, False)
+                _rotate(acc_lp_n, dth)
+            elif not at_rest:
+                tau = par[P_LPTAU]
+                fnv = _mv(c, f)
+                a = min(dt / tau, 1.0)
+                for i in range(3):
+                    acc_lp_n[i] += a * (fnv[i] - acc_lp_n[i])
+                ln = math.sqrt(acc_lp_n[0] ** 2 + acc_lp_n[1] ** 2 + acc_lp_n[2] ** 2)
+                if ln > 1e-3:
+                    lp_var = par[P_ACC] ** 2 * dt / (2.0 * tau) + min(lin_var, (par[P_LPVEL] / tau) ** 2)
+                    r = lp_var / g2 * (2.0 * tau / max(dt, 1e-4))  # coloured → white per sample
+                    z = acc_lp_n / ln
+                    z[2] += 1.0  # z - e, e = (0, 0, -1)
+                    dth = _update(q, bias, p, h_acc, z, r * eye3, False)
+                    _rotate(acc_lp_n, dth)  # the low-pass lives in the corrected frame
+            flags[k, 2] = lin_var > 0.25  # more than 0.5 m/s² of linear acceleration
+            if at_rest:
+                yb = np.array([w_raw[0] - bias[0], w_raw[1] - bias[1], w_raw[2] - bias[2]])
+                _update(q, bias, p, h_rest, yb, par[P_GYR] ** 2 * eye3, False)  # the gyro reads its bias
+            if has_mag[k]:
+                flags[k, 3] = _mag(par, sc, q, bias, p, tk, mag[k])
+        j = euler_j(q)
+        out_cov[k] = _mm(_mm(j, p[:3, :3].copy()), j.T.copy())
+        out_q[k] = q
+        out_bias[k] = bias
+        for i in range(3):
+            out_bsig[k, i] = math.sqrt(max(p[3 + i, 3 + i], 0.0))
+        finite = True
+        for i in range(4):
+            if not math.isfinite(q[i]):
+                finite = False
+        for i in range(6):
+            if not math.isfinite(p[i, i]):
+                finite = False
+        if not finite:
+            _reset(sc, q, bias, p, False)
+            flags[k, 1] = True
