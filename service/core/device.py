@@ -424,13 +424,7 @@ class Device:
         else:
             guard = np.zeros(n, dtype=bool)
         ok &= ~guard
-        # walk the rows so that aligned_at is exact to the sample; the batch reports the last
-        status = self.status
-        for r, a, g, i, tk in zip(out.restarted.tolist(), ok.tolist(), guard.tolist(), out.initializing.tolist(), t.tolist(), strict=True):
-            status = self._row_status(r, a, g, i, tk)
-        if out.restarted.any():
-            status = "degraded"  # the batch that held the gap or the failure says so, whatever follows
-        self.status = status
+        status = self._batch_status(out.restarted, ok, guard, out.initializing, t)
 
         if out.at_rest is not None:
             at_rest = out.at_rest
@@ -471,19 +465,32 @@ class Device:
         }
         return att
 
-    def _row_status(self, restarted: bool, ok: bool, guard: bool, initializing: bool, t: float) -> str:
-        if restarted:
+    def _batch_status(self, restarted: NDArray[np.bool_], ok: NDArray[np.bool_], guard: NDArray[np.bool_], initializing: NDArray[np.bool_], t: FloatArray) -> str:
+        """Status at the batch's last row; ``aligned_at`` exact to the sample.
+
+        Row by row the rule is: a restart (gap, failure) latches ``degraded``, a row meeting the
+        thresholds clears the latch and is ``aligned``; |pitch| beyond the guard is ``degraded``;
+        otherwise the latch, else ``initializing``/``aligning``. The batch that held a restart
+        reports ``degraded`` whatever follows in it.
+        """
+        if self.aligned_at is None and ok.any():
+            self.aligned_at = float(t[int(np.argmax(ok))])
+        last_restart = int(np.flatnonzero(restarted)[-1]) if restarted.any() else -1
+        last_ok = int(np.flatnonzero(ok)[-1]) if ok.any() else -1
+        if last_ok >= 0 and last_ok >= last_restart:
+            self.degraded_latched = False  # a row can hold both: the restart comes first
+        elif last_restart >= 0:
             self.degraded_latched = True
-        if guard:
-            return "degraded"
-        if ok:
-            self.degraded_latched = False
-            if self.aligned_at is None:
-                self.aligned_at = t
-            return "aligned"
-        if self.degraded_latched:
-            return "degraded"
-        return "initializing" if initializing else "aligning"
+        if restarted.any() or guard[-1]:
+            status = "degraded"
+        elif ok[-1]:
+            status = "aligned"
+        elif self.degraded_latched:
+            status = "degraded"
+        else:
+            status = "initializing" if initializing[-1] else "aligning"
+        self.status = status
+        return status
 
     @staticmethod
     def _flags(mag_calibrated: bool, mag_used: bool, at_rest: bool, accel_disturbed: bool, mag_disturbed: bool = False) -> dict[str, bool]:

@@ -50,7 +50,6 @@ from numpy.typing import NDArray
 
 from service.core import mekf_kernel as kernel
 from service.core.paper_filter import BatchOutput
-from service.core.rotations import quat_to_euler
 
 FloatArray = NDArray[np.float64]
 GRAVITY_M_S2 = 9.80665
@@ -176,6 +175,7 @@ class Mekf:
             has_mag = np.all(np.isfinite(mag_frd_uT), axis=1)
             mag = np.ascontiguousarray(np.where(has_mag[:, None], mag_frd_uT, 0.0), dtype=np.float64)
         out_q = np.empty((n, 4))
+        out_rpy = np.empty((n, 3))
         out_cov = np.empty((n, 3, 3))
         out_bias = np.empty((n, 3))
         out_bsig = np.empty((n, 3))
@@ -195,21 +195,22 @@ class Mekf:
             mag,
             has_mag,
             out_q,
+            out_rpy,
             out_cov,
             out_bias,
             out_bsig,
             flags,
         )
         return BatchOutput(
-            rpy_rad=quat_to_euler(out_q),
-            var_rad2=np.stack([out_cov[:, 0, 0], out_cov[:, 1, 1], out_cov[:, 2, 2]], axis=1),
+            rpy_rad=out_rpy,
+            var_rad2=np.diagonal(out_cov, axis1=1, axis2=2).copy(),
             bias_rad_s=out_bias,
             bias_sigma_rad_s=out_bsig,
             initializing=flags[:, 0].copy(),
             restarted=flags[:, 1].copy(),
             accel_disturbed=flags[:, 2].copy(),
             mag_used=flags[:, 3].copy(),
-            q=np.where(out_q[:, :1] < 0.0, -out_q, out_q),
+            q=out_q,
             cov_rad2=out_cov,
             at_rest=s.at_rest,
             mag_disturbed=s.mag_disturbed,

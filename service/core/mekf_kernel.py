@@ -355,6 +355,7 @@ def run_batch(
     mag: np.ndarray,
     has_mag: np.ndarray,
     out_q: np.ndarray,
+    out_rpy: np.ndarray,
     out_cov: np.ndarray,
     out_bias: np.ndarray,
     out_bsig: np.ndarray,
@@ -460,7 +461,13 @@ def run_batch(
                 flags[k, 3] = _mag(par, sc, q, bias, p, tk, mag[k])
         j = euler_j(q)
         out_cov[k] = _mm(_mm(j, p[:3, :3].copy()), j.T.copy())
-        out_q[k] = q
+        sign = -1.0 if q[0] < 0.0 else 1.0  # w >= 0 on the wire
+        for i in range(4):
+            out_q[k, i] = sign * q[i]
+        w, x, y, z = q[0], q[1], q[2], q[3]
+        out_rpy[k, 0] = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+        out_rpy[k, 1] = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+        out_rpy[k, 2] = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
         out_bias[k] = bias
         for i in range(3):
             out_bsig[k, i] = math.sqrt(max(p[3 + i, 3 + i], 0.0))
