@@ -14,6 +14,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.core.device import AlignmentThresholds, CalibrationGates, DeviceDefaults
+from service.core.mekf import MekfParams
 from service.core.paper_filter import PaperFilterParams
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
@@ -31,7 +32,11 @@ def default_instance() -> str:
 
 
 class FilterSettings(BaseModel):
-    """Filter defaults (DeviceInfo noise hints override the three noise values per device)."""
+    """Filter defaults (DeviceInfo noise hints override the three noise values per device).
+
+    The noise values and ``max_gap_s`` apply to every estimator; the others are the ``paper``
+    estimator's (``mekf`` keeps the defaults of ``MekfParams``).
+    """
 
     model_config = ConfigDict(extra="forbid")
     default_filter: Literal["paper", "mekf"] = "paper"
@@ -112,6 +117,9 @@ class ServiceSettings(BaseModel):
                 accel_disturbance_m_s2=f.accel_disturbance_m_s2,
                 max_gap_s=f.max_gap_s,
             ),
+            # the sensor noise and the gap are the device's, whichever estimator runs; the rest
+            # of mekf's settings are its own defaults (service.core.mekf.MekfParams)
+            mekf_params=MekfParams(acc_noise_m_s2=f.acc_noise_m_s2, gyr_noise_rad_s=f.gyr_noise_rad_s, mag_noise_uT=f.mag_noise_uT, max_gap_s=f.max_gap_s),
             thresholds=AlignmentThresholds(
                 roll_pitch_sigma_deg=f.aligned_roll_pitch_sigma_deg,
                 yaw_sigma_deg=f.aligned_yaw_sigma_deg,
