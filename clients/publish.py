@@ -12,7 +12,7 @@ import numpy as np
 import zenoh
 from numpy.typing import NDArray
 
-from clients.simulation import SimulatedPhone, simulate
+from clients.simulation import SimulatedPhone, script_attitude, simulate
 from schemas.codec import ENCODING, encode
 
 FloatArray = NDArray[np.float64]
@@ -123,6 +123,8 @@ def run_simulated_fleet(
     pubs = [session.declare_publisher(f"{prefix}/{n}/raw", encoding=_ENC, congestion_control=zenoh.CongestionControl.BLOCK) for n in names]
     for name, ph in zip(names, phones, strict=True):
         session.put(f"{prefix}/{name}/info", encode(device_info(ph)), encoding=_ENC)
+    # each phone lies differently on its table: its own base attitude
+    attitudes = [script_attitude(script, step_time_s, (3.0 * i, 2.0 - 1.5 * i, 25.0 + 47.0 * i)) for i in range(devices)]
     seqs = [0] * devices
     chunk_s = 2.0
     wall0 = time.monotonic()
@@ -130,7 +132,7 @@ def run_simulated_fleet(
     try:
         while not stop.is_set() and (duration_s is None or t_chunk < duration_s):
             length = chunk_s if duration_s is None else min(chunk_s, duration_s - t_chunk)
-            recs = [simulate(ph, length, script, seed=i * 7919 + int(t_chunk * 10), t0_s=t_chunk, step_time_s=step_time_s) for i, ph in enumerate(phones)]
+            recs = [simulate(ph, length, script, seed=i * 7919 + int(t_chunk * 10), t0_s=t_chunk, attitude=attitudes[i]) for i, ph in enumerate(phones)]
             n = len(recs[0].t_s)
             for start in range(0, n, batch_size):
                 if stop.is_set():
