@@ -115,27 +115,32 @@ def test_broad_regression(trial: str) -> None:
 
 @pytest.mark.skipif(not BROAD.exists(), reason="../shared/data is not beside the project")
 def test_broad_32_magnet_is_flagged_and_handling_lowers_the_heading_error() -> None:
-    """BROAD trial 32 (a magnet 1 cm from the sensor): the disturbance is flagged for a good part
-    of the run, and the heading error while flagged is lower than the same run's with the
-    disturbance handling off (limits so wide that nothing is ever flagged)."""
+    """BROAD trial 32 (a magnet 1 cm from the sensor) through a device with automatic calibration
+    on: the disturbance is flagged for a good part of the run, and the heading error while
+    flagged is lower than the same run's with the disturbance handling off (limits so wide that
+    nothing is ever flagged)."""
     from benchmarks.accuracy import load_trials, to_enu_sensor
-    from service.core.rotations import FRD_FROM_FRAME
 
     (t,) = [x for x in load_trials(Path(DATA), quick=False) if x.name.startswith("32")]
-    m = FRD_FROM_FRAME[t.log.frame]
+    log = t.log
     heading: dict[str, np.ndarray] = {}
-    flagged = np.zeros(len(t.log.t_s), dtype=bool)
+    flagged = np.zeros(len(log.t_s), dtype=bool)
     for label, params in (("on", MekfParams()), ("off", MekfParams(mag_norm_limit=1e9, mag_dip_limit_rad=1e9))):
-        f = Mekf(params)
+        defaults = DeviceDefaults(mekf_params=params)
+        defaults.filter = "mekf"
+        dev = Device("broad32", defaults)
+        dev.auto = True
         qs = []
-        for start in range(0, len(t.log.t_s), 50):
+        for i, start in enumerate(range(0, len(log.t_s), 50)):
             sl = slice(start, start + 50)
-            out = f.process(t.log.t_s[sl], t.log.acc_m_s2[sl] @ m.T, t.log.gyr_rad_s[sl] @ m.T, t.log.mag_uT[sl] @ m.T)
-            assert out.q is not None
-            qs.append(out.q)
+            att = dev.process(RawBatch(v=1, seq=i, t=log.t_s[sl], acc=log.acc_m_s2[sl], gyr=log.gyr_rad_s[sl], mag=log.mag_uT[sl], frame=log.frame))
+            qs.append(np.asarray(att["q"]))
             if label == "on":
-                flagged[sl] = out.mag_disturbed
-        e = quat_multiply(to_enu_sensor(np.concatenate(qs), t.log.frame), quat_conjugate(t.truth_q))
+                flagged[sl] = att["flags"]["mag_disturbed"]
+            if dev.pending_auto is not None:  # what the service would store
+                dev.set_calibration(StoredCalibration(dev.pending_auto, dev.revision + 1, 0.0, "auto"), dev.revision + 1)
+                dev.pending_auto = None
+        e = quat_multiply(to_enu_sensor(np.concatenate(qs), log.frame), quat_conjugate(t.truth_q))
         heading[label] = np.degrees(2 * np.arctan2(np.abs(e[:, 3]), np.abs(e[:, 0])))
     use = flagged & np.isfinite(heading["on"])
     assert use.mean() > 0.2
