@@ -28,7 +28,7 @@ from schemas.errors import ProtocolError
 from schemas.messages import CalibrationCommand, DeviceInfo, RawBatch, valid_device
 from service import __version__
 from service.core.calibration import MagCalibration
-from service.core.device import Device, StoredCalibration, calibration_record, fit_and_gate
+from service.core.device import FILTERS, Device, StoredCalibration, calibration_record, fit_and_gate, make_filter
 from service.settings import ServiceSettings
 from service.store import CalibrationStore
 from service.zenoh_config import make_config
@@ -38,10 +38,11 @@ _ENC = zenoh.Encoding(ENCODING)
 
 
 def _warm_up_kernels() -> None:
-    from service.core.mekf import Mekf
-
-    f = Mekf()
-    f.process(np.array([0.0, 0.01]), np.array([[0.0, 0.0, -9.81]] * 2), np.zeros((2, 3)), np.array([[20.0, 0.0, 40.0]] * 2))
+    """Compile (first run on a machine) or load the numba kernels of both estimators."""
+    t = np.array([0.0, 0.01])
+    acc, gyr, mag = np.array([[0.0, 0.0, -9.81]] * 2), np.zeros((2, 3)), np.array([[20.0, 0.0, 40.0]] * 2)
+    for name in FILTERS:
+        make_filter(name).process(t, acc, gyr, mag)
 
 
 class _RateLimiter:

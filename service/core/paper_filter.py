@@ -14,6 +14,8 @@ so the 6-state filter is *exactly* three independent 2-state filters (angle_i, d
     P = (I - KH) P⁻ (I - KH)ᵀ + K R Kᵀ       (Joseph form)
 
 and we run the recursion that way: the same numbers as the 6×6 matrices, without the zeros.
+The recursion is compiled with numba (``paper_kernel``, its only implementation); this module
+prepares the measurements for a whole batch at once and holds the settings and the state.
 
 Departures from the print, each deliberate:
 - eq. 14 feeds ``u = (-g_y, -g_x, -g_z)`` for the paper's phone axes. In body FRD the
@@ -46,11 +48,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from service.core import paper_kernel as kernel
 from service.core.measurements import heading_from_mag, level_components, tilt_from_accel, tilt_sigma_rad
 
 FloatArray = NDArray[np.float64]
 GRAVITY_M_S2 = 9.80665
-TWO_PI = 2.0 * math.pi
 
 
 @dataclass
@@ -86,23 +88,28 @@ class PaperFilterParams:
 
 @dataclass
 class PaperFilterState:
-    """Snapshot of the three 2-state filters; lists of 3 floats, axis order (roll, pitch, yaw)."""
+    """Snapshot of the three 2-state filters: the vector ``x`` laid out as ``paper_kernel``
+    documents it, and the magnetic references (field strength µT, dip rad; None: not yet)."""
 
-    angle: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    drift: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    p00: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    p01: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    p11: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    tilt_initialised: bool = False
-    yaw_initialised: bool = False
-    init_done: bool = False
-    init_start_t: float = 0.0
-    init_n: int = 0
-    init_sum: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    init_sumsq: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    last_t: float | None = None
+    x: FloatArray = field(default_factory=lambda: _fresh_vector())
     mag_ref_norm: float | None = None
     mag_ref_dip: float | None = None
+
+    @property
+    def angle(self) -> FloatArray:
+        """(roll, pitch, yaw), rad."""
+        return self.x[kernel.ANGLE : kernel.ANGLE + 3]
+
+    @property
+    def drift(self) -> FloatArray:
+        """Gyro drifts, rad/s, FRD."""
+        return self.x[kernel.DRIFT : kernel.DRIFT + 3]
+
+
+def _fresh_vector() -> FloatArray:
+    x = np.zeros(kernel.N_STATE)
+    x[kernel.LAST_T] = math.nan
+    return x
 
 
 @dataclass
@@ -129,13 +136,6 @@ class BatchOutput:
     mag_disturbed: bool = False
 
 
-def _wrap(a: float) -> float:
-    a = math.fmod(a + math.pi, TWO_PI)
-    if a <= 0.0:
-        a += TWO_PI
-    return a - math.pi
-
-
 class PaperFilter:
     """The paper's filter over whole batches; see the module docstring for the equations."""
 
@@ -148,12 +148,7 @@ class PaperFilter:
 
     def reset(self, keep_drift: bool = False) -> None:
         """Forget the attitude; with ``keep_drift`` keep the drift estimate and its variance."""
-        old = self.state
-        self.state = PaperFilterState(mag_ref_norm=old.mag_ref_norm, mag_ref_dip=old.mag_ref_dip)
-        if keep_drift and old.init_done:
-            self.state.drift = list(old.drift)
-            self.state.p11 = list(old.p11)
-            self.state.init_done = True
+        kernel.reset(self.state.x, keep_drift)
 
     def process(
         self,
@@ -214,88 +209,28 @@ class PaperFilter:
         out_var = np.empty((n, 3))
         out_bias = np.empty((n, 3))
         out_bvar = np.empty((n, 3))
-        initializing = np.zeros(n, dtype=bool)
-        restarted = np.zeros(n, dtype=bool)
-
-        s = self.state
-        ang, dr, p00, p01, p11 = s.angle, s.drift, s.p00, s.p01, s.p11
-        q_ang_per_dt2 = p.gyr_noise_rad_s**2
-        q_b_per_dt = p.bias_random_walk_rad_s2**2
-        t_list = t_s.tolist()
-        gyr = gyr_frd_rad_s.tolist()
-        roll_l, pitch_l, yaw_l = roll_m.tolist(), pitch_m.tolist(), yaw_m.tolist()
-        vr_l, vp_l, vy_l = var_tilt[0].tolist(), var_tilt[1].tolist(), var_yaw_m.tolist()
-        dist_l = disturbed.tolist()
-        mag_l = use_mag.tolist()
-
-        for k in range(n):
-            tk = t_list[k]
-            g = gyr[k]
-            dt = 0.0 if s.last_t is None else tk - s.last_t
-            if dt > p.max_gap_s:
-                # the gyro cannot bridge a gap: start the angles again, keep the drifts
-                self.reset(keep_drift=True)
-                s = self.state
-                ang, dr, p00, p01, p11 = s.angle, s.drift, s.p00, s.p01, s.p11
-                restarted[k] = True
-                dt = 0.0
-            s.last_t = tk
-
-            if not s.tilt_initialised:
-                if not dist_l[k]:
-                    # eq. 11 initial state from the first measurement; P0 = its variance
-                    ang[0], ang[1] = roll_l[k], pitch_l[k]
-                    p00[0], p00[1] = vr_l[k], vp_l[k]
-                    p01[0] = p01[1] = 0.0
-                    p00[2] = math.pi**2  # yaw unknown until the magnetometer speaks
-                    p01[2] = 0.0
-                    if not s.init_done:
-                        p11[0] = p11[1] = p11[2] = p.bias_prior_rad_s**2
-                        s.init_start_t = tk
-                    s.tilt_initialised = True
-            else:
-                # prediction (eq. 12-14), the three 2-state filters
-                dt2 = dt * dt
-                for i in range(3):
-                    ang[i] += dt * (g[i] - dr[i])
-                    p00[i] = p00[i] - 2.0 * dt * p01[i] + dt2 * p11[i] + q_ang_per_dt2 * dt2
-                    p01[i] = p01[i] - dt * p11[i]
-                    p11[i] = p11[i] + q_b_per_dt * dt
-                ang[2] = _wrap(ang[2])
-                if not dist_l[k]:
-                    self._update_angle(0, roll_l[k], vr_l[k], wrap=False)
-                    self._update_angle(1, pitch_l[k], vp_l[k], wrap=False)
-
-            if mag_l[k] and s.tilt_initialised:
-                if not s.yaw_initialised:
-                    ang[2] = yaw_l[k]
-                    p00[2] = vy_l[k]
-                    p01[2] = 0.0
-                    s.yaw_initialised = True
-                else:
-                    self._update_angle(2, yaw_l[k], vy_l[k], wrap=True)
-
-            if s.tilt_initialised and not s.init_done:
-                for i in range(3):
-                    s.init_sum[i] += g[i]
-                    s.init_sumsq[i] += g[i] * g[i]
-                s.init_n += 1
-                if tk - s.init_start_t >= p.init_window_s:
-                    self._finish_init()
-                initializing[k] = not s.init_done
-
-            out_rpy[k] = ang
-            out_var[k] = p00
-            out_bias[k] = dr
-            out_bvar[k] = p11
-            if not (math.isfinite(ang[0] + ang[1] + ang[2]) and math.isfinite(p00[0] + p00[1] + p00[2])):
-                # numerical failure: start again from the next sample, keep nothing
-                self.reset(keep_drift=False)
-                s = self.state
-                ang, dr, p00, p01, p11 = s.angle, s.drift, s.p00, s.p01, s.p11
-                s.last_t = tk
-                restarted[k] = True
-
+        flags = np.zeros((n, 2), dtype=np.bool_)
+        par = np.array([p.gyr_noise_rad_s, p.bias_random_walk_rad_s2, p.bias_prior_rad_s, p.init_window_s, p.rest_gyro_std_rad_s, p.max_gap_s])
+        kernel.run_batch(
+            par,
+            self.state.x,
+            np.ascontiguousarray(t_s, dtype=np.float64),
+            np.ascontiguousarray(gyr_frd_rad_s, dtype=np.float64),
+            roll_m,
+            pitch_m,
+            np.ascontiguousarray(yaw_m, dtype=np.float64),
+            np.ascontiguousarray(var_tilt[0], dtype=np.float64),
+            np.ascontiguousarray(var_tilt[1], dtype=np.float64),
+            np.ascontiguousarray(var_yaw_m, dtype=np.float64),
+            disturbed,
+            use_mag,
+            out_rpy,
+            out_var,
+            out_bias,
+            out_bvar,
+            flags,
+        )
+        initializing, restarted = flags[:, 0].copy(), flags[:, 1].copy()
         return BatchOutput(
             rpy_rad=out_rpy,
             var_rad2=out_var,
@@ -307,53 +242,3 @@ class PaperFilter:
             mag_used=use_mag,
             mag_disturbed=self.mag_disturbed,
         )
-
-    def _update_angle(self, i: int, z: float, r: float, wrap: bool) -> None:
-        """Measurement of angle i (H = [1, 0], eq. 17) with variance r."""
-        s = self.state
-        p00, p01, p11 = s.p00[i], s.p01[i], s.p11[i]
-        innov = z - s.angle[i]  # y = z - H x⁻
-        if wrap:
-            innov = _wrap(innov)
-        sk = p00 + r  # S = H P⁻ Hᵀ + R
-        k0, k1 = p00 / sk, p01 / sk  # K = P⁻ Hᵀ S⁻¹
-        s.angle[i] += k0 * innov  # x = x⁻ + K y
-        s.drift[i] += k1 * innov
-        if wrap:
-            s.angle[i] = _wrap(s.angle[i])
-        # P = (I-KH) P⁻ (I-KH)ᵀ + K R Kᵀ, I-KH = [[1-k0, 0], [-k1, 1]]
-        a = 1.0 - k0
-        s.p00[i] = a * a * p00 + k0 * k0 * r
-        s.p01[i] = a * (p01 - k1 * p00) + k0 * k1 * r
-        s.p11[i] = k1 * k1 * p00 - 2.0 * k1 * p01 + p11 + k1 * k1 * r
-
-    def _update_drift(self, i: int, z: float, r: float) -> None:
-        """Measurement of drift i (H = [0, 1]) with variance r: the stationary-gyro mean."""
-        s = self.state
-        p00, p01, p11 = s.p00[i], s.p01[i], s.p11[i]
-        innov = z - s.drift[i]
-        sk = p11 + r
-        k0, k1 = p01 / sk, p11 / sk
-        s.angle[i] += k0 * innov
-        s.drift[i] += k1 * innov
-        if i == 2:
-            s.angle[i] = _wrap(s.angle[i])
-        # P = (I-KH) P⁻ (I-KH)ᵀ + K R Kᵀ, I-KH = [[1, -k0], [0, 1-k1]]
-        b = 1.0 - k1
-        s.p00[i] = p00 - 2.0 * k0 * p01 + k0 * k0 * p11 + k0 * k0 * r
-        s.p01[i] = b * (p01 - k0 * p11) + k0 * k1 * r
-        s.p11[i] = b * b * p11 + k1 * k1 * r
-
-    def _finish_init(self) -> None:
-        s, p = self.state, self.params
-        n = max(s.init_n, 1)
-        means = [v / n for v in s.init_sum]
-        variances = [max(s.init_sumsq[i] / n - means[i] ** 2, 0.0) for i in range(3)]
-        if n >= 2 and max(variances) <= p.rest_gyro_std_rad_s**2:
-            for i in range(3):
-                # variance of a mean of n samples; never below the stated gyro noise
-                r = max(variances[i], p.gyr_noise_rad_s**2) / n
-                self._update_drift(i, means[i], r)
-        # Not at rest: no stationary estimate; the drifts keep their prior and the filter
-        # learns them from the angle measurements as it runs (slower to align).
-        s.init_done = True
