@@ -39,7 +39,7 @@ class FilterSettings(BaseModel):
     """
 
     model_config = ConfigDict(extra="forbid")
-    default_filter: Literal["paper", "mekf"] = "paper"
+    default_filter: Literal["paper", "mekf"] = "mekf"
     default_frame: Literal["FRD", "FLU", "RFU"] = "RFU"
     acc_noise_m_s2: float = Field(0.02, gt=0)
     gyr_noise_rad_s: float = Field(0.005, gt=0)

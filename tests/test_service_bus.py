@@ -52,7 +52,8 @@ def test_three_devices_stream_at_once_and_each_gets_every_row(service: ServicePr
         assert np.allclose(np.concatenate([m["t"] for m in msgs]), rec.t_s)
         for m in msgs:
             AttitudeBatch.model_validate(m)
-        assert msgs[-1]["filter"] == "paper" and msgs[0]["status"] == "initializing"
+        assert msgs[-1]["filter"] == "mekf"  # the service default
+        assert msgs[0]["status"] in ("initializing", "aligning") and msgs[-1]["status"] in ("aligning", "aligned")
     att.close()
     states = get_replies(client, "imu/*/state")
     assert sorted(k for k, ok, _ in states if ok) == [f"imu/phone{i}/state" for i in range(3)]
