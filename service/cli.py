@@ -211,14 +211,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--acc-noise-m-s2", dest="acc_noise_m_s2", type=float, default=None, help="default accelerometer noise, 1-σ per sample, m/s²")
     p.add_argument("--gyr-noise-rad-s", dest="gyr_noise_rad_s", type=float, default=None, help="default gyroscope noise, 1-σ per sample, rad/s")
     p.add_argument("--mag-noise-uT", dest="mag_noise_uT", type=float, default=None, help="default magnetometer noise, 1-σ per sample, µT")
-    p.add_argument("--default-filter", default=None, choices=["paper", "mekf"], help="estimator for devices that do not choose (default mekf, the quaternion error-state filter; paper is the paper's 6-state filter)")
+    p.add_argument(
+        "--default-filter", default=None, choices=["paper", "mekf"], help="estimator for devices that do not choose (default mekf, the quaternion error-state filter; paper: the paper's filter)"
+    )
     p.add_argument("--default-frame", default=None, choices=["FRD", "FLU", "RFU"], help="body frame when neither batch nor DeviceInfo says (default RFU)")
     p.add_argument("--max-gap-s", type=float, default=None, help="time gap that degrades and re-initialises, s (default 0.5)")
     p.add_argument("--init-window-s", type=float, default=None, help="initial stationary gyro-drift window, s (default 0.5)")
     p.add_argument("--auto-calibration", action="store_true", default=None, help="automatic magnetometer calibration for every device (default off; DeviceInfo auto_calibration per device)")
     p.add_argument("--simulate", type=int, default=0, metavar="N", help="also run N simulated phones in this process and print their attitude once a second")
     p.add_argument("--simulate-rate", type=float, default=100.0, metavar="HZ", help="rate of the simulated phones (default 100 Hz)")
-    p.add_argument("--simulate-script", default="wave", help="motion of the simulated phones: static, pitch_step, yaw_step, tumble, wave (default wave)")
+    p.add_argument("--simulate-script", default="static", help="motion of the simulated phones: static (they align), pitch_step, yaw_step, tumble, wave (default static)")
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("simulate", help="stream simulated phones", description="Stream N simulated phone-like devices as RawBatches.")
