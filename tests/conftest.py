@@ -22,6 +22,15 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels() -> None:
+    """Compile the numba kernels once (on a fresh machine that takes ≈15 s); the compiled code is
+    cached beside the sources, so every service subprocess of the run loads it at once."""
+    from service.bus import _warm_up_kernels
+
+    _warm_up_kernels()
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that nothing listens on right now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

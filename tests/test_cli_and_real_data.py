@@ -36,10 +36,13 @@ def test_simulate_watch_query_calibrate_through_the_cli(service: ServiceProcess)
     ep = service.endpoint
     sim = run_cli("simulate", "--connect", ep, "--devices", "2", "--rate", "100", "--duration", "2", "--script", "static")
     assert sim.returncode == 0, sim.stderr
-    res = run_cli("query", "state", "--connect", ep)
-    lines = [json.loads(x) for x in res.stdout.splitlines()]
-    assert res.returncode == 0 and sorted(x["device"] for x in lines) == ["sim0", "sim1"]
-    assert all(x["samples"] == 200 for x in lines)
+
+    def both_states() -> list[dict[str, object]] | None:
+        res = run_cli("query", "state", "--connect", ep)
+        lines = [json.loads(x) for x in res.stdout.splitlines()] if res.returncode == 0 else []
+        return lines if sorted(str(x["device"]) for x in lines) == ["sim0", "sim1"] and all(x["samples"] == 200 for x in lines) else None
+
+    assert wait_for(both_states, 60, interval_s=0.5, what="both simulated devices in the state replies")
     status = json.loads(run_cli("query", "status", "test", "--devices", "--connect", ep).stdout)
     assert status["instance"] == "test" and set(status["per_device"]) == {"sim0", "sim1"}
     res = run_cli("calibrate", "sim0", "start", "--connect", ep)
