@@ -28,6 +28,19 @@ DISTORTIONS = {
 }
 
 
+def print_rows(name: str, raw: np.ndarray, offset: np.ndarray, expected: np.ndarray | None) -> None:
+    """One row per fit model of ``raw`` against a known offset (and soft-iron matrix, if known)."""
+    chosen = fit_model_name(fit_best(raw)[0])
+    for model in FIT_MODELS:
+        cal = fit_model(raw, model)
+        fe = cal.residual_uT / cal.field_uT
+        matrix = f"{100 * np.abs(cal.soft_iron - expected).max():12.2f}" if expected is not None else f"{'n/a':>12s}"
+        print(
+            f"{name:28s} {model:10s} {'yes' if model == chosen else '':6s} {np.abs(cal.hard_iron_uT - offset).max():13.3f} "
+            f"{matrix} {cal.residual_uT:11.3f} {100 * fe:9.2f} {cal.coverage:8.2f} {accuracy_level(fe, cal.coverage):8d}"
+        )
+
+
 def main() -> None:
     rng = np.random.default_rng(11)
     offset = np.array([20.0, -35.0, 12.0])
@@ -36,28 +49,11 @@ def main() -> None:
         d = rng.normal(size=(600, 3))
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         raw = (48.0 * d) @ np.linalg.inv(distortion).T + offset + rng.normal(0.0, 0.3, (600, 3))
-        expected = distortion / np.cbrt(np.linalg.det(distortion))
-        chosen = fit_model_name(fit_best(raw)[0])
-        for model in FIT_MODELS:
-            cal = fit_model(raw, model)
-            fe = cal.residual_uT / cal.field_uT
-            print(
-                f"{name:28s} {model:10s} {'yes' if model == chosen else '':6s} {np.abs(cal.hard_iron_uT - offset).max():13.3f} "
-                f"{100 * np.abs(cal.soft_iron - expected).max():12.2f} {cal.residual_uT:11.3f} {100 * fe:9.2f} {cal.coverage:8.2f} {accuracy_level(fe, cal.coverage):8d}"
-            )
+        print_rows(name, raw, offset, distortion / np.cbrt(np.linalg.det(distortion)))
     folder = ROOT.parent / "shared" / "data" / "tyrex" / "calib_mag_Nexus5_d1"
     if folder.exists():
         rec = load_recording(folder)
-        mag = rec.mag_uT[np.isfinite(rec.mag_uT[:, 0])]
-        android = android_mag_bias_uT(folder)[-1]
-        chosen = fit_model_name(fit_best(mag)[0])
-        for model in FIT_MODELS:
-            cal = fit_model(mag, model)
-            fe = cal.residual_uT / cal.field_uT
-            print(
-                f"{'tyrex Nexus 5 (vs Android)':28s} {model:10s} {'yes' if model == chosen else '':6s} {np.abs(cal.hard_iron_uT - android).max():13.3f} "
-                f"{'n/a':>12s} {cal.residual_uT:11.3f} {100 * fe:9.2f} {cal.coverage:8.2f} {accuracy_level(fe, cal.coverage):8d}"
-            )
+        print_rows("tyrex Nexus 5 (vs Android)", rec.mag_uT[np.isfinite(rec.mag_uT[:, 0])], android_mag_bias_uT(folder)[-1], None)
 
 
 if __name__ == "__main__":

@@ -83,6 +83,8 @@ class AlignerService:
         self._publishers: dict[str, Any] = {}
         self._snap_state: dict[str, dict[str, Any]] = {}
         self._snap_calib: dict[str, dict[str, Any]] = {}
+        self._snap_calib_t: dict[str, float] = {}
+        self._calib_dirty: set[str] = set()
         self._diag_limit = _RateLimiter(settings.diagnostics_per_s, max(settings.diagnostics_per_s, 5.0))
         self.started_mono = time.monotonic()
         self.counters = {"samples_in": 0, "batches_in": 0, "batches_rejected": 0, "batches_dropped": 0}
@@ -288,6 +290,9 @@ class AlignerService:
     # ----- worker --------------------------------------------------------------------
     def _run(self) -> None:
         while True:
+            if self._calib_dirty and not self._batches:
+                for name in list(self._calib_dirty):
+                    self._refresh_calib(name)
             with self._cv:
                 if not self._commands and not self._batches and not self._stop.is_set():
                     self._cv.wait(0.25)
@@ -309,6 +314,11 @@ class AlignerService:
                     self._handle_batch(*batch)
             except Exception:  # the worker must survive anything; the failure is logged
                 log.exception("internal error while handling %s", command[0] if command else "a batch")
+
+    def _refresh_calib(self, name: str) -> None:
+        self._snap_calib[name] = self.devices[name].record()
+        self._snap_calib_t[name] = time.monotonic()
+        self._calib_dirty.discard(name)
 
     def _device(self, name: str, log_new: bool = True) -> Device:
         dev = self.devices.get(name)
@@ -370,8 +380,12 @@ class AlignerService:
             self._store(dev, cal, "auto")
             log.info("device %s: automatic calibration stored as revision %d (residual %.2f µT, coverage %.2f)", name, dev.revision, cal.residual_uT, cal.coverage)
         self._snap_state[name] = dev.state()
-        if dev.collect is not None or dev.auto:
-            self._snap_calib[name] = dev.record()
+        if dev.collect is not None:
+            # collecting progress needs a provisional fit of everything collected: refreshed at
+            # most twice a second under load, and whenever the worker runs out of work
+            self._calib_dirty.add(name)
+            if now - self._snap_calib_t.get(name, 0.0) >= 0.5:
+                self._refresh_calib(name)
 
     def _handle_command(self, kind: str, arg: Any) -> None:
         if kind == "info":

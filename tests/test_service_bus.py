@@ -87,8 +87,9 @@ def test_calibration_on_a_rotating_device_survives_kill_9(tmp_path: Path) -> Non
         n = _stream(session, "tumbler", tumble, batch=50)
         _stream(session, "plain", simulate(simulated_phone(1, 100.0), 1.0, "static", seed=1))
         wait_for(lambda: get_replies(session, "imu/tumbler/state")[0][2]["batches"] == n, 20, what="all tumble batches")
-        progress = get_replies(session, "imu/tumbler/calibration")[0][2]
-        assert progress["status"] == "collecting" and progress["collecting"]["samples"] > 1000 and progress["collecting"]["coverage"] > 0.6
+        # progress is refreshed at most twice a second under load (docs/PROTOCOL_NOTES.md)
+        progress = wait_for(lambda: (r := get_replies(session, "imu/tumbler/calibration")[0][2])["collecting"]["samples"] > 1000 and r, 5, what="collecting progress")
+        assert progress["status"] == "collecting" and progress["collecting"]["coverage"] > 0.6 and progress["collecting"]["empty"] == sorted(progress["collecting"]["empty"])
         ok, rec = _command(session, "tumbler", {"v": 1, "action": "finish"})
         assert ok, rec
         CalibrationRecord.model_validate(rec)
