@@ -14,6 +14,7 @@ and reported to its device as an ``overloaded`` diagnostic.
 from __future__ import annotations
 
 import collections
+import json
 import logging
 import sys
 import threading
@@ -113,9 +114,10 @@ class AlignerService:
         sys.setswitchinterval(0.0005)
         s = self.settings
         if self._session is None:
+            mode = s.mode if s.mode is not None else (None if s.zenoh_config is not None else "router")
             self._session = zenoh.open(
                 make_config(
-                    mode=s.mode,
+                    mode=mode,
                     listen=s.listen if s.listen else None,
                     connect=s.connect if s.connect else None,
                     config_file=s.zenoh_config,
@@ -136,12 +138,24 @@ class AlignerService:
             "imu-aligner %s started: instance=%s mode=%s listen=%s connect=%s store=%s devices_in_store=%d",
             __version__,
             s.instance,
-            s.mode,
+            self._mode_of(),
             s.listen,
             s.connect,
             s.store,
             len(self.devices),
         )
+
+    def _mode_of(self) -> str:
+        """The session's mode as configured (for the start log line)."""
+        s = self.settings
+        if s.mode is not None:
+            return s.mode
+        if s.zenoh_config is not None:
+            try:
+                return str(json.loads(zenoh.Config.from_file(str(s.zenoh_config)).get_json("mode")))
+            except (zenoh.ZError, ValueError):
+                return "from " + str(s.zenoh_config)
+        return "router"
 
     def stop(self) -> None:
         """Undeclare, drain the worker, close the store and the session. Idempotent."""

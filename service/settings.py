@@ -81,7 +81,7 @@ class ServiceSettings(BaseModel):
     """Everything ``imu-aligner serve`` can be told."""
 
     model_config = ConfigDict(extra="forbid")
-    mode: Literal["router", "peer", "client"] = "router"
+    mode: Literal["router", "peer", "client"] | None = None  # None: the zenoh config file's, else router
     listen: list[str] = Field(default_factory=lambda: [DEFAULT_LISTEN])
     connect: list[str] = Field(default_factory=list)
     zenoh_config: Path | None = None

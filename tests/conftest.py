@@ -68,10 +68,12 @@ class ServiceProcess:
         self.store = store or (tmp / "calibrations.sqlite3")
         self.log = tmp / f"serve-{self.port}.log"
         self.extra = extra or []
+        self.extra_listen = True  # False: the aligner listens on nothing of its own (client mode)
         self.proc: subprocess.Popen[bytes] | None = None
 
     def start(self) -> ServiceProcess:
-        cmd = [sys.executable, "-m", "service.cli", "serve", "--listen", self.endpoint, "--store", str(self.store), "--instance", "test", *self.extra]
+        listen = ["--listen", self.endpoint] if self.extra_listen else []
+        cmd = [sys.executable, "-m", "service.cli", "serve", *listen, "--store", str(self.store), "--instance", "test", *self.extra]
         self._log_file = self.log.open("ab")
         self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=self._log_file, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         wait_for(lambda: "started" in self.log.read_text(errors="replace") or self.proc.poll() is not None, 20, what="service start")  # type: ignore[union-attr]

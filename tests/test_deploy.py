@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import zenoh
 
@@ -30,3 +31,38 @@ def test_systemd_unit_runs_serve_with_a_config_file() -> None:
     """The unit starts ``imu-aligner serve`` with a zenoh config, a store in its state directory and restart on failure."""
     unit = (ROOT / "deploy" / "imu-aligner.service").read_text(encoding="utf-8")
     assert "imu-aligner serve --zenoh-config" in unit and "StateDirectory=imu-aligner" in unit and "Restart=on-failure" in unit
+
+
+def test_aligner_behind_a_router_in_client_mode(tmp_path: Path) -> None:
+    """deploy/zenoh-client.json5: the aligner as a client of a router (here a Python session in
+    router mode standing in for zenohd); a sensor, also a client of that router, gets attitude."""
+    import msgpack
+
+    from tests.conftest import ServiceProcess, client_config, free_port, get_replies, wait_for
+
+    port = free_port()
+    router_cfg = zenoh.Config()
+    router_cfg.insert_json5("mode", '"router"')
+    router_cfg.insert_json5("scouting/multicast/enabled", "false")
+    router_cfg.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    router = zenoh.open(router_cfg)
+    svc = ServiceProcess(tmp_path, extra=["--zenoh-config", str(ROOT / "deploy" / "zenoh-client.json5"), "--connect", f"tcp/127.0.0.1:{port}"])
+    svc.endpoint = f"tcp/127.0.0.1:{port}"  # everyone talks to the router, not to the aligner
+    svc.extra_listen = False
+    sensor = None
+    try:
+        svc.start()
+        sensor = zenoh.open(client_config(f"tcp/127.0.0.1:{port}"))
+        wait_for(lambda: get_replies(sensor, "aligner/test/status", timeout_s=1.0), 20, what="the aligner reachable through the router")
+        got: list[bytes] = []
+        sub = sensor.declare_subscriber("imu/behind/attitude", lambda s: got.append(s.payload.to_bytes()))
+        batch = {"v": 1, "seq": 0, "t": [0.0, 0.01], "acc": [[0.0, 0.0, 9.81]] * 2, "gyr": [[0.0, 0.0, 0.0]] * 2}
+        wait_for(lambda: sensor.put("imu/behind/raw", msgpack.packb(batch)) or got, 20, interval_s=0.5, what="attitude through the router")
+        assert msgpack.unpackb(got[0])["device"] == "behind"
+        assert "mode=client" in svc.output()
+        sub.undeclare()
+    finally:
+        if sensor is not None:
+            sensor.close()
+        svc.stop()
+        router.close()
