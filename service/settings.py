@@ -105,21 +105,19 @@ class ServiceSettings(BaseModel):
     def device_defaults(self) -> DeviceDefaults:
         """The core's per-device defaults from these settings."""
         f, c = self.filter, self.calibration
+        sensor = {"acc_noise_m_s2": f.acc_noise_m_s2, "gyr_noise_rad_s": f.gyr_noise_rad_s, "mag_noise_uT": f.mag_noise_uT, "max_gap_s": f.max_gap_s}
         return DeviceDefaults(
             filter_params=PaperFilterParams(
-                acc_noise_m_s2=f.acc_noise_m_s2,
-                gyr_noise_rad_s=f.gyr_noise_rad_s,
-                mag_noise_uT=f.mag_noise_uT,
+                **sensor,
                 bias_prior_rad_s=math.radians(f.bias_prior_deg_s),
                 bias_random_walk_rad_s2=f.bias_random_walk_rad_s2,
                 init_window_s=f.init_window_s,
                 rest_gyro_std_rad_s=f.rest_gyro_std_rad_s,
                 accel_disturbance_m_s2=f.accel_disturbance_m_s2,
-                max_gap_s=f.max_gap_s,
             ),
             # the sensor noise and the gap are the device's, whichever estimator runs; the rest
             # of mekf's settings are its own defaults (service.core.mekf.MekfParams)
-            mekf_params=MekfParams(acc_noise_m_s2=f.acc_noise_m_s2, gyr_noise_rad_s=f.gyr_noise_rad_s, mag_noise_uT=f.mag_noise_uT, max_gap_s=f.max_gap_s),
+            mekf_params=MekfParams(**sensor),
             thresholds=AlignmentThresholds(
                 roll_pitch_sigma_deg=f.aligned_roll_pitch_sigma_deg,
                 yaw_sigma_deg=f.aligned_yaw_sigma_deg,

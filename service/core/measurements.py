@@ -87,8 +87,13 @@ def heading_from_mag(mag_frd_uT: FloatArray, roll_rad: FloatArray, pitch_rad: Fl
     Returns:
         yaw from magnetic north, rad, in (-π, π], shape (N,).
     """
+    return heading_and_horizontal(mag_frd_uT, roll_rad, pitch_rad)[0]
+
+
+def heading_and_horizontal(mag_frd_uT: FloatArray, roll_rad: FloatArray, pitch_rad: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """:func:`heading_from_mag` and the levelled field components (x_h, y_h) it came from, µT."""
     x_h, y_h = level_components(mag_frd_uT, roll_rad, pitch_rad)
-    return np.arctan2(-y_h, x_h)
+    return np.arctan2(-y_h, x_h), x_h, y_h
 
 
 def heading_sigma_rad(mag_frd_uT: FloatArray, roll_rad: FloatArray, pitch_rad: FloatArray, mag_noise_uT: float) -> FloatArray:

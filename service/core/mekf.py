@@ -50,17 +50,17 @@ from numpy.typing import NDArray
 
 from service.core import mekf_kernel as kernel
 from service.core.paper_filter import BatchOutput
+from service.core.params import SensorParams
 
 FloatArray = NDArray[np.float64]
 GRAVITY_M_S2 = 9.80665
 
 
 @dataclass
-class MekfParams:
-    """Settings of the ``mekf`` estimator (1-σ values; rates per sample).
+class MekfParams(SensorParams):
+    """Settings of the ``mekf`` estimator (the sensor noise and limits: ``SensorParams``).
 
     Attributes:
-        acc_noise_m_s2, gyr_noise_rad_s, mag_noise_uT: white sensor noise.
         gyr_scale_error: scale-factor and axis-misalignment error of the gyro, as a fraction of
             the rate (MEMS gyros: 0.5-3 %); it dominates the attitude error in fast motion.
         bias_prior_rad_s: gyro-bias 1-σ before any evidence.
@@ -71,16 +71,10 @@ class MekfParams:
         acc_release_s: release time of the linear-acceleration evidence, s.
         mag_heading_sys_rad, mag_tau_s: slowly varying heading error of the (calibrated)
             magnetometer and its correlation time.
-        mag_norm_limit, mag_dip_limit_rad: disturbance limits on field strength (fraction of
-            the reference) and dip angle.
         mag_new_field_s: a steady new field becomes the reference after this long, s.
         rest_gyr_rad_s, rest_acc_m_s2, rest_rate_rad_s, rest_min_s, rest_tau_s: rest detection.
-        max_gap_s: a gap between samples longer than this re-initialises the attitude, s.
     """
 
-    acc_noise_m_s2: float = 0.02
-    gyr_noise_rad_s: float = 0.005
-    mag_noise_uT: float = 0.5
     gyr_scale_error: float = 0.02
     bias_prior_rad_s: float = math.radians(5.0)
     bias_random_walk_rad_s2: float = 2e-5
@@ -89,15 +83,12 @@ class MekfParams:
     acc_release_s: float = 1.0
     mag_heading_sys_rad: float = math.radians(1.0)
     mag_tau_s: float = 10.0
-    mag_norm_limit: float = 0.12
-    mag_dip_limit_rad: float = math.radians(8.0)
     mag_new_field_s: float = 20.0
     rest_gyr_rad_s: float = math.radians(2.0)
     rest_acc_m_s2: float = 0.5
     rest_rate_rad_s: float = math.radians(0.3)
     rest_min_s: float = 0.5
     rest_tau_s: float = 0.25
-    max_gap_s: float = 0.5
 
 
 @dataclass

@@ -49,41 +49,30 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.core import paper_kernel as kernel
-from service.core.measurements import heading_from_mag, level_components, tilt_from_accel, tilt_sigma_rad
+from service.core.measurements import heading_and_horizontal, tilt_from_accel, tilt_sigma_rad
+from service.core.params import SensorParams
 
 FloatArray = NDArray[np.float64]
 GRAVITY_M_S2 = 9.80665
 
 
 @dataclass
-class PaperFilterParams:
-    """Settings of the paper's filter; all 1-σ per sample unless noted.
+class PaperFilterParams(SensorParams):
+    """Settings of the paper's filter (the sensor noise and limits: ``SensorParams``).
 
     Attributes:
-        acc_noise_m_s2: accelerometer white noise per axis, m/s².
-        gyr_noise_rad_s: gyroscope white noise per axis, rad/s.
-        mag_noise_uT: magnetometer white noise per axis, µT.
         bias_prior_rad_s: 1-σ of the gyro drift before any estimate, rad/s.
         bias_random_walk_rad_s2: drift random walk, rad/s per √s.
         init_window_s: duration of the initial stationary drift estimate, s.
         rest_gyro_std_rad_s: max per-axis gyro std over the window to count as at rest, rad/s.
         accel_disturbance_m_s2: | |f| - g | above which accelerometer angles are not used, m/s².
-        max_gap_s: a gap between samples longer than this re-initialises the angles, s.
-        mag_norm_limit, mag_dip_limit_rad: magnetic disturbance limits: field strength (share
-            of the reference: the calibrated strength, else learned) and dip angle (learned).
     """
 
-    acc_noise_m_s2: float = 0.02
-    gyr_noise_rad_s: float = 0.005
-    mag_noise_uT: float = 0.5
     bias_prior_rad_s: float = math.radians(1.0)
     bias_random_walk_rad_s2: float = 1e-4
     init_window_s: float = 0.5
     rest_gyro_std_rad_s: float = 0.02
     accel_disturbance_m_s2: float = 1.0
-    max_gap_s: float = 0.5
-    mag_norm_limit: float = 0.12
-    mag_dip_limit_rad: float = math.radians(8.0)
 
 
 @dataclass
@@ -176,8 +165,7 @@ class PaperFilter:
         if mag_frd_uT is not None:
             has_mag = np.all(np.isfinite(mag_frd_uT), axis=1)
             mag = np.where(has_mag[:, None], mag_frd_uT, 1.0)
-            yaw_m = heading_from_mag(mag, roll_m, pitch_m)
-            x_h, y_h = level_components(mag, roll_m, pitch_m)
+            yaw_m, x_h, y_h = heading_and_horizontal(mag, roll_m, pitch_m)
             b_h = np.maximum(np.hypot(x_h, y_h), 1e-9)
             b_v = np.sqrt(np.maximum(np.sum(mag * mag, axis=1) - b_h * b_h, 0.0))
             # heading noise: field noise over the horizontal field, plus roll error tilting it
