@@ -64,7 +64,7 @@ def error_from_validation(exc: ValidationError) -> ProtocolError:
 
 def validate(model: type[M], obj: dict[str, Any]) -> M:
     """Validate a decoded map against a model; failures raise :class:`ProtocolError`."""
-    if obj.get("v") != 1:
+    if obj.get("v") != 1 or type(obj.get("v")) is not int:  # true == 1 in Python; not on the wire
         raise ProtocolError("bad_request", f"v: expected 1, got {obj.get('v')!r}", field="v")
     try:
         return model.model_validate(obj)

@@ -118,6 +118,48 @@ class RawBatch(Message):
         return self
 
 
+_FRAMES = ("FRD", "FLU", "RFU")
+_NAN_ROW = [math.nan, math.nan, math.nan]
+RawArrays = tuple[int, str | None, FloatArray, FloatArray, FloatArray, FloatArray | None]
+
+
+def fast_raw_arrays(obj: dict[str, Any]) -> RawArrays | None:
+    """The service's fast path for a decoded RawBatch map: ``(seq, frame, t, acc, gyr, mag)``
+    when the map is plainly well formed, else None.
+
+    It accepts a subset of what ``RawBatch`` accepts (the same conversions, ``np.array`` with
+    float64, and the same shape rules) and checks neither finiteness nor time order: the
+    caller runs ``service.core.batch_kernel.check_batch`` on the arrays. Whenever either says
+    no, the caller validates with ``RawBatch``, which names the error. ``mag`` nil rows become
+    NaN rows, as in ``RawBatch``.
+    """
+    if obj.get("v") != 1 or type(obj.get("v")) is not int:
+        return None
+    seq, frame = obj.get("seq"), obj.get("frame")
+    t, acc, gyr, mag = obj.get("t"), obj.get("acc"), obj.get("gyr"), obj.get("mag")
+    if type(seq) is not int or seq < 0 or (frame is not None and frame not in _FRAMES) or type(t) is not list:
+        return None
+    n = len(t)
+    if not 1 <= n <= MAX_SAMPLES or type(acc) is not list or type(gyr) is not list or len(acc) != n or len(gyr) != n:
+        return None
+    try:
+        ta = np.array(t, dtype=np.float64)
+        acc_a = np.array(acc, dtype=np.float64)
+        gyr_a = np.array(gyr, dtype=np.float64)
+        mag_a = None
+        if mag is not None:
+            if type(mag) is not list or len(mag) != n:
+                return None
+            if None in mag:
+                mag = [_NAN_ROW if row is None else row for row in mag]
+            mag_a = np.array(mag, dtype=np.float64)
+    except (ValueError, TypeError):
+        return None
+    if ta.shape != (n,) or acc_a.shape != (n, 3) or gyr_a.shape != (n, 3) or (mag_a is not None and mag_a.shape != (n, 3)):
+        return None
+    return seq, frame, ta, acc_a, gyr_a, mag_a
+
+
 class DeviceInfo(Message):
     """``imu/{device}/info``: model, frame, nominal rate and optional noise hints."""
 

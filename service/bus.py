@@ -24,12 +24,13 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from schemas.codec import ENCODING, decode, decode_map, encode, validate
+from schemas.codec import ENCODING, decode, decode_map, encode
 from schemas.errors import ProtocolError
-from schemas.messages import CalibrationCommand, DeviceInfo, RawBatch, valid_device
+from schemas.messages import CalibrationCommand, DeviceInfo, valid_device
 from service import __version__
+from service.core.batch_kernel import check_batch
 from service.core.calibration import MagCalibration
-from service.core.device import FILTERS, Device, StoredCalibration, calibration_record, fit_and_gate, make_filter
+from service.core.device import FILTERS, Device, StoredCalibration, calibration_record, fit_and_gate, raw_arrays
 from service.settings import ServiceSettings
 from service.store import CalibrationStore
 from service.zenoh_config import make_config
@@ -39,11 +40,14 @@ _ENC = zenoh.Encoding(ENCODING)
 
 
 def _warm_up_kernels() -> None:
-    """Compile (first run on a machine) or load the numba kernels of both estimators."""
+    """Compile (first run on a machine) or load the numba kernels of the hot path."""
+    from service.core.device import DeviceDefaults
+
     t = np.array([0.0, 0.01])
-    acc, gyr, mag = np.array([[0.0, 0.0, -9.81]] * 2), np.zeros((2, 3)), np.array([[20.0, 0.0, 40.0]] * 2)
+    acc, gyr, mag = np.array([[0.0, 0.0, 9.81]] * 2), np.zeros((2, 3)), np.array([[20.0, 0.0, -40.0]] * 2)
+    check_batch(t, acc, gyr, mag)
     for name in FILTERS:
-        make_filter(name).process(t, acc, gyr, mag)
+        Device("warm-up", DeviceDefaults(filter=name)).process_arrays(0, "FLU", t, acc, gyr, mag)
 
 
 class _RateLimiter:
@@ -368,9 +372,9 @@ class AlignerService:
             obj = decode_map(payload)
             if isinstance(obj.get("seq"), int):
                 seq = obj["seq"]
-            batch = validate(RawBatch, obj)
+            arrays = raw_arrays(obj)
             dev = self._device(name)
-            att = dev.process(batch)
+            att = dev.process_arrays(*arrays)
         except ProtocolError as err:
             self.counters["batches_rejected"] += 1
             if valid_device(name):
@@ -378,7 +382,7 @@ class AlignerService:
                 self._snap_state[name] = self.devices[name].state()
             self._diagnose(name, err, seq)
             return
-        n = len(batch.t)
+        n = len(arrays[2])
         self.counters["samples_in"] += n
         now = time.monotonic()
         self._rate_window.append((now, n))

@@ -10,7 +10,9 @@ import pytest
 
 from schemas.codec import decode, encode
 from schemas.errors import ProtocolError
-from schemas.messages import AttitudeBatch, CalibrationCommand, CalibrationRecord, DeviceInfo, DeviceState, ErrorMessage, RawBatch, ServiceStatus
+from schemas.messages import AttitudeBatch, CalibrationCommand, CalibrationRecord, DeviceInfo, DeviceState, ErrorMessage, RawBatch, ServiceStatus, fast_raw_arrays
+from service.core.batch_kernel import check_batch
+from service.core.device import raw_arrays
 
 GOOD: dict[str, Any] = {
     "v": 1,
@@ -43,31 +45,75 @@ def test_valid_batch_decodes_with_nil_mag_rows() -> None:
     assert b.mag is not None and np.isnan(b.mag[0]).all() and b.mag[1, 2] == -40.0
 
 
-@pytest.mark.parametrize(
-    ("change", "code", "words"),
-    [
-        ({"t": [0.0, 0.0]}, "non_monotonic_time", "t[1]"),
-        ({"t": [0.02, 0.01]}, "non_monotonic_time", "not after"),
-        ({"acc": [[0.0, 0.0], [0.0, 0.0]]}, "bad_shape", "expected shape (N, 3)"),
-        ({"acc": [[0.0, 0.0, 9.8]]}, "bad_shape", "1 rows but t has 2"),
-        ({"gyr": [[0.0, 0.0, float("nan")], [0.0, 0.0, 0.0]]}, "non_finite", "gyr[0, 2]"),
-        ({"acc": [[0.0, 0.0, float("inf")], [0.0, 0.0, 9.8]]}, "non_finite", "acc[0, 2]"),
-        ({"mag": [[1.0, 2.0], None]}, "bad_shape", "mag"),
-        ({"seq": -1}, "bad_request", "seq"),
-        ({"seq": "one"}, "bad_request", "seq"),
-        ({"v": 2}, "bad_request", "v"),
-        ({"frame": "XYZ"}, "bad_request", "frame"),
-        ({"t": []}, "bad_shape", "at least one sample"),
-        ({"t": [0.001 * i for i in range(4097)]}, "too_large", "at most 4096"),
-        ({"acc": "lots"}, "bad_request", "expected an array"),
-    ],
-)
+REJECTIONS: list[tuple[dict[str, Any], str, str]] = [
+    ({"t": [0.0, 0.0]}, "non_monotonic_time", "t[1]"),
+    ({"t": [0.02, 0.01]}, "non_monotonic_time", "not after"),
+    ({"acc": [[0.0, 0.0], [0.0, 0.0]]}, "bad_shape", "expected shape (N, 3)"),
+    ({"acc": [[0.0, 0.0, 9.8]]}, "bad_shape", "1 rows but t has 2"),
+    ({"gyr": [[0.0, 0.0, float("nan")], [0.0, 0.0, 0.0]]}, "non_finite", "gyr[0, 2]"),
+    ({"acc": [[0.0, 0.0, float("inf")], [0.0, 0.0, 9.8]]}, "non_finite", "acc[0, 2]"),
+    ({"mag": [[1.0, 2.0], None]}, "bad_shape", "mag"),
+    ({"seq": -1}, "bad_request", "seq"),
+    ({"seq": "one"}, "bad_request", "seq"),
+    ({"v": 2}, "bad_request", "v"),
+    ({"frame": "XYZ"}, "bad_request", "frame"),
+    ({"t": []}, "bad_shape", "at least one sample"),
+    ({"t": [0.001 * i for i in range(4097)]}, "too_large", "at most 4096"),
+    ({"acc": "lots"}, "bad_request", "expected an array"),
+]
+
+
+@pytest.mark.parametrize(("change", "code", "words"), REJECTIONS)
 def test_every_rejection_maps_to_its_code_and_says_what_was_wrong(change: dict[str, Any], code: str, words: str) -> None:
     """Each malformed batch gets the protocol code and a message naming the field/index/shape."""
     with pytest.raises(ProtocolError) as err:
         decode(RawBatch, msgpack.packb({**GOOD, **change}))
     assert err.value.code == code
     assert words in err.value.message
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        {},
+        {"mag": None},
+        {"mag": [[float("nan")] * 3, [20.0, 5.0, -40.0]]},
+        {"frame": "FLU", "future_key": 1},
+        {"t": [0, 1]},
+        {"acc": [[0.0], [0.0]]},
+        {"acc": [[0.0, 0.0, 9.8, 1.0], [0.0, 0.0, 9.8, 1.0]]},
+        {"mag": [[1.0, float("nan"), 2.0], None]},
+        {"mag": [None]},
+        {"t": [0.0, "x"]},
+        {"t": 0.5},
+        {"v": True},
+        {"seq": True},
+        {"seq": 2**40},
+        {"gyr": [[0.0, 0.0, 0.0], None]},
+        *[change for change, _, _ in REJECTIONS],
+    ],
+)
+def test_fast_path_agrees_with_the_model(change: dict[str, Any]) -> None:
+    """The service's fast path (``raw_arrays``) accepts exactly what ``RawBatch`` accepts, with
+    the same arrays, and rejects with the model's code and message; well-formed batches do take
+    the fast path."""
+    obj = msgpack.unpackb(msgpack.packb({**GOOD, **change}))
+    try:
+        model = decode(RawBatch, msgpack.packb(obj))
+    except ProtocolError as err:
+        with pytest.raises(ProtocolError) as fast_err:
+            raw_arrays(obj)
+        assert (fast_err.value.code, fast_err.value.message) == (err.code, err.message)
+        return
+    seq, frame, t, acc, gyr, mag = raw_arrays(obj)
+    assert (seq, frame) == (model.seq, model.frame)
+    for a, b in ((t, model.t), (acc, model.acc), (gyr, model.gyr)):
+        assert a.shape == b.shape and np.array_equal(a, b)
+    assert (mag is None) == (model.mag is None)
+    if mag is not None and model.mag is not None:
+        assert np.array_equal(mag, model.mag, equal_nan=True)
+    fast = fast_raw_arrays(obj)
+    assert fast is not None and check_batch(fast[2], fast[3], fast[4], fast[5] if fast[5] is not None else fast[3])
 
 
 def test_missing_key_and_undecodable_payloads() -> None:

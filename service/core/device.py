@@ -13,8 +13,27 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from schemas.codec import validate
 from schemas.errors import ProtocolError
-from schemas.messages import DeviceInfo, RawBatch
+from schemas.messages import DeviceInfo, RawArrays, RawBatch, fast_raw_arrays
+from service.core.batch_kernel import (
+    N_SUMMARY,
+    ROW_BIAS,
+    ROW_BSIG,
+    ROW_COV,
+    ROW_GUARD,
+    ROW_INIT,
+    ROW_OK,
+    ROW_Q,
+    ROW_RPY,
+    SUM_ANY_ACCD,
+    SUM_ANY_MAGU,
+    SUM_FIRST_OK,
+    SUM_LAST_OK,
+    SUM_LAST_RESTART,
+    check_batch,
+    finish_rows,
+)
 from service.core.calibration import (
     COVERAGE_REGIONS,
     FitError,
@@ -30,7 +49,7 @@ from service.core.calibration import (
 )
 from service.core.mekf import Mekf, MekfParams
 from service.core.paper_filter import PaperFilter, PaperFilterParams
-from service.core.rotations import FRD_FROM_FRAME, euler_to_quat
+from service.core.rotations import FRD_FROM_FRAME
 
 FloatArray = NDArray[np.float64]
 FILTERS = ("paper", "mekf")
@@ -268,6 +287,22 @@ def describe_regions(regions: list[int]) -> str:
     return "; ".join(words)
 
 
+def raw_arrays(obj: dict[str, Any]) -> RawArrays:
+    """A decoded RawBatch map as ``(seq, frame, t, acc, gyr, mag)``, or ``ProtocolError``.
+
+    Well-formed input takes the fast path (``fast_raw_arrays`` and the compiled
+    ``check_batch``, a few µs); anything else goes through the ``RawBatch`` model, whose error
+    names the field, the index and the rule.
+    """
+    fast = fast_raw_arrays(obj)
+    if fast is not None:
+        _, _, t, acc, gyr, mag = fast
+        if check_batch(t, acc, gyr, mag if mag is not None else acc):
+            return fast
+    b = validate(RawBatch, obj)
+    return b.seq, b.frame, b.t, b.acc, b.gyr, b.mag
+
+
 def make_filter(name: str, defaults: DeviceDefaults | None = None, info: DeviceInfo | None = None) -> Estimator:
     """A fresh estimator by name, with the defaults and a DeviceInfo's noise hints applied."""
     d = defaults or DeviceDefaults()
@@ -320,6 +355,10 @@ class Device:
         self.auto_misfit_since: float | None = None
         self.auto_flushed = False
         self.pending_auto: MagCalibration | None = None
+        thr = defaults.thresholds
+        self._thr = np.radians([thr.roll_pitch_sigma_deg, thr.yaw_sigma_deg, thr.gyro_bias_sigma_deg_s, thr.pitch_guard_deg])
+        self._summary = np.zeros(N_SUMMARY)
+        self._apply_reference()
         self._restart_alignment()
 
     def _restart_alignment(self) -> None:
@@ -359,6 +398,9 @@ class Device:
         self._apply_reference()
 
     def _apply_reference(self) -> None:
+        cal = self.calibration.calibration if self.calibration else None
+        # the calibration as the kernels take it: the hard-iron row, then the soft-iron rows
+        self._cal = np.vstack([cal.hard_iron_uT, cal.soft_iron]) if cal else np.vstack([np.zeros(3), np.eye(3)])
         # the calibrated field strength is the reference of the disturbance detector
         field_uT = self.calibration.calibration.field_uT if self.calibration else None
         if isinstance(self.filter, Mekf):
@@ -367,105 +409,76 @@ class Device:
             self.filter.state.mag_ref_norm = field_uT
 
     # ----- streaming -----------------------------------------------------------------
-    def check_order(self, batch: RawBatch) -> bool:
+    def check_order(self, seq: int, t0: float) -> bool:
         """Reject out-of-order batches before any state changes; True when it is a restart."""
-        restart = batch.seq == 0 and self.last_seq is not None
-        if not restart and self.last_t is not None and float(batch.t[0]) <= self.last_t:
+        restart = seq == 0 and self.last_seq is not None
+        if not restart and self.last_t is not None and t0 <= self.last_t:
             raise ProtocolError(
                 "out_of_order",
-                f"first sample time {float(batch.t[0])} s is not after the last accepted {self.last_t} s (seq {self.last_seq}); a device restart must send seq 0",
-                seq=batch.seq,
+                f"first sample time {t0} s is not after the last accepted {self.last_t} s (seq {self.last_seq}); a device restart must send seq 0",
+                seq=seq,
                 device=self.name,
             )
         return restart
 
     def process(self, batch: RawBatch) -> dict[str, Any]:
         """Run one validated, in-order batch; returns the AttitudeBatch map."""
-        restart = self.check_order(batch)
+        return self.process_arrays(batch.seq, batch.frame, batch.t, batch.acc, batch.gyr, batch.mag)
+
+    def process_arrays(self, seq: int, frame: str | None, t: FloatArray, acc: FloatArray, gyr: FloatArray, mag: FloatArray | None) -> dict[str, Any]:
+        """``process`` for a batch already validated as arrays (``schemas.messages.fast_raw_arrays``
+        and ``batch_kernel.check_batch``, or the RawBatch model): device axes, raw magnetometer
+        with NaN rows where there is none. Out-of-order input raises before anything changes."""
+        restart = self.check_order(seq, float(t[0]))
         if restart:
             self.filter.reset(keep_drift=False)
             self._restart_alignment()
-        elif self.last_seq is not None and batch.seq > self.last_seq + 1:
-            self.gaps += batch.seq - self.last_seq - 1
-        frame = batch.frame or self.frame
-        m = FRD_FROM_FRAME[frame]
-        t = batch.t
-        acc_frd = batch.acc @ m.T
-        gyr_frd = batch.gyr @ m.T
-        mag_frd = None
-        if batch.mag is not None:
+        elif self.last_seq is not None and seq > self.last_seq + 1:
+            self.gaps += seq - self.last_seq - 1
+        m = FRD_FROM_FRAME[frame or self.frame]
+        if mag is not None:
             if self.collect is not None:
-                self._collect(batch.mag, batch.acc)
+                self._collect(mag, acc)
             if self.auto:
-                self._auto_collect(batch.t, batch.mag)
-            mag_dev = apply_calibration(batch.mag, self.calibration.calibration) if self.calibration else batch.mag
-            mag_frd = mag_dev @ m.T
-        out = self.filter.process(t, acc_frd, gyr_frd, mag_frd)
+                self._auto_collect(t, mag)
+        mag_calibrated = self.calibration is not None
+        rows = self.filter.run_device(t, acc, gyr, mag, m, self._cal, mag_calibrated)
+        summary = self._summary
+        finish_rows(rows, self._thr, mag_calibrated, isinstance(self.filter, PaperFilter), summary)
         if self.first_t is None:
             self.first_t = float(t[0])
-        n = len(t)
-        self.samples += n
+        self.samples += len(t)
         self.batches += 1
-        self.last_seq = batch.seq
+        self.last_seq = seq
         self.last_t = float(t[-1])
         self.streamed = True
-
-        thr = self.defaults.thresholds
-        mag_calibrated = self.calibration is not None
-        sig = np.sqrt(out.var_rad2)
-        ok = (np.degrees(sig[:, 0]) < thr.roll_pitch_sigma_deg) & (np.degrees(sig[:, 1]) < thr.roll_pitch_sigma_deg)
-        if mag_calibrated:
-            ok &= np.degrees(sig[:, 2]) < thr.yaw_sigma_deg
-        ok &= np.degrees(out.bias_sigma_rad_s.max(axis=1)) < thr.gyro_bias_sigma_deg_s
-        ok &= ~out.initializing
-        if isinstance(self.filter, PaperFilter):
-            # Euler angles in the state: meaningless near pitch ±90°
-            guard = np.abs(out.rpy_rad[:, 1]) > math.radians(thr.pitch_guard_deg)
-        else:
-            guard = np.zeros(n, dtype=bool)
-        ok &= ~guard
-        status = self._batch_status(out.restarted, ok, guard, out.initializing, t)
-
-        if out.at_rest is not None:
-            at_rest = out.at_rest
-        else:
-            rest_rate = self.defaults.filter_params.rest_gyro_std_rad_s
-            at_rest = bool(np.all(np.linalg.norm(gyr_frd - out.bias_rad_s, axis=1) < rest_rate) and not out.accel_disturbed.any())
-        self.flags = self._flags(mag_calibrated, bool(out.mag_used.any()), at_rest, bool(out.accel_disturbed.any()), out.mag_disturbed)
-        if out.cov_rad2 is not None:
-            cov = out.cov_rad2.reshape(n, 9)
-        else:
-            cov = np.zeros((n, 9))
-            cov[:, 0], cov[:, 4], cov[:, 8] = out.var_rad2[:, 0], out.var_rad2[:, 1], out.var_rad2[:, 2]
-        q = out.q if out.q is not None else euler_to_quat(out.rpy_rad[:, 0], out.rpy_rad[:, 1], out.rpy_rad[:, 2])
+        status = self._batch_status(rows, summary, t)
+        self.flags = self._flags(mag_calibrated, bool(summary[SUM_ANY_MAGU]), self.filter.at_rest, bool(summary[SUM_ANY_ACCD]), self.filter.mag_disturbed)
         # bias back into the input frame: m is a signed permutation, so σ maps by |m|
-        bias_in = m.T @ out.bias_rad_s[-1]
-        bias_sigma_in = np.abs(m.T) @ out.bias_sigma_rad_s[-1]
+        last = rows[-1]
+        bias_in = (m.T @ last[ROW_BIAS : ROW_BIAS + 3]).tolist()
+        bias_sigma_in = (np.abs(m.T) @ last[ROW_BSIG : ROW_BSIG + 3]).tolist()
+        q = rows[:, ROW_Q : ROW_Q + 4].tolist()
+        rpy = rows[:, ROW_RPY : ROW_RPY + 3].tolist()
+        cov = rows[:, ROW_COV : ROW_COV + 9].tolist()
         att = {
             "v": 1,
             "device": self.name,
-            "seq": batch.seq,
+            "seq": seq,
             "t": t.tolist(),
-            "q": q.tolist(),
-            "rpy": out.rpy_rad.tolist(),
-            "cov": cov.tolist(),
-            "gyro_bias": bias_in.tolist(),
-            "gyro_bias_sigma": bias_sigma_in.tolist(),
+            "q": q,
+            "rpy": rpy,
+            "cov": cov,
+            "gyro_bias": bias_in,
+            "gyro_bias_sigma": bias_sigma_in,
             "status": status,
             "flags": self.flags,
             "filter": self.filter_name,
         }
-        self.latest = {
-            "t": float(t[-1]),
-            "q": att["q"][-1],
-            "rpy": att["rpy"][-1],
-            "cov": att["cov"][-1],
-            "gyro_bias": att["gyro_bias"],
-            "gyro_bias_sigma": att["gyro_bias_sigma"],
-        }
+        self.latest = {"t": self.last_t, "q": q[-1], "rpy": rpy[-1], "cov": cov[-1], "gyro_bias": bias_in, "gyro_bias_sigma": bias_sigma_in}
         return att
 
-    def _batch_status(self, restarted: NDArray[np.bool_], ok: NDArray[np.bool_], guard: NDArray[np.bool_], initializing: NDArray[np.bool_], t: FloatArray) -> str:
+    def _batch_status(self, rows: FloatArray, summary: FloatArray, t: FloatArray) -> str:
         """Status at the batch's last row; ``aligned_at`` exact to the sample.
 
         Row by row the rule is: a restart (gap, failure) latches ``degraded``, a row meeting the
@@ -473,22 +486,22 @@ class Device:
         otherwise the latch, else ``initializing``/``aligning``. The batch that held a restart
         reports ``degraded`` whatever follows in it.
         """
-        if self.aligned_at is None and ok.any():
-            self.aligned_at = float(t[int(np.argmax(ok))])
-        last_restart = int(np.flatnonzero(restarted)[-1]) if restarted.any() else -1
-        last_ok = int(np.flatnonzero(ok)[-1]) if ok.any() else -1
+        first_ok, last_ok, last_restart = int(summary[SUM_FIRST_OK]), int(summary[SUM_LAST_OK]), int(summary[SUM_LAST_RESTART])
+        if self.aligned_at is None and first_ok >= 0:
+            self.aligned_at = float(t[first_ok])
         if last_ok >= 0 and last_ok >= last_restart:
             self.degraded_latched = False  # a row can hold both: the restart comes first
         elif last_restart >= 0:
             self.degraded_latched = True
-        if restarted.any() or guard[-1]:
+        last = rows[-1]
+        if last_restart >= 0 or last[ROW_GUARD]:
             status = "degraded"
-        elif ok[-1]:
+        elif last[ROW_OK]:
             status = "aligned"
         elif self.degraded_latched:
             status = "degraded"
         else:
-            status = "initializing" if initializing[-1] else "aligning"
+            status = "initializing" if last[ROW_INIT] else "aligning"
         self.status = status
         return status
 

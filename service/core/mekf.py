@@ -49,6 +49,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.core import mekf_kernel as kernel
+from service.core.batch_kernel import N_ROW
 from service.core.paper_filter import BatchOutput
 from service.core.params import SensorParams
 
@@ -132,6 +133,7 @@ class Mekf:
         self.params = params or MekfParams()
         self.state = MekfState()
         self.mag_ref_norm_uT = mag_ref_norm_uT
+        self._par = self._param_array()  # the settings are read once, here
 
     def reset(self, keep_drift: bool = False) -> None:
         """Forget the attitude; with ``keep_drift`` keep the bias estimate and its variance."""
@@ -147,6 +149,26 @@ class Mekf:
 
     def _param_array(self) -> FloatArray:
         return np.array([float(getattr(self.params, name)) for name in kernel.PARAMS])
+
+    @property
+    def at_rest(self) -> bool:
+        return self.state.at_rest
+
+    @property
+    def mag_disturbed(self) -> bool:
+        return self.state.mag_disturbed
+
+    def run_device(self, t_s: FloatArray, acc_m_s2: FloatArray, gyr_rad_s: FloatArray, mag_uT: FloatArray | None, frame_m: FloatArray, cal: FloatArray, calibrated: bool) -> FloatArray:
+        """One batch in the device's axes (``frame_m``: FRD from device), raw magnetometer with
+        NaN rows where none (``cal``: hard-iron row, then soft-iron rows); returns the
+        ``batch_kernel`` rows. The service's hot path: one compiled call."""
+        n = len(t_s)
+        s = self.state
+        s.sc[kernel.FIXED_REF] = self.mag_ref_norm_uT or 0.0
+        rows = np.zeros((n, N_ROW))
+        mag = np.full((n, 3), np.nan) if mag_uT is None else mag_uT
+        kernel.run_device(self._par, s.sc, s.q, s.bias, s.p, s.acc_lp_n, s.gyr_lp, s.acc_lp, frame_m, cal, calibrated, t_s, acc_m_s2, gyr_rad_s, mag, rows)
+        return rows
 
     def process(
         self,
@@ -172,7 +194,7 @@ class Mekf:
         out_bsig = np.empty((n, 3))
         flags = np.zeros((n, 4), dtype=np.bool_)
         kernel.run_batch(
-            self._param_array(),
+            self._par,
             s.sc,
             s.q,
             s.bias,

@@ -21,6 +21,8 @@ import math
 import numpy as np
 from numba import njit
 
+from service.core.batch_kernel import ROW_ACCD, ROW_BIAS, ROW_BSIG, ROW_COV, ROW_INIT, ROW_MAGU, ROW_Q, ROW_RESTART, ROW_RPY, to_frd
+
 GRAVITY_M_S2 = 9.80665
 
 # scalar slots of the state
@@ -481,3 +483,49 @@ def run_batch(
         if not finite:
             _reset(sc, q, bias, p, False)
             flags[k, 1] = True
+
+
+@njit(cache=True)
+def run_device(
+    par: np.ndarray,
+    sc: np.ndarray,
+    q: np.ndarray,
+    bias: np.ndarray,
+    p: np.ndarray,
+    acc_lp_n: np.ndarray,
+    gyr_lp: np.ndarray,
+    acc_lp: np.ndarray,
+    frame_m: np.ndarray,
+    cal: np.ndarray,
+    calibrated: bool,
+    t_s: np.ndarray,
+    acc: np.ndarray,
+    gyr: np.ndarray,
+    mag: np.ndarray,
+    rows: np.ndarray,
+) -> None:
+    """One batch in the device's own axes, raw magnetometer (NaN rows: none): the frame and the
+    calibration (``batch_kernel.to_frd``), ``run_batch``, and the results into ``rows``
+    (``batch_kernel`` layout; ``ROW_OK``/``ROW_GUARD`` are left to ``finish_rows``)."""
+    n = t_s.shape[0]
+    acc_f, gyr_f, mag_f = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    has_mag = np.empty(n, dtype=np.bool_)
+    to_frd(frame_m, cal, calibrated, acc, gyr, mag, acc_f, gyr_f, mag_f, has_mag)
+    out_q, out_rpy, out_cov = np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 3, 3))
+    out_bias, out_bsig = np.empty((n, 3)), np.empty((n, 3))
+    flags = np.zeros((n, 4), dtype=np.bool_)
+    run_batch(par, sc, q, bias, p, acc_lp_n, gyr_lp, acc_lp, t_s, acc_f, gyr_f, mag_f, has_mag, out_q, out_rpy, out_cov, out_bias, out_bsig, flags)
+    for k in range(n):
+        r = rows[k]
+        for i in range(4):
+            r[ROW_Q + i] = out_q[k, i]
+        for i in range(3):
+            r[ROW_RPY + i] = out_rpy[k, i]
+            r[ROW_BIAS + i] = out_bias[k, i]
+            r[ROW_BSIG + i] = out_bsig[k, i]
+            for j in range(3):
+                r[ROW_COV + 3 * i + j] = out_cov[k, i, j]
+        r[ROW_INIT] = 1.0 if flags[k, 0] else 0.0
+        r[ROW_RESTART] = 1.0 if flags[k, 1] else 0.0
+        r[ROW_ACCD] = 1.0 if flags[k, 2] else 0.0
+        r[ROW_MAGU] = 1.0 if flags[k, 3] else 0.0

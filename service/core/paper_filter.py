@@ -49,8 +49,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.core import paper_kernel as kernel
+from service.core.batch_kernel import N_ROW, ROW_ACCD, ROW_BIAS, ROW_BSIG, ROW_COV, ROW_INIT, ROW_MAGU, ROW_Q, ROW_RESTART, ROW_RPY
 from service.core.measurements import heading_and_horizontal, tilt_from_accel, tilt_sigma_rad
 from service.core.params import SensorParams
+from service.core.rotations import euler_to_quat
 
 FloatArray = NDArray[np.float64]
 GRAVITY_M_S2 = 9.80665
@@ -134,6 +136,7 @@ class PaperFilter:
         self.params = params or PaperFilterParams()
         self.state = PaperFilterState()
         self.mag_disturbed = False
+        self.at_rest = False
 
     def reset(self, keep_drift: bool = False) -> None:
         """Forget the attitude; with ``keep_drift`` keep the drift estimate and its variance."""
@@ -230,3 +233,28 @@ class PaperFilter:
             mag_used=use_mag,
             mag_disturbed=self.mag_disturbed,
         )
+
+    def run_device(self, t_s: FloatArray, acc_m_s2: FloatArray, gyr_rad_s: FloatArray, mag_uT: FloatArray | None, frame_m: FloatArray, cal: FloatArray, calibrated: bool) -> FloatArray:
+        """One batch in the device's axes, the service's entry (same contract as ``Mekf.run_device``):
+        the frame (``frame_m``, FRD from device) and the calibration (``cal``: hard-iron row,
+        then soft-iron rows) applied, ``process``, and the ``batch_kernel`` rows."""
+        acc_frd = acc_m_s2 @ frame_m.T
+        gyr_frd = gyr_rad_s @ frame_m.T
+        mag_frd = None
+        if mag_uT is not None:
+            mag_frd = ((mag_uT - cal[0]) @ cal[1:].T if calibrated else mag_uT) @ frame_m.T
+        out = self.process(t_s, acc_frd, gyr_frd, mag_frd)
+        rows = np.zeros((len(t_s), N_ROW))
+        rows[:, ROW_Q : ROW_Q + 4] = euler_to_quat(out.rpy_rad[:, 0], out.rpy_rad[:, 1], out.rpy_rad[:, 2])
+        rows[:, ROW_RPY : ROW_RPY + 3] = out.rpy_rad
+        for i in range(3):
+            rows[:, ROW_COV + 4 * i] = out.var_rad2[:, i]  # the angle covariance is diagonal
+        rows[:, ROW_BIAS : ROW_BIAS + 3] = out.bias_rad_s
+        rows[:, ROW_BSIG : ROW_BSIG + 3] = out.bias_sigma_rad_s
+        rows[:, ROW_INIT] = out.initializing
+        rows[:, ROW_RESTART] = out.restarted
+        rows[:, ROW_ACCD] = out.accel_disturbed
+        rows[:, ROW_MAGU] = out.mag_used
+        # at rest: every rate explained by the drift, and no acceleration disturbance
+        self.at_rest = bool(np.all(np.linalg.norm(gyr_frd - out.bias_rad_s, axis=1) < self.params.rest_gyro_std_rad_s) and not out.accel_disturbed.any())
+        return rows

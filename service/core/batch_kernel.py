@@ -1,0 +1,121 @@
+"""What every estimator's batch leaves behind, in one array, and the compiled steps around it.
+
+The service's hot path per batch is: check the arrays (``check_batch``), run the estimator
+(``mekf_kernel.run_device`` or ``PaperFilter.run_device``), which fills ``rows``, then
+``finish_rows`` (alignment thresholds per row and a summary). One compiled call each, so a
+batch of one sample costs about as much Python as a batch of a thousand.
+
+``rows`` (float64, N × N_ROW), per input sample:
+    ROW_Q (4)      quaternion w, x, y, z, ned_from_body (FRD), w ≥ 0
+    ROW_RPY (3)    roll, pitch, yaw, rad
+    ROW_COV (9)    covariance of (roll, pitch, yaw), rad², row-major
+    ROW_BIAS (3)   gyro bias, rad/s, FRD;  ROW_BSIG (3) its 1-σ
+    ROW_INIT, ROW_RESTART, ROW_ACCD, ROW_MAGU   flags as 0/1: initializing, restarted
+                   (gap or numerical failure), accel_disturbed, mag_used
+    ROW_OK, ROW_GUARD   set by ``finish_rows``: the thresholds hold; |pitch| beyond the guard
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+ROW_Q, ROW_RPY, ROW_COV, ROW_BIAS, ROW_BSIG = 0, 4, 7, 16, 19
+ROW_INIT, ROW_RESTART, ROW_ACCD, ROW_MAGU, ROW_OK, ROW_GUARD = 22, 23, 24, 25, 26, 27
+N_ROW = 28
+# summary of a batch (float64[N_SUMMARY]); indices are -1 when there is none
+SUM_FIRST_OK, SUM_LAST_OK, SUM_LAST_RESTART, SUM_ANY_ACCD, SUM_ANY_MAGU = range(5)
+N_SUMMARY = 5
+# thresholds (float64[N_THR]), radians and rad/s
+THR_RP, THR_YAW, THR_BIAS, THR_GUARD = range(4)
+N_THR = 4
+
+
+@njit(cache=True)
+def check_batch(t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, mag: np.ndarray) -> bool:
+    """True when every number is finite (a magnetometer row may be all NaN: no sample) and the
+    times increase strictly. False: the caller's full validation says what is wrong."""
+    n = t.shape[0]
+    for k in range(n):
+        if not math.isfinite(t[k]):
+            return False
+        if k > 0 and not t[k] > t[k - 1]:
+            return False
+        nan_m = 0
+        for i in range(3):
+            if not (math.isfinite(acc[k, i]) and math.isfinite(gyr[k, i])):
+                return False
+            if math.isnan(mag[k, i]):
+                nan_m += 1
+            elif not math.isfinite(mag[k, i]):
+                return False
+        if nan_m != 0 and nan_m != 3:
+            return False
+    return True
+
+
+@njit(cache=True)
+def to_frd(
+    frame_m: np.ndarray, cal: np.ndarray, calibrated: bool, acc: np.ndarray, gyr: np.ndarray, mag: np.ndarray, acc_o: np.ndarray, gyr_o: np.ndarray, mag_o: np.ndarray, has_mag: np.ndarray
+) -> None:
+    """Device axes → FRD (``frame_m``, a signed permutation) and the magnetometer calibration
+    (``cal`` rows: hard-iron offset µT, then the 3×3 soft-iron matrix) applied in device axes:
+    ``mag_frd = M · S · (raw − V)``. A NaN row (no magnetometer sample) gives ``has_mag`` False
+    and a zero row."""
+    n = acc.shape[0]
+    md = np.empty(3)
+    for k in range(n):
+        has = math.isfinite(mag[k, 0]) and math.isfinite(mag[k, 1]) and math.isfinite(mag[k, 2])
+        has_mag[k] = has
+        if has:
+            if calibrated:
+                for i in range(3):
+                    md[i] = cal[1 + i, 0] * (mag[k, 0] - cal[0, 0]) + cal[1 + i, 1] * (mag[k, 1] - cal[0, 1]) + cal[1 + i, 2] * (mag[k, 2] - cal[0, 2])
+            else:
+                for i in range(3):
+                    md[i] = mag[k, i]
+        for i in range(3):
+            a = 0.0
+            g = 0.0
+            m = 0.0
+            for j in range(3):
+                a += frame_m[i, j] * acc[k, j]
+                g += frame_m[i, j] * gyr[k, j]
+                if has:
+                    m += frame_m[i, j] * md[j]
+            acc_o[k, i] = a
+            gyr_o[k, i] = g
+            mag_o[k, i] = m
+
+
+@njit(cache=True)
+def finish_rows(rows: np.ndarray, thr: np.ndarray, use_yaw: bool, guard_on: bool, summary: np.ndarray) -> None:
+    """Per row: the alignment thresholds (PROTOCOL.md; from the published covariance) and the
+    pitch guard; then the batch summary."""
+    summary[SUM_FIRST_OK] = -1.0
+    summary[SUM_LAST_OK] = -1.0
+    summary[SUM_LAST_RESTART] = -1.0
+    summary[SUM_ANY_ACCD] = 0.0
+    summary[SUM_ANY_MAGU] = 0.0
+    for k in range(rows.shape[0]):
+        r = rows[k]
+        ok = math.sqrt(max(r[ROW_COV], 0.0)) < thr[THR_RP] and math.sqrt(max(r[ROW_COV + 4], 0.0)) < thr[THR_RP]
+        if use_yaw:
+            ok = ok and math.sqrt(max(r[ROW_COV + 8], 0.0)) < thr[THR_YAW]
+        ok = ok and max(max(r[ROW_BSIG], r[ROW_BSIG + 1]), r[ROW_BSIG + 2]) < thr[THR_BIAS] and r[ROW_INIT] == 0.0
+        guard = guard_on and abs(r[ROW_RPY + 1]) > thr[THR_GUARD]
+        ok = ok and not guard
+        r[ROW_OK] = 1.0 if ok else 0.0
+        r[ROW_GUARD] = 1.0 if guard else 0.0
+        if ok:
+            if summary[SUM_FIRST_OK] < 0:
+                summary[SUM_FIRST_OK] = k
+            summary[SUM_LAST_OK] = k
+        if r[ROW_RESTART] != 0.0:
+            summary[SUM_LAST_RESTART] = k
+        if r[ROW_ACCD] != 0.0:
+            summary[SUM_ANY_ACCD] = 1.0
+        if r[ROW_MAGU] != 0.0:
+            summary[SUM_ANY_MAGU] = 1.0
