@@ -111,23 +111,6 @@ def _mv(a: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def _inv(s: np.ndarray) -> np.ndarray:
-    """Inverse of a 1×1 or a symmetric positive definite 3×3 matrix (the innovation covariance)."""
-    out = np.zeros_like(s)
-    if s.shape[0] == 1:
-        out[0, 0] = 1.0 / s[0, 0]
-        return out
-    a, b, c = s[0, 0], s[0, 1], s[0, 2]
-    d, e, f = s[1, 0], s[1, 1], s[1, 2]
-    g, h, i = s[2, 0], s[2, 1], s[2, 2]
-    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
-    out[0, 0], out[0, 1], out[0, 2] = (e * i - f * h) / det, (c * h - b * i) / det, (b * f - c * e) / det
-    out[1, 0], out[1, 1], out[1, 2] = (f * g - d * i) / det, (a * i - c * g) / det, (c * d - a * f) / det
-    out[2, 0], out[2, 1], out[2, 2] = (d * h - e * g) / det, (b * g - a * h) / det, (a * e - b * d) / det
-    return out
-
-
-@njit(cache=True)
 def _dcm(q: np.ndarray) -> np.ndarray:
     w, x, y, z = q[0], q[1], q[2], q[3]
     c = np.empty((3, 3))
@@ -144,32 +127,74 @@ def _dcm(q: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    out = np.empty(4)
-    out[0] = a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3]
-    out[1] = a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2]
-    out[2] = a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1]
-    out[3] = a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0]
-    return out
-
-
-@njit(cache=True)
-def _qexp(v0: float, v1: float, v2: float) -> np.ndarray:
-    out = np.empty(4)
-    angle = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-    if angle < 1e-12:
-        out[0], out[1], out[2], out[3] = 1.0, 0.5 * v0, 0.5 * v1, 0.5 * v2
-    else:
-        s = math.sin(0.5 * angle) / angle
-        out[0], out[1], out[2], out[3] = math.cos(0.5 * angle), s * v0, s * v1, s * v2
-    return out
-
-
-@njit(cache=True)
 def _normalise(q: np.ndarray) -> None:
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     for i in range(4):
         q[i] /= n
+
+
+@njit(cache=True)
+def _exp_times(v0: float, v1: float, v2: float, q: np.ndarray) -> None:
+    """q ← exp(v) ⊗ q in place, normalised (no allocation: the per-sample hot path)."""
+    angle = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if angle < 1e-12:
+        a0, a1, a2, a3 = 1.0, 0.5 * v0, 0.5 * v1, 0.5 * v2
+    else:
+        sn = math.sin(0.5 * angle) / angle
+        a0, a1, a2, a3 = math.cos(0.5 * angle), sn * v0, sn * v1, sn * v2
+    b0, b1, b2, b3 = q[0], q[1], q[2], q[3]
+    q[0] = a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3
+    q[1] = a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2
+    q[2] = a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1
+    q[3] = a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0
+    _normalise(q)
+
+
+@njit(cache=True)
+def _times_exp(q: np.ndarray, v0: float, v1: float, v2: float) -> None:
+    """q ← q ⊗ exp(v) in place, normalised."""
+    angle = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if angle < 1e-12:
+        b0, b1, b2, b3 = 1.0, 0.5 * v0, 0.5 * v1, 0.5 * v2
+    else:
+        sn = math.sin(0.5 * angle) / angle
+        b0, b1, b2, b3 = math.cos(0.5 * angle), sn * v0, sn * v1, sn * v2
+    a0, a1, a2, a3 = q[0], q[1], q[2], q[3]
+    q[0] = a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3
+    q[1] = a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2
+    q[2] = a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1
+    q[3] = a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0
+    _normalise(q)
+
+
+@njit(cache=True)
+def _dcm_into(q: np.ndarray, c: np.ndarray) -> None:
+    """C(q) into ``c`` (3×3), as ``_dcm``."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    c[0, 0] = 1 - 2 * (y * y + z * z)
+    c[0, 1] = 2 * (x * y - w * z)
+    c[0, 2] = 2 * (x * z + w * y)
+    c[1, 0] = 2 * (x * y + w * z)
+    c[1, 1] = 1 - 2 * (x * x + z * z)
+    c[1, 2] = 2 * (y * z - w * x)
+    c[2, 0] = 2 * (x * z - w * y)
+    c[2, 1] = 2 * (y * z + w * x)
+    c[2, 2] = 1 - 2 * (x * x + y * y)
+
+
+@njit(cache=True)
+def _rotate_by(v: np.ndarray, d0: float, d1: float, d2: float) -> None:
+    """v ← C(exp(δθ)) v in place: a vector kept in NED follows a correction δθ."""
+    angle = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    if angle < 1e-12:
+        w, x, y, z = 1.0, 0.5 * d0, 0.5 * d1, 0.5 * d2
+    else:
+        sn = math.sin(0.5 * angle) / angle
+        w, x, y, z = math.cos(0.5 * angle), sn * d0, sn * d1, sn * d2
+    v0, v1, v2 = v[0], v[1], v[2]
+    v[0] = (1 - 2 * (y * y + z * z)) * v0 + 2 * (x * y - w * z) * v1 + 2 * (x * z + w * y) * v2
+    v[1] = 2 * (x * y + w * z) * v0 + (1 - 2 * (x * x + z * z)) * v1 + 2 * (y * z - w * x) * v2
+    v[2] = 2 * (x * z - w * y) * v0 + 2 * (y * z + w * x) * v1 + (1 - 2 * (x * x + y * y)) * v2
 
 
 @njit(cache=True)
@@ -203,28 +228,85 @@ def euler_j(q: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def _update(q: np.ndarray, bias: np.ndarray, p: np.ndarray, h: np.ndarray, y: np.ndarray, r: np.ndarray, freeze_tilt: bool) -> np.ndarray:
-    """Kalman update with the Joseph form; returns δθ. ``freeze_tilt``: zero gain on δθ_x, δθ_y
-    (a Schmidt "consider" update; the Joseph form stays exact for any gain)."""
-    ph = _mm(p, h.T.copy())  # P Hᵀ
-    s = _mm(h, ph) + r  # S = H P Hᵀ + R
-    k = _mm(ph, _inv(s))  # K = P Hᵀ S⁻¹
-    if freeze_tilt:
-        k[0, :] = 0.0
-        k[1, :] = 0.0
-    dx = _mv(k, y)  # δx = K y
-    ikh = np.eye(6) - _mm(k, h)
-    p[:, :] = _mm(_mm(ikh, p), ikh.T.copy()) + _mm(_mm(k, r), k.T.copy())  # P = (I-KH) P (I-KH)ᵀ + K R Kᵀ
-    q[:] = _qmul(_qexp(dx[0], dx[1], dx[2]), q)  # reset: q ← exp(δθ) ⊗ q
-    _normalise(q)
-    for i in range(3):
-        bias[i] += dx[3 + i]
-    return dx[:3].copy()
+def _euler_j_into(q: np.ndarray, j: np.ndarray) -> None:
+    """``euler_j`` into ``j`` (3×3)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    sp = max(-1.0, min(1.0, 2.0 * (w * y - z * x)))
+    cp = max(math.sqrt(max(1.0 - sp * sp, 0.0)), 1e-6)
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    j[0, 0], j[0, 1], j[0, 2] = cy / cp, sy / cp, 0.0
+    j[1, 0], j[1, 1], j[1, 2] = -sy, cy, 0.0
+    j[2, 0], j[2, 1], j[2, 2] = cy * sp / cp, sy * sp / cp, 1.0
 
 
 @njit(cache=True)
-def _rotate(v: np.ndarray, dth: np.ndarray) -> None:
-    v[:] = _mv(_dcm(_qexp(dth[0], dth[1], dth[2])), v.copy())
+def _update(q: np.ndarray, bias: np.ndarray, p: np.ndarray, h: np.ndarray, y: np.ndarray, r: np.ndarray, freeze_tilt: bool, wk: np.ndarray, dth: np.ndarray) -> None:
+    """Kalman update with the Joseph form; δθ into ``dth``. ``h`` (m×6), ``y`` (m), ``r`` (m):
+    the diagonal of R (every measurement here has independent components). ``freeze_tilt``:
+    zero gain on δθ_x, δθ_y (a Schmidt "consider" update; the Joseph form stays exact for any
+    gain). ``wk`` (6×32) is scratch space: no allocation on the per-sample path."""
+    m = h.shape[0]
+    ph, k, ikh, tmp = wk[:, 0:3], wk[:, 3:6], wk[:, 6:12], wk[:, 12:18]
+    s_, si, dx = wk[0:3, 18:21], wk[0:3, 21:24], wk[:, 24]
+    for i in range(6):  # P Hᵀ
+        for j in range(m):
+            acc = 0.0
+            for l_ in range(6):
+                acc += p[i, l_] * h[j, l_]
+            ph[i, j] = acc
+    for i in range(m):  # S = H P Hᵀ + R
+        for j in range(m):
+            acc = 0.0
+            for l_ in range(6):
+                acc += h[i, l_] * ph[l_, j]
+            s_[i, j] = acc
+        s_[i, i] += r[i]
+    if m == 1:
+        si[0, 0] = 1.0 / s_[0, 0]
+    else:
+        a, b, c = s_[0, 0], s_[0, 1], s_[0, 2]
+        d, e, f = s_[1, 0], s_[1, 1], s_[1, 2]
+        g, hh, ii = s_[2, 0], s_[2, 1], s_[2, 2]
+        det = a * (e * ii - f * hh) - b * (d * ii - f * g) + c * (d * hh - e * g)
+        si[0, 0], si[0, 1], si[0, 2] = (e * ii - f * hh) / det, (c * hh - b * ii) / det, (b * f - c * e) / det
+        si[1, 0], si[1, 1], si[1, 2] = (f * g - d * ii) / det, (a * ii - c * g) / det, (c * d - a * f) / det
+        si[2, 0], si[2, 1], si[2, 2] = (d * hh - e * g) / det, (b * g - a * hh) / det, (a * e - b * d) / det
+    for i in range(6):  # K = P Hᵀ S⁻¹, δx = K y
+        dxi = 0.0
+        for j in range(m):
+            acc = 0.0
+            for l_ in range(m):
+                acc += ph[i, l_] * si[l_, j]
+            if freeze_tilt and i < 2:
+                acc = 0.0
+            k[i, j] = acc
+            dxi += acc * y[j]
+        dx[i] = dxi
+    for i in range(6):  # I - K H
+        for j in range(6):
+            acc = 1.0 if i == j else 0.0
+            for l_ in range(m):
+                acc -= k[i, l_] * h[l_, j]
+            ikh[i, j] = acc
+    for i in range(6):  # (I-KH) P
+        for j in range(6):
+            acc = 0.0
+            for l_ in range(6):
+                acc += ikh[i, l_] * p[l_, j]
+            tmp[i, j] = acc
+    for i in range(6):  # P = (I-KH) P (I-KH)ᵀ + K R Kᵀ
+        for j in range(6):
+            acc = 0.0
+            for l_ in range(6):
+                acc += tmp[i, l_] * ikh[j, l_]
+            for l_ in range(m):
+                acc += k[i, l_] * r[l_] * k[j, l_]
+            p[i, j] = acc
+    _exp_times(dx[0], dx[1], dx[2], q)  # reset: q ← exp(δθ) ⊗ q
+    for i in range(3):
+        bias[i] += dx[3 + i]
+        dth[i] = dx[i]
 
 
 @njit(cache=True)
@@ -289,9 +371,14 @@ def _reset(sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np.ndarray, keep_
 
 
 @njit(cache=True)
-def _mag(par: np.ndarray, sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np.ndarray, t: float, m: np.ndarray) -> bool:
-    """Heading from the field, yaw only; returns whether the field was used."""
-    mn = _mv(_dcm(q), m)
+def _mag(par: np.ndarray, sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np.ndarray, t: float, m: np.ndarray, c: np.ndarray, hm: np.ndarray, wk: np.ndarray, dth: np.ndarray) -> bool:
+    """Heading from the field, yaw only; returns whether the field was used. ``c`` (3×3),
+    ``hm`` (3×6) and ``wk``, ``dth`` (as ``_update``) are scratch space."""
+    _dcm_into(q, c)
+    mn0 = c[0, 0] * m[0] + c[0, 1] * m[1] + c[0, 2] * m[2]
+    mn1 = c[1, 0] * m[0] + c[1, 1] * m[1] + c[1, 2] * m[2]
+    mn2 = c[2, 0] * m[0] + c[2, 1] * m[1] + c[2, 2] * m[2]
+    mn = (mn0, mn1, mn2)
     norm = math.sqrt(mn[0] * mn[0] + mn[1] * mn[1] + mn[2] * mn[2])
     horiz = math.hypot(mn[0], mn[1])
     dip = math.atan2(mn[2], horiz)
@@ -320,12 +407,13 @@ def _mag(par: np.ndarray, sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np
     sc[MAG_DISTURBED] = 1.0 if disturbed else 0.0
     if disturbed or horiz < 1e-6:
         return False
-    y = np.array([-math.atan2(mn[1], mn[0])])  # heading of the field in NED is -δθ_z
+    y = hm[1, 0:1]
+    y[0] = -math.atan2(mn[1], mn[0])  # heading of the field in NED is -δθ_z
     white = 2.0 * par[P_MAGTAU] / max(dt_mag, 1e-3)  # the slowly varying heading error as white noise per sample
     r = (par[P_MAG] / horiz) ** 2 + par[P_MAGSYS] ** 2 * white
     if sc[YAW_KNOWN] == 0:
         # first heading: take it as it is, with the variance of one measurement
-        q[:] = _qmul(_qexp(0.0, 0.0, y[0]), q)
+        _exp_times(0.0, 0.0, y[0], q)
         p[2, :] = 0.0
         p[:, 2] = 0.0
         p[2, 2] = r / white
@@ -334,10 +422,11 @@ def _mag(par: np.ndarray, sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np
     # dψ = δθ_z - (m_N δθ_x + m_E δθ_y) m_D / h²: the tilt uncertainty enters S, but the gain
     # on tilt is frozen: a field never tilts roll and pitch
     h2 = horiz * horiz
-    h = np.zeros((1, 6))
-    h[0, 0], h[0, 1], h[0, 2] = -mn[0] * mn[2] / h2, -mn[1] * mn[2] / h2, 1.0
-    rr = np.array([[r]])
-    _update(q, bias, p, h, y, rr, True)
+    h = hm[0:1, :]
+    h[0, 0], h[0, 1], h[0, 2], h[0, 3], h[0, 4], h[0, 5] = -mn[0] * mn[2] / h2, -mn[1] * mn[2] / h2, 1.0, 0.0, 0.0, 0.0
+    rr = hm[2, 0:1]
+    rr[0] = r
+    _update(q, bias, p, h, y, rr, True, wk, dth)
     return True
 
 
@@ -365,14 +454,22 @@ def run_batch(
 ) -> None:
     """One batch. ``flags`` (N, 4) bool: initializing, restarted, accel_disturbed, mag_used."""
     n = t_s.shape[0]
-    skew_e = np.zeros((3, 3))  # [e]× for e = (0, 0, -1): the unit specific force at rest, NED
-    skew_e[0, 1], skew_e[1, 0] = 1.0, -1.0
-    h_acc = np.zeros((3, 6))
-    h_acc[:, :3] = skew_e
+    # scratch space for the whole batch: the per-sample path allocates nothing
+    h_acc = np.zeros((3, 6))  # H = [[e]×, 0] for e = (0, 0, -1): the unit specific force at rest, NED
+    h_acc[0, 1], h_acc[1, 0] = 1.0, -1.0
     h_rest = np.zeros((3, 6))
     for i in range(3):
         h_rest[i, 3 + i] = 1.0
-    eye3 = np.eye(3)
+    h_body = np.zeros((3, 6))
+    wk = np.zeros((6, 32))
+    hm = np.zeros((3, 6))
+    c = np.empty((3, 3))
+    jm = np.empty((3, 3))
+    gdd = np.empty((3, 3))
+    ptb = np.empty((3, 3))
+    vec = np.empty(3)
+    r3 = np.empty(3)
+    dth = np.zeros(3)
     g2 = GRAVITY_M_S2**2
     for k in range(n):
         tk = t_s[k]
@@ -389,21 +486,35 @@ def run_batch(
             sc[LAST_T] = tk
             # ---- prediction: q ← q ⊗ exp((ω - b) dt), exact for any angle
             w0, w1, w2 = w_raw[0] - bias[0], w_raw[1] - bias[1], w_raw[2] - bias[2]
-            c = _dcm(q)
-            q[:] = _qmul(q, _qexp(w0 * dt, w1 * dt, w2 * dt))
-            _normalise(q)
+            _dcm_into(q, c)
+            _times_exp(q, w0 * dt, w1 * dt, w2 * dt)
             wn = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
             q_th = par[P_GYR] ** 2 * dt * dt + (par[P_KSF] * wn * dt) ** 2
-            # P = F P Fᵀ + Q, F = [[I, -C dt], [0, I]], by blocks
-            cdt = c * dt
-            pbb = p[3:, 3:].copy()
-            cdt_t = cdt.T.copy()
-            ptb = p[:3, 3:] - _mm(cdt, pbb)
-            ptt = p[:3, :3] - _mm(cdt, p[3:, :3].copy()) - _mm(p[:3, 3:].copy(), cdt_t) + _mm(_mm(cdt, pbb), cdt_t) + q_th * eye3
-            p[:3, :3] = ptt
-            p[:3, 3:] = ptb
-            p[3:, :3] = ptb.T
-            p[3:, 3:] = pbb + (par[P_BRW] ** 2 * dt) * eye3
+            # P = F P Fᵀ + Q, F = [[I, -G], [0, I]], G = C dt, by blocks (A = Pθθ, B = Pθb, D = Pbb):
+            # Pθb' = B - G D,  Pθθ' = A - G Bᵀ - B Gᵀ + G D Gᵀ + q_θ I,  Pbb' = D + q_b dt I
+            for i in range(3):
+                for j in range(3):
+                    acc_ = 0.0
+                    for l_ in range(3):
+                        acc_ += c[i, l_] * dt * p[3 + l_, 3 + j]
+                    gdd[i, j] = acc_  # G D
+            for i in range(3):
+                for j in range(3):
+                    ptb[i, j] = p[i, 3 + j] - gdd[i, j]
+            for i in range(3):
+                for j in range(i, 3):
+                    acc_ = p[i, j]
+                    for l_ in range(3):
+                        acc_ += -c[i, l_] * dt * p[j, 3 + l_] - p[i, 3 + l_] * c[j, l_] * dt + gdd[i, l_] * c[j, l_] * dt
+                    if i == j:
+                        acc_ += q_th
+                    p[i, j] = acc_
+                    p[j, i] = acc_
+            for i in range(3):
+                for j in range(3):
+                    p[i, 3 + j] = ptb[i, j]
+                    p[3 + j, i] = ptb[i, j]
+                p[3 + i, 3 + i] += par[P_BRW] ** 2 * dt
             # ---- rest: the gyro steady *and* its mean explained by the bias
             alpha = min(dt / par[P_RESTTAU], 1.0)
             steady = True
@@ -423,7 +534,7 @@ def run_batch(
             at_rest = not math.isnan(sc[REST_SINCE]) and tk - sc[REST_SINCE] >= par[P_RESTMIN]
             sc[AT_REST] = 1.0 if at_rest else 0.0
             # ---- accelerometer
-            c = _dcm(q)
+            _dcm_into(q, c)
             e2 = 0.0
             for i in range(3):
                 d = f[i] + GRAVITY_M_S2 * c[2, i]  # f - Cᵀ (0, 0, -g)
@@ -434,35 +545,48 @@ def run_batch(
             fn = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
             if at_rest and fn > 1e-3:
                 # no linear acceleration: each sample is a white measurement of the gravity direction
-                acc_lp_n[:] = _mv(c, f)
-                h_body = np.zeros((3, 6))
-                h_body[:, :3] = _mm(c.T.copy(), skew_e)  # h = Cᵀ e: ∂h/∂δθ = Cᵀ [e]×
-                expected = np.array([-c[2, 0], -c[2, 1], -c[2, 2]])
-                r = par[P_ACC] ** 2 / g2
-                dth = _update(q, bias, p, h_body, f / fn - expected, r * eye3, False)
-                _rotate(acc_lp_n, dth)
+                for i in range(3):
+                    acc_lp_n[i] = c[i, 0] * f[0] + c[i, 1] * f[1] + c[i, 2] * f[2]
+                # h = Cᵀ e: ∂h/∂δθ = Cᵀ [e]×, with [e]× = [[0, 1, 0], [-1, 0, 0], [0, 0, 0]]
+                for i in range(3):
+                    h_body[i, 0] = -c[1, i]
+                    h_body[i, 1] = c[0, i]
+                    h_body[i, 2] = 0.0
+                    vec[i] = f[i] / fn + c[2, i]  # f/|f| - Cᵀ e
+                    r3[i] = par[P_ACC] ** 2 / g2
+                _update(q, bias, p, h_body, vec, r3, False, wk, dth)
+                _rotate_by(acc_lp_n, dth[0], dth[1], dth[2])
             elif not at_rest:
                 tau = par[P_LPTAU]
-                fnv = _mv(c, f)
                 a = min(dt / tau, 1.0)
                 for i in range(3):
-                    acc_lp_n[i] += a * (fnv[i] - acc_lp_n[i])
+                    acc_lp_n[i] += a * (c[i, 0] * f[0] + c[i, 1] * f[1] + c[i, 2] * f[2] - acc_lp_n[i])
                 ln = math.sqrt(acc_lp_n[0] ** 2 + acc_lp_n[1] ** 2 + acc_lp_n[2] ** 2)
                 if ln > 1e-3:
                     lp_var = par[P_ACC] ** 2 * dt / (2.0 * tau) + min(lin_var, (par[P_LPVEL] / tau) ** 2)
                     r = lp_var / g2 * (2.0 * tau / max(dt, 1e-4))  # coloured → white per sample
-                    z = acc_lp_n / ln
-                    z[2] += 1.0  # z - e, e = (0, 0, -1)
-                    dth = _update(q, bias, p, h_acc, z, r * eye3, False)
-                    _rotate(acc_lp_n, dth)  # the low-pass lives in the corrected frame
+                    for i in range(3):
+                        vec[i] = acc_lp_n[i] / ln
+                        r3[i] = r
+                    vec[2] += 1.0  # z - e, e = (0, 0, -1)
+                    _update(q, bias, p, h_acc, vec, r3, False, wk, dth)
+                    _rotate_by(acc_lp_n, dth[0], dth[1], dth[2])  # the low-pass lives in the corrected frame
             flags[k, 2] = lin_var > 0.25  # more than 0.5 m/s² of linear acceleration
             if at_rest:
-                yb = np.array([w_raw[0] - bias[0], w_raw[1] - bias[1], w_raw[2] - bias[2]])
-                _update(q, bias, p, h_rest, yb, par[P_GYR] ** 2 * eye3, False)  # the gyro reads its bias
+                for i in range(3):
+                    vec[i] = w_raw[i] - bias[i]
+                    r3[i] = par[P_GYR] ** 2
+                _update(q, bias, p, h_rest, vec, r3, False, wk, dth)  # the gyro reads its bias
             if has_mag[k]:
-                flags[k, 3] = _mag(par, sc, q, bias, p, tk, mag[k])
-        j = euler_j(q)
-        out_cov[k] = _mm(_mm(j, p[:3, :3].copy()), j.T.copy())
+                flags[k, 3] = _mag(par, sc, q, bias, p, tk, mag[k], c, hm, wk, dth)
+        _euler_j_into(q, jm)
+        for i in range(3):  # cov = J Pθθ Jᵀ
+            for j in range(3):
+                acc_ = 0.0
+                for l_ in range(3):
+                    for m_ in range(3):
+                        acc_ += jm[i, l_] * p[l_, m_] * jm[j, m_]
+                out_cov[k, i, j] = acc_
         sign = -1.0 if q[0] < 0.0 else 1.0  # w >= 0 on the wire
         for i in range(4):
             out_q[k, i] = sign * q[i]
@@ -470,8 +594,8 @@ def run_batch(
         out_rpy[k, 0] = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
         out_rpy[k, 1] = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
         out_rpy[k, 2] = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-        out_bias[k] = bias
         for i in range(3):
+            out_bias[k, i] = bias[i]
             out_bsig[k, i] = math.sqrt(max(p[3 + i, 3 + i], 0.0))
         finite = True
         for i in range(4):

@@ -49,10 +49,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.core import paper_kernel as kernel
-from service.core.batch_kernel import N_ROW, ROW_ACCD, ROW_BIAS, ROW_BSIG, ROW_COV, ROW_INIT, ROW_MAGU, ROW_Q, ROW_RESTART, ROW_RPY
-from service.core.measurements import heading_and_horizontal, tilt_from_accel, tilt_sigma_rad
+from service.core.batch_kernel import N_ROW
 from service.core.params import SensorParams
-from service.core.rotations import euler_to_quat
 
 FloatArray = NDArray[np.float64]
 GRAVITY_M_S2 = 9.80665
@@ -80,11 +78,11 @@ class PaperFilterParams(SensorParams):
 @dataclass
 class PaperFilterState:
     """Snapshot of the three 2-state filters: the vector ``x`` laid out as ``paper_kernel``
-    documents it, and the magnetic references (field strength µT, dip rad; None: not yet)."""
+    documents it, and the magnetic references ``ref`` (field strength µT, dip rad; NaN: not
+    yet), also as ``mag_ref_norm`` and ``mag_ref_dip`` (None: not yet)."""
 
     x: FloatArray = field(default_factory=lambda: _fresh_vector())
-    mag_ref_norm: float | None = None
-    mag_ref_dip: float | None = None
+    ref: FloatArray = field(default_factory=lambda: np.full(2, np.nan))
 
     @property
     def angle(self) -> FloatArray:
@@ -95,6 +93,18 @@ class PaperFilterState:
     def drift(self) -> FloatArray:
         """Gyro drifts, rad/s, FRD."""
         return self.x[kernel.DRIFT : kernel.DRIFT + 3]
+
+    @property
+    def mag_ref_norm(self) -> float | None:
+        return None if math.isnan(self.ref[0]) else float(self.ref[0])
+
+    @mag_ref_norm.setter
+    def mag_ref_norm(self, value: float | None) -> None:
+        self.ref[0] = math.nan if value is None else value
+
+    @property
+    def mag_ref_dip(self) -> float | None:
+        return None if math.isnan(self.ref[1]) else float(self.ref[1])
 
 
 def _fresh_vector() -> FloatArray:
@@ -137,6 +147,10 @@ class PaperFilter:
         self.state = PaperFilterState()
         self.mag_disturbed = False
         self.at_rest = False
+        p = self.params  # read once, here
+        self._par = np.array([p.gyr_noise_rad_s, p.bias_random_walk_rad_s2, p.bias_prior_rad_s, p.init_window_s, p.rest_gyro_std_rad_s, p.max_gap_s])
+        self._mpar = np.array([p.acc_noise_m_s2, p.mag_noise_uT, p.accel_disturbance_m_s2, p.mag_norm_limit, p.mag_dip_limit_rad])
+        self._status = np.zeros(2)
 
     def reset(self, keep_drift: bool = False) -> None:
         """Forget the attitude; with ``keep_drift`` keep the drift estimate and its variance."""
@@ -158,68 +172,22 @@ class PaperFilter:
             mag_frd_uT: calibrated (or raw) field, µT, FRD, (N, 3), NaN rows where no new
                 sample; or None when the batch carries no magnetometer.
         """
-        p = self.params
         n = len(t_s)
-        # Measurements for the whole batch at once (eq. 16): they depend only on the sample.
-        roll_m, pitch_m = tilt_from_accel(acc_frd_m_s2)
-        sig_roll, sig_pitch = tilt_sigma_rad(acc_frd_m_s2, p.acc_noise_m_s2)
-        acc_norm = np.linalg.norm(acc_frd_m_s2, axis=1)
-        disturbed = np.abs(acc_norm - GRAVITY_M_S2) > p.accel_disturbance_m_s2
-        if mag_frd_uT is not None:
-            has_mag = np.all(np.isfinite(mag_frd_uT), axis=1)
-            mag = np.where(has_mag[:, None], mag_frd_uT, 1.0)
-            yaw_m, x_h, y_h = heading_and_horizontal(mag, roll_m, pitch_m)
-            b_h = np.maximum(np.hypot(x_h, y_h), 1e-9)
-            b_v = np.sqrt(np.maximum(np.sum(mag * mag, axis=1) - b_h * b_h, 0.0))
-            # heading noise: field noise over the horizontal field, plus roll error tilting it
-            var_yaw_m = (p.mag_noise_uT / b_h) ** 2 + (b_v / b_h) ** 2 * sig_roll**2
-            # magnetic disturbance (a departure from this addition to the paper): field strength,
-            # and dip = angle between the field and the horizontal, from the accelerometer's "up"
-            norm = np.linalg.norm(mag, axis=1)
-            up = -acc_frd_m_s2 / np.maximum(acc_norm, 1e-9)[:, None]  # specific force points up at rest
-            dip = np.arcsin(np.clip(-np.sum(up * mag, axis=1) / np.maximum(norm, 1e-9), -1.0, 1.0))
-            s = self.state
-            learn = has_mag & ~disturbed
-            if s.mag_ref_norm is None and learn.any():
-                s.mag_ref_norm = float(np.median(norm[learn]))
-            if s.mag_ref_dip is None and learn.any():
-                s.mag_ref_dip = float(np.median(dip[learn]))
-            if s.mag_ref_norm is not None and s.mag_ref_dip is not None:
-                mag_bad = (np.abs(norm - s.mag_ref_norm) > p.mag_norm_limit * s.mag_ref_norm) | (np.abs(dip - s.mag_ref_dip) > p.mag_dip_limit_rad)
-            else:
-                mag_bad = np.zeros(n, dtype=bool)
-            self.mag_disturbed = bool((mag_bad & has_mag).any())
-            use_mag = has_mag & ~disturbed & ~mag_bad
-        else:
-            yaw_m = np.zeros(n)
-            var_yaw_m = np.zeros(n)
-            use_mag = np.zeros(n, dtype=bool)
-        var_tilt = (sig_roll**2, sig_pitch**2)
-
+        mag_present = mag_frd_uT is not None
+        mag = np.ascontiguousarray(mag_frd_uT, dtype=np.float64) if mag_frd_uT is not None else np.zeros((n, 3))
+        has_mag = np.all(np.isfinite(mag), axis=1) if mag_present else np.zeros(n, dtype=np.bool_)
+        meas = np.empty((n, kernel.N_MEAS))
+        acc = np.ascontiguousarray(acc_frd_m_s2, dtype=np.float64)
+        bad = kernel.prepare(self._mpar, self.state.ref, acc, mag, has_mag, mag_present, meas)
+        if mag_present:
+            self.mag_disturbed = bool(bad)
         out_rpy = np.empty((n, 3))
         out_var = np.empty((n, 3))
         out_bias = np.empty((n, 3))
         out_bvar = np.empty((n, 3))
         flags = np.zeros((n, 2), dtype=np.bool_)
-        par = np.array([p.gyr_noise_rad_s, p.bias_random_walk_rad_s2, p.bias_prior_rad_s, p.init_window_s, p.rest_gyro_std_rad_s, p.max_gap_s])
-        kernel.run_batch(
-            par,
-            self.state.x,
-            np.ascontiguousarray(t_s, dtype=np.float64),
-            np.ascontiguousarray(gyr_frd_rad_s, dtype=np.float64),
-            roll_m,
-            pitch_m,
-            np.ascontiguousarray(yaw_m, dtype=np.float64),
-            np.ascontiguousarray(var_tilt[0], dtype=np.float64),
-            np.ascontiguousarray(var_tilt[1], dtype=np.float64),
-            np.ascontiguousarray(var_yaw_m, dtype=np.float64),
-            disturbed,
-            use_mag,
-            out_rpy,
-            out_var,
-            out_bias,
-            out_bvar,
-            flags,
+        kernel.run_prepared(
+            self._par, self.state.x, np.ascontiguousarray(t_s, dtype=np.float64), np.ascontiguousarray(gyr_frd_rad_s, dtype=np.float64), meas, out_rpy, out_var, out_bias, out_bvar, flags
         )
         initializing, restarted = flags[:, 0].copy(), flags[:, 1].copy()
         return BatchOutput(
@@ -229,32 +197,20 @@ class PaperFilter:
             bias_sigma_rad_s=np.sqrt(out_bvar),
             initializing=initializing | ~np.isfinite(out_rpy).all(axis=1),
             restarted=restarted,
-            accel_disturbed=disturbed,
-            mag_used=use_mag,
+            accel_disturbed=meas[:, kernel.C_DIST] != 0.0,
+            mag_used=meas[:, kernel.C_USE_MAG] != 0.0,
             mag_disturbed=self.mag_disturbed,
         )
 
     def run_device(self, t_s: FloatArray, acc_m_s2: FloatArray, gyr_rad_s: FloatArray, mag_uT: FloatArray | None, frame_m: FloatArray, cal: FloatArray, calibrated: bool) -> FloatArray:
         """One batch in the device's axes, the service's entry (same contract as ``Mekf.run_device``):
         the frame (``frame_m``, FRD from device) and the calibration (``cal``: hard-iron row,
-        then soft-iron rows) applied, ``process``, and the ``batch_kernel`` rows."""
-        acc_frd = acc_m_s2 @ frame_m.T
-        gyr_frd = gyr_rad_s @ frame_m.T
-        mag_frd = None
-        if mag_uT is not None:
-            mag_frd = ((mag_uT - cal[0]) @ cal[1:].T if calibrated else mag_uT) @ frame_m.T
-        out = self.process(t_s, acc_frd, gyr_frd, mag_frd)
+        then soft-iron rows) applied, ``process``'s steps, and the ``batch_kernel`` rows; one
+        compiled call."""
         rows = np.zeros((len(t_s), N_ROW))
-        rows[:, ROW_Q : ROW_Q + 4] = euler_to_quat(out.rpy_rad[:, 0], out.rpy_rad[:, 1], out.rpy_rad[:, 2])
-        rows[:, ROW_RPY : ROW_RPY + 3] = out.rpy_rad
-        for i in range(3):
-            rows[:, ROW_COV + 4 * i] = out.var_rad2[:, i]  # the angle covariance is diagonal
-        rows[:, ROW_BIAS : ROW_BIAS + 3] = out.bias_rad_s
-        rows[:, ROW_BSIG : ROW_BSIG + 3] = out.bias_sigma_rad_s
-        rows[:, ROW_INIT] = out.initializing
-        rows[:, ROW_RESTART] = out.restarted
-        rows[:, ROW_ACCD] = out.accel_disturbed
-        rows[:, ROW_MAGU] = out.mag_used
-        # at rest: every rate explained by the drift, and no acceleration disturbance
-        self.at_rest = bool(np.all(np.linalg.norm(gyr_frd - out.bias_rad_s, axis=1) < self.params.rest_gyro_std_rad_s) and not out.accel_disturbed.any())
+        mag = mag_uT if mag_uT is not None else acc_m_s2
+        kernel.run_device(self._par, self._mpar, self.state.x, self.state.ref, frame_m, cal, calibrated, t_s, acc_m_s2, gyr_rad_s, mag, mag_uT is not None, rows, self._status)
+        self.at_rest = bool(self._status[0])
+        if self._status[1] >= 0:
+            self.mag_disturbed = bool(self._status[1])
         return rows

@@ -18,6 +18,8 @@ import math
 import numpy as np
 from numba import njit
 
+from service.core.batch_kernel import ROW_ACCD, ROW_BIAS, ROW_BSIG, ROW_COV, ROW_INIT, ROW_MAGU, ROW_Q, ROW_RESTART, ROW_RPY, to_frd
+
 ANGLE, DRIFT, P00, P01, P11, SUM, SUMSQ = 0, 3, 6, 9, 12, 15, 18
 TILT_INIT, YAW_INIT, INIT_DONE, INIT_START, INIT_N, LAST_T = 21, 22, 23, 24, 25, 26
 N_STATE = 27
@@ -184,3 +186,160 @@ def run_batch(
             reset(st, False)
             st[LAST_T] = tk
             flags[k, 1] = True
+
+
+# prepare(): parameters ``mpar`` and the per-sample measurement columns of ``meas``
+M_ACC_NOISE, M_MAG_NOISE, M_ACC_DIST, M_MAG_NORM, M_MAG_DIP = range(5)
+C_ROLL, C_PITCH, C_YAW, C_VROLL, C_VPITCH, C_VYAW, C_DIST, C_USE_MAG = range(8)
+N_MEAS = 8
+GRAVITY_M_S2 = 9.80665
+
+
+@njit(cache=True)
+def prepare(mpar: np.ndarray, ref: np.ndarray, acc: np.ndarray, mag: np.ndarray, has_mag: np.ndarray, mag_present: bool, meas: np.ndarray) -> bool:
+    """The measurements of a batch (eq. 1, 2, 10, corrected as in ``measurements``, whose
+    vectorised functions they equal, and their variances), the accelerometer disturbance and
+    the magnetic disturbance against ``ref`` (field strength µT, dip rad; NaN: learned here
+    as the median of this batch's usable samples). Returns whether any field sample was
+    disturbed. ``meas`` (N × N_MEAS) gets the C_* columns."""
+    n = acc.shape[0]
+    norm_m = np.empty(n)
+    dip_m = np.empty(n)
+    learn = np.zeros(n, dtype=np.bool_)
+    for k in range(n):
+        fx, fy, fz = acc[k, 0], acc[k, 1], acc[k, 2]
+        roll = math.atan2(-fy, -fz)  # eq. 2, atan2 form
+        pitch = math.atan2(fx, math.sqrt(fy * fy + fz * fz))  # eq. 1, corrected
+        norm_a = math.sqrt(fx * fx + fy * fy + fz * fz)
+        sig_roll = mpar[M_ACC_NOISE] / max(math.hypot(fy, fz), 1e-9)
+        sig_pitch = mpar[M_ACC_NOISE] / max(norm_a, 1e-9)
+        disturbed = abs(norm_a - GRAVITY_M_S2) > mpar[M_ACC_DIST]
+        meas[k, C_ROLL], meas[k, C_PITCH] = roll, pitch
+        meas[k, C_VROLL], meas[k, C_VPITCH] = sig_roll * sig_roll, sig_pitch * sig_pitch
+        meas[k, C_DIST] = 1.0 if disturbed else 0.0
+        meas[k, C_YAW], meas[k, C_VYAW], meas[k, C_USE_MAG] = 0.0, 0.0, 0.0
+        if mag_present:
+            m0, m1, m2 = (mag[k, 0], mag[k, 1], mag[k, 2]) if has_mag[k] else (1.0, 1.0, 1.0)
+            sr, cr, sp, cp = math.sin(roll), math.cos(roll), math.sin(pitch), math.cos(pitch)
+            x_h = m0 * cp + m1 * sp * sr + m2 * sp * cr  # eq. 10, corrected (AN4248 eq. 22)
+            y_h = m1 * cr - m2 * sr
+            meas[k, C_YAW] = math.atan2(-y_h, x_h)
+            b_h = max(math.hypot(x_h, y_h), 1e-9)
+            mm = m0 * m0 + m1 * m1 + m2 * m2
+            b_v = math.sqrt(max(mm - b_h * b_h, 0.0))
+            # heading noise: field noise over the horizontal field, plus roll error tilting it
+            meas[k, C_VYAW] = (mpar[M_MAG_NOISE] / b_h) ** 2 + (b_v / b_h) ** 2 * sig_roll * sig_roll
+            # dip = angle between the field and the horizontal, from the accelerometer's "up"
+            norm_m[k] = math.sqrt(mm)
+            na = max(norm_a, 1e-9)
+            up_dot_m = -(fx * m0 + fy * m1 + fz * m2) / na
+            dip_m[k] = math.asin(max(-1.0, min(1.0, -up_dot_m / max(norm_m[k], 1e-9))))
+            learn[k] = has_mag[k] and not disturbed
+    if not mag_present:
+        return False
+    if learn.any():
+        if math.isnan(ref[0]):
+            ref[0] = np.median(norm_m[learn])
+        if math.isnan(ref[1]):
+            ref[1] = np.median(dip_m[learn])
+    any_bad = False
+    for k in range(n):
+        bad = False
+        if not (math.isnan(ref[0]) or math.isnan(ref[1])):
+            bad = abs(norm_m[k] - ref[0]) > mpar[M_MAG_NORM] * ref[0] or abs(dip_m[k] - ref[1]) > mpar[M_MAG_DIP]
+        if bad and has_mag[k]:
+            any_bad = True
+        meas[k, C_USE_MAG] = 1.0 if has_mag[k] and meas[k, C_DIST] == 0.0 and not bad else 0.0
+    return any_bad
+
+
+@njit(cache=True)
+def run_prepared(
+    par: np.ndarray, st: np.ndarray, t_s: np.ndarray, gyr: np.ndarray, meas: np.ndarray, out_rpy: np.ndarray, out_var: np.ndarray, out_bias: np.ndarray, out_bvar: np.ndarray, flags: np.ndarray
+) -> None:
+    """``run_batch`` over the columns of ``prepare``."""
+    dist = meas[:, C_DIST] != 0.0
+    use = meas[:, C_USE_MAG] != 0.0
+    run_batch(
+        par,
+        st,
+        t_s,
+        gyr,
+        meas[:, C_ROLL].copy(),
+        meas[:, C_PITCH].copy(),
+        meas[:, C_YAW].copy(),
+        meas[:, C_VROLL].copy(),
+        meas[:, C_VPITCH].copy(),
+        meas[:, C_VYAW].copy(),
+        dist,
+        use,
+        out_rpy,
+        out_var,
+        out_bias,
+        out_bvar,
+        flags,
+    )
+
+
+@njit(cache=True)
+def run_device(
+    par: np.ndarray,
+    mpar: np.ndarray,
+    st: np.ndarray,
+    ref: np.ndarray,
+    frame_m: np.ndarray,
+    cal: np.ndarray,
+    calibrated: bool,
+    t_s: np.ndarray,
+    acc: np.ndarray,
+    gyr: np.ndarray,
+    mag: np.ndarray,
+    mag_present: bool,
+    rows: np.ndarray,
+    status: np.ndarray,
+) -> None:
+    """One batch in the device's axes (as ``mekf_kernel.run_device``): frame and calibration,
+    ``prepare``, ``run_prepared``, then ``rows`` (``batch_kernel`` layout; the quaternion from
+    the Euler angles, the covariance diagonal). ``status`` gets [at rest, magnetic disturbance
+    seen (-1: no magnetometer in the batch)]; at rest means every rate is explained by the drift
+    within ``par[4]`` and no sample was accelerometer-disturbed."""
+    n = t_s.shape[0]
+    acc_f, gyr_f, mag_f = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    has_mag = np.empty(n, dtype=np.bool_)
+    to_frd(frame_m, cal, calibrated, acc, gyr, mag, acc_f, gyr_f, mag_f, has_mag)
+    meas = np.empty((n, N_MEAS))
+    bad = prepare(mpar, ref, acc_f, mag_f, has_mag, mag_present, meas)
+    out_rpy, out_var, out_bias, out_bvar = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    flags = np.zeros((n, 2), dtype=np.bool_)
+    run_prepared(par, st, t_s, gyr_f, meas, out_rpy, out_var, out_bias, out_bvar, flags)
+    rest = True
+    for k in range(n):
+        r = rows[k]
+        roll, pitch, yaw = out_rpy[k, 0], out_rpy[k, 1], out_rpy[k, 2]
+        cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
+        cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+        cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+        q0 = cr * cp * cy + sr * sp * sy
+        sign = -1.0 if q0 < 0.0 else 1.0  # w >= 0 on the wire
+        r[ROW_Q] = sign * q0
+        r[ROW_Q + 1] = sign * (sr * cp * cy - cr * sp * sy)
+        r[ROW_Q + 2] = sign * (cr * sp * cy + sr * cp * sy)
+        r[ROW_Q + 3] = sign * (cr * cp * sy - sr * sp * cy)
+        finite = True
+        e2 = 0.0
+        for i in range(3):
+            r[ROW_RPY + i] = out_rpy[k, i]
+            r[ROW_COV + 4 * i] = out_var[k, i]  # the angle covariance is diagonal
+            r[ROW_BIAS + i] = out_bias[k, i]
+            r[ROW_BSIG + i] = math.sqrt(out_bvar[k, i])
+            finite = finite and math.isfinite(out_rpy[k, i])
+            d = gyr_f[k, i] - out_bias[k, i]
+            e2 += d * d
+        r[ROW_INIT] = 1.0 if flags[k, 0] or not finite else 0.0
+        r[ROW_RESTART] = 1.0 if flags[k, 1] else 0.0
+        r[ROW_ACCD] = meas[k, C_DIST]
+        r[ROW_MAGU] = meas[k, C_USE_MAG]
+        if not math.sqrt(e2) < par[4] or meas[k, C_DIST] != 0.0:
+            rest = False
+    status[0] = 1.0 if rest else 0.0
+    status[1] = (1.0 if bad else 0.0) if mag_present else -1.0
