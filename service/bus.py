@@ -1,8 +1,12 @@
 """The one module that owns the bus: subscribers, queryables, publishers, liveliness.
 
 Threads:
-- zenoh's callback threads only enqueue (raw and info samples, calibration commands) or
-  answer read-only queries from snapshots; they never run numerics.
+- raw batches arrive in a zenoh FIFO channel that the worker itself drains: no Python
+  callback thread per message, so the worker never waits for the GIL behind one (each
+  ``put`` releases the GIL; a callback thread would take it every time). When there is no
+  work the worker polls the channel at 0.1-1 ms (commands wake it at once).
+- zenoh's callback threads only enqueue (info samples, calibration commands) or answer
+  read-only queries from snapshots; they never run numerics.
 - one worker thread owns every ``Device``: it drains commands first, then batches, runs
   the core, writes the store and publishes. Single writer, no locks around filter state.
 
@@ -36,6 +40,7 @@ from service.store import CalibrationStore
 from service.zenoh_config import make_config
 
 log = logging.getLogger("imu_aligner")
+_POLL_MIN_S, _POLL_MAX_S = 1e-4, 1e-3  # the idle worker's poll of the raw channel
 _ENC = zenoh.Encoding(ENCODING)
 
 
@@ -78,7 +83,8 @@ class AlignerService:
         self.store = CalibrationStore(settings.store)
         self._own_session = session is None
         self._session = session
-        self._batches: collections.deque[tuple[str, bytes]] = collections.deque()
+        self._batches: collections.deque[zenoh.Sample] = collections.deque()  # the worker's own
+        self._raw_sub: Any = None
         self._commands: collections.deque[tuple[str, Any]] = collections.deque()
         self._cv = threading.Condition()
         self._stop = threading.Event()
@@ -130,14 +136,15 @@ class AlignerService:
         sess = self._session
         # compile (first run on a machine) or load (later) the mekf kernel off the hot path
         threading.Thread(target=_warm_up_kernels, name="kernel-warm-up", daemon=True).start()
-        self._worker = threading.Thread(target=self._run, name="aligner-worker", daemon=True)
-        self._worker.start()
-        self._decl.append(sess.declare_subscriber(self.key_raw, self._on_raw))
+        self._raw_sub = sess.declare_subscriber(self.key_raw, zenoh.handlers.FifoChannel(self.settings.queue_batches))
+        self._decl.append(self._raw_sub)
         self._decl.append(sess.declare_subscriber(self.key_info, self._on_info))
         self._decl.append(sess.declare_queryable(self.key_state, self._on_state_query))
         self._decl.append(sess.declare_queryable(self.key_calib, self._on_calib_query))
         self._decl.append(sess.declare_queryable(self.key_status, self._on_status_query))
         self._decl.append(sess.liveliness().declare_token(f"{s.aligner_prefix}/{s.instance}"))
+        self._worker = threading.Thread(target=self._run, name="aligner-worker", daemon=True)
+        self._worker.start()
         log.info(
             "imu-aligner %s started: instance=%s mode=%s listen=%s connect=%s store=%s devices_in_store=%d",
             __version__,
@@ -174,11 +181,13 @@ class AlignerService:
         self._decl.clear()
         self._stop.set()
         with self._cv:
-            abandoned = len(self._batches)
-            self._batches.clear()  # no new input now; queued batches are not processed after stop
             self._cv.notify_all()
         if self._worker is not None:
-            self._worker.join(timeout=10)  # the batch in hand finishes, with its publisher still declared
+            # the batch in hand finishes, with its publisher still declared; queued batches are
+            # not processed after stop (pending commands are)
+            self._worker.join(timeout=10)
+        abandoned = len(self._batches)
+        self._batches.clear()
         for pub in self._publishers.values():
             try:
                 pub.undeclare()
@@ -202,18 +211,27 @@ class AlignerService:
         self._stop.set()
 
     # ----- zenoh callbacks: enqueue only ---------------------------------------------
-    def _on_raw(self, sample: zenoh.Sample) -> None:
-        item = (str(sample.key_expr), sample.payload.to_bytes())
-        with self._cv:
-            if len(self._batches) >= self.settings.queue_batches:
-                # overload: the oldest queued batch goes, whole; counted here, reported by the
-                # worker once a second per device (never one message per drop: that would feed
-                # the overload)
-                key, _ = self._batches.popleft()
+    def _pull_raw(self) -> int:
+        """Move what the raw channel holds into the worker's queue (at most one queue's worth);
+        returns how many. Overload: when the queue is full the oldest queued batch goes, whole;
+        counted here, reported by the worker once a second per device (never one message per
+        drop: that would feed the overload)."""
+        sub, batches, cap = self._raw_sub, self._batches, self.settings.queue_batches
+        n = 0
+        while n < cap:
+            try:
+                sample = sub.try_recv()
+            except zenoh.ZError:  # undeclared by stop()
+                break
+            if sample is None:
+                break
+            if len(batches) >= cap:
+                key = str(batches.popleft().key_expr)
                 self.counters["batches_dropped"] += 1
                 self._dropped[key] = self._dropped.get(key, 0) + 1
-            self._batches.append(item)
-            self._cv.notify()
+            batches.append(sample)
+            n += 1
+        return n
 
     def _on_info(self, sample: zenoh.Sample) -> None:
         with self._cv:
@@ -307,31 +325,41 @@ class AlignerService:
 
     # ----- worker --------------------------------------------------------------------
     def _run(self) -> None:
+        idle_wait = _POLL_MIN_S
         while True:
+            stopping = self._stop.is_set()
+            if not stopping and self._raw_sub is not None:
+                self._pull_raw()
+            if self._dropped and time.monotonic() - self._dropped_reported >= 1.0:
+                self._report_dropped()
             if self._calib_dirty and not self._batches:
                 for name in list(self._calib_dirty):
                     self._refresh_calib(name)
             with self._cv:
-                if not self._commands and not self._batches and not self._stop.is_set():
-                    self._cv.wait(0.25)
-                if self._stop.is_set() and not self._commands and not self._batches:
-                    return
+                if not self._commands and (stopping or not self._batches):
+                    if stopping:
+                        return
+                    # nothing to do: poll the raw channel again soon (backing off to 1 ms);
+                    # a command notifies at once
+                    self._cv.wait(idle_wait)
+                    idle_wait = min(2.0 * idle_wait, _POLL_MAX_S)
+                    continue
+                idle_wait = _POLL_MIN_S
                 command = self._commands.popleft() if self._commands else None
-                batch = None if command is not None or not self._batches else self._batches.popleft()
-                dropped = None
-                if self._dropped and time.monotonic() - self._dropped_reported >= 1.0:
-                    dropped, self._dropped = self._dropped, {}
-                    self._dropped_reported = time.monotonic()
-            if dropped:
-                for key, count in dropped.items():
-                    self._diagnose(self._device_of(key), ProtocolError("overloaded", f"the aligner's queue was full; {count} of this device's oldest queued batches were dropped whole", dropped=count))
+            batch = None if command is not None or stopping else self._batches.popleft()
             try:
                 if command is not None:
                     self._handle_command(*command)
                 elif batch is not None:
-                    self._handle_batch(*batch)
+                    self._handle_batch(str(batch.key_expr), batch.payload.to_bytes())
             except Exception:  # the worker must survive anything; the failure is logged
                 log.exception("internal error while handling %s", command[0] if command else "a batch")
+
+    def _report_dropped(self) -> None:
+        dropped, self._dropped = self._dropped, {}
+        self._dropped_reported = time.monotonic()
+        for key, count in dropped.items():
+            self._diagnose(self._device_of(key), ProtocolError("overloaded", f"the aligner's queue was full; {count} of this device's oldest queued batches were dropped whole", dropped=count))
 
     def _refresh_calib(self, name: str) -> None:
         self._snap_calib[name] = self.devices[name].record()

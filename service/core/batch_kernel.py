@@ -26,8 +26,9 @@ ROW_Q, ROW_RPY, ROW_COV, ROW_BIAS, ROW_BSIG = 0, 4, 7, 16, 19
 ROW_INIT, ROW_RESTART, ROW_ACCD, ROW_MAGU, ROW_OK, ROW_GUARD = 22, 23, 24, 25, 26, 27
 N_ROW = 28
 # summary of a batch (float64[N_SUMMARY]); indices are -1 when there is none
-SUM_FIRST_OK, SUM_LAST_OK, SUM_LAST_RESTART, SUM_ANY_ACCD, SUM_ANY_MAGU = range(5)
-N_SUMMARY = 5
+# SUM_BIAS_IN, SUM_BSIG_IN (3 each): the last row's gyro bias and its 1-σ in the input frame
+SUM_FIRST_OK, SUM_LAST_OK, SUM_LAST_RESTART, SUM_ANY_ACCD, SUM_ANY_MAGU, SUM_BIAS_IN, SUM_BSIG_IN = 0, 1, 2, 3, 4, 5, 8
+N_SUMMARY = 11
 # thresholds (float64[N_THR]), radians and rad/s
 THR_RP, THR_YAW, THR_BIAS, THR_GUARD = range(4)
 N_THR = 4
@@ -91,9 +92,19 @@ def to_frd(
 
 
 @njit(cache=True)
-def finish_rows(rows: np.ndarray, thr: np.ndarray, use_yaw: bool, guard_on: bool, summary: np.ndarray) -> None:
+def finish_rows(rows: np.ndarray, thr: np.ndarray, use_yaw: bool, guard_on: bool, frame_m: np.ndarray, summary: np.ndarray) -> None:
     """Per row: the alignment thresholds (PROTOCOL.md; from the published covariance) and the
-    pitch guard; then the batch summary."""
+    pitch guard; then the batch summary, with the last bias back in the input frame
+    (``frame_m`` is a signed permutation: the bias maps by ``Mᵀ``, its σ by ``|Mᵀ|``)."""
+    last = rows[rows.shape[0] - 1]
+    for i in range(3):
+        b = 0.0
+        sg = 0.0
+        for j in range(3):
+            b += frame_m[j, i] * last[ROW_BIAS + j]
+            sg += abs(frame_m[j, i]) * last[ROW_BSIG + j]
+        summary[SUM_BIAS_IN + i] = b
+        summary[SUM_BSIG_IN + i] = sg
     summary[SUM_FIRST_OK] = -1.0
     summary[SUM_LAST_OK] = -1.0
     summary[SUM_LAST_RESTART] = -1.0

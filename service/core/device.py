@@ -18,8 +18,6 @@ from schemas.errors import ProtocolError
 from schemas.messages import DeviceInfo, RawArrays, RawBatch, fast_raw_arrays
 from service.core.batch_kernel import (
     N_SUMMARY,
-    ROW_BIAS,
-    ROW_BSIG,
     ROW_COV,
     ROW_GUARD,
     ROW_INIT,
@@ -28,6 +26,8 @@ from service.core.batch_kernel import (
     ROW_RPY,
     SUM_ANY_ACCD,
     SUM_ANY_MAGU,
+    SUM_BIAS_IN,
+    SUM_BSIG_IN,
     SUM_FIRST_OK,
     SUM_LAST_OK,
     SUM_LAST_RESTART,
@@ -444,7 +444,7 @@ class Device:
         mag_calibrated = self.calibration is not None
         rows = self.filter.run_device(t, acc, gyr, mag, m, self._cal, mag_calibrated)
         summary = self._summary
-        finish_rows(rows, self._thr, mag_calibrated, isinstance(self.filter, PaperFilter), summary)
+        finish_rows(rows, self._thr, mag_calibrated, isinstance(self.filter, PaperFilter), m, summary)
         if self.first_t is None:
             self.first_t = float(t[0])
         self.samples += len(t)
@@ -454,10 +454,8 @@ class Device:
         self.streamed = True
         status = self._batch_status(rows, summary, t)
         self.flags = self._flags(mag_calibrated, bool(summary[SUM_ANY_MAGU]), self.filter.at_rest, bool(summary[SUM_ANY_ACCD]), self.filter.mag_disturbed)
-        # bias back into the input frame: m is a signed permutation, so σ maps by |m|
-        last = rows[-1]
-        bias_in = (m.T @ last[ROW_BIAS : ROW_BIAS + 3]).tolist()
-        bias_sigma_in = (np.abs(m.T) @ last[ROW_BSIG : ROW_BSIG + 3]).tolist()
+        bias_in = summary[SUM_BIAS_IN : SUM_BIAS_IN + 3].tolist()
+        bias_sigma_in = summary[SUM_BSIG_IN : SUM_BSIG_IN + 3].tolist()
         q = rows[:, ROW_Q : ROW_Q + 4].tolist()
         rpy = rows[:, ROW_RPY : ROW_RPY + 3].tolist()
         cov = rows[:, ROW_COV : ROW_COV + 9].tolist()
