@@ -84,17 +84,17 @@ def test_a_disturbed_field_never_tilts_roll_and_pitch() -> None:
 
 
 BROAD = DATA / "broad"
-# Total RMSE (°) and share of errors within 2σ (%) reached when this test was written
-# (benchmarks/accuracy.py); the RMSE must stay below 1.1 × these, the consistency must not
-# fall more than 4 points. The consistency is below the 90-98 % goal on the fast trials: see
-# the README's accuracy section.
+# Total RMSE (°), share of errors within 2σ (%) and mean NEES (ideal 3) reached when this test
+# was written (benchmarks/accuracy.py). The RMSE must stay below 1.1 × these; the consistency
+# must not fall more than 3 points; the NEES must stay within 0.7-1.5 × (a covariance blown up
+# to pass the 2σ share fails the lower bound, an overconfident one the upper).
 REACHED = {
-    "01_undisturbed_slow_rotation_A": (1.99, 48.0),
-    "06_undisturbed_fast_rotation_A": (3.86, 57.0),
-    "10_undisturbed_slow_translation_A": (0.65, 95.0),
-    "21_undisturbed_fast_combined": (4.64, 54.0),
-    "24_disturbed_tapping_A": (1.30, 89.0),
-    "32_disturbed_attached_magnet_1cm": (1.92, 84.0),
+    "01_undisturbed_slow_rotation_A": (1.99, 94.3, 3.98),
+    "06_undisturbed_fast_rotation_A": (3.86, 97.9, 3.35),
+    "10_undisturbed_slow_translation_A": (0.65, 99.8, 0.56),
+    "21_undisturbed_fast_combined": (4.64, 94.6, 4.12),
+    "24_disturbed_tapping_A": (1.30, 99.8, 0.91),
+    "32_disturbed_attached_magnet_1cm": (1.92, 99.7, 1.07),
 }
 
 
@@ -102,15 +102,16 @@ REACHED = {
 @pytest.mark.parametrize("trial", sorted(REACHED))
 def test_broad_regression(trial: str) -> None:
     """BROAD's metric (total RMSE over the motion phases) stays below 1.1 × what we reached, and
-    the covariance stays at least as consistent (share of errors within 2σ)."""
+    the published covariance stays as consistent (share of errors within 2σ, NEES)."""
     from benchmarks.accuracy import load_trials, run_ours, score
 
     (t,) = [x for x in load_trials(Path(DATA), quick=False) if trial.startswith(x.name[:2] + "_")]
     q, cov, _ = run_ours("mekf", t.log)
     result = score(t, q, cov)
-    rmse, floor = REACHED[trial]
+    rmse, in2sigma, nees = REACHED[trial]
     assert result["total"] < 1.1 * rmse, result
-    assert result["in2sigma"] >= floor, result
+    assert result["in2sigma"] >= in2sigma - 3.0, result
+    assert 0.7 * nees <= result["nees"] <= 1.5 * nees, result
 
 
 @pytest.mark.skipif(not BROAD.exists(), reason="../shared/data is not beside the project")

@@ -51,6 +51,10 @@ PARAMS = (
     "rest_min_s",
     "rest_tau_s",
     "max_gap_s",
+    "budget_gyr_scale_error",
+    "budget_scale_horizon_s",
+    "budget_rotation_walk",
+    "budget_mag_heading_rad",
 )
 (
     P_ACC,
@@ -73,6 +77,10 @@ PARAMS = (
     P_RESTMIN,
     P_RESTTAU,
     P_MAXGAP,
+    P_BKSF,
+    P_BHOR,
+    P_BWALK,
+    P_BMAG,
 ) = range(len(PARAMS))
 
 
@@ -241,11 +249,46 @@ def _euler_j_into(q: np.ndarray, j: np.ndarray) -> None:
 
 
 @njit(cache=True)
-def _update(q: np.ndarray, bias: np.ndarray, p: np.ndarray, h: np.ndarray, y: np.ndarray, r: np.ndarray, freeze_tilt: bool, wk: np.ndarray, dth: np.ndarray) -> None:
+def _propagate(p: np.ndarray, c: np.ndarray, dt: float, q_th: float, q_b: float, gdd: np.ndarray, ptb: np.ndarray) -> None:
+    """P = F P Fᵀ + Q, F = [[I, -G], [0, I]], G = C dt, by blocks (A = Pθθ, B = Pθb, D = Pbb):
+    Pθb' = B - G D,  Pθθ' = A - G Bᵀ - B Gᵀ + G D Gᵀ + q_θ I,  Pbb' = D + q_b I.
+    ``gdd``, ``ptb`` (3×3) are scratch space."""
+    for i in range(3):
+        for j in range(3):
+            acc_ = 0.0
+            for l_ in range(3):
+                acc_ += c[i, l_] * dt * p[3 + l_, 3 + j]
+            gdd[i, j] = acc_  # G D
+    for i in range(3):
+        for j in range(3):
+            ptb[i, j] = p[i, 3 + j] - gdd[i, j]
+    for i in range(3):
+        for j in range(i, 3):
+            acc_ = p[i, j]
+            for l_ in range(3):
+                acc_ += -c[i, l_] * dt * p[j, 3 + l_] - p[i, 3 + l_] * c[j, l_] * dt + gdd[i, l_] * c[j, l_] * dt
+            if i == j:
+                acc_ += q_th
+            p[i, j] = acc_
+            p[j, i] = acc_
+    for i in range(3):
+        for j in range(3):
+            p[i, 3 + j] = ptb[i, j]
+            p[3 + j, i] = ptb[i, j]
+        p[3 + i, 3 + i] += q_b
+
+
+@njit(cache=True)
+def _update(q: np.ndarray, bias: np.ndarray, p: np.ndarray, h: np.ndarray, y: np.ndarray, r: np.ndarray, freeze_tilt: bool, wk: np.ndarray, dth: np.ndarray, pb: np.ndarray, rb: np.ndarray) -> None:
     """Kalman update with the Joseph form; δθ into ``dth``. ``h`` (m×6), ``y`` (m), ``r`` (m):
     the diagonal of R (every measurement here has independent components). ``freeze_tilt``:
     zero gain on δθ_x, δθ_y (a Schmidt "consider" update; the Joseph form stays exact for any
-    gain). ``wk`` (6×32) is scratch space: no allocation on the per-sample path."""
+    gain). ``wk`` (6×32) is scratch space: no allocation on the per-sample path.
+
+    ``pb`` is the error budget: the covariance of the same estimator (this gain) under the
+    budget's noise (``rb`` and the budget's Q); the Joseph form is exact for any gain, so
+    ``pb`` is the error covariance of what is published when the budget describes the
+    sensors, whatever the gain was designed for."""
     m = h.shape[0]
     ph, k, ikh, tmp = wk[:, 0:3], wk[:, 3:6], wk[:, 6:12], wk[:, 12:18]
     s_, si, dx = wk[0:3, 18:21], wk[0:3, 21:24], wk[:, 24]
@@ -303,6 +346,20 @@ def _update(q: np.ndarray, bias: np.ndarray, p: np.ndarray, h: np.ndarray, y: np
             for l_ in range(m):
                 acc += k[i, l_] * r[l_] * k[j, l_]
             p[i, j] = acc
+    for i in range(6):  # the budget: Pb = (I-KH) Pb (I-KH)ᵀ + K Rb Kᵀ, same K
+        for j in range(6):
+            acc = 0.0
+            for l_ in range(6):
+                acc += ikh[i, l_] * pb[l_, j]
+            tmp[i, j] = acc
+    for i in range(6):
+        for j in range(6):
+            acc = 0.0
+            for l_ in range(6):
+                acc += tmp[i, l_] * ikh[j, l_]
+            for l_ in range(m):
+                acc += k[i, l_] * rb[l_] * k[j, l_]
+            pb[i, j] = acc
     _exp_times(dx[0], dx[1], dx[2], q)  # reset: q ← exp(δθ) ⊗ q
     for i in range(3):
         bias[i] += dx[3 + i]
@@ -311,7 +368,7 @@ def _update(q: np.ndarray, bias: np.ndarray, p: np.ndarray, h: np.ndarray, y: np
 
 @njit(cache=True)
 def _initialise(
-    par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray, acc_lp_n: np.ndarray, gyr_lp: np.ndarray, acc_lp: np.ndarray, t: float, f: np.ndarray, m: np.ndarray, has_m: bool
+    par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray, pb: np.ndarray, acc_lp_n: np.ndarray, gyr_lp: np.ndarray, acc_lp: np.ndarray, t: float, f: np.ndarray, m: np.ndarray, has_m: bool
 ) -> None:
     roll = math.atan2(-f[1], -f[2])  # paper eq. 2, corrected (measurements.tilt_from_accel)
     pitch = math.atan2(f[0], math.sqrt(f[1] * f[1] + f[2] * f[2]))  # paper eq. 1, corrected
@@ -342,6 +399,7 @@ def _initialise(
         for i in range(3):
             p[3 + i, 3 + i] = par[P_BPRIOR] ** 2
     sc[KEEP_BIAS] = 0.0
+    pb[:, :] = p  # the budget starts from the same uncertainty
     sc[ACC_VAR] = 0.25
     acc_lp[:] = f
     acc_lp_n[:] = _mv(_dcm(q), f)
@@ -352,7 +410,7 @@ def _initialise(
 
 
 @njit(cache=True)
-def _reset(sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np.ndarray, keep_drift: bool) -> None:
+def _reset(sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np.ndarray, pb: np.ndarray, keep_drift: bool) -> None:
     keep = keep_drift and sc[INITIALISED] > 0
     refs = sc[MAG_REF_NORM], sc[MAG_REF_DIP], sc[MAG_REF_N], sc[FIXED_REF]
     for i in range(len(sc)):
@@ -361,17 +419,21 @@ def _reset(sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np.ndarray, keep_
     sc[MAG_REF_NORM], sc[MAG_REF_DIP], sc[MAG_REF_N], sc[FIXED_REF] = refs
     q[:] = 0.0
     q[0] = 1.0
-    p[:3, :] = 0.0
-    p[:, :3] = 0.0
+    for cv in (p, pb):
+        cv[:3, :] = 0.0
+        cv[:, :3] = 0.0
     if keep:
         sc[KEEP_BIAS] = 1.0
     else:
         bias[:] = 0.0
         p[:, :] = 0.0
+        pb[:, :] = 0.0
 
 
 @njit(cache=True)
-def _mag(par: np.ndarray, sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np.ndarray, t: float, m: np.ndarray, c: np.ndarray, hm: np.ndarray, wk: np.ndarray, dth: np.ndarray) -> bool:
+def _mag(
+    par: np.ndarray, sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np.ndarray, t: float, m: np.ndarray, c: np.ndarray, hm: np.ndarray, wk: np.ndarray, dth: np.ndarray, pb: np.ndarray
+) -> bool:
     """Heading from the field, yaw only; returns whether the field was used. ``c`` (3×3),
     ``hm`` (3×6) and ``wk``, ``dth`` (as ``_update``) are scratch space."""
     _dcm_into(q, c)
@@ -411,12 +473,14 @@ def _mag(par: np.ndarray, sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np
     y[0] = -math.atan2(mn[1], mn[0])  # heading of the field in NED is -δθ_z
     white = 2.0 * par[P_MAGTAU] / max(dt_mag, 1e-3)  # the slowly varying heading error as white noise per sample
     r = (par[P_MAG] / horiz) ** 2 + par[P_MAGSYS] ** 2 * white
+    rb = (par[P_MAG] / horiz) ** 2 + par[P_BMAG] ** 2 * white
     if sc[YAW_KNOWN] == 0:
         # first heading: take it as it is, with the variance of one measurement
         _exp_times(0.0, 0.0, y[0], q)
-        p[2, :] = 0.0
-        p[:, 2] = 0.0
-        p[2, 2] = r / white
+        for cv, v in ((p, r / white), (pb, rb / white)):
+            cv[2, :] = 0.0
+            cv[:, 2] = 0.0
+            cv[2, 2] = v
         sc[YAW_KNOWN] = 1.0
         return True
     # dψ = δθ_z - (m_N δθ_x + m_E δθ_y) m_D / h²: the tilt uncertainty enters S, but the gain
@@ -426,7 +490,9 @@ def _mag(par: np.ndarray, sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np
     h[0, 0], h[0, 1], h[0, 2], h[0, 3], h[0, 4], h[0, 5] = -mn[0] * mn[2] / h2, -mn[1] * mn[2] / h2, 1.0, 0.0, 0.0, 0.0
     rr = hm[2, 0:1]
     rr[0] = r
-    _update(q, bias, p, h, y, rr, True, wk, dth)
+    rrb = hm[2, 1:2]
+    rrb[0] = rb
+    _update(q, bias, p, h, y, rr, True, wk, dth, pb, rrb)
     return True
 
 
@@ -437,6 +503,7 @@ def run_batch(
     q: np.ndarray,
     bias: np.ndarray,
     p: np.ndarray,
+    pb: np.ndarray,
     acc_lp_n: np.ndarray,
     gyr_lp: np.ndarray,
     acc_lp: np.ndarray,
@@ -476,10 +543,10 @@ def run_batch(
         f = acc[k]
         w_raw = gyr[k]
         if sc[INITIALISED] > 0 and not math.isnan(sc[LAST_T]) and tk - sc[LAST_T] > par[P_MAXGAP]:
-            _reset(sc, q, bias, p, True)  # the gyro cannot bridge a gap: keep only the bias
+            _reset(sc, q, bias, p, pb, True)  # the gyro cannot bridge a gap: keep only the bias
             flags[k, 1] = True
         if sc[INITIALISED] == 0:
-            _initialise(par, sc, q, p, acc_lp_n, gyr_lp, acc_lp, tk, f, mag[k], has_mag[k])
+            _initialise(par, sc, q, p, pb, acc_lp_n, gyr_lp, acc_lp, tk, f, mag[k], has_mag[k])
             flags[k, 0] = True
         else:
             dt = tk - sc[LAST_T]
@@ -490,31 +557,11 @@ def run_batch(
             _times_exp(q, w0 * dt, w1 * dt, w2 * dt)
             wn = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
             q_th = par[P_GYR] ** 2 * dt * dt + (par[P_KSF] * wn * dt) ** 2
-            # P = F P Fᵀ + Q, F = [[I, -G], [0, I]], G = C dt, by blocks (A = Pθθ, B = Pθb, D = Pbb):
-            # Pθb' = B - G D,  Pθθ' = A - G Bᵀ - B Gᵀ + G D Gᵀ + q_θ I,  Pbb' = D + q_b dt I
-            for i in range(3):
-                for j in range(3):
-                    acc_ = 0.0
-                    for l_ in range(3):
-                        acc_ += c[i, l_] * dt * p[3 + l_, 3 + j]
-                    gdd[i, j] = acc_  # G D
-            for i in range(3):
-                for j in range(3):
-                    ptb[i, j] = p[i, 3 + j] - gdd[i, j]
-            for i in range(3):
-                for j in range(i, 3):
-                    acc_ = p[i, j]
-                    for l_ in range(3):
-                        acc_ += -c[i, l_] * dt * p[j, 3 + l_] - p[i, 3 + l_] * c[j, l_] * dt + gdd[i, l_] * c[j, l_] * dt
-                    if i == j:
-                        acc_ += q_th
-                    p[i, j] = acc_
-                    p[j, i] = acc_
-            for i in range(3):
-                for j in range(3):
-                    p[i, 3 + j] = ptb[i, j]
-                    p[3 + j, i] = ptb[i, j]
-                p[3 + i, 3 + i] += par[P_BRW] ** 2 * dt
+            _propagate(p, c, dt, q_th, par[P_BRW] ** 2 * dt, gdd, ptb)
+            # the error budget: the same dynamics with the gyro's scale error as it really acts,
+            # coherently over ``budget_scale_horizon_s`` rather than as white noise per sample
+            q_th_b = par[P_GYR] ** 2 * dt * dt + (par[P_BKSF] * wn) ** 2 * dt * max(par[P_BHOR], dt) + par[P_BWALK] ** 2 * wn * dt
+            _propagate(pb, c, dt, q_th_b, par[P_BRW] ** 2 * dt, gdd, ptb)
             # ---- rest: the gyro steady *and* its mean explained by the bias
             alpha = min(dt / par[P_RESTTAU], 1.0)
             steady = True
@@ -554,7 +601,7 @@ def run_batch(
                     h_body[i, 2] = 0.0
                     vec[i] = f[i] / fn + c[2, i]  # f/|f| - Cᵀ e
                     r3[i] = par[P_ACC] ** 2 / g2
-                _update(q, bias, p, h_body, vec, r3, False, wk, dth)
+                _update(q, bias, p, h_body, vec, r3, False, wk, dth, pb, r3)
                 _rotate_by(acc_lp_n, dth[0], dth[1], dth[2])
             elif not at_rest:
                 tau = par[P_LPTAU]
@@ -569,23 +616,23 @@ def run_batch(
                         vec[i] = acc_lp_n[i] / ln
                         r3[i] = r
                     vec[2] += 1.0  # z - e, e = (0, 0, -1)
-                    _update(q, bias, p, h_acc, vec, r3, False, wk, dth)
+                    _update(q, bias, p, h_acc, vec, r3, False, wk, dth, pb, r3)
                     _rotate_by(acc_lp_n, dth[0], dth[1], dth[2])  # the low-pass lives in the corrected frame
             flags[k, 2] = lin_var > 0.25  # more than 0.5 m/s² of linear acceleration
             if at_rest:
                 for i in range(3):
                     vec[i] = w_raw[i] - bias[i]
                     r3[i] = par[P_GYR] ** 2
-                _update(q, bias, p, h_rest, vec, r3, False, wk, dth)  # the gyro reads its bias
+                _update(q, bias, p, h_rest, vec, r3, False, wk, dth, pb, r3)  # the gyro reads its bias
             if has_mag[k]:
-                flags[k, 3] = _mag(par, sc, q, bias, p, tk, mag[k], c, hm, wk, dth)
+                flags[k, 3] = _mag(par, sc, q, bias, p, tk, mag[k], c, hm, wk, dth, pb)
         _euler_j_into(q, jm)
         for i in range(3):  # cov = J Pθθ Jᵀ
             for j in range(3):
                 acc_ = 0.0
                 for l_ in range(3):
                     for m_ in range(3):
-                        acc_ += jm[i, l_] * p[l_, m_] * jm[j, m_]
+                        acc_ += jm[i, l_] * pb[l_, m_] * jm[j, m_]
                 out_cov[k, i, j] = acc_
         sign = -1.0 if q[0] < 0.0 else 1.0  # w >= 0 on the wire
         for i in range(4):
@@ -596,16 +643,16 @@ def run_batch(
         out_rpy[k, 2] = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
         for i in range(3):
             out_bias[k, i] = bias[i]
-            out_bsig[k, i] = math.sqrt(max(p[3 + i, 3 + i], 0.0))
+            out_bsig[k, i] = math.sqrt(max(pb[3 + i, 3 + i], 0.0))
         finite = True
         for i in range(4):
             if not math.isfinite(q[i]):
                 finite = False
         for i in range(6):
-            if not math.isfinite(p[i, i]):
+            if not (math.isfinite(p[i, i]) and math.isfinite(pb[i, i])):
                 finite = False
         if not finite:
-            _reset(sc, q, bias, p, False)
+            _reset(sc, q, bias, p, pb, False)
             flags[k, 1] = True
 
 
@@ -616,6 +663,7 @@ def run_device(
     q: np.ndarray,
     bias: np.ndarray,
     p: np.ndarray,
+    pb: np.ndarray,
     acc_lp_n: np.ndarray,
     gyr_lp: np.ndarray,
     acc_lp: np.ndarray,
@@ -638,7 +686,7 @@ def run_device(
     out_q, out_rpy, out_cov = np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 3, 3))
     out_bias, out_bsig = np.empty((n, 3)), np.empty((n, 3))
     flags = np.zeros((n, 4), dtype=np.bool_)
-    run_batch(par, sc, q, bias, p, acc_lp_n, gyr_lp, acc_lp, t_s, acc_f, gyr_f, mag_f, has_mag, out_q, out_rpy, out_cov, out_bias, out_bsig, flags)
+    run_batch(par, sc, q, bias, p, pb, acc_lp_n, gyr_lp, acc_lp, t_s, acc_f, gyr_f, mag_f, has_mag, out_q, out_rpy, out_cov, out_bias, out_bsig, flags)
     for k in range(n):
         r = rows[k]
         for i in range(4):
