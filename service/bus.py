@@ -18,6 +18,7 @@ and reported to its device as an ``overloaded`` diagnostic.
 from __future__ import annotations
 
 import collections
+import gc
 import json
 import logging
 import sys
@@ -135,7 +136,7 @@ class AlignerService:
             )
         sess = self._session
         # compile (first run on a machine) or load (later) the mekf kernel off the hot path
-        threading.Thread(target=_warm_up_kernels, name="kernel-warm-up", daemon=True).start()
+        threading.Thread(target=self._warm_up, name="kernel-warm-up", daemon=True).start()
         self._raw_sub = sess.declare_subscriber(self.key_raw, zenoh.handlers.FifoChannel(self.settings.queue_batches))
         self._decl.append(self._raw_sub)
         self._decl.append(sess.declare_subscriber(self.key_info, self._on_info))
@@ -155,6 +156,15 @@ class AlignerService:
             s.store,
             len(self.devices),
         )
+
+    @staticmethod
+    def _warm_up() -> None:
+        _warm_up_kernels()
+        # numba and zenoh leave a few hundred thousand long-lived objects: moved out of the
+        # cyclic collector's view, so its full passes (tens of ms each) stop pausing the worker;
+        # per-batch garbage is acyclic and freed by reference counting anyway
+        gc.collect()
+        gc.freeze()
 
     def _mode_of(self) -> str:
         """The session's mode as configured (for the start log line)."""
