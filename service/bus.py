@@ -35,7 +35,7 @@ from schemas.messages import CalibrationCommand, DeviceInfo, valid_device
 from service import __version__
 from service.core.batch_kernel import check_batch
 from service.core.calibration import MagCalibration
-from service.core.device import FILTERS, Device, StoredCalibration, calibration_record, fit_and_gate, raw_arrays
+from service.core.device import FILTERS, Device, StoredCalibration, calibration_record, decode_batch, fit_and_gate
 from service.settings import ServiceSettings
 from service.store import CalibrationStore
 from service.zenoh_config import make_config
@@ -49,11 +49,20 @@ def _warm_up_kernels() -> None:
     """Compile (first run on a machine) or load the numba kernels of the hot path."""
     from service.core.device import DeviceDefaults
 
-    t = np.array([0.0, 0.01])
-    acc, gyr, mag = np.array([[0.0, 0.0, 9.81]] * 2), np.zeros((2, 3)), np.array([[20.0, 0.0, -40.0]] * 2)
-    check_batch(t, acc, gyr, mag)
+    payload = encode({"v": 1, "seq": 0, "t": [0.0, 0.01], "acc": [[0.0, 0.0, 9.81]] * 2, "gyr": [[0.0, 0.0, 0.0]] * 2, "mag": [[20.0, 0.0, -40.0], None], "frame": "FLU"})
     for name in FILTERS:
-        Device("warm-up", DeviceDefaults(filter=name)).process_arrays(0, "FLU", t, acc, gyr, mag)
+        Device("warm-up", DeviceDefaults(filter=name)).process_to_wire(*decode_batch(payload))
+    t, acc, gyr, mag = np.array([0.0, 0.01]), np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, 3))
+    check_batch(t, acc, gyr, mag)
+
+
+def _readable_seq(payload: bytes) -> int | None:
+    """The ``seq`` of a rejected batch, when it carried a readable one (for its diagnostic)."""
+    try:
+        seq = decode_map(payload).get("seq")
+    except ProtocolError:
+        return None
+    return seq if isinstance(seq, int) and not isinstance(seq, bool) else None
 
 
 class _RateLimiter:
@@ -405,15 +414,15 @@ class AlignerService:
         self.counters["batches_in"] += 1
         seq: int | None = None
         try:
-            if not valid_device(name):
+            if name not in self.devices and not valid_device(name):
                 raise ProtocolError("bad_request", f"device name {name!r} must match [A-Za-z0-9_.-]{{1,64}}")
-            obj = decode_map(payload)
-            if isinstance(obj.get("seq"), int):
-                seq = obj["seq"]
-            arrays = raw_arrays(obj)
+            arrays = decode_batch(payload)
+            seq = arrays[0]
             dev = self._device(name)
-            att = dev.process_arrays(*arrays)
+            wire = dev.process_to_wire(*arrays)
         except ProtocolError as err:
+            if seq is None:
+                seq = _readable_seq(payload)
             self.counters["batches_rejected"] += 1
             if valid_device(name):
                 self._device(name).reject()
@@ -430,7 +439,7 @@ class AlignerService:
         if pub is None:
             pub = self._session.declare_publisher(f"{self.settings.imu_prefix}/{name}/attitude", encoding=_ENC)  # type: ignore[union-attr]
             self._publishers[name] = pub
-        pub.put(encode(att))
+        pub.put(wire)
         if dev.pending_auto is not None:
             cal, dev.pending_auto = dev.pending_auto, None
             self._store(dev, cal, "auto")

@@ -12,7 +12,10 @@ from schemas.codec import decode, encode
 from schemas.errors import ProtocolError
 from schemas.messages import AttitudeBatch, CalibrationCommand, CalibrationRecord, DeviceInfo, DeviceState, ErrorMessage, RawBatch, ServiceStatus, fast_raw_arrays
 from service.core.batch_kernel import check_batch
-from service.core.device import raw_arrays
+from service.core.device import decode_batch, raw_arrays
+from service.core.wire_kernel import FALLBACK as WIRE_FALLBACK
+from service.core.wire_kernel import OK as WIRE_OK
+from service.core.wire_kernel import decode_raw
 
 GOOD: dict[str, Any] = {
     "v": 1,
@@ -97,23 +100,64 @@ def test_fast_path_agrees_with_the_model(change: dict[str, Any]) -> None:
     """The service's fast path (``raw_arrays``) accepts exactly what ``RawBatch`` accepts, with
     the same arrays, and rejects with the model's code and message; well-formed batches do take
     the fast path."""
-    obj = msgpack.unpackb(msgpack.packb({**GOOD, **change}))
+    payload = msgpack.packb({**GOOD, **change})
+    obj = msgpack.unpackb(payload)
     try:
-        model = decode(RawBatch, msgpack.packb(obj))
+        model = decode(RawBatch, payload)
     except ProtocolError as err:
-        with pytest.raises(ProtocolError) as fast_err:
-            raw_arrays(obj)
-        assert (fast_err.value.code, fast_err.value.message) == (err.code, err.message)
+        for fast_path in (lambda: raw_arrays(obj), lambda: decode_batch(payload)):
+            with pytest.raises(ProtocolError) as fast_err:
+                fast_path()
+            assert (fast_err.value.code, fast_err.value.message) == (err.code, err.message)
+        assert decode_raw(np.frombuffer(payload, dtype=np.uint8))[0] == WIRE_FALLBACK
         return
-    seq, frame, t, acc, gyr, mag = raw_arrays(obj)
-    assert (seq, frame) == (model.seq, model.frame)
-    for a, b in ((t, model.t), (acc, model.acc), (gyr, model.gyr)):
-        assert a.shape == b.shape and np.array_equal(a, b)
-    assert (mag is None) == (model.mag is None)
-    if mag is not None and model.mag is not None:
-        assert np.array_equal(mag, model.mag, equal_nan=True)
+    for seq, frame, t, acc, gyr, mag in (raw_arrays(obj), decode_batch(payload)):
+        assert (seq, frame) == (model.seq, model.frame)
+        for a, b in ((t, model.t), (acc, model.acc), (gyr, model.gyr)):
+            assert a.shape == b.shape and np.array_equal(a, b)
+        assert (mag is None) == (model.mag is None)
+        if mag is not None and model.mag is not None:
+            assert np.array_equal(mag, model.mag, equal_nan=True)
     fast = fast_raw_arrays(obj)
     assert fast is not None and check_batch(fast[2], fast[3], fast[4], fast[5] if fast[5] is not None else fast[3])
+    if "future_key" not in change:  # unknown keys are left to the model
+        assert decode_raw(np.frombuffer(payload, dtype=np.uint8))[0] == WIRE_OK
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        # float32 numbers, integers of every width, a 16-bit array header, keys in another order
+        msgpack.packb({"seq": 200, "gyr": [[0, 0, 0]], "v": 1, "t": [1], "acc": [[0, 0, 9]]}),
+        msgpack.packb({"seq": 70000, "gyr": [[0, -1, 200]] * 20, "v": 1, "t": [float(i) for i in range(20)], "acc": [[-40000, 40000, 9]] * 20, "frame": "RFU"}),
+        msgpack.packb({"v": 1, "seq": 5, "t": [0.5, 1], "acc": [[0.0, 0.0, 9.8]] * 2, "gyr": [[0.0, 0.0, 0.0]] * 2, "mag": None}, use_single_float=True),
+        msgpack.packb({"v": 1, "seq": 5, "t": [0.25], "acc": [[0.1, 0.0, 9.8]], "gyr": [[0.0, 0.0, 0.0]], "mag": [[float("nan")] * 3], "frame": None}, use_single_float=True),
+    ],
+)
+def test_compiled_decoder_reads_every_plain_encoding(payload: bytes) -> None:
+    """The compiled decoder takes float32, every integer width and any key order, with the
+    model's values."""
+    assert decode_raw(np.frombuffer(payload, dtype=np.uint8))[0] == WIRE_OK
+    model = decode(RawBatch, payload)
+    seq, frame, t, acc, gyr, mag = decode_batch(payload)
+    assert (seq, frame) == (model.seq, model.frame)
+    assert np.array_equal(t, model.t) and np.array_equal(acc, model.acc) and np.array_equal(gyr, model.gyr)
+    assert (mag is None) == (model.mag is None) and (mag is None or np.array_equal(mag, model.mag, equal_nan=True))
+
+
+@pytest.mark.parametrize("filter_name", ["paper", "mekf"])
+def test_compiled_attitude_bytes_equal_msgpack(filter_name: str) -> None:
+    """The service's AttitudeBatch bytes (compiled float arrays) equal msgpack's encoding of the
+    same message, batch after batch."""
+    from clients.publish import raw_batches, simulated_phone
+    from clients.simulation import simulate
+    from service.core.device import Device, DeviceDefaults
+
+    rec = simulate(simulated_phone(1, 100.0), 6.0, "wave", seed=2)
+    a, b = Device("dev-1", DeviceDefaults(filter=filter_name)), Device("dev-1", DeviceDefaults(filter=filter_name))
+    for msg in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 17):
+        arrays = decode_batch(encode(msg))
+        assert encode(a.process_arrays(*arrays)) == b.process_to_wire(*arrays)
 
 
 def test_missing_key_and_undecodable_payloads() -> None:

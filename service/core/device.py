@@ -10,10 +10,11 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+import msgpack
 import numpy as np
 from numpy.typing import NDArray
 
-from schemas.codec import validate
+from schemas.codec import decode_map, validate
 from schemas.errors import ProtocolError
 from schemas.messages import DeviceInfo, RawArrays, RawBatch, fast_raw_arrays
 from service.core.batch_kernel import (
@@ -50,6 +51,15 @@ from service.core.calibration import (
 from service.core.mekf import Mekf, MekfParams
 from service.core.paper_filter import PaperFilter, PaperFilterParams
 from service.core.rotations import FRD_FROM_FRAME
+from service.core.wire_kernel import FRAME_NAMES as WIRE_FRAMES
+from service.core.wire_kernel import OK as WIRE_OK
+from service.core.wire_kernel import decode_raw, encode_rows
+
+# The AttitudeBatch's float arrays, in wire order: (key, first column in the rows, width; 0: ``t``)
+_ARRAYS = (("t", 0, 0), ("q", ROW_Q, 4), ("rpy", ROW_RPY, 3), ("cov", ROW_COV, 9))
+_KEYS = [msgpack.packb(k) for k, _, _ in _ARRAYS]
+_WIRE_KEYS = np.frombuffer(b"".join(_KEYS), dtype=np.uint8).copy()
+_WIRE_COLS = np.array([[col, width, sum(map(len, _KEYS[:i])), len(_KEYS[i])] for i, (_, col, width) in enumerate(_ARRAYS)], dtype=np.int64)
 
 FloatArray = NDArray[np.float64]
 FILTERS = ("paper", "mekf")
@@ -287,6 +297,19 @@ def describe_regions(regions: list[int]) -> str:
     return "; ".join(words)
 
 
+def decode_batch(payload: bytes) -> RawArrays:
+    """RawBatch bytes as ``(seq, frame, t, acc, gyr, mag)``, or ``ProtocolError``.
+
+    The plain form is read by the compiled ``wire_kernel.decode_raw`` (no Python objects); for
+    anything else the payload is decoded with msgpack and checked by ``raw_arrays`` (the model
+    path, which names the error). Both accept exactly the same batches (tested).
+    """
+    code, seq, frame, t, acc, gyr, mag, has_mag = decode_raw(np.frombuffer(payload, dtype=np.uint8))
+    if code == WIRE_OK:
+        return seq, None if frame < 0 else WIRE_FRAMES[frame], t, acc, gyr, mag if has_mag else None
+    return raw_arrays(decode_map(payload))
+
+
 def raw_arrays(obj: dict[str, Any]) -> RawArrays:
     """A decoded RawBatch map as ``(seq, frame, t, acc, gyr, mag)``, or ``ProtocolError``.
 
@@ -358,6 +381,7 @@ class Device:
         thr = defaults.thresholds
         self._thr = np.radians([thr.roll_pitch_sigma_deg, thr.yaw_sigma_deg, thr.gyro_bias_sigma_deg_s, thr.pitch_guard_deg])
         self._summary = np.zeros(N_SUMMARY)
+        self._wire_head: bytes | None = None
         self._apply_reference()
         self._restart_alignment()
 
@@ -426,9 +450,37 @@ class Device:
         return self.process_arrays(batch.seq, batch.frame, batch.t, batch.acc, batch.gyr, batch.mag)
 
     def process_arrays(self, seq: int, frame: str | None, t: FloatArray, acc: FloatArray, gyr: FloatArray, mag: FloatArray | None) -> dict[str, Any]:
-        """``process`` for a batch already validated as arrays (``schemas.messages.fast_raw_arrays``
-        and ``batch_kernel.check_batch``, or the RawBatch model): device axes, raw magnetometer
-        with NaN rows where there is none. Out-of-order input raises before anything changes."""
+        """``process`` for a batch already validated as arrays (``wire_kernel.decode_raw``,
+        ``raw_arrays`` or the RawBatch model): device axes, raw magnetometer with NaN rows where
+        there is none. Out-of-order input raises before anything changes."""
+        rows, status, bias_in, bias_sigma_in = self._run_batch(seq, frame, t, acc, gyr, mag)
+        return {
+            "v": 1,
+            "device": self.name,
+            "seq": seq,
+            "t": t.tolist(),
+            "q": rows[:, ROW_Q : ROW_Q + 4].tolist(),
+            "rpy": rows[:, ROW_RPY : ROW_RPY + 3].tolist(),
+            "cov": rows[:, ROW_COV : ROW_COV + 9].tolist(),
+            "gyro_bias": bias_in,
+            "gyro_bias_sigma": bias_sigma_in,
+            "status": status,
+            "flags": self.flags,
+            "filter": self.filter_name,
+        }
+
+    def process_to_wire(self, seq: int, frame: str | None, t: FloatArray, acc: FloatArray, gyr: FloatArray, mag: FloatArray | None) -> bytes:
+        """``process_arrays``, straight to the AttitudeBatch's MessagePack bytes (the same bytes
+        as ``encode(process_arrays(...))``; the float arrays are written by ``wire_kernel``)."""
+        rows, status, bias_in, bias_sigma_in = self._run_batch(seq, frame, t, acc, gyr, mag)
+        if self._wire_head is None:
+            self._wire_head = b"\x8c" + msgpack.packb("v") + msgpack.packb(1) + msgpack.packb("device") + msgpack.packb(self.name) + msgpack.packb("seq")
+        buf = np.empty(len(t) * 160 + 64, dtype=np.uint8)
+        size = encode_rows(t, rows, _WIRE_COLS, _WIRE_KEYS, buf)
+        tail = msgpack.packb({"gyro_bias": bias_in, "gyro_bias_sigma": bias_sigma_in, "status": status, "flags": self.flags, "filter": self.filter_name})
+        return b"".join((self._wire_head, msgpack.packb(seq), buf[:size].tobytes(), tail[1:]))
+
+    def _run_batch(self, seq: int, frame: str | None, t: FloatArray, acc: FloatArray, gyr: FloatArray, mag: FloatArray | None) -> tuple[FloatArray, str, list[float], list[float]]:
         restart = self.check_order(seq, float(t[0]))
         if restart:
             self.filter.reset(keep_drift=False)
@@ -456,25 +508,16 @@ class Device:
         self.flags = self._flags(mag_calibrated, bool(summary[SUM_ANY_MAGU]), self.filter.at_rest, bool(summary[SUM_ANY_ACCD]), self.filter.mag_disturbed)
         bias_in = summary[SUM_BIAS_IN : SUM_BIAS_IN + 3].tolist()
         bias_sigma_in = summary[SUM_BSIG_IN : SUM_BSIG_IN + 3].tolist()
-        q = rows[:, ROW_Q : ROW_Q + 4].tolist()
-        rpy = rows[:, ROW_RPY : ROW_RPY + 3].tolist()
-        cov = rows[:, ROW_COV : ROW_COV + 9].tolist()
-        att = {
-            "v": 1,
-            "device": self.name,
-            "seq": seq,
-            "t": t.tolist(),
-            "q": q,
-            "rpy": rpy,
-            "cov": cov,
+        last = rows[-1]
+        self.latest = {
+            "t": self.last_t,
+            "q": last[ROW_Q : ROW_Q + 4].tolist(),
+            "rpy": last[ROW_RPY : ROW_RPY + 3].tolist(),
+            "cov": last[ROW_COV : ROW_COV + 9].tolist(),
             "gyro_bias": bias_in,
             "gyro_bias_sigma": bias_sigma_in,
-            "status": status,
-            "flags": self.flags,
-            "filter": self.filter_name,
         }
-        self.latest = {"t": self.last_t, "q": q[-1], "rpy": rpy[-1], "cov": cov[-1], "gyro_bias": bias_in, "gyro_bias_sigma": bias_sigma_in}
-        return att
+        return rows, status, bias_in, bias_sigma_in
 
     def _batch_status(self, rows: FloatArray, summary: FloatArray, t: FloatArray) -> str:
         """Status at the batch's last row; ``aligned_at`` exact to the sample.

@@ -1,0 +1,311 @@
+"""MessagePack straight to arrays and back, compiled: the RawBatch and AttitudeBatch hot path.
+
+``decode_raw`` reads a RawBatch payload (a MessagePack map) into float64 arrays without building
+Python objects and checks it as ``batch_kernel.check_batch`` does. It accepts only the plain
+form: the keys ``v``, ``seq``, ``t``, ``acc``, ``gyr``, optional ``mag`` and ``frame``, each once;
+numbers as float64, float32 or integers; nil magnetometer rows. Anything else (another key, a
+boolean, a wrong shape, trailing bytes, any error) returns ``FALLBACK``, and the caller decodes
+the payload with ``msgpack`` and the ``RawBatch`` model, which either accepts it or names the
+error. So the fast path never accepts what the model would reject, nor reports an error itself.
+
+``encode_rows`` writes the float arrays of an AttitudeBatch (``t``, ``q``, ``rpy``, ``cov``) with
+their keys, byte for byte what ``msgpack.packb`` writes for the same lists.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+OK, FALLBACK = 0, 1
+MAX_SAMPLES = 4096
+FRAME_NAMES = ("FRD", "FLU", "RFU")  # frame codes 0, 1, 2; -1: none given
+
+_K_V, _K_SEQ, _K_T, _K_ACC, _K_GYR, _K_MAG, _K_FRAME = range(7)
+
+
+@njit(cache=True)
+def _uint(buf: np.ndarray, pos: int, nbytes: int) -> int:
+    """Big-endian unsigned integer of ``nbytes`` (the caller keeps it below 2⁶³)."""
+    v = 0
+    for i in range(nbytes):
+        v = (v << 8) | int(buf[pos + i])
+    return v
+
+
+@njit(cache=True)
+def _integer(buf: np.ndarray, pos: int) -> tuple[bool, int, int]:
+    """A non-negative integer below 2⁶³ (any MessagePack int encoding)."""
+    n = buf.shape[0]
+    if pos >= n:
+        return False, 0, pos
+    b = int(buf[pos])
+    if b <= 0x7F:
+        return True, b, pos + 1
+    if 0xCC <= b <= 0xCF or 0xD0 <= b <= 0xD3:
+        size = 1 << ((b - 0xCC) if b <= 0xCF else (b - 0xD0))
+        small_unsigned = b <= 0xCE  # uint8-32: any value; uint64 and the signed: top bit clear
+        if pos + 1 + size <= n and (small_unsigned or int(buf[pos + 1]) < 0x80):
+            return True, _uint(buf, pos + 1, size), pos + 1 + size
+    return False, 0, pos
+
+
+@njit(cache=True)
+def _container(buf: np.ndarray, pos: int, fix_lo: int, fix_hi: int, b16: int) -> tuple[int, int]:
+    """Length of an array (fix 0x90-0x9f, 0xdc, 0xdd) or map (0x80-0x8f, 0xde, 0xdf); -1: not one."""
+    n = buf.shape[0]
+    if pos >= n:
+        return -1, pos
+    b = int(buf[pos])
+    if fix_lo <= b <= fix_hi:
+        return b - fix_lo, pos + 1
+    if b == b16 and pos + 3 <= n:
+        return _uint(buf, pos + 1, 2), pos + 3
+    if b == b16 + 1 and pos + 5 <= n:
+        return _uint(buf, pos + 1, 4), pos + 5
+    return -1, pos
+
+
+@njit(cache=True)
+def _string(buf: np.ndarray, pos: int) -> tuple[int, int, int]:
+    """(start, length, next position) of a str; length -1: not a str."""
+    n = buf.shape[0]
+    if pos >= n:
+        return 0, -1, pos
+    b = int(buf[pos])
+    if 0xA0 <= b <= 0xBF:
+        ln, start = b - 0xA0, pos + 1
+    elif b == 0xD9 and pos + 2 <= n:
+        ln, start = int(buf[pos + 1]), pos + 2
+    elif b == 0xDA and pos + 3 <= n:
+        ln, start = _uint(buf, pos + 1, 2), pos + 3
+    else:
+        return 0, -1, pos
+    if start + ln > n:
+        return 0, -1, pos
+    return start, ln, start + ln
+
+
+@njit(cache=True)
+def _is(buf: np.ndarray, start: int, ln: int, word: str) -> bool:
+    if ln != len(word):
+        return False
+    for i in range(ln):
+        if int(buf[start + i]) != ord(word[i]):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _key(buf: np.ndarray, start: int, ln: int) -> int:
+    if _is(buf, start, ln, "v"):
+        return _K_V
+    if _is(buf, start, ln, "seq"):
+        return _K_SEQ
+    if _is(buf, start, ln, "t"):
+        return _K_T
+    if _is(buf, start, ln, "acc"):
+        return _K_ACC
+    if _is(buf, start, ln, "gyr"):
+        return _K_GYR
+    if _is(buf, start, ln, "mag"):
+        return _K_MAG
+    if _is(buf, start, ln, "frame"):
+        return _K_FRAME
+    return -1
+
+
+@njit(cache=True)
+def _table(buf: np.ndarray, pos: int, out: np.ndarray, nested: bool, nil_ok: bool) -> int:
+    """N numbers (``nested`` False: a flat array into ``out[:, 0]``) or N rows of ``out.shape[1]``
+    numbers (nil rows, when allowed, become NaN rows) into ``out``; returns the next position,
+    or -1 for anything but float64, float32 and integers up to 32 bits. One call per array:
+    the number parse is inlined here (a call per number, passing arrays, would cost reference
+    counting ten times the parse)."""
+    w64 = np.empty(1, dtype=np.uint64)
+    f64 = w64.view(np.float64)
+    w32 = np.empty(1, dtype=np.uint32)
+    f32 = w32.view(np.float32)
+    n = buf.shape[0]
+    width = out.shape[1] if nested else 1
+    for k in range(out.shape[0]):
+        if nested:
+            if pos >= n:
+                return -1
+            h = int(buf[pos])
+            if nil_ok and h == 0xC0:
+                for i in range(width):
+                    out[k, i] = math.nan
+                pos += 1
+                continue
+            if h != 0x90 + width:
+                return -1  # rows are short fixed arrays
+            pos += 1
+        for i in range(width):
+            if pos >= n:
+                return -1
+            b = int(buf[pos])
+            if b == 0xCB and pos + 9 <= n:
+                u = np.uint64(0)
+                for j in range(8):
+                    u = (u << np.uint64(8)) | np.uint64(buf[pos + 1 + j])
+                w64[0] = u
+                x = f64[0]
+                pos += 9
+            elif b <= 0x7F:
+                x = float(b)
+                pos += 1
+            elif b >= 0xE0:
+                x = float(b - 256)
+                pos += 1
+            elif b == 0xCA and pos + 5 <= n:
+                u32 = np.uint32(0)
+                for j in range(4):
+                    u32 = (u32 << np.uint32(8)) | np.uint32(buf[pos + 1 + j])
+                w32[0] = u32
+                x = float(f32[0])
+                pos += 5
+            else:
+                size = 1 if (b == 0xCC or b == 0xD0) else 2 if (b == 0xCD or b == 0xD1) else 4 if (b == 0xCE or b == 0xD2) else 0
+                if size == 0 or pos + 1 + size > n:
+                    return -1  # uint64/int64, booleans and the rest: the slow path decides
+                v = 0
+                for j in range(size):
+                    v = (v << 8) | int(buf[pos + 1 + j])
+                if b >= 0xD0 and v >= 1 << (8 * size - 1):  # signed
+                    v -= 1 << (8 * size)
+                x = float(v)
+                pos += 1 + size
+            out[k, i] = x
+    return pos
+
+
+@njit(cache=True)
+def decode_raw(buf: np.ndarray) -> tuple[int, int, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+    """RawBatch bytes → (code, seq, frame code, t, acc, gyr, mag, has mag); see the module doc."""
+    t = np.empty(0)
+    acc = np.empty((0, 3))
+    gyr = np.empty((0, 3))
+    mag = np.empty((0, 3))
+    fail = (FALLBACK, 0, -1, t, acc, gyr, mag, False)
+    entries, pos = _container(buf, 0, 0x80, 0x8F, 0xDE)
+    if entries < 0:
+        return fail
+    seen = np.zeros(7, dtype=np.bool_)
+    n = -1
+    seq, frame, has_mag = 0, -1, False
+    for _ in range(entries):
+        start, ln, pos = _string(buf, pos)
+        if ln < 0:
+            return fail
+        key = _key(buf, start, ln)
+        if key < 0 or seen[key]:
+            return fail  # unknown keys are the model's business (it ignores them), as are duplicates
+        seen[key] = True
+        if key == _K_V:
+            ok, v, pos = _integer(buf, pos)
+            if not ok or v != 1:
+                return fail
+        elif key == _K_SEQ:
+            ok, seq, pos = _integer(buf, pos)
+            if not ok:
+                return fail
+        elif key == _K_FRAME:
+            if pos < buf.shape[0] and int(buf[pos]) == 0xC0:
+                pos += 1
+                continue
+            start, ln, pos = _string(buf, pos)
+            frame = -1
+            for code in range(3):
+                if _is(buf, start, ln, FRAME_NAMES[code]):
+                    frame = code
+            if frame < 0:
+                return fail
+        elif key == _K_MAG and pos < buf.shape[0] and int(buf[pos]) == 0xC0:
+            pos += 1
+        else:
+            m, pos = _container(buf, pos, 0x90, 0x9F, 0xDC)
+            if m < 1 or m > MAX_SAMPLES or (n >= 0 and m != n):
+                return fail
+            if n < 0:
+                n = m
+                t = np.empty(n)
+                acc = np.empty((n, 3))
+                gyr = np.empty((n, 3))
+                mag = np.empty((n, 3))
+            if key == _K_T:
+                pos = _table(buf, pos, t.reshape((n, 1)), False, False)
+            else:
+                pos = _table(buf, pos, acc if key == _K_ACC else gyr if key == _K_GYR else mag, True, key == _K_MAG)
+            if pos < 0:
+                return fail
+            if key == _K_MAG:
+                has_mag = True
+    if pos != buf.shape[0] or not (seen[_K_V] and seen[_K_SEQ] and seen[_K_T] and seen[_K_ACC] and seen[_K_GYR]):
+        return fail
+    # the model's value rules: finite numbers (a magnetometer row may be all NaN), times increasing
+    for k in range(n):
+        if not math.isfinite(t[k]) or (k > 0 and not t[k] > t[k - 1]):
+            return fail
+        nan_m = 0
+        for i in range(3):
+            if not (math.isfinite(acc[k, i]) and math.isfinite(gyr[k, i])):
+                return fail
+            if has_mag:
+                if math.isnan(mag[k, i]):
+                    nan_m += 1
+                elif not math.isfinite(mag[k, i]):
+                    return fail
+        if nan_m != 0 and nan_m != 3:
+            return fail
+    return OK, seq, frame, t, acc, gyr, mag, has_mag
+
+
+@njit(cache=True)
+def _put_array_header(out: np.ndarray, pos: int, n: int) -> int:
+    if n <= 15:
+        out[pos] = 0x90 | n
+        return pos + 1
+    if n <= 0xFFFF:
+        out[pos] = 0xDC
+        out[pos + 1] = (n >> 8) & 0xFF
+        out[pos + 2] = n & 0xFF
+        return pos + 3
+    out[pos] = 0xDD
+    for i in range(4):
+        out[pos + 1 + i] = (n >> (24 - 8 * i)) & 0xFF
+    return pos + 5
+
+
+@njit(cache=True)
+def encode_rows(t: np.ndarray, rows: np.ndarray, cols: np.ndarray, keys: np.ndarray, out: np.ndarray) -> int:
+    """Key/value pairs of an AttitudeBatch's float arrays into ``out``; returns the byte count.
+
+    ``cols`` rows are (first column in ``rows``, width, key offset, key length in ``keys``, the
+    keys' MessagePack bytes). Width 0 is ``t`` itself (float64[N]); width w is the N × w array
+    ``rows[:, col:col + w]`` as an array of arrays (w ≤ 15: fixarray). Floats are float64, as
+    ``msgpack.packb`` writes Python floats. Everything inline: no call per number."""
+    w = np.empty(1)
+    wu = w.view(np.uint64)
+    n = t.shape[0]
+    pos = 0
+    for c in range(cols.shape[0]):
+        col, width, k0, kn = cols[c, 0], cols[c, 1], cols[c, 2], cols[c, 3]
+        for i in range(kn):
+            out[pos + i] = keys[k0 + i]
+        pos += kn
+        pos = _put_array_header(out, pos, n)
+        for k in range(n):
+            if width > 0:
+                out[pos] = 0x90 | width
+                pos += 1
+            for i in range(max(width, 1)):
+                w[0] = t[k] if width == 0 else rows[k, col + i]
+                u = wu[0]
+                out[pos] = 0xCB
+                for b in range(8):
+                    out[pos + 1 + b] = np.uint8((u >> np.uint64(56 - 8 * b)) & np.uint64(0xFF))
+                pos += 9
+    return pos
