@@ -95,6 +95,7 @@ class AlignerService:
         self._session = session
         self._batches: collections.deque[zenoh.Sample] = collections.deque()  # the worker's own
         self._raw_sub: Any = None
+        self._channel_batches = 0
         self._commands: collections.deque[tuple[str, Any]] = collections.deque()
         self._cv = threading.Condition()
         self._stop = threading.Event()
@@ -146,7 +147,10 @@ class AlignerService:
         sess = self._session
         # compile (first run on a machine) or load (later) the mekf kernel off the hot path
         threading.Thread(target=self._warm_up, name="kernel-warm-up", daemon=True).start()
-        self._raw_sub = sess.declare_subscriber(self.key_raw, zenoh.handlers.FifoChannel(self.settings.queue_batches))
+        # the channel must not fill while the worker is inside one batch: a full channel would
+        # push back on the publishers instead of letting the queue drop its oldest batches
+        self._channel_batches = 2 * self.settings.queue_batches + 256
+        self._raw_sub = sess.declare_subscriber(self.key_raw, zenoh.handlers.FifoChannel(self._channel_batches))
         self._decl.append(self._raw_sub)
         self._decl.append(sess.declare_subscriber(self.key_info, self._on_info))
         self._decl.append(sess.declare_queryable(self.key_state, self._on_state_query))
@@ -231,13 +235,12 @@ class AlignerService:
 
     # ----- zenoh callbacks: enqueue only ---------------------------------------------
     def _pull_raw(self) -> int:
-        """Move what the raw channel holds into the worker's queue (at most one queue's worth);
-        returns how many. Overload: when the queue is full the oldest queued batch goes, whole;
+        """Move what the raw channel holds into the worker's queue; returns how many. Overload: when the queue is full the oldest queued batch goes, whole;
         counted here, reported by the worker once a second per device (never one message per
         drop: that would feed the overload)."""
         sub, batches, cap = self._raw_sub, self._batches, self.settings.queue_batches
         n = 0
-        while n < cap:
+        while n < self._channel_batches:
             try:
                 sample = sub.try_recv()
             except zenoh.ZError:  # undeclared by stop()

@@ -8,6 +8,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -135,14 +136,28 @@ def get_replies(session: zenoh.Session, selector: str, payload: bytes | None = N
 
 
 class Collector:
-    """Subscriber that keeps every decoded message per key."""
+    """Subscriber that keeps every message per key; the callback only stores the bytes (a
+    subscriber that decodes in its callback is slow enough to make zenoh drop under a flood),
+    ``messages`` decodes them when asked."""
 
     def __init__(self, session: zenoh.Session, key: str) -> None:
-        self.messages: dict[str, list[dict[str, Any]]] = {}
+        self._decoded: dict[str, list[dict[str, Any]]] = {}
+        self._pending: list[tuple[str, bytes]] = []
+        self._lock = threading.Lock()
         self.sub = session.declare_subscriber(key, self._on)
 
     def _on(self, sample: zenoh.Sample) -> None:
-        self.messages.setdefault(str(sample.key_expr), []).append(decode_map(sample.payload.to_bytes()))
+        item = (str(sample.key_expr), sample.payload.to_bytes())
+        with self._lock:
+            self._pending.append(item)
+
+    @property
+    def messages(self) -> dict[str, list[dict[str, Any]]]:
+        with self._lock:
+            pending, self._pending = self._pending, []
+        for key, payload in pending:
+            self._decoded.setdefault(key, []).append(decode_map(payload))
+        return self._decoded
 
     def rows(self, key: str) -> int:
         return sum(len(m["t"]) for m in self.messages.get(key, []))

@@ -142,7 +142,9 @@ def test_compiled_decoder_reads_every_plain_encoding(payload: bytes) -> None:
     seq, frame, t, acc, gyr, mag = decode_batch(payload)
     assert (seq, frame) == (model.seq, model.frame)
     assert np.array_equal(t, model.t) and np.array_equal(acc, model.acc) and np.array_equal(gyr, model.gyr)
-    assert (mag is None) == (model.mag is None) and (mag is None or np.array_equal(mag, model.mag, equal_nan=True))
+    assert (mag is None) == (model.mag is None)
+    if mag is not None and model.mag is not None:
+        assert np.array_equal(mag, model.mag, equal_nan=True)
 
 
 @pytest.mark.parametrize("filter_name", ["paper", "mekf"])

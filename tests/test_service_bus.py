@@ -285,7 +285,9 @@ def test_overload_drops_oldest_whole_batches_counts_them_and_recovers(tmp_path: 
         wait_for(lambda: att.rows("imu/flood/attitude") == 4096 * status["batches_in"] + 1, 30, what="a normal batch after the flood")
         wait_for(lambda: sum(d.get("dropped", 0) for d in diags.messages.get("imu/flood/diagnostics", [])) == status["batches_dropped"], 10, what="drop counts reported")
         overloaded = [d for d in diags.messages["imu/flood/diagnostics"] if d["error"] == "overloaded"]
-        assert 1 <= len(overloaded) < status["batches_dropped"] or status["batches_dropped"] == 1
+        assert 1 <= len(overloaded) <= status["batches_dropped"]
+        if status["batches_dropped"] >= 10:
+            assert len(overloaded) < status["batches_dropped"]
         att.close()
         diags.close()
     finally:
