@@ -86,6 +86,19 @@ def _proc_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK
 
 
+def _settled_rss_kb(pid: int) -> int:
+    """Resident memory once it stops growing (the aligner loads its compiled kernels in the
+    background after start: measured earlier, that would count as per-device memory)."""
+    last = _proc_rss_kb(pid)
+    for _ in range(60):
+        time.sleep(0.5)
+        now = _proc_rss_kb(pid)
+        if abs(now - last) < 256:
+            return now
+        last = now
+    return last
+
+
 def _proc_rss_kb(pid: int) -> int:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -154,7 +167,7 @@ def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: 
     if server == "aligner":
         while not list(sub_s.get("aligner/load/status", timeout=1.0)):
             time.sleep(0.1)
-    rss_empty = _proc_rss_kb(proc.pid)
+    rss_empty = _settled_rss_kb(proc.pid)
     sent_at = np.zeros((devices, per_device))
     recv_at = np.zeros((devices, per_device))
     rows = [0]
