@@ -123,6 +123,7 @@ class Result:
     rss_mb: float
     kb_per_device: float
     dropped: int
+    recovery_s: float = float("nan")
 
 
 def _payloads(devices: int, batch: int, rate_hz: float, duration_s: float) -> tuple[list[list[bytes]], int]:
@@ -141,8 +142,10 @@ def _payloads(devices: int, batch: int, rate_hz: float, duration_s: float) -> tu
     return out, per_device
 
 
-def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: float, extra: list[str] | None = None) -> Result:
-    """One run against ``server`` ("aligner" or "passthrough")."""
+def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: float, extra: list[str] | None = None, calm: tuple[int, float] | None = None) -> Result:
+    """One run against ``server`` ("aligner" or "passthrough"). With ``calm`` = (devices, s),
+    the load then falls to that many devices for that long, and ``recovery_s`` says how soon
+    after the fall every batch was answered within 10 ms again (the backlog gone)."""
     import zenoh
 
     port = _free_port()
@@ -154,6 +157,9 @@ def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: 
     else:
         proc = subprocess.Popen([sys.executable, __file__, "--passthrough", endpoint], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
     payloads, per_device = _payloads(devices, batch, rate_hz, duration_s)
+    calm_devices, calm_s = calm if calm is not None else (0, 0.0)
+    calm_payloads, calm_n = _payloads(calm_devices, batch, rate_hz, duration_s + calm_s) if calm_devices else ([], per_device)
+    calm_n -= per_device
     deadline = time.monotonic() + 30
     while True:
         try:
@@ -170,6 +176,8 @@ def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: 
     rss_empty = _settled_rss_kb(proc.pid)
     sent_at = np.zeros((devices, per_device))
     recv_at = np.zeros((devices, per_device))
+    calm_sent = np.zeros((calm_devices, max(calm_n, 0)))
+    calm_recv = np.zeros((calm_devices, max(calm_n, 0)))
     rows = [0]
     lock = threading.Lock()
 
@@ -178,7 +186,10 @@ def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: 
         key = str(sample.key_expr)
         d = int(key.split("/")[1][3:])
         msg = msgpack.unpackb(sample.payload.to_bytes())
-        recv_at[d, msg["seq"]] = now
+        if msg["seq"] < per_device:
+            recv_at[d, msg["seq"]] = now
+        else:
+            calm_recv[d, msg["seq"] - per_device] = now
         with lock:
             rows[0] += len(msg["t"])
 
@@ -197,6 +208,15 @@ def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: 
             sent_at[d, k] = time.perf_counter()
             pubs[d].put(payloads[d][k])
     send_s = time.perf_counter() - t0
+    flood_end = time.perf_counter()
+    for k in range(calm_n if calm_devices else 0):
+        due = flood_end + k * period
+        wait = due - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        for d in range(calm_devices):
+            calm_sent[d, k] = time.perf_counter()
+            pubs[d].put(calm_payloads[d][per_device + k])
     # wait for the tail, at most 10 s after the last put
     last = time.perf_counter()
     while time.perf_counter() - last < 10.0:
@@ -220,6 +240,13 @@ def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: 
     proc.stdin.close()  # type: ignore[union-attr]
     proc.terminate()
     proc.wait(20)
+    recovery_s = float("nan")
+    if calm_devices:
+        late = (calm_recv <= 0) | (calm_recv - calm_sent > 0.010)  # lost, or answered after 10 ms
+        late_k = np.flatnonzero(late.any(axis=0))
+        first_ok = int(late_k[-1]) + 1 if late_k.size else 0
+        if first_ok < calm_n:
+            recovery_s = float(calm_sent[:, first_ok].min() - flood_end)
     ok = recv_at > 0
     lat = (recv_at - sent_at)[ok] * 1e3
     samples = devices * per_device * batch
@@ -239,6 +266,7 @@ def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: 
         rss_mb=rss / 1024.0,
         kb_per_device=(rss - rss_empty) / devices,
         dropped=dropped,
+        recovery_s=recovery_s,
     )
 
 
@@ -285,7 +313,9 @@ def overload(args: argparse.Namespace, extra: list[str]) -> None:
     """Offer more than the aligner can take with a small queue; then report drops and recovery."""
     print("overload: 1000 devices × 200 Hz × batch 1 for 3 s with --queue-batches 2000 (drop oldest, whole batches)")
     print(HEADER)
-    print(_row(run_load("aligner", 1000, 1, 200.0, 3.0, [*extra, "--queue-batches", "2000"])), flush=True)
+    r = run_load("aligner", 1000, 1, 200.0, 3.0, [*extra, "--queue-batches", "2000"], calm=(10, 3.0))
+    print(_row(r), flush=True)
+    print(f"then 10 devices × 200 Hz × batch 1 (under capacity) for 3 s: every batch answered within 10 ms again {r.recovery_s:.2f} s after the overload ended")
 
 
 if __name__ == "__main__":
