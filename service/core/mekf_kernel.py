@@ -142,32 +142,19 @@ def _normalise(q: np.ndarray) -> None:
 
 
 @njit(cache=True)
-def _exp_times(v0: float, v1: float, v2: float, q: np.ndarray) -> None:
-    """q ← exp(v) ⊗ q in place, normalised (no allocation: the per-sample hot path)."""
+def _mul_exp(q: np.ndarray, v0: float, v1: float, v2: float, left: bool) -> None:
+    """q ← exp(v) ⊗ q (``left``) or q ⊗ exp(v), in place and normalised: no allocation on the
+    per-sample path."""
     angle = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
     if angle < 1e-12:
-        a0, a1, a2, a3 = 1.0, 0.5 * v0, 0.5 * v1, 0.5 * v2
+        e0, e1, e2, e3 = 1.0, 0.5 * v0, 0.5 * v1, 0.5 * v2
     else:
         sn = math.sin(0.5 * angle) / angle
-        a0, a1, a2, a3 = math.cos(0.5 * angle), sn * v0, sn * v1, sn * v2
-    b0, b1, b2, b3 = q[0], q[1], q[2], q[3]
-    q[0] = a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3
-    q[1] = a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2
-    q[2] = a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1
-    q[3] = a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0
-    _normalise(q)
-
-
-@njit(cache=True)
-def _times_exp(q: np.ndarray, v0: float, v1: float, v2: float) -> None:
-    """q ← q ⊗ exp(v) in place, normalised."""
-    angle = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-    if angle < 1e-12:
-        b0, b1, b2, b3 = 1.0, 0.5 * v0, 0.5 * v1, 0.5 * v2
+        e0, e1, e2, e3 = math.cos(0.5 * angle), sn * v0, sn * v1, sn * v2
+    if left:
+        a0, a1, a2, a3, b0, b1, b2, b3 = e0, e1, e2, e3, q[0], q[1], q[2], q[3]
     else:
-        sn = math.sin(0.5 * angle) / angle
-        b0, b1, b2, b3 = math.cos(0.5 * angle), sn * v0, sn * v1, sn * v2
-    a0, a1, a2, a3 = q[0], q[1], q[2], q[3]
+        a0, a1, a2, a3, b0, b1, b2, b3 = q[0], q[1], q[2], q[3], e0, e1, e2, e3
     q[0] = a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3
     q[1] = a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2
     q[2] = a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1
@@ -360,7 +347,7 @@ def _update(q: np.ndarray, bias: np.ndarray, p: np.ndarray, h: np.ndarray, y: np
             for l_ in range(m):
                 acc += k[i, l_] * rb[l_] * k[j, l_]
             pb[i, j] = acc
-    _exp_times(dx[0], dx[1], dx[2], q)  # reset: q ← exp(δθ) ⊗ q
+    _mul_exp(q, dx[0], dx[1], dx[2], True)  # reset: q ← exp(δθ) ⊗ q
     for i in range(3):
         bias[i] += dx[3 + i]
         dth[i] = dx[i]
@@ -476,7 +463,7 @@ def _mag(
     rb = (par[P_MAG] / horiz) ** 2 + par[P_BMAG] ** 2 * white
     if sc[YAW_KNOWN] == 0:
         # first heading: take it as it is, with the variance of one measurement
-        _exp_times(0.0, 0.0, y[0], q)
+        _mul_exp(q, 0.0, 0.0, y[0], True)
         for cv, v in ((p, r / white), (pb, rb / white)):
             cv[2, :] = 0.0
             cv[:, 2] = 0.0
@@ -554,7 +541,7 @@ def run_batch(
             # ---- prediction: q ← q ⊗ exp((ω - b) dt), exact for any angle
             w0, w1, w2 = w_raw[0] - bias[0], w_raw[1] - bias[1], w_raw[2] - bias[2]
             _dcm_into(q, c)
-            _times_exp(q, w0 * dt, w1 * dt, w2 * dt)
+            _mul_exp(q, w0 * dt, w1 * dt, w2 * dt, False)
             wn = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
             q_th = par[P_GYR] ** 2 * dt * dt + (par[P_KSF] * wn * dt) ** 2
             _propagate(p, c, dt, q_th, par[P_BRW] ** 2 * dt, gdd, ptb)
