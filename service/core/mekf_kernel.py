@@ -120,17 +120,8 @@ def _mv(a: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 @njit(cache=True)
 def _dcm(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q[0], q[1], q[2], q[3]
     c = np.empty((3, 3))
-    c[0, 0] = 1 - 2 * (y * y + z * z)
-    c[0, 1] = 2 * (x * y - w * z)
-    c[0, 2] = 2 * (x * z + w * y)
-    c[1, 0] = 2 * (x * y + w * z)
-    c[1, 1] = 1 - 2 * (x * x + z * z)
-    c[1, 2] = 2 * (y * z - w * x)
-    c[2, 0] = 2 * (x * z - w * y)
-    c[2, 1] = 2 * (y * z + w * x)
-    c[2, 2] = 1 - 2 * (x * x + y * y)
+    _dcm_into(q, c)
     return c
 
 
@@ -164,7 +155,7 @@ def _mul_exp(q: np.ndarray, v0: float, v1: float, v2: float, left: bool) -> None
 
 @njit(cache=True)
 def _dcm_into(q: np.ndarray, c: np.ndarray) -> None:
-    """C(q) into ``c`` (3×3), as ``_dcm``."""
+    """C(q) (ned_from_body) into ``c`` (3×3)."""
     w, x, y, z = q[0], q[1], q[2], q[3]
     c[0, 0] = 1 - 2 * (y * y + z * z)
     c[0, 1] = 2 * (x * y - w * z)
