@@ -217,10 +217,8 @@ def decode_raw(buf: np.ndarray) -> tuple[int, int, int, np.ndarray, np.ndarray, 
                 pos += 1
                 continue
             start, ln, pos = _string(buf, pos)
-            frame = -1
-            for code in range(3):
-                if _is(buf, start, ln, FRAME_NAMES[code]):
-                    frame = code
+            # literals, not FRAME_NAMES: a global tuple of str is unpickled at every call
+            frame = 0 if _is(buf, start, ln, "FRD") else 1 if _is(buf, start, ln, "FLU") else 2 if _is(buf, start, ln, "RFU") else -1
             if frame < 0:
                 return fail
         elif key == _K_MAG and pos < buf.shape[0] and int(buf[pos]) == 0xC0:
