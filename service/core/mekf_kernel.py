@@ -257,6 +257,25 @@ def _propagate(p: np.ndarray, c: np.ndarray, dt: float, q_th: float, q_b: float,
 
 
 @njit(cache=True)
+def _gain_update(p: np.ndarray, k: np.ndarray, a: np.ndarray, s_: np.ndarray, m: int, ks: np.ndarray) -> None:
+    """P ← P - K Aᵀ - A Kᵀ + K S Kᵀ for any gain K (6×m), A = P Hᵀ (6×m), S = H P Hᵀ + R (m×m):
+    the Joseph form expanded (the same matrix), symmetric by construction. ``ks`` is scratch."""
+    for i in range(6):
+        for j in range(m):
+            acc = 0.0
+            for l_ in range(m):
+                acc += k[i, l_] * s_[l_, j]
+            ks[i, j] = acc  # K S
+    for i in range(6):
+        for j in range(i, 6):
+            acc = p[i, j]
+            for l_ in range(m):
+                acc += -k[i, l_] * a[j, l_] - a[i, l_] * k[j, l_] + ks[i, l_] * k[j, l_]
+            p[i, j] = acc
+            p[j, i] = acc
+
+
+@njit(cache=True)
 def _update(q: np.ndarray, bias: np.ndarray, p: np.ndarray, h: np.ndarray, y: np.ndarray, r: np.ndarray, freeze_tilt: bool, wk: np.ndarray, dth: np.ndarray, pb: np.ndarray, rb: np.ndarray) -> None:
     """Kalman update with the Joseph form; δθ into ``dth``. ``h`` (m×6), ``y`` (m), ``r`` (m):
     the diagonal of R (every measurement here has independent components). ``freeze_tilt``:
@@ -304,40 +323,26 @@ def _update(q: np.ndarray, bias: np.ndarray, p: np.ndarray, h: np.ndarray, y: np
             k[i, j] = acc
             dxi += acc * y[j]
         dx[i] = dxi
-    for i in range(6):  # I - K H
-        for j in range(6):
-            acc = 1.0 if i == j else 0.0
-            for l_ in range(m):
-                acc -= k[i, l_] * h[l_, j]
-            ikh[i, j] = acc
-    for i in range(6):  # (I-KH) P
-        for j in range(6):
+    # P = (I-KH) P (I-KH)ᵀ + K R Kᵀ, expanded: P - K Aᵀ - A Kᵀ + K S Kᵀ with A = P Hᵀ and
+    # S = H P Hᵀ + R; algebraically the Joseph form, so exact for any gain (the frozen and the
+    # budget's), at two thirds of the products
+    _gain_update(p, k, ph, s_, m, tmp)
+    # the budget, same K: Pb = (I-KH) Pb (I-KH)ᵀ + K Rb Kᵀ
+    ab, sb = ikh[:, 0:3], ikh[0:3, 3:6]
+    for i_ in range(6):
+        for j in range(m):
             acc = 0.0
             for l_ in range(6):
-                acc += ikh[i, l_] * p[l_, j]
-            tmp[i, j] = acc
-    for i in range(6):  # P = (I-KH) P (I-KH)ᵀ + K R Kᵀ
-        for j in range(6):
+                acc += pb[i_, l_] * h[j, l_]
+            ab[i_, j] = acc
+    for i_ in range(m):
+        for j in range(m):
             acc = 0.0
             for l_ in range(6):
-                acc += tmp[i, l_] * ikh[j, l_]
-            for l_ in range(m):
-                acc += k[i, l_] * r[l_] * k[j, l_]
-            p[i, j] = acc
-    for i in range(6):  # the budget: Pb = (I-KH) Pb (I-KH)ᵀ + K Rb Kᵀ, same K
-        for j in range(6):
-            acc = 0.0
-            for l_ in range(6):
-                acc += ikh[i, l_] * pb[l_, j]
-            tmp[i, j] = acc
-    for i in range(6):
-        for j in range(6):
-            acc = 0.0
-            for l_ in range(6):
-                acc += tmp[i, l_] * ikh[j, l_]
-            for l_ in range(m):
-                acc += k[i, l_] * rb[l_] * k[j, l_]
-            pb[i, j] = acc
+                acc += h[i_, l_] * ab[l_, j]
+            sb[i_, j] = acc
+        sb[i_, i_] += rb[i_]
+    _gain_update(pb, k, ab, sb, m, tmp)
     _mul_exp(q, dx[0], dx[1], dx[2], True)  # reset: q ← exp(δθ) ⊗ q
     for i in range(3):
         bias[i] += dx[3 + i]
