@@ -142,6 +142,19 @@ def _payloads(devices: int, batch: int, rate_hz: float, duration_s: float) -> tu
     return out, per_device
 
 
+def _paced_puts(pubs: list[Any], payloads: list[list[bytes]], first: int, count: int, period_s: float, sent_at: np.ndarray) -> None:
+    """Put batches ``first .. first + count - 1`` of every device, one round per period, in real
+    time; ``sent_at[d, k]`` gets the time of device d's k-th put of this call."""
+    t0 = time.perf_counter()
+    for k in range(count):
+        wait = t0 + k * period_s - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        for d, pub in enumerate(pubs):
+            sent_at[d, k] = time.perf_counter()
+            pub.put(payloads[d][first + k])
+
+
 def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: float, extra: list[str] | None = None, calm: tuple[int, float] | None = None) -> Result:
     """One run against ``server`` ("aligner" or "passthrough"). With ``calm`` = (devices, s),
     the load then falls to that many devices for that long, and ``recovery_s`` says how soon
@@ -199,24 +212,11 @@ def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: 
     cpu0 = _proc_cpu_s(proc.pid)
     period = batch / rate_hz
     t0 = time.perf_counter()
-    for k in range(per_device):
-        due = t0 + k * period
-        wait = due - time.perf_counter()
-        if wait > 0:
-            time.sleep(wait)
-        for d in range(devices):
-            sent_at[d, k] = time.perf_counter()
-            pubs[d].put(payloads[d][k])
+    _paced_puts(pubs, payloads, 0, per_device, period, sent_at)
     send_s = time.perf_counter() - t0
     flood_end = time.perf_counter()
-    for k in range(calm_n if calm_devices else 0):
-        due = flood_end + k * period
-        wait = due - time.perf_counter()
-        if wait > 0:
-            time.sleep(wait)
-        for d in range(calm_devices):
-            calm_sent[d, k] = time.perf_counter()
-            pubs[d].put(calm_payloads[d][per_device + k])
+    if calm_devices:
+        _paced_puts(pubs[:calm_devices], calm_payloads, per_device, calm_n, period, calm_sent)
     # wait for the tail, at most 10 s after the last put
     last = time.perf_counter()
     while time.perf_counter() - last < 10.0:

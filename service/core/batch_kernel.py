@@ -18,9 +18,13 @@ batch of one sample costs about as much Python as a batch of a thousand.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
 
 ROW_Q, ROW_RPY, ROW_COV, ROW_BIAS, ROW_BSIG = 0, 4, 7, 16, 19
 ROW_INIT, ROW_RESTART, ROW_ACCD, ROW_MAGU, ROW_OK, ROW_GUARD = 22, 23, 24, 25, 26, 27
@@ -32,6 +36,58 @@ N_SUMMARY = 11
 # thresholds (float64[N_THR]), radians and rad/s
 THR_RP, THR_YAW, THR_BIAS, THR_GUARD = range(4)
 N_THR = 4
+# ``run_device`` arguments for input that is already FRD and calibrated (the offline ``process``)
+IDENTITY_FRAME = np.eye(3)
+NO_CALIBRATION = np.vstack([np.zeros(3), np.eye(3)])
+
+
+@dataclass
+class BatchOutput:
+    """Per-sample results of one batch (``process``); angles in (roll, pitch, yaw) order.
+
+    Attributes:
+        rpy_rad: (N, 3). var_rad2: (N, 3) diagonal of the angle covariance. bias_rad_s,
+        bias_sigma_rad_s: (N, 3), FRD. initializing, restarted, accel_disturbed, mag_used:
+        (N,) bool. q: (N, 4) ned_from_body, w ≥ 0. cov_rad2: (N, 3, 3) covariance of
+        (roll, pitch, yaw). at_rest, mag_disturbed: the state at the batch's end.
+    """
+
+    rpy_rad: FloatArray
+    var_rad2: FloatArray
+    bias_rad_s: FloatArray
+    bias_sigma_rad_s: FloatArray
+    initializing: NDArray[np.bool_]
+    restarted: NDArray[np.bool_]
+    accel_disturbed: NDArray[np.bool_]
+    mag_used: NDArray[np.bool_]
+    q: FloatArray | None = None
+    cov_rad2: FloatArray | None = None
+    at_rest: bool | None = None
+    mag_disturbed: bool = False
+
+
+def output_from_rows(rows: FloatArray, at_rest: bool, mag_disturbed: bool) -> BatchOutput:
+    """The ``rows`` of a ``run_device`` call as a BatchOutput (views and copies, no numerics)."""
+    cov = rows[:, ROW_COV : ROW_COV + 9].reshape(-1, 3, 3).copy()
+    return BatchOutput(
+        rpy_rad=rows[:, ROW_RPY : ROW_RPY + 3].copy(),
+        var_rad2=np.diagonal(cov, axis1=1, axis2=2).copy(),
+        bias_rad_s=rows[:, ROW_BIAS : ROW_BIAS + 3].copy(),
+        bias_sigma_rad_s=rows[:, ROW_BSIG : ROW_BSIG + 3].copy(),
+        initializing=rows[:, ROW_INIT] != 0.0,
+        restarted=rows[:, ROW_RESTART] != 0.0,
+        accel_disturbed=rows[:, ROW_ACCD] != 0.0,
+        mag_used=rows[:, ROW_MAGU] != 0.0,
+        q=rows[:, ROW_Q : ROW_Q + 4].copy(),
+        cov_rad2=cov,
+        at_rest=at_rest,
+        mag_disturbed=mag_disturbed,
+    )
+
+
+def as_samples(a: FloatArray) -> FloatArray:
+    """float64, C order: the one array type the kernels are compiled for."""
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 @njit(cache=True)

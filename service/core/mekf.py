@@ -64,8 +64,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.core import mekf_kernel as kernel
-from service.core.batch_kernel import N_ROW
-from service.core.paper_filter import BatchOutput
+from service.core.batch_kernel import IDENTITY_FRAME, N_ROW, NO_CALIBRATION, BatchOutput, as_samples, output_from_rows
 from service.core.params import SensorParams
 
 FloatArray = NDArray[np.float64]
@@ -187,7 +186,9 @@ class Mekf:
     def run_device(self, t_s: FloatArray, acc_m_s2: FloatArray, gyr_rad_s: FloatArray, mag_uT: FloatArray | None, frame_m: FloatArray, cal: FloatArray, calibrated: bool) -> FloatArray:
         """One batch in the device's axes (``frame_m``: FRD from device), raw magnetometer with
         NaN rows where none (``cal``: hard-iron row, then soft-iron rows); returns the
-        ``batch_kernel`` rows. The service's hot path: one compiled call."""
+        ``batch_kernel`` rows. The arrays are float64 in C order (``batch_kernel.as_samples``), as
+        the decoders deliver them. The service's hot path: one compiled call; ``process`` is the
+        same call with the identity frame and no calibration."""
         n = len(t_s)
         s = self.state
         s.sc[kernel.FIXED_REF] = self.mag_ref_norm_uT or 0.0
@@ -204,57 +205,9 @@ class Mekf:
         mag_frd_uT: FloatArray | None,
     ) -> BatchOutput:
         """Run over one batch (same contract as ``PaperFilter.process``)."""
-        n = len(t_s)
-        s = self.state
-        s.sc[kernel.FIXED_REF] = self.mag_ref_norm_uT or 0.0
-        if mag_frd_uT is None:
-            mag = np.zeros((n, 3))
-            has_mag = np.zeros(n, dtype=np.bool_)
-        else:
-            has_mag = np.all(np.isfinite(mag_frd_uT), axis=1)
-            mag = np.ascontiguousarray(np.where(has_mag[:, None], mag_frd_uT, 0.0), dtype=np.float64)
-        out_q = np.empty((n, 4))
-        out_rpy = np.empty((n, 3))
-        out_cov = np.empty((n, 3, 3))
-        out_bias = np.empty((n, 3))
-        out_bsig = np.empty((n, 3))
-        flags = np.zeros((n, 4), dtype=np.bool_)
-        kernel.run_batch(
-            self._par,
-            s.sc,
-            s.q,
-            s.bias,
-            s.p,
-            s.pb,
-            s.acc_lp_n,
-            s.gyr_lp,
-            s.acc_lp,
-            np.ascontiguousarray(t_s, dtype=np.float64),
-            np.ascontiguousarray(acc_frd_m_s2, dtype=np.float64),
-            np.ascontiguousarray(gyr_frd_rad_s, dtype=np.float64),
-            mag,
-            has_mag,
-            out_q,
-            out_rpy,
-            out_cov,
-            out_bias,
-            out_bsig,
-            flags,
-        )
-        return BatchOutput(
-            rpy_rad=out_rpy,
-            var_rad2=np.diagonal(out_cov, axis1=1, axis2=2).copy(),
-            bias_rad_s=out_bias,
-            bias_sigma_rad_s=out_bsig,
-            initializing=flags[:, 0].copy(),
-            restarted=flags[:, 1].copy(),
-            accel_disturbed=flags[:, 2].copy(),
-            mag_used=flags[:, 3].copy(),
-            q=out_q,
-            cov_rad2=out_cov,
-            at_rest=s.at_rest,
-            mag_disturbed=s.mag_disturbed,
-        )
+        mag = as_samples(mag_frd_uT) if mag_frd_uT is not None else None
+        rows = self.run_device(as_samples(t_s), as_samples(acc_frd_m_s2), as_samples(gyr_frd_rad_s), mag, IDENTITY_FRAME, NO_CALIBRATION, False)
+        return output_from_rows(rows, self.at_rest, self.mag_disturbed)
 
 
 def euler_jacobian(q: FloatArray) -> FloatArray:

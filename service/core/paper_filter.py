@@ -49,7 +49,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.core import paper_kernel as kernel
-from service.core.batch_kernel import N_ROW
+from service.core.batch_kernel import IDENTITY_FRAME, N_ROW, NO_CALIBRATION, BatchOutput, as_samples, output_from_rows
 from service.core.params import SensorParams
 
 FloatArray = NDArray[np.float64]
@@ -113,30 +113,6 @@ def _fresh_vector() -> FloatArray:
     return x
 
 
-@dataclass
-class BatchOutput:
-    """Per-sample results of one batch; angles in (roll, pitch, yaw) order.
-
-    Attributes:
-        rpy_rad: (N, 3). var_rad2: (N, 3) diagonal of the angle covariance (the filter's
-        angle covariance is diagonal by construction). bias_rad_s, bias_sigma_rad_s: (N, 3),
-        FRD. initializing, degraded, accel_disturbed, mag_used: (N,) bool.
-    """
-
-    rpy_rad: FloatArray
-    var_rad2: FloatArray
-    bias_rad_s: FloatArray
-    bias_sigma_rad_s: FloatArray
-    initializing: NDArray[np.bool_]
-    restarted: NDArray[np.bool_]
-    accel_disturbed: NDArray[np.bool_]
-    mag_used: NDArray[np.bool_]
-    q: FloatArray | None = None
-    cov_rad2: FloatArray | None = None
-    at_rest: bool | None = None
-    mag_disturbed: bool = False
-
-
 class PaperFilter:
     """The paper's filter over whole batches; see the module docstring for the equations."""
 
@@ -172,41 +148,15 @@ class PaperFilter:
             mag_frd_uT: calibrated (or raw) field, µT, FRD, (N, 3), NaN rows where no new
                 sample; or None when the batch carries no magnetometer.
         """
-        n = len(t_s)
-        mag_present = mag_frd_uT is not None
-        mag = np.ascontiguousarray(mag_frd_uT, dtype=np.float64) if mag_frd_uT is not None else np.zeros((n, 3))
-        has_mag = np.all(np.isfinite(mag), axis=1) if mag_present else np.zeros(n, dtype=np.bool_)
-        meas = np.empty((n, kernel.N_MEAS))
-        acc = np.ascontiguousarray(acc_frd_m_s2, dtype=np.float64)
-        bad = kernel.prepare(self._mpar, self.state.ref, acc, mag, has_mag, mag_present, meas)
-        if mag_present:
-            self.mag_disturbed = bool(bad)
-        out_rpy = np.empty((n, 3))
-        out_var = np.empty((n, 3))
-        out_bias = np.empty((n, 3))
-        out_bvar = np.empty((n, 3))
-        flags = np.zeros((n, 2), dtype=np.bool_)
-        kernel.run_prepared(
-            self._par, self.state.x, np.ascontiguousarray(t_s, dtype=np.float64), np.ascontiguousarray(gyr_frd_rad_s, dtype=np.float64), meas, out_rpy, out_var, out_bias, out_bvar, flags
-        )
-        initializing, restarted = flags[:, 0].copy(), flags[:, 1].copy()
-        return BatchOutput(
-            rpy_rad=out_rpy,
-            var_rad2=out_var,
-            bias_rad_s=out_bias,
-            bias_sigma_rad_s=np.sqrt(out_bvar),
-            initializing=initializing | ~np.isfinite(out_rpy).all(axis=1),
-            restarted=restarted,
-            accel_disturbed=meas[:, kernel.C_DIST] != 0.0,
-            mag_used=meas[:, kernel.C_USE_MAG] != 0.0,
-            mag_disturbed=self.mag_disturbed,
-        )
+        mag = as_samples(mag_frd_uT) if mag_frd_uT is not None else None
+        rows = self.run_device(as_samples(t_s), as_samples(acc_frd_m_s2), as_samples(gyr_frd_rad_s), mag, IDENTITY_FRAME, NO_CALIBRATION, False)
+        return output_from_rows(rows, self.at_rest, self.mag_disturbed)
 
     def run_device(self, t_s: FloatArray, acc_m_s2: FloatArray, gyr_rad_s: FloatArray, mag_uT: FloatArray | None, frame_m: FloatArray, cal: FloatArray, calibrated: bool) -> FloatArray:
         """One batch in the device's axes, the service's entry (same contract as ``Mekf.run_device``):
         the frame (``frame_m``, FRD from device) and the calibration (``cal``: hard-iron row,
-        then soft-iron rows) applied, ``process``'s steps, and the ``batch_kernel`` rows; one
-        compiled call."""
+        then soft-iron rows) applied, the measurements, the filter, and the ``batch_kernel``
+        rows; one compiled call (``process`` is the same call in FRD, uncalibrated)."""
         rows = np.zeros((len(t_s), N_ROW))
         mag = mag_uT if mag_uT is not None else acc_m_s2
         kernel.run_device(self._par, self._mpar, self.state.x, self.state.ref, frame_m, cal, calibrated, t_s, acc_m_s2, gyr_rad_s, mag, mag_uT is not None, rows, self._status)
