@@ -234,10 +234,10 @@ class AlignerService:
         self._stop.set()
 
     # ----- zenoh callbacks: enqueue only ---------------------------------------------
-    def _pull_raw(self) -> int:
-        """Move what the raw channel holds into the worker's queue; returns how many. Overload: when the queue is full the oldest queued batch goes, whole;
-        counted here, reported by the worker once a second per device (never one message per
-        drop: that would feed the overload)."""
+    def _pull_raw(self) -> None:
+        """Move what the raw channel holds into the worker's queue. Overload: when the queue is
+        full the oldest queued batch goes, whole; counted here, reported by the worker once a
+        second per device (never one message per drop: that would feed the overload)."""
         sub, batches, cap = self._raw_sub, self._batches, self.settings.queue_batches
         n = 0
         while n < self._channel_batches:
@@ -253,7 +253,6 @@ class AlignerService:
                 self._dropped[key] = self._dropped.get(key, 0) + 1
             batches.append(sample)
             n += 1
-        return n
 
     def _on_info(self, sample: zenoh.Sample) -> None:
         with self._cv:

@@ -14,8 +14,8 @@ so the 6-state filter is *exactly* three independent 2-state filters (angle_i, d
     P = (I - KH) P⁻ (I - KH)ᵀ + K R Kᵀ       (Joseph form)
 
 and we run the recursion that way: the same numbers as the 6×6 matrices, without the zeros.
-The recursion is compiled with numba (``paper_kernel``, its only implementation); this module
-prepares the measurements for a whole batch at once and holds the settings and the state.
+The measurements and the recursion are compiled with numba (``paper_kernel``, their only
+implementation); this module holds the settings and the state.
 
 Departures from the print, each deliberate:
 - eq. 14 feeds ``u = (-g_y, -g_x, -g_z)`` for the paper's phone axes. In body FRD the

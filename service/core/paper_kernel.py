@@ -1,7 +1,8 @@
 """The paper filter's recursion (eq. 12-17 as three 2-state filters), compiled with numba.
 
-The only implementation of the per-sample steps; ``service.core.paper_filter`` holds the
-settings and the state, prepares the measurements (vectorised) and documents the design.
+The only implementation of the filter's steps: the measurements (``prepare``), the recursion
+(``run_batch``) and a whole batch in a device's axes (``run_device``). ``service.core.paper_filter``
+holds the settings and the state and documents the design.
 
 State vector ``st`` (float64[27]); axis order (roll, pitch, yaw):
     0-2 angle, 3-5 drift, 6-8 P00, 9-11 P01, 12-14 P11, 15-17 Σω, 18-20 Σω² (init window),
@@ -23,6 +24,10 @@ from service.core.batch_kernel import ROW_ACCD, ROW_BIAS, ROW_BSIG, ROW_COV, ROW
 ANGLE, DRIFT, P00, P01, P11, SUM, SUMSQ = 0, 3, 6, 9, 12, 15, 18
 TILT_INIT, YAW_INIT, INIT_DONE, INIT_START, INIT_N, LAST_T = 21, 22, 23, 24, 25, 26
 N_STATE = 27
+# prepare(): parameters ``mpar`` and the per-sample measurement columns of ``meas``
+M_ACC_NOISE, M_MAG_NOISE, M_ACC_DIST, M_MAG_NORM, M_MAG_DIP = range(5)
+C_ROLL, C_PITCH, C_YAW, C_VROLL, C_VPITCH, C_VYAW, C_DIST, C_USE_MAG = range(8)
+N_MEAS = 8
 TWO_PI = 2.0 * math.pi
 
 
@@ -109,21 +114,15 @@ def run_batch(
     st: np.ndarray,
     t_s: np.ndarray,
     gyr: np.ndarray,
-    roll_m: np.ndarray,
-    pitch_m: np.ndarray,
-    yaw_m: np.ndarray,
-    var_roll: np.ndarray,
-    var_pitch: np.ndarray,
-    var_yaw: np.ndarray,
-    disturbed: np.ndarray,
-    use_mag: np.ndarray,
+    meas: np.ndarray,
     out_rpy: np.ndarray,
     out_var: np.ndarray,
     out_bias: np.ndarray,
     out_bvar: np.ndarray,
     flags: np.ndarray,
 ) -> None:
-    """One batch; ``flags`` (N, 2) bool: initializing, restarted."""
+    """One batch over the measurements of ``prepare`` (``meas`` columns C_*); ``flags`` (N, 2)
+    bool: initializing, restarted."""
     q_ang = par[0] ** 2  # gyro noise: angle variance per dt²
     q_b = par[1] ** 2  # drift random walk: variance per s
     for k in range(t_s.shape[0]):
@@ -136,10 +135,10 @@ def run_batch(
             dt = 0.0
         st[LAST_T] = tk
         if st[TILT_INIT] == 0:
-            if not disturbed[k]:
+            if meas[k, C_DIST] == 0.0:
                 # eq. 11 initial state from the first measurement; P0 = its variance
-                st[ANGLE], st[ANGLE + 1] = roll_m[k], pitch_m[k]
-                st[P00], st[P00 + 1] = var_roll[k], var_pitch[k]
+                st[ANGLE], st[ANGLE + 1] = meas[k, C_ROLL], meas[k, C_PITCH]
+                st[P00], st[P00 + 1] = meas[k, C_VROLL], meas[k, C_VPITCH]
                 st[P01] = st[P01 + 1] = 0.0
                 st[P00 + 2] = math.pi**2  # yaw unknown until the magnetometer speaks
                 st[P01 + 2] = 0.0
@@ -157,17 +156,17 @@ def run_batch(
                 st[P01 + i] = st[P01 + i] - dt * st[P11 + i]
                 st[P11 + i] = st[P11 + i] + q_b * dt
             st[ANGLE + 2] = _wrap(st[ANGLE + 2])
-            if not disturbed[k]:
-                _update_angle(st, 0, roll_m[k], var_roll[k], False)
-                _update_angle(st, 1, pitch_m[k], var_pitch[k], False)
-        if use_mag[k] and st[TILT_INIT] > 0:
+            if meas[k, C_DIST] == 0.0:
+                _update_angle(st, 0, meas[k, C_ROLL], meas[k, C_VROLL], False)
+                _update_angle(st, 1, meas[k, C_PITCH], meas[k, C_VPITCH], False)
+        if meas[k, C_USE_MAG] != 0.0 and st[TILT_INIT] > 0:
             if st[YAW_INIT] == 0:
-                st[ANGLE + 2] = yaw_m[k]
-                st[P00 + 2] = var_yaw[k]
+                st[ANGLE + 2] = meas[k, C_YAW]
+                st[P00 + 2] = meas[k, C_VYAW]
                 st[P01 + 2] = 0.0
                 st[YAW_INIT] = 1.0
             else:
-                _update_angle(st, 2, yaw_m[k], var_yaw[k], True)
+                _update_angle(st, 2, meas[k, C_YAW], meas[k, C_VYAW], True)
         if st[TILT_INIT] > 0 and st[INIT_DONE] == 0:
             for i in range(3):
                 st[SUM + i] += gyr[k, i]
@@ -188,10 +187,6 @@ def run_batch(
             flags[k, 1] = True
 
 
-# prepare(): parameters ``mpar`` and the per-sample measurement columns of ``meas``
-M_ACC_NOISE, M_MAG_NOISE, M_ACC_DIST, M_MAG_NORM, M_MAG_DIP = range(5)
-C_ROLL, C_PITCH, C_YAW, C_VROLL, C_VPITCH, C_VYAW, C_DIST, C_USE_MAG = range(8)
-N_MEAS = 8
 GRAVITY_M_S2 = 9.80665
 
 
@@ -254,34 +249,6 @@ def prepare(mpar: np.ndarray, ref: np.ndarray, acc: np.ndarray, mag: np.ndarray,
 
 
 @njit(cache=True)
-def run_prepared(
-    par: np.ndarray, st: np.ndarray, t_s: np.ndarray, gyr: np.ndarray, meas: np.ndarray, out_rpy: np.ndarray, out_var: np.ndarray, out_bias: np.ndarray, out_bvar: np.ndarray, flags: np.ndarray
-) -> None:
-    """``run_batch`` over the columns of ``prepare``."""
-    dist = meas[:, C_DIST] != 0.0
-    use = meas[:, C_USE_MAG] != 0.0
-    run_batch(
-        par,
-        st,
-        t_s,
-        gyr,
-        meas[:, C_ROLL].copy(),
-        meas[:, C_PITCH].copy(),
-        meas[:, C_YAW].copy(),
-        meas[:, C_VROLL].copy(),
-        meas[:, C_VPITCH].copy(),
-        meas[:, C_VYAW].copy(),
-        dist,
-        use,
-        out_rpy,
-        out_var,
-        out_bias,
-        out_bvar,
-        flags,
-    )
-
-
-@njit(cache=True)
 def run_device(
     par: np.ndarray,
     mpar: np.ndarray,
@@ -299,7 +266,7 @@ def run_device(
     status: np.ndarray,
 ) -> None:
     """One batch in the device's axes (as ``mekf_kernel.run_device``): frame and calibration,
-    ``prepare``, ``run_prepared``, then ``rows`` (``batch_kernel`` layout; the quaternion from
+    ``prepare``, ``run_batch``, then ``rows`` (``batch_kernel`` layout; the quaternion from
     the Euler angles, the covariance diagonal). ``status`` gets [at rest, magnetic disturbance
     seen (-1: no magnetometer in the batch)]; at rest means every rate is explained by the drift
     within ``par[4]`` and no sample was accelerometer-disturbed."""
@@ -311,7 +278,7 @@ def run_device(
     bad = prepare(mpar, ref, acc_f, mag_f, has_mag, mag_present, meas)
     out_rpy, out_var, out_bias, out_bvar = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
     flags = np.zeros((n, 2), dtype=np.bool_)
-    run_prepared(par, st, t_s, gyr_f, meas, out_rpy, out_var, out_bias, out_bvar, flags)
+    run_batch(par, st, t_s, gyr_f, meas, out_rpy, out_var, out_bias, out_bvar, flags)
     rest = True
     for k in range(n):
         r = rows[k]

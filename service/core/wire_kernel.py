@@ -19,6 +19,8 @@ import math
 import numpy as np
 from numba import njit
 
+from service.core.batch_kernel import check_batch
+
 OK, FALLBACK = 0, 1
 MAX_SAMPLES = 4096
 FRAME_NAMES = ("FRD", "FLU", "RFU")  # frame codes 0, 1, 2; -1: none given
@@ -244,20 +246,8 @@ def decode_raw(buf: np.ndarray) -> tuple[int, int, int, np.ndarray, np.ndarray, 
     if pos != buf.shape[0] or not (seen[_K_V] and seen[_K_SEQ] and seen[_K_T] and seen[_K_ACC] and seen[_K_GYR]):
         return fail
     # the model's value rules: finite numbers (a magnetometer row may be all NaN), times increasing
-    for k in range(n):
-        if not math.isfinite(t[k]) or (k > 0 and not t[k] > t[k - 1]):
-            return fail
-        nan_m = 0
-        for i in range(3):
-            if not (math.isfinite(acc[k, i]) and math.isfinite(gyr[k, i])):
-                return fail
-            if has_mag:
-                if math.isnan(mag[k, i]):
-                    nan_m += 1
-                elif not math.isfinite(mag[k, i]):
-                    return fail
-        if nan_m != 0 and nan_m != 3:
-            return fail
+    if not check_batch(t, acc, gyr, mag if has_mag else acc):
+        return fail
     return OK, seq, frame, t, acc, gyr, mag, has_mag
 
 
