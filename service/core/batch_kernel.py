@@ -85,6 +85,39 @@ def output_from_rows(rows: FloatArray, at_rest: bool, mag_disturbed: bool) -> Ba
     )
 
 
+class BatchEstimator:
+    """What both estimators share: ``process`` (offline, FRD in) is ``run_device`` with the
+    identity frame and no calibration, shaped as a BatchOutput. Subclasses provide
+    ``run_device`` and keep ``at_rest`` and ``mag_disturbed`` current."""
+
+    @property
+    def at_rest(self) -> bool:
+        """At rest at the end of the last batch."""
+        raise NotImplementedError
+
+    @property
+    def mag_disturbed(self) -> bool:
+        """The field was disturbed in the last batch that carried a magnetometer."""
+        raise NotImplementedError
+
+    def run_device(self, t_s: FloatArray, acc_m_s2: FloatArray, gyr_rad_s: FloatArray, mag_uT: FloatArray | None, frame_m: FloatArray, cal: FloatArray, calibrated: bool) -> FloatArray:
+        raise NotImplementedError
+
+    def process(self, t_s: FloatArray, acc_frd_m_s2: FloatArray, gyr_frd_rad_s: FloatArray, mag_frd_uT: FloatArray | None) -> BatchOutput:
+        """Run the filter over one batch.
+
+        Args:
+            t_s: sample times, s, shape (N,), strictly increasing and after the previous batch.
+            acc_frd_m_s2: specific force, m/s², FRD, (N, 3).
+            gyr_frd_rad_s: angular rate, rad/s, FRD, (N, 3).
+            mag_frd_uT: calibrated (or raw) field, µT, FRD, (N, 3), NaN rows where no new
+                sample; or None when the batch carries no magnetometer.
+        """
+        mag = as_samples(mag_frd_uT) if mag_frd_uT is not None else None
+        rows = self.run_device(as_samples(t_s), as_samples(acc_frd_m_s2), as_samples(gyr_frd_rad_s), mag, IDENTITY_FRAME, NO_CALIBRATION, False)
+        return output_from_rows(rows, self.at_rest, self.mag_disturbed)
+
+
 def as_samples(a: FloatArray) -> FloatArray:
     """float64, C order: the one array type the kernels are compiled for."""
     return np.ascontiguousarray(a, dtype=np.float64)

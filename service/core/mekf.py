@@ -64,7 +64,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.core import mekf_kernel as kernel
-from service.core.batch_kernel import IDENTITY_FRAME, N_ROW, NO_CALIBRATION, BatchOutput, as_samples, output_from_rows
+from service.core.batch_kernel import N_ROW, BatchEstimator
 from service.core.params import SensorParams
 
 FloatArray = NDArray[np.float64]
@@ -144,7 +144,7 @@ class MekfState:
         return bool(self.sc[kernel.INITIALISED] > 0)
 
 
-class Mekf:
+class Mekf(BatchEstimator):
     """Error-state Kalman filter on the quaternion; see the module docstring.
 
     The per-sample recursion is compiled (``mekf_kernel.run_batch``, numba); this class owns
@@ -196,18 +196,6 @@ class Mekf:
         mag = np.full((n, 3), np.nan) if mag_uT is None else mag_uT
         kernel.run_device(self._par, s.sc, s.q, s.bias, s.p, s.pb, s.acc_lp_n, s.gyr_lp, s.acc_lp, frame_m, cal, calibrated, t_s, acc_m_s2, gyr_rad_s, mag, rows)
         return rows
-
-    def process(
-        self,
-        t_s: FloatArray,
-        acc_frd_m_s2: FloatArray,
-        gyr_frd_rad_s: FloatArray,
-        mag_frd_uT: FloatArray | None,
-    ) -> BatchOutput:
-        """Run over one batch (same contract as ``PaperFilter.process``)."""
-        mag = as_samples(mag_frd_uT) if mag_frd_uT is not None else None
-        rows = self.run_device(as_samples(t_s), as_samples(acc_frd_m_s2), as_samples(gyr_frd_rad_s), mag, IDENTITY_FRAME, NO_CALIBRATION, False)
-        return output_from_rows(rows, self.at_rest, self.mag_disturbed)
 
 
 def euler_jacobian(q: FloatArray) -> FloatArray:

@@ -49,7 +49,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.core import paper_kernel as kernel
-from service.core.batch_kernel import IDENTITY_FRAME, N_ROW, NO_CALIBRATION, BatchOutput, as_samples, output_from_rows
+from service.core.batch_kernel import N_ROW, BatchEstimator
 from service.core.params import SensorParams
 
 FloatArray = NDArray[np.float64]
@@ -113,7 +113,7 @@ def _fresh_vector() -> FloatArray:
     return x
 
 
-class PaperFilter:
+class PaperFilter(BatchEstimator):
     """The paper's filter over whole batches; see the module docstring for the equations."""
 
     name = "paper"
@@ -121,8 +121,7 @@ class PaperFilter:
     def __init__(self, params: PaperFilterParams | None = None) -> None:
         self.params = params or PaperFilterParams()
         self.state = PaperFilterState()
-        self.mag_disturbed = False
-        self.at_rest = False
+        self._mag_disturbed = False
         p = self.params  # read once, here
         self._par = np.array([p.gyr_noise_rad_s, p.bias_random_walk_rad_s2, p.bias_prior_rad_s, p.init_window_s, p.rest_gyro_std_rad_s, p.max_gap_s])
         self._mpar = np.array([p.acc_noise_m_s2, p.mag_noise_uT, p.accel_disturbance_m_s2, p.mag_norm_limit, p.mag_dip_limit_rad])
@@ -132,26 +131,6 @@ class PaperFilter:
         """Forget the attitude; with ``keep_drift`` keep the drift estimate and its variance."""
         kernel.reset(self.state.x, keep_drift)
 
-    def process(
-        self,
-        t_s: FloatArray,
-        acc_frd_m_s2: FloatArray,
-        gyr_frd_rad_s: FloatArray,
-        mag_frd_uT: FloatArray | None,
-    ) -> BatchOutput:
-        """Run the filter over one batch.
-
-        Args:
-            t_s: sample times, s, shape (N,), strictly increasing and after the previous batch.
-            acc_frd_m_s2: specific force, m/s², FRD, (N, 3).
-            gyr_frd_rad_s: angular rate, rad/s, FRD, (N, 3).
-            mag_frd_uT: calibrated (or raw) field, µT, FRD, (N, 3), NaN rows where no new
-                sample; or None when the batch carries no magnetometer.
-        """
-        mag = as_samples(mag_frd_uT) if mag_frd_uT is not None else None
-        rows = self.run_device(as_samples(t_s), as_samples(acc_frd_m_s2), as_samples(gyr_frd_rad_s), mag, IDENTITY_FRAME, NO_CALIBRATION, False)
-        return output_from_rows(rows, self.at_rest, self.mag_disturbed)
-
     def run_device(self, t_s: FloatArray, acc_m_s2: FloatArray, gyr_rad_s: FloatArray, mag_uT: FloatArray | None, frame_m: FloatArray, cal: FloatArray, calibrated: bool) -> FloatArray:
         """One batch in the device's axes, the service's entry (same contract as ``Mekf.run_device``):
         the frame (``frame_m``, FRD from device) and the calibration (``cal``: hard-iron row,
@@ -160,7 +139,14 @@ class PaperFilter:
         rows = np.zeros((len(t_s), N_ROW))
         mag = mag_uT if mag_uT is not None else acc_m_s2
         kernel.run_device(self._par, self._mpar, self.state.x, self.state.ref, frame_m, cal, calibrated, t_s, acc_m_s2, gyr_rad_s, mag, mag_uT is not None, rows, self._status)
-        self.at_rest = bool(self._status[0])
-        if self._status[1] >= 0:
-            self.mag_disturbed = bool(self._status[1])
+        if self._status[1] >= 0:  # a batch without magnetometer leaves the flag as it was
+            self._mag_disturbed = bool(self._status[1])
         return rows
+
+    @property
+    def at_rest(self) -> bool:
+        return bool(self._status[0])
+
+    @property
+    def mag_disturbed(self) -> bool:
+        return self._mag_disturbed
