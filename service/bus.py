@@ -42,6 +42,7 @@ from service.zenoh_config import make_config
 
 log = logging.getLogger("imu_aligner")
 _POLL_MIN_S, _POLL_MAX_S = 1e-4, 1e-3  # the idle worker's poll of the raw channel
+_RUN_BATCHES = 32  # batches handled between two looks at the raw channel, the clock and the store
 _ENC = zenoh.Encoding(ENCODING)
 
 
@@ -103,7 +104,7 @@ class AlignerService:
         self._worker: threading.Thread | None = None
         self._decl: list[Any] = []
         self._publishers: dict[str, Any] = {}
-        self._snap_state: dict[str, dict[str, Any]] = {}
+        self._stated: set[str] = set()  # devices with a state to report: streamed or rejected
         self._snap_calib: dict[str, dict[str, Any]] = {}
         self._snap_calib_t: dict[str, float] = {}
         self._calib_dirty: set[str] = set()
@@ -276,16 +277,21 @@ class AlignerService:
         query.reply_err(encode(err.to_wire()), encoding=_ENC)
 
     def _on_state_query(self, query: zenoh.Query) -> None:
+        # answered by the worker, which owns the devices: the state is the one after the last
+        # batch handled, never half of one, and no batch pays for a snapshot
+        with self._cv:
+            self._commands.append(("state", query))
+            self._cv.notify()
+
+    def _answer_state(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
-        snaps = dict(self._snap_state)
-        names = self._matching(query.key_expr, "state", sorted(set(snaps) | set(self._snap_calib)))
+        names = self._matching(query.key_expr, "state", sorted(self._stated | set(self._snap_calib)))
         if self._is_literal(key) and not names:
             self._reply_err(query, ProtocolError("unknown_device", f"no device {self._device_of(key)!r} has streamed to this aligner", device=self._device_of(key)))
             return
         for name in names:
-            state = snaps.get(name)
-            if state is None:  # known from the store only: no stream yet
-                state = Device(name, self.defaults).state()
+            # a device known from the store only has not streamed: its state is a fresh one's
+            state = self.devices[name].state() if name in self._stated else Device(name, self.defaults).state()
             query.reply(f"{self.settings.imu_prefix}/{name}/state", encode(state), encoding=_ENC)
 
     def _on_calib_query(self, query: zenoh.Query) -> None:
@@ -300,7 +306,7 @@ class AlignerService:
                 self._cv.notify()
             return
         snaps = dict(self._snap_calib)
-        names = self._matching(query.key_expr, "calibration", sorted(set(snaps) | set(self._snap_state)))
+        names = self._matching(query.key_expr, "calibration", sorted(set(snaps) | set(tuple(self._stated))))
         if self._is_literal(key):
             device = self._device_of(key)
             if not valid_device(device):
@@ -339,9 +345,9 @@ class AlignerService:
         }
         params = query.parameters
         if params.get("devices") in ("true", "1", ""):
-            status["per_device"] = {
-                name: {"samples": s.get("samples", 0), "batches": s.get("batches", 0), "rejected": s.get("rejected", 0), "gaps": s.get("gaps", 0)} for name, s in dict(self._snap_state).items()
-            }
+            devices = self.devices
+            # plain counters, read without the worker: each is whole, a batch may be between them
+            status["per_device"] = {name: {"samples": d.samples, "batches": d.batches, "rejected": d.rejected, "gaps": d.gaps} for name in tuple(self._stated) if (d := devices.get(name)) is not None}
         query.reply(self.key_status, encode(status), encoding=_ENC)
 
     # ----- worker --------------------------------------------------------------------
@@ -367,14 +373,24 @@ class AlignerService:
                     continue
                 idle_wait = _POLL_MIN_S
                 command = self._commands.popleft() if self._commands else None
-            batch = None if command is not None or stopping else self._batches.popleft()
-            try:
-                if command is not None:
+            if command is not None:
+                try:
                     self._handle_command(*command)
-                elif batch is not None:
+                except Exception:  # the worker must survive anything; the failure is logged
+                    log.exception("internal error while handling %s", command[0])
+                continue
+            if stopping:
+                continue
+            # a run of batches without the loop's checks; a command waiting ends the run
+            batches, commands, stop = self._batches, self._commands, self._stop
+            for _ in range(_RUN_BATCHES):
+                if not batches or commands or stop.is_set():
+                    break
+                batch = batches.popleft()
+                try:
                     self._handle_batch(str(batch.key_expr), batch.payload.to_bytes())
-            except Exception:  # the worker must survive anything; the failure is logged
-                log.exception("internal error while handling %s", command[0] if command else "a batch")
+                except Exception:
+                    log.exception("internal error while handling a batch")
 
     def _report_dropped(self) -> None:
         dropped, self._dropped = self._dropped, {}
@@ -428,7 +444,7 @@ class AlignerService:
             self.counters["batches_rejected"] += 1
             if valid_device(name):
                 self._device(name).reject()
-                self._snap_state[name] = self.devices[name].state()
+                self._stated.add(name)
             self._diagnose(name, err, seq)
             return
         n = len(arrays[2])
@@ -446,7 +462,7 @@ class AlignerService:
             cal, dev.pending_auto = dev.pending_auto, None
             self._store(dev, cal, "auto")
             log.info("device %s: automatic calibration stored as revision %d (residual %.2f µT, coverage %.2f)", name, dev.revision, cal.residual_uT, cal.coverage)
-        self._snap_state[name] = dev.state()
+        self._stated.add(name)
         if dev.collect is not None:
             # collecting progress needs a provisional fit of everything collected: refreshed at
             # most twice a second under load, and whenever the worker runs out of work
@@ -474,6 +490,11 @@ class AlignerService:
                 self._reply_err(query, err)
             finally:
                 query.drop()
+        elif kind == "state":
+            try:
+                self._answer_state(arg)
+            finally:
+                arg.drop()
 
     def _calibration_command(self, name: str, payload: bytes) -> dict[str, Any]:
         if not valid_device(name):
