@@ -4,8 +4,8 @@
 
 The stages are what the aligner's worker runs for every RawBatch: ``decode`` (bytes → checked
 arrays, ``device.decode_batch``), ``process+encode`` (frame, calibration, estimator, thresholds
-and the AttitudeBatch bytes, ``Device.process_to_wire``) and ``state`` (the DeviceState
-snapshot). Static phone data at 200 Hz with a magnetometer on every sample; the first 10 % of
+and the AttitudeBatch bytes, ``Device.process_to_wire``); ``state`` (the DeviceState map) is
+what one state query costs, not a per-batch stage: the worker builds it only when asked. Static phone data at 200 Hz with a magnetometer on every sample; the first 10 % of
 the batches warm up and are not counted. One device, one core; the bus's own cost is what
 ``load.py`` measures beside its pass-through.
 """
@@ -63,7 +63,8 @@ def main() -> None:
                 if i >= warm:
                     spent += (b - a, c - b, d - c)
             per = spent / (len(raw) - warm) * 1e6
-            print(f"  {name:6s} batch {batch:3d}: decode {per[0]:6.1f}  process+encode {per[1]:7.1f}  state {per[2]:4.1f}  total {per.sum():7.1f} µs  ({per.sum() / batch:5.2f} µs per sample)")
+            total = per[0] + per[1]
+            print(f"  {name:6s} batch {batch:3d}: decode {per[0]:6.1f}  process+encode {per[1]:7.1f}  total {total:7.1f} µs  ({total / batch:5.2f} µs per sample)  | a state query {per[2]:4.1f} µs")
 
 
 if __name__ == "__main__":

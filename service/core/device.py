@@ -55,11 +55,13 @@ from service.core.wire_kernel import FRAME_NAMES as WIRE_FRAMES
 from service.core.wire_kernel import OK as WIRE_OK
 from service.core.wire_kernel import decode_raw, encode_rows
 
-# The AttitudeBatch's float arrays, in wire order: (key, first column in the rows, width; 0: ``t``)
-_ARRAYS = (("t", 0, 0), ("q", ROW_Q, 4), ("rpy", ROW_RPY, 3), ("cov", ROW_COV, 9))
-_KEYS = [msgpack.packb(k) for k, _, _ in _ARRAYS]
+# The AttitudeBatch's float arrays, in wire order: (key, source, first column, width), the
+# source as ``wire_kernel.encode_rows`` reads it: 0 ``t``, 1 the rows, 2 the batch summary
+_ARRAYS = (("t", 0, 0, 1), ("q", 1, ROW_Q, 4), ("rpy", 1, ROW_RPY, 3), ("cov", 1, ROW_COV, 9), ("gyro_bias", 2, SUM_BIAS_IN, 3), ("gyro_bias_sigma", 2, SUM_BSIG_IN, 3))
+_KEYS = [msgpack.packb(k) for k, *_ in _ARRAYS]
 _WIRE_KEYS = np.frombuffer(b"".join(_KEYS), dtype=np.uint8).copy()
-_WIRE_COLS = np.array([[col, width, sum(map(len, _KEYS[:i])), len(_KEYS[i])] for i, (_, col, width) in enumerate(_ARRAYS)], dtype=np.int64)
+_WIRE_COLS = np.array([[source, col, width, sum(map(len, _KEYS[:i])), len(_KEYS[i])] for i, (_, source, col, width) in enumerate(_ARRAYS)], dtype=np.int64)
+_FLAG_NAMES = ("mag_calibrated", "mag_used", "at_rest", "accel_disturbed", "mag_disturbed")
 
 FloatArray = NDArray[np.float64]
 FILTERS = ("paper", "mekf")
@@ -380,8 +382,8 @@ class Device:
         self.pending_auto: MagCalibration | None = None
         thr = defaults.thresholds
         self._thr = np.radians([thr.roll_pitch_sigma_deg, thr.yaw_sigma_deg, thr.gyro_bias_sigma_deg_s, thr.pitch_guard_deg])
-        self._summary = np.zeros(N_SUMMARY)
         self._wire_head: bytes | None = None
+        self._wire_tails: dict[tuple[str, tuple[bool, ...]], bytes] = {}
         self._apply_reference()
         self._restart_alignment()
 
@@ -389,9 +391,10 @@ class Device:
         self.first_t: float | None = None
         self.aligned_at: float | None = None
         self.degraded_latched = False
-        self.latest: dict[str, Any] | None = None
+        # the last batch's rows and summary (kept, not copied: each batch makes new ones)
+        self._last: tuple[FloatArray, FloatArray] | None = None
         self.status = "initializing"
-        self.flags = self._flags(False, False, False, False)
+        self._flag_bits: tuple[bool, ...] = (False,) * 5
 
     # ----- configuration -------------------------------------------------------------
     def apply_info(self, info: DeviceInfo) -> None:
@@ -453,7 +456,7 @@ class Device:
         """``process`` for a batch already validated as arrays (``wire_kernel.decode_raw``,
         ``raw_arrays`` or the RawBatch model): device axes, raw magnetometer with NaN rows where
         there is none. Out-of-order input raises before anything changes."""
-        rows, status, bias_in, bias_sigma_in = self._run_batch(seq, frame, t, acc, gyr, mag)
+        rows, summary, status = self._run_batch(seq, frame, t, acc, gyr, mag)
         return {
             "v": 1,
             "device": self.name,
@@ -462,25 +465,35 @@ class Device:
             "q": rows[:, ROW_Q : ROW_Q + 4].tolist(),
             "rpy": rows[:, ROW_RPY : ROW_RPY + 3].tolist(),
             "cov": rows[:, ROW_COV : ROW_COV + 9].tolist(),
-            "gyro_bias": bias_in,
-            "gyro_bias_sigma": bias_sigma_in,
+            "gyro_bias": summary[SUM_BIAS_IN : SUM_BIAS_IN + 3].tolist(),
+            "gyro_bias_sigma": summary[SUM_BSIG_IN : SUM_BSIG_IN + 3].tolist(),
             "status": status,
             "flags": self.flags,
             "filter": self.filter_name,
         }
 
+    @property
+    def flags(self) -> dict[str, bool]:
+        """The Flags map of the last batch (a new dict each time)."""
+        return dict(zip(_FLAG_NAMES, self._flag_bits, strict=True))
+
     def process_to_wire(self, seq: int, frame: str | None, t: FloatArray, acc: FloatArray, gyr: FloatArray, mag: FloatArray | None) -> bytes:
         """``process_arrays``, straight to the AttitudeBatch's MessagePack bytes (the same bytes
         as ``encode(process_arrays(...))``; the float arrays are written by ``wire_kernel``)."""
-        rows, status, bias_in, bias_sigma_in = self._run_batch(seq, frame, t, acc, gyr, mag)
+        rows, summary, status = self._run_batch(seq, frame, t, acc, gyr, mag)
         if self._wire_head is None:
             self._wire_head = b"\x8c" + msgpack.packb("v") + msgpack.packb(1) + msgpack.packb("device") + msgpack.packb(self.name) + msgpack.packb("seq")
-        buf = np.empty(len(t) * 160 + 64, dtype=np.uint8)
-        size = encode_rows(t, rows, _WIRE_COLS, _WIRE_KEYS, buf)
-        tail = msgpack.packb({"gyro_bias": bias_in, "gyro_bias_sigma": bias_sigma_in, "status": status, "flags": self.flags, "filter": self.filter_name})
-        return b"".join((self._wire_head, msgpack.packb(seq), buf[:size].tobytes(), tail[1:]))
+        buf = np.empty(len(t) * 160 + 128, dtype=np.uint8)
+        size = encode_rows(t, rows, summary, _WIRE_COLS, _WIRE_KEYS, buf)
+        # status, flags and filter take few values: their bytes are made once per combination
+        key = (status, self._flag_bits)
+        tail = self._wire_tails.get(key)
+        if tail is None:
+            tail = self._wire_tails[key] = msgpack.packb({"status": status, "flags": self.flags, "filter": self.filter_name})[1:]
+        return b"".join((self._wire_head, msgpack.packb(seq), buf[:size].tobytes(), tail))
 
-    def _run_batch(self, seq: int, frame: str | None, t: FloatArray, acc: FloatArray, gyr: FloatArray, mag: FloatArray | None) -> tuple[FloatArray, str, list[float], list[float]]:
+    def _run_batch(self, seq: int, frame: str | None, t: FloatArray, acc: FloatArray, gyr: FloatArray, mag: FloatArray | None) -> tuple[FloatArray, FloatArray, str]:
+        """Order, collection, the estimator, thresholds and status: (rows, summary, status)."""
         restart = self.check_order(seq, float(t[0]))
         if restart:
             self.filter.reset(keep_drift=False)
@@ -495,7 +508,7 @@ class Device:
                 self._auto_collect(t, mag)
         mag_calibrated = self.calibration is not None
         rows = self.filter.run_device(t, acc, gyr, mag, m, self._cal, mag_calibrated)
-        summary = self._summary
+        summary = np.empty(N_SUMMARY)
         finish_rows(rows, self._thr, mag_calibrated, isinstance(self.filter, PaperFilter), m, summary)
         if self.first_t is None:
             self.first_t = float(t[0])
@@ -505,19 +518,9 @@ class Device:
         self.last_t = float(t[-1])
         self.streamed = True
         status = self._batch_status(rows, summary, t)
-        self.flags = self._flags(mag_calibrated, bool(summary[SUM_ANY_MAGU]), self.filter.at_rest, bool(summary[SUM_ANY_ACCD]), self.filter.mag_disturbed)
-        bias_in = summary[SUM_BIAS_IN : SUM_BIAS_IN + 3].tolist()
-        bias_sigma_in = summary[SUM_BSIG_IN : SUM_BSIG_IN + 3].tolist()
-        last = rows[-1]
-        self.latest = {
-            "t": self.last_t,
-            "q": last[ROW_Q : ROW_Q + 4].tolist(),
-            "rpy": last[ROW_RPY : ROW_RPY + 3].tolist(),
-            "cov": last[ROW_COV : ROW_COV + 9].tolist(),
-            "gyro_bias": bias_in,
-            "gyro_bias_sigma": bias_sigma_in,
-        }
-        return rows, status, bias_in, bias_sigma_in
+        self._flag_bits = (mag_calibrated, bool(summary[SUM_ANY_MAGU]), self.filter.at_rest, bool(summary[SUM_ANY_ACCD]), self.filter.mag_disturbed)
+        self._last = (rows, summary)
+        return rows, summary, status
 
     def _batch_status(self, rows: FloatArray, summary: FloatArray, t: FloatArray) -> str:
         """Status at the batch's last row; ``aligned_at`` exact to the sample.
@@ -545,16 +548,6 @@ class Device:
             status = "initializing" if last[ROW_INIT] else "aligning"
         self.status = status
         return status
-
-    @staticmethod
-    def _flags(mag_calibrated: bool, mag_used: bool, at_rest: bool, accel_disturbed: bool, mag_disturbed: bool = False) -> dict[str, bool]:
-        return {
-            "mag_calibrated": mag_calibrated,
-            "mag_used": mag_used,
-            "at_rest": at_rest,
-            "accel_disturbed": accel_disturbed,
-            "mag_disturbed": mag_disturbed,
-        }
 
     def reject(self) -> None:
         """Count a rejected batch (it changes nothing else)."""
@@ -703,7 +696,18 @@ class Device:
 
     def state(self) -> dict[str, Any]:
         """The DeviceState map."""
-        latest = self.latest or {"t": None, "q": None, "rpy": None, "cov": None, "gyro_bias": None, "gyro_bias_sigma": None}
+        latest: dict[str, Any] = {"t": None, "q": None, "rpy": None, "cov": None, "gyro_bias": None, "gyro_bias_sigma": None}
+        if self._last is not None:
+            rows, summary = self._last
+            last = rows[-1]
+            latest = {
+                "t": self.last_t,
+                "q": last[ROW_Q : ROW_Q + 4].tolist(),
+                "rpy": last[ROW_RPY : ROW_RPY + 3].tolist(),
+                "cov": last[ROW_COV : ROW_COV + 9].tolist(),
+                "gyro_bias": summary[SUM_BIAS_IN : SUM_BIAS_IN + 3].tolist(),
+                "gyro_bias_sigma": summary[SUM_BSIG_IN : SUM_BSIG_IN + 3].tolist(),
+            }
         tta = None
         if self.aligned_at is not None and self.first_t is not None:
             tta = self.aligned_at - self.first_t

@@ -69,6 +69,7 @@ from service.core.params import SensorParams
 
 FloatArray = NDArray[np.float64]
 GRAVITY_M_S2 = 9.80665
+_NAN_ROWS: dict[int, FloatArray] = {}
 
 
 @dataclass
@@ -193,7 +194,13 @@ class Mekf(BatchEstimator):
         s = self.state
         s.sc[kernel.FIXED_REF] = self.mag_ref_norm_uT or 0.0
         rows = np.zeros((n, N_ROW))
-        mag = np.full((n, 3), np.nan) if mag_uT is None else mag_uT
+        mag = mag_uT
+        if mag is None:  # no magnetometer in the batch: NaN rows, made once per batch size
+            mag = _NAN_ROWS.get(n)
+            if mag is None:
+                mag = np.full((n, 3), np.nan)
+                if n <= 64:
+                    _NAN_ROWS[n] = mag  # the kernel only reads it
         kernel.run_device(self._par, s.sc, s.q, s.bias, s.p, s.pb, s.acc_lp_n, s.gyr_lp, s.acc_lp, frame_m, cal, calibrated, t_s, acc_m_s2, gyr_rad_s, mag, rows)
         return rows
 

@@ -8,8 +8,9 @@ boolean, a wrong shape, trailing bytes, any error) returns ``FALLBACK``, and the
 the payload with ``msgpack`` and the ``RawBatch`` model, which either accepts it or names the
 error. So the fast path never accepts what the model would reject, nor reports an error itself.
 
-``encode_rows`` writes the float arrays of an AttitudeBatch (``t``, ``q``, ``rpy``, ``cov``) with
-their keys, byte for byte what ``msgpack.packb`` writes for the same lists.
+``encode_rows`` writes the float arrays of an AttitudeBatch (``t``, ``q``, ``rpy``, ``cov``,
+``gyro_bias``, ``gyro_bias_sigma``) with their keys, byte for byte what ``msgpack.packb`` writes
+for the same lists.
 """
 
 from __future__ import annotations
@@ -268,29 +269,35 @@ def _put_array_header(out: np.ndarray, pos: int, n: int) -> int:
 
 
 @njit(cache=True)
-def encode_rows(t: np.ndarray, rows: np.ndarray, cols: np.ndarray, keys: np.ndarray, out: np.ndarray) -> int:
+def encode_rows(t: np.ndarray, rows: np.ndarray, summary: np.ndarray, cols: np.ndarray, keys: np.ndarray, out: np.ndarray) -> int:
     """Key/value pairs of an AttitudeBatch's float arrays into ``out``; returns the byte count.
 
-    ``cols`` rows are (first column in ``rows``, width, key offset, key length in ``keys``, the
-    keys' MessagePack bytes). Width 0 is ``t`` itself (float64[N]); width w is the N × w array
-    ``rows[:, col:col + w]`` as an array of arrays (w ≤ 15: fixarray). Floats are float64, as
-    ``msgpack.packb`` writes Python floats. Everything inline: no call per number."""
+    ``cols`` rows are (source, first column, width, key offset, key length in ``keys``, the
+    keys' MessagePack bytes). Source 0 is ``t`` itself (float64[N]); source 1 the N × width
+    array ``rows[:, col:col + width]`` as an array of arrays (width ≤ 15: fixarray); source 2
+    the one array ``summary[col:col + width]``. Floats are float64, as ``msgpack.packb``
+    writes Python floats. Everything inline: no call per number."""
     w = np.empty(1)
     wu = w.view(np.uint64)
     n = t.shape[0]
     pos = 0
     for c in range(cols.shape[0]):
-        col, width, k0, kn = cols[c, 0], cols[c, 1], cols[c, 2], cols[c, 3]
+        source, col, width, k0, kn = cols[c, 0], cols[c, 1], cols[c, 2], cols[c, 3], cols[c, 4]
         for i in range(kn):
             out[pos + i] = keys[k0 + i]
         pos += kn
-        pos = _put_array_header(out, pos, n)
-        for k in range(n):
-            if width > 0:
+        pos = _put_array_header(out, pos, width if source == 2 else n)
+        for k in range(1 if source == 2 else n):
+            if source == 1:
                 out[pos] = 0x90 | width
                 pos += 1
-            for i in range(max(width, 1)):
-                w[0] = t[k] if width == 0 else rows[k, col + i]
+            for i in range(1 if source == 0 else width):
+                if source == 0:
+                    w[0] = t[k]
+                elif source == 1:
+                    w[0] = rows[k, col + i]
+                else:
+                    w[0] = summary[col + i]
                 u = wu[0]
                 out[pos] = 0xCB
                 for b in range(8):
