@@ -2,10 +2,12 @@
 
     python benchmarks/pipeline.py [--batches 5000]
 
-The stages are what the aligner's worker runs for every RawBatch: ``decode`` (bytes → checked
-arrays, ``device.decode_batch``), ``process+encode`` (frame, calibration, estimator, thresholds
-and the AttitudeBatch bytes, ``Device.process_to_wire``); ``state`` (the DeviceState map) is
-what one state query costs, not a per-batch stage: the worker builds it only when asked. Static phone data at 200 Hz with a magnetometer on every sample; the first 10 % of
+The hot path is what the aligner's worker runs for a plain, in-order RawBatch:
+``Device.wire_from_payload``, RawBatch bytes to AttitudeBatch bytes through one compiled call.
+The full path is what any other batch takes (a restart, another encoding, a calibration being
+collected): ``decode`` (bytes → checked arrays, ``device.decode_batch``), then ``process+encode``
+(``Device.process_to_wire``). ``state`` (the DeviceState map) is what one state query costs, not
+a per-batch stage: the worker builds it only when asked. Static phone data at 200 Hz with a magnetometer on every sample; the first 10 % of
 the batches warm up and are not counted. One device, one core; the bus's own cost is what
 ``load.py`` measures beside its pass-through.
 """
@@ -48,9 +50,21 @@ def main() -> None:
     print("µs per batch (one device, this machine)")
     for name in FILTERS:
         for batch in (1, 10, 50):
-            dev = Device("bench", DeviceDefaults(filter=name))
             raw = payloads(batch, args.batches)
             warm = len(raw) // 10
+            # the worker's path: one compiled call per plain, in-order batch
+            dev = Device("bench", DeviceDefaults(filter=name))
+            hot = 0.0
+            for i, payload in enumerate(raw):
+                a = time.perf_counter()
+                done = dev.wire_from_payload(payload)
+                b = time.perf_counter()
+                if done is None:
+                    raise SystemExit("the hot path declined a plain batch")
+                if i >= warm:
+                    hot += b - a
+            # the full path (any other batch): decode, then process and encode
+            dev = Device("bench", DeviceDefaults(filter=name))
             spent = np.zeros(3)
             for i, payload in enumerate(raw):
                 a = time.perf_counter()
@@ -62,9 +76,13 @@ def main() -> None:
                 d = time.perf_counter()
                 if i >= warm:
                     spent += (b - a, c - b, d - c)
-            per = spent / (len(raw) - warm) * 1e6
-            total = per[0] + per[1]
-            print(f"  {name:6s} batch {batch:3d}: decode {per[0]:6.1f}  process+encode {per[1]:7.1f}  total {total:7.1f} µs  ({total / batch:5.2f} µs per sample)  | a state query {per[2]:4.1f} µs")
+            counted = len(raw) - warm
+            hot_us = hot / counted * 1e6
+            per = spent / counted * 1e6
+            print(
+                f"  {name:6s} batch {batch:3d}: hot path {hot_us:7.1f} µs ({hot_us / batch:5.2f} µs per sample)"
+                f"  | full path: decode {per[0]:5.1f} + process+encode {per[1]:6.1f} µs  | a state query {per[2]:4.1f} µs"
+            )
 
 
 if __name__ == "__main__":

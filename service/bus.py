@@ -50,9 +50,13 @@ def _warm_up_kernels() -> None:
     """Compile (first run on a machine) or load the numba kernels of the hot path."""
     from service.core.device import DeviceDefaults
 
-    payload = encode({"v": 1, "seq": 0, "t": [0.0, 0.01], "acc": [[0.0, 0.0, 9.81]] * 2, "gyr": [[0.0, 0.0, 0.0]] * 2, "mag": [[20.0, 0.0, -40.0], None], "frame": "FLU"})
+    first = {"v": 1, "seq": 0, "t": [0.0, 0.01], "acc": [[0.0, 0.0, 9.81]] * 2, "gyr": [[0.0, 0.0, 0.0]] * 2, "mag": [[20.0, 0.0, -40.0], None], "frame": "FLU"}
+    second = {**first, "seq": 1, "t": [0.02, 0.03]}
     for name in FILTERS:
-        Device("warm-up", DeviceDefaults(filter=name)).process_to_wire(*decode_batch(payload))
+        dev = Device("warm-up", DeviceDefaults(filter=name))
+        dev.process_to_wire(*decode_batch(encode(first)))  # the full path
+        if dev.wire_from_payload(encode(second)) is None:  # the hot path
+            raise RuntimeError("the hot path declined the warm-up batch")
     t, acc, gyr, mag = np.array([0.0, 0.01]), np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, 3))
     check_batch(t, acc, gyr, mag)
 
@@ -432,12 +436,20 @@ class AlignerService:
         self.counters["batches_in"] += 1
         seq: int | None = None
         try:
-            if name not in self.devices and not valid_device(name):
-                raise ProtocolError("bad_request", f"device name {name!r} must match [A-Za-z0-9_.-]{{1,64}}")
-            arrays = decode_batch(payload)
-            seq = arrays[0]
-            dev = self._device(name)
-            wire = dev.process_to_wire(*arrays)
+            dev = self.devices.get(name)
+            # one compiled call for a plain, in-order batch; anything else takes the full path,
+            # which gives the same bytes or names the error
+            done = dev.wire_from_payload(payload) if dev is not None else None
+            if dev is not None and done is not None:
+                wire, n = done
+            else:
+                if dev is None and not valid_device(name):
+                    raise ProtocolError("bad_request", f"device name {name!r} must match [A-Za-z0-9_.-]{{1,64}}")
+                arrays = decode_batch(payload)
+                seq = arrays[0]
+                dev = self._device(name)
+                wire = dev.process_to_wire(*arrays)
+                n = len(arrays[2])
         except ProtocolError as err:
             if seq is None:
                 seq = _readable_seq(payload)
@@ -447,7 +459,6 @@ class AlignerService:
                 self._stated.add(name)
             self._diagnose(name, err, seq)
             return
-        n = len(arrays[2])
         self.counters["samples_in"] += n
         now = time.monotonic()
         self._rate_window.append((now, n))

@@ -162,6 +162,58 @@ def test_compiled_attitude_bytes_equal_msgpack(filter_name: str) -> None:
         assert encode(a.process_arrays(*arrays)) == b.process_to_wire(*arrays)
 
 
+@pytest.mark.parametrize("filter_name", ["paper", "mekf"])
+def test_hot_path_equals_the_full_path(filter_name: str) -> None:
+    """``Device.wire_from_payload`` (one compiled call) gives the full path's bytes and state
+    for plain batches in every shape the wire allows (frames given or not, nil magnetometer
+    rows, batches without a magnetometer, a gap in ``seq``, a stored calibration), and declines,
+    changing nothing, what the full path must handle: a restart, out-of-order times, another
+    encoding, a calibration being collected."""
+    from clients.publish import raw_batches, simulated_phone
+    from clients.simulation import simulate
+    from service.core.calibration import MagCalibration
+    from service.core.device import Device, DeviceDefaults, StoredCalibration
+
+    rec = simulate(simulated_phone(1, 100.0), 8.0, "wave", seed=5)
+    hot, full = Device("dev-1", DeviceDefaults(filter=filter_name)), Device("dev-1", DeviceDefaults(filter=filter_name))
+    cal = StoredCalibration(MagCalibration(model="hard_iron", hard_iron_uT=np.array([3.0, -2.0, 1.0]), soft_iron=np.eye(3), field_uT=48.0), 1, 0.0, "set")
+    msgs = list(raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 13))
+    taken = 0
+    for i, msg in enumerate(msgs):
+        if i == 10:
+            for dev in (hot, full):
+                dev.set_calibration(cal, 1)
+        msg = dict(msg)
+        if i % 3 == 1:
+            msg["mag"] = None  # no magnetometer in this batch
+        if i % 4 == 2:
+            msg.pop("frame", None)  # the device's frame
+        if i == 20:
+            msg["seq"] = msg["seq"] + 5  # a gap
+        if i > 20:
+            msg["seq"] = msg["seq"] + 5
+        payload = encode(msg)
+        done = hot.wire_from_payload(payload)
+        assert done is not None, f"batch {i}"
+        taken += 1
+        wire = full.process_to_wire(*decode_batch(payload))
+        assert done == (wire, len(msg["t"]))
+        assert hot.state() == full.state()
+    assert taken == len(msgs) and hot.gaps == 5
+    before = encode(hot.state())
+    last = msgs[-1]
+    declined = [
+        {**last, "seq": 0, "t": [x + 100.0 for x in last["t"]]},  # a restart
+        {**last, "seq": last["seq"] + 6},  # times not after the last batch
+        {**last, "seq": last["seq"] + 6, "t": [x + 100.0 for x in last["t"]], "extra": 1},  # not the plain form
+    ]
+    for msg in declined:
+        assert hot.wire_from_payload(encode(msg)) is None
+        assert encode(hot.state()) == before
+    hot.collect = []
+    assert hot.wire_from_payload(encode({**last, "seq": last["seq"] + 6, "t": [x + 100.0 for x in last["t"]]})) is None
+
+
 def test_missing_key_and_undecodable_payloads() -> None:
     """A missing required key is bad_request; bytes that are not a msgpack map are decode_error."""
     with pytest.raises(ProtocolError) as err:

@@ -25,6 +25,9 @@ from numba import njit
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+# what an estimator's ``run_wire`` returns: (code, seq, status, rows, summary, AttitudeBatch
+# array bytes, their count, first t, last t, samples); see ``mekf_kernel.run_wire``
+WireResult = tuple[int, int, int, FloatArray, FloatArray, NDArray[np.uint8], int, float, float, int]
 
 ROW_Q, ROW_RPY, ROW_COV, ROW_BIAS, ROW_BSIG = 0, 4, 7, 16, 19
 ROW_INIT, ROW_RESTART, ROW_ACCD, ROW_MAGU, ROW_OK, ROW_GUARD = 22, 23, 24, 25, 26, 27
@@ -101,6 +104,9 @@ class BatchEstimator:
         raise NotImplementedError
 
     def run_device(self, t_s: FloatArray, acc_m_s2: FloatArray, gyr_rad_s: FloatArray, mag_uT: FloatArray | None, frame_m: FloatArray, cal: FloatArray, calibrated: bool) -> FloatArray:
+        raise NotImplementedError
+
+    def run_wire(self, buf: NDArray[np.uint8], cal: FloatArray, calibrated: bool, frame: int, has_last: bool, last_seq: int, last_t: float, thr: FloatArray, align: FloatArray) -> WireResult:
         raise NotImplementedError
 
     def process(self, t_s: FloatArray, acc_frd_m_s2: FloatArray, gyr_frd_rad_s: FloatArray, mag_frd_uT: FloatArray | None) -> BatchOutput:
@@ -219,3 +225,37 @@ def finish_rows(rows: np.ndarray, thr: np.ndarray, use_yaw: bool, guard_on: bool
             summary[SUM_ANY_ACCD] = 1.0
         if r[ROW_MAGU] != 0.0:
             summary[SUM_ANY_MAGU] = 1.0
+
+
+# the alignment state a device carries from batch to batch (float64[N_ALIGN]): the time of the
+# first aligned row (NaN: not yet) and the degraded latch (0/1)
+ALIGN_AT, ALIGN_LATCHED = 0, 1
+N_ALIGN = 2
+STATUS_INITIALIZING, STATUS_ALIGNING, STATUS_ALIGNED, STATUS_DEGRADED = range(4)
+STATUS_NAMES = ("initializing", "aligning", "aligned", "degraded")
+
+
+@njit(cache=True)
+def batch_status(rows: np.ndarray, summary: np.ndarray, t: np.ndarray, align: np.ndarray) -> int:
+    """Status at the batch's last row (``STATUS_*``); ``align[ALIGN_AT]`` exact to the sample.
+
+    Row by row the rule is: a restart (gap, failure) latches ``degraded``, a row meeting the
+    thresholds clears the latch and is ``aligned``; |pitch| beyond the guard is ``degraded``;
+    otherwise the latch, else ``initializing``/``aligning``. The batch that held a restart
+    reports ``degraded`` whatever follows in it.
+    """
+    first_ok, last_ok, last_restart = int(summary[SUM_FIRST_OK]), int(summary[SUM_LAST_OK]), int(summary[SUM_LAST_RESTART])
+    if math.isnan(align[ALIGN_AT]) and first_ok >= 0:
+        align[ALIGN_AT] = t[first_ok]
+    if last_ok >= 0 and last_ok >= last_restart:
+        align[ALIGN_LATCHED] = 0.0  # a row can hold both: the restart comes first
+    elif last_restart >= 0:
+        align[ALIGN_LATCHED] = 1.0
+    last = rows[rows.shape[0] - 1]
+    if last_restart >= 0 or last[ROW_GUARD] != 0.0:
+        return STATUS_DEGRADED
+    if last[ROW_OK] != 0.0:
+        return STATUS_ALIGNED
+    if align[ALIGN_LATCHED] != 0.0:
+        return STATUS_DEGRADED
+    return STATUS_INITIALIZING if last[ROW_INIT] != 0.0 else STATUS_ALIGNING

@@ -18,22 +18,16 @@ from schemas.codec import decode_map, validate
 from schemas.errors import ProtocolError
 from schemas.messages import DeviceInfo, RawArrays, RawBatch, fast_raw_arrays
 from service.core.batch_kernel import (
-    N_SUMMARY,
+    ALIGN_AT,
     ROW_COV,
-    ROW_GUARD,
-    ROW_INIT,
-    ROW_OK,
     ROW_Q,
     ROW_RPY,
+    STATUS_NAMES,
     SUM_ANY_ACCD,
     SUM_ANY_MAGU,
     SUM_BIAS_IN,
     SUM_BSIG_IN,
-    SUM_FIRST_OK,
-    SUM_LAST_OK,
-    SUM_LAST_RESTART,
     check_batch,
-    finish_rows,
 )
 from service.core.calibration import (
     COVERAGE_REGIONS,
@@ -51,16 +45,11 @@ from service.core.calibration import (
 from service.core.mekf import Mekf, MekfParams
 from service.core.paper_filter import PaperFilter, PaperFilterParams
 from service.core.rotations import FRD_FROM_FRAME
+from service.core.wire_kernel import FRAME_CODES, close_batch, decode_raw
 from service.core.wire_kernel import FRAME_NAMES as WIRE_FRAMES
 from service.core.wire_kernel import OK as WIRE_OK
-from service.core.wire_kernel import decode_raw, encode_rows
 
-# The AttitudeBatch's float arrays, in wire order: (key, source, first column, width), the
-# source as ``wire_kernel.encode_rows`` reads it: 0 ``t``, 1 the rows, 2 the batch summary
-_ARRAYS = (("t", 0, 0, 1), ("q", 1, ROW_Q, 4), ("rpy", 1, ROW_RPY, 3), ("cov", 1, ROW_COV, 9), ("gyro_bias", 2, SUM_BIAS_IN, 3), ("gyro_bias_sigma", 2, SUM_BSIG_IN, 3))
-_KEYS = [msgpack.packb(k) for k, *_ in _ARRAYS]
-_WIRE_KEYS = np.frombuffer(b"".join(_KEYS), dtype=np.uint8).copy()
-_WIRE_COLS = np.array([[source, col, width, sum(map(len, _KEYS[:i])), len(_KEYS[i])] for i, (_, source, col, width) in enumerate(_ARRAYS)], dtype=np.int64)
+_INT64_MAX = 2**63 - 1
 _FLAG_NAMES = ("mag_calibrated", "mag_used", "at_rest", "accel_disturbed", "mag_disturbed")
 
 FloatArray = NDArray[np.float64]
@@ -389,8 +378,7 @@ class Device:
 
     def _restart_alignment(self) -> None:
         self.first_t: float | None = None
-        self.aligned_at: float | None = None
-        self.degraded_latched = False
+        self._align = np.array([math.nan, 0.0])  # batch_kernel ALIGN_*: aligned_at, degraded latch
         # the last batch's rows and summary (kept, not copied: each batch makes new ones)
         self._last: tuple[FloatArray, FloatArray] | None = None
         self.status = "initializing"
@@ -456,7 +444,7 @@ class Device:
         """``process`` for a batch already validated as arrays (``wire_kernel.decode_raw``,
         ``raw_arrays`` or the RawBatch model): device axes, raw magnetometer with NaN rows where
         there is none. Out-of-order input raises before anything changes."""
-        rows, summary, status = self._run_batch(seq, frame, t, acc, gyr, mag)
+        rows, summary, _, _ = self._run_batch(seq, frame, t, acc, gyr, mag)
         return {
             "v": 1,
             "device": self.name,
@@ -467,7 +455,7 @@ class Device:
             "cov": rows[:, ROW_COV : ROW_COV + 9].tolist(),
             "gyro_bias": summary[SUM_BIAS_IN : SUM_BIAS_IN + 3].tolist(),
             "gyro_bias_sigma": summary[SUM_BSIG_IN : SUM_BSIG_IN + 3].tolist(),
-            "status": status,
+            "status": self.status,
             "flags": self.flags,
             "filter": self.filter_name,
         }
@@ -477,23 +465,55 @@ class Device:
         """The Flags map of the last batch (a new dict each time)."""
         return dict(zip(_FLAG_NAMES, self._flag_bits, strict=True))
 
+    @property
+    def _frame_code(self) -> int:
+        return FRAME_CODES[self.frame]
+
+    @property
+    def aligned_at(self) -> float | None:
+        """Time of the first sample that met the thresholds since the last restart, s."""
+        at = float(self._align[ALIGN_AT])
+        return None if math.isnan(at) else at
+
     def process_to_wire(self, seq: int, frame: str | None, t: FloatArray, acc: FloatArray, gyr: FloatArray, mag: FloatArray | None) -> bytes:
         """``process_arrays``, straight to the AttitudeBatch's MessagePack bytes (the same bytes
         as ``encode(process_arrays(...))``; the float arrays are written by ``wire_kernel``)."""
-        rows, summary, status = self._run_batch(seq, frame, t, acc, gyr, mag)
+        _, _, out, size = self._run_batch(seq, frame, t, acc, gyr, mag)
+        return self._wire(seq, out, size)
+
+    def wire_from_payload(self, payload: bytes) -> tuple[bytes, int] | None:
+        """RawBatch bytes → (AttitudeBatch bytes, samples) through one compiled call (the
+        estimator's ``run_wire``): the service's hot path. ``None`` when the batch needs the
+        full path (``decode_batch`` then ``process_to_wire``), which gives the same result or
+        names the error: any form but the plain one, a restart, out-of-order times, a
+        calibration being collected; nothing has changed then."""
+        if self.collect is not None or self.auto or (self.last_seq is not None and self.last_seq > _INT64_MAX):
+            return None
+        has_last = self.last_seq is not None
+        calibrated = self.calibration is not None
+        code, seq, status, rows, summary, out, size, t0, t1, n = self.filter.run_wire(
+            np.frombuffer(payload, dtype=np.uint8), self._cal, calibrated, self._frame_code, has_last, self.last_seq or 0, self.last_t or 0.0, self._thr, self._align
+        )
+        if code != WIRE_OK:
+            return None
+        if has_last and seq > self.last_seq + 1:  # type: ignore[operator]
+            self.gaps += seq - self.last_seq - 1  # type: ignore[operator]
+        self._account(seq, t0, t1, n, rows, summary, status, calibrated)
+        return self._wire(seq, out, size), n
+
+    def _wire(self, seq: int, out: NDArray[np.uint8], size: int) -> bytes:
         if self._wire_head is None:
             self._wire_head = b"\x8c" + msgpack.packb("v") + msgpack.packb(1) + msgpack.packb("device") + msgpack.packb(self.name) + msgpack.packb("seq")
-        buf = np.empty(len(t) * 160 + 128, dtype=np.uint8)
-        size = encode_rows(t, rows, summary, _WIRE_COLS, _WIRE_KEYS, buf)
         # status, flags and filter take few values: their bytes are made once per combination
-        key = (status, self._flag_bits)
+        key = (self.status, self._flag_bits)
         tail = self._wire_tails.get(key)
         if tail is None:
-            tail = self._wire_tails[key] = msgpack.packb({"status": status, "flags": self.flags, "filter": self.filter_name})[1:]
-        return b"".join((self._wire_head, msgpack.packb(seq), buf[:size].tobytes(), tail))
+            tail = self._wire_tails[key] = msgpack.packb({"status": self.status, "flags": self.flags, "filter": self.filter_name})[1:]
+        return b"".join((self._wire_head, msgpack.packb(seq), out[:size].tobytes(), tail))
 
-    def _run_batch(self, seq: int, frame: str | None, t: FloatArray, acc: FloatArray, gyr: FloatArray, mag: FloatArray | None) -> tuple[FloatArray, FloatArray, str]:
-        """Order, collection, the estimator, thresholds and status: (rows, summary, status)."""
+    def _run_batch(self, seq: int, frame: str | None, t: FloatArray, acc: FloatArray, gyr: FloatArray, mag: FloatArray | None) -> tuple[FloatArray, FloatArray, NDArray[np.uint8], int]:
+        """Order, collection, the estimator, thresholds, status and the AttitudeBatch's float
+        arrays (``wire_kernel.close_batch``): (rows, summary, bytes buffer, byte count)."""
         restart = self.check_order(seq, float(t[0]))
         if restart:
             self.filter.reset(keep_drift=False)
@@ -508,46 +528,22 @@ class Device:
                 self._auto_collect(t, mag)
         mag_calibrated = self.calibration is not None
         rows = self.filter.run_device(t, acc, gyr, mag, m, self._cal, mag_calibrated)
-        summary = np.empty(N_SUMMARY)
-        finish_rows(rows, self._thr, mag_calibrated, isinstance(self.filter, PaperFilter), m, summary)
+        status, summary, out, size = close_batch(rows, t, self._thr, mag_calibrated, isinstance(self.filter, PaperFilter), m, self._align)
+        self._account(seq, float(t[0]), float(t[-1]), len(t), rows, summary, status, mag_calibrated)
+        return rows, summary, out, size
+
+    def _account(self, seq: int, t0: float, t1: float, n: int, rows: FloatArray, summary: FloatArray, status: int, mag_calibrated: bool) -> None:
+        """The bookkeeping after a batch ran (both paths)."""
         if self.first_t is None:
-            self.first_t = float(t[0])
-        self.samples += len(t)
+            self.first_t = t0
+        self.samples += n
         self.batches += 1
         self.last_seq = seq
-        self.last_t = float(t[-1])
+        self.last_t = t1
         self.streamed = True
-        status = self._batch_status(rows, summary, t)
+        self.status = STATUS_NAMES[status]
         self._flag_bits = (mag_calibrated, bool(summary[SUM_ANY_MAGU]), self.filter.at_rest, bool(summary[SUM_ANY_ACCD]), self.filter.mag_disturbed)
         self._last = (rows, summary)
-        return rows, summary, status
-
-    def _batch_status(self, rows: FloatArray, summary: FloatArray, t: FloatArray) -> str:
-        """Status at the batch's last row; ``aligned_at`` exact to the sample.
-
-        Row by row the rule is: a restart (gap, failure) latches ``degraded``, a row meeting the
-        thresholds clears the latch and is ``aligned``; |pitch| beyond the guard is ``degraded``;
-        otherwise the latch, else ``initializing``/``aligning``. The batch that held a restart
-        reports ``degraded`` whatever follows in it.
-        """
-        first_ok, last_ok, last_restart = int(summary[SUM_FIRST_OK]), int(summary[SUM_LAST_OK]), int(summary[SUM_LAST_RESTART])
-        if self.aligned_at is None and first_ok >= 0:
-            self.aligned_at = float(t[first_ok])
-        if last_ok >= 0 and last_ok >= last_restart:
-            self.degraded_latched = False  # a row can hold both: the restart comes first
-        elif last_restart >= 0:
-            self.degraded_latched = True
-        last = rows[-1]
-        if last_restart >= 0 or last[ROW_GUARD]:
-            status = "degraded"
-        elif last[ROW_OK]:
-            status = "aligned"
-        elif self.degraded_latched:
-            status = "degraded"
-        else:
-            status = "initializing" if last[ROW_INIT] else "aligning"
-        self.status = status
-        return status
 
     def reject(self) -> None:
         """Count a rejected batch (it changes nothing else)."""

@@ -21,7 +21,8 @@ import math
 import numpy as np
 from numba import njit
 
-from service.core.batch_kernel import ROW_ACCD, ROW_BIAS, ROW_BSIG, ROW_COV, ROW_INIT, ROW_MAGU, ROW_Q, ROW_RESTART, ROW_RPY, to_frd
+from service.core.batch_kernel import N_ROW, ROW_ACCD, ROW_BIAS, ROW_BSIG, ROW_COV, ROW_INIT, ROW_MAGU, ROW_Q, ROW_RESTART, ROW_RPY, to_frd
+from service.core.wire_kernel import FRD_FROM_CODE, OK, close_batch, no_batch, open_batch
 
 GRAVITY_M_S2 = 9.80665
 
@@ -684,3 +685,39 @@ def run_device(
         r[ROW_RESTART] = 1.0 if flags[k, 1] else 0.0
         r[ROW_ACCD] = 1.0 if flags[k, 2] else 0.0
         r[ROW_MAGU] = 1.0 if flags[k, 3] else 0.0
+
+
+@njit(cache=True)
+def run_wire(
+    par: np.ndarray,
+    sc: np.ndarray,
+    q: np.ndarray,
+    bias: np.ndarray,
+    p: np.ndarray,
+    pb: np.ndarray,
+    acc_lp_n: np.ndarray,
+    gyr_lp: np.ndarray,
+    acc_lp: np.ndarray,
+    cal: np.ndarray,
+    calibrated: bool,
+    frame: int,
+    buf: np.ndarray,
+    has_last: bool,
+    last_seq: int,
+    last_t: float,
+    thr: np.ndarray,
+    align: np.ndarray,
+) -> tuple[int, int, int, np.ndarray, np.ndarray, np.ndarray, int, float, float, int]:
+    """RawBatch bytes to the AttitudeBatch's float arrays in one call (the service's hot path):
+    ``open_batch``, ``run_device`` in the batch's frame (else ``frame``, the device's),
+    ``close_batch``. Returns (code, seq, status, rows, summary, bytes, byte count, first t,
+    last t, samples); any code but OK has changed nothing (``wire_kernel.no_batch``)."""
+    code, seq, fc, t, acc, gyr, mag, _ = open_batch(buf, has_last, last_seq, last_t)
+    if code != OK:
+        return no_batch(code, seq)
+    n = t.shape[0]
+    frame_m = FRD_FROM_CODE[fc if fc >= 0 else frame]
+    rows = np.zeros((n, N_ROW))
+    run_device(par, sc, q, bias, p, pb, acc_lp_n, gyr_lp, acc_lp, frame_m, cal, calibrated, t, acc, gyr, mag, rows)
+    status, summary, out, size = close_batch(rows, t, thr, calibrated, False, frame_m, align)
+    return code, seq, status, rows, summary, out, size, t[0], t[n - 1], n

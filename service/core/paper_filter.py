@@ -49,7 +49,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.core import paper_kernel as kernel
-from service.core.batch_kernel import N_ROW, BatchEstimator
+from service.core.batch_kernel import N_ROW, BatchEstimator, WireResult
 from service.core.params import SensorParams
 
 FloatArray = NDArray[np.float64]
@@ -139,9 +139,19 @@ class PaperFilter(BatchEstimator):
         rows = np.zeros((len(t_s), N_ROW))
         mag = mag_uT if mag_uT is not None else acc_m_s2
         kernel.run_device(self._par, self._mpar, self.state.x, self.state.ref, frame_m, cal, calibrated, t_s, acc_m_s2, gyr_rad_s, mag, mag_uT is not None, rows, self._status)
+        self._take_status()
+        return rows
+
+    def run_wire(self, buf: NDArray[np.uint8], cal: FloatArray, calibrated: bool, frame: int, has_last: bool, last_seq: int, last_t: float, thr: FloatArray, align: FloatArray) -> WireResult:
+        """``paper_kernel.run_wire``: RawBatch bytes to AttitudeBatch arrays, one compiled call."""
+        res: WireResult = kernel.run_wire(self._par, self._mpar, self.state.x, self.state.ref, cal, calibrated, frame, buf, has_last, last_seq, last_t, thr, align, self._status)
+        if res[0] == 0:  # wire_kernel.OK: the filter ran
+            self._take_status()
+        return res
+
+    def _take_status(self) -> None:
         if self._status[1] >= 0:  # a batch without magnetometer leaves the flag as it was
             self._mag_disturbed = bool(self._status[1])
-        return rows
 
     @property
     def at_rest(self) -> bool:

@@ -19,7 +19,8 @@ import math
 import numpy as np
 from numba import njit
 
-from service.core.batch_kernel import ROW_ACCD, ROW_BIAS, ROW_BSIG, ROW_COV, ROW_INIT, ROW_MAGU, ROW_Q, ROW_RESTART, ROW_RPY, to_frd
+from service.core.batch_kernel import N_ROW, ROW_ACCD, ROW_BIAS, ROW_BSIG, ROW_COV, ROW_INIT, ROW_MAGU, ROW_Q, ROW_RESTART, ROW_RPY, to_frd
+from service.core.wire_kernel import FRD_FROM_CODE, OK, close_batch, no_batch, open_batch
 
 ANGLE, DRIFT, P00, P01, P11, SUM, SUMSQ = 0, 3, 6, 9, 12, 15, 18
 TILT_INIT, YAW_INIT, INIT_DONE, INIT_START, INIT_N, LAST_T = 21, 22, 23, 24, 25, 26
@@ -310,3 +311,33 @@ def run_device(
             rest = False
     status[0] = 1.0 if rest else 0.0
     status[1] = (1.0 if bad else 0.0) if mag_present else -1.0
+
+
+@njit(cache=True)
+def run_wire(
+    par: np.ndarray,
+    mpar: np.ndarray,
+    st: np.ndarray,
+    ref: np.ndarray,
+    cal: np.ndarray,
+    calibrated: bool,
+    frame: int,
+    buf: np.ndarray,
+    has_last: bool,
+    last_seq: int,
+    last_t: float,
+    thr: np.ndarray,
+    align: np.ndarray,
+    status: np.ndarray,
+) -> tuple[int, int, int, np.ndarray, np.ndarray, np.ndarray, int, float, float, int]:
+    """RawBatch bytes to the AttitudeBatch's float arrays in one call, as
+    ``mekf_kernel.run_wire`` (``status`` as ``run_device``'s)."""
+    code, seq, fc, t, acc, gyr, mag, has_mag = open_batch(buf, has_last, last_seq, last_t)
+    if code != OK:
+        return no_batch(code, seq)
+    n = t.shape[0]
+    frame_m = FRD_FROM_CODE[fc if fc >= 0 else frame]
+    rows = np.zeros((n, N_ROW))
+    run_device(par, mpar, st, ref, frame_m, cal, calibrated, t, acc, gyr, mag if has_mag else acc, has_mag, rows, status)
+    st_code, summary, out, size = close_batch(rows, t, thr, calibrated, True, frame_m, align)
+    return code, seq, st_code, rows, summary, out, size, t[0], t[n - 1], n

@@ -17,14 +17,25 @@ from __future__ import annotations
 
 import math
 
+import msgpack
 import numpy as np
 from numba import njit
 
-from service.core.batch_kernel import check_batch
+from service.core.batch_kernel import N_ROW, N_SUMMARY, ROW_COV, ROW_Q, ROW_RPY, SUM_BIAS_IN, SUM_BSIG_IN, batch_status, check_batch, finish_rows
+from service.core.rotations import FRD_FROM_FRAME
 
-OK, FALLBACK = 0, 1
+OK, FALLBACK, RESTART, OUT_OF_ORDER = 0, 1, 2, 3  # RESTART, OUT_OF_ORDER: ``open_batch`` only
 MAX_SAMPLES = 4096
 FRAME_NAMES = ("FRD", "FLU", "RFU")  # frame codes 0, 1, 2; -1: none given
+FRAME_CODES = {name: code for code, name in enumerate(FRAME_NAMES)}
+FRD_FROM_CODE = np.stack([FRD_FROM_FRAME[name] for name in FRAME_NAMES])  # by frame code (constant)
+
+# The AttitudeBatch's float arrays, in wire order: (key, source, first column, width), the
+# source as ``encode_rows`` reads it: 0 ``t``, 1 the rows, 2 the batch summary
+_ATT_ARRAYS = (("t", 0, 0, 1), ("q", 1, ROW_Q, 4), ("rpy", 1, ROW_RPY, 3), ("cov", 1, ROW_COV, 9), ("gyro_bias", 2, SUM_BIAS_IN, 3), ("gyro_bias_sigma", 2, SUM_BSIG_IN, 3))
+_ATT_KEY_BYTES = [msgpack.packb(k) for k, *_ in _ATT_ARRAYS]
+ATT_KEYS = np.frombuffer(b"".join(_ATT_KEY_BYTES), dtype=np.uint8).copy()
+ATT_COLS = np.array([[source, col, width, sum(map(len, _ATT_KEY_BYTES[:i])), len(_ATT_KEY_BYTES[i])] for i, (_, source, col, width) in enumerate(_ATT_ARRAYS)], dtype=np.int64)
 
 _K_V, _K_SEQ, _K_T, _K_ACC, _K_GYR, _K_MAG, _K_FRAME = range(7)
 
@@ -304,3 +315,38 @@ def encode_rows(t: np.ndarray, rows: np.ndarray, summary: np.ndarray, cols: np.n
                     out[pos + 1 + b] = np.uint8((u >> np.uint64(56 - 8 * b)) & np.uint64(0xFF))
                 pos += 9
     return pos
+
+
+@njit(cache=True)
+def open_batch(buf: np.ndarray, has_last: bool, last_seq: int, last_t: float) -> tuple[int, int, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+    """``decode_raw``, then the order against the device's last batch: ``RESTART`` (seq 0 after
+    a stream) and ``OUT_OF_ORDER`` (a first time not after the last one) are left to the
+    caller's full path, as is ``FALLBACK``; nothing has changed then. Without a magnetometer
+    the ``mag`` rows are NaN (no sample)."""
+    code, seq, frame, t, acc, gyr, mag, has_mag = decode_raw(buf)
+    if code == OK and has_last:
+        if seq == 0:
+            code = RESTART
+        elif not t[0] > last_t:
+            code = OUT_OF_ORDER
+    if code == OK and not has_mag:
+        mag[:, :] = math.nan
+    return code, seq, frame, t, acc, gyr, mag, has_mag
+
+
+@njit(cache=True)
+def close_batch(rows: np.ndarray, t: np.ndarray, thr: np.ndarray, use_yaw: bool, guard_on: bool, frame_m: np.ndarray, align: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, int]:
+    """After the estimator: ``finish_rows``, ``batch_status`` and the AttitudeBatch's float
+    arrays (``encode_rows``); returns (status, summary, bytes buffer, byte count)."""
+    summary = np.empty(N_SUMMARY)
+    finish_rows(rows, thr, use_yaw, guard_on, frame_m, summary)
+    status = batch_status(rows, summary, t, align)
+    out = np.empty(t.shape[0] * 160 + 128, dtype=np.uint8)
+    size = encode_rows(t, rows, summary, ATT_COLS, ATT_KEYS, out)
+    return status, summary, out, size
+
+
+@njit(cache=True)
+def no_batch(code: int, seq: int) -> tuple[int, int, int, np.ndarray, np.ndarray, np.ndarray, int, float, float, int]:
+    """What a fused ``run_wire`` returns when ``open_batch`` did not give OK."""
+    return code, seq, 0, np.zeros((0, N_ROW)), np.zeros(N_SUMMARY), np.zeros(0, dtype=np.uint8), 0, 0.0, 0.0, 0
