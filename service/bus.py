@@ -43,6 +43,7 @@ from service.zenoh_config import make_config
 log = logging.getLogger("imu_aligner")
 _POLL_MIN_S, _POLL_MAX_S = 1e-4, 1e-3  # the idle worker's poll of the raw channel
 _RUN_BATCHES = 32  # batches handled between two looks at the raw channel, the clock and the store
+_PUT_GROUP = 8  # AttitudeBatches published together (at most this many batches of delay)
 _ENC = zenoh.Encoding(ENCODING)
 
 
@@ -387,14 +388,29 @@ class AlignerService:
                 continue
             # a run of batches without the loop's checks; a command waiting ends the run
             batches, commands, stop = self._batches, self._commands, self._stop
+            outgoing: list[tuple[Any, bytes]] = []
             for _ in range(_RUN_BATCHES):
                 if not batches or commands or stop.is_set():
                     break
                 batch = batches.popleft()
                 try:
-                    self._handle_batch(str(batch.key_expr), batch.payload.to_bytes())
+                    self._handle_batch(str(batch.key_expr), batch.payload.to_bytes(), outgoing)
                 except Exception:
                     log.exception("internal error while handling a batch")
+                if len(outgoing) >= _PUT_GROUP:
+                    self._put_all(outgoing)
+            self._put_all(outgoing)
+
+    @staticmethod
+    def _put_all(outgoing: list[tuple[Any, bytes]]) -> None:
+        """Publish the run's AttitudeBatches back to back: a ``put`` right after another costs
+        a third of one after some work (zenoh's sender is still awake; measured here)."""
+        for pub, wire in outgoing:
+            try:
+                pub.put(wire)
+            except zenoh.ZError:  # undeclared by stop()
+                log.warning("an AttitudeBatch could not be published: its publisher is gone")
+        outgoing.clear()
 
     def _report_dropped(self) -> None:
         dropped, self._dropped = self._dropped, {}
@@ -431,7 +447,9 @@ class AlignerService:
             msg["rejected"] = dev.rejected
         self._session.put(f"{self.settings.imu_prefix}/{device}/diagnostics", encode(msg), encoding=_ENC)  # type: ignore[union-attr]
 
-    def _handle_batch(self, key: str, payload: bytes) -> None:
+    def _handle_batch(self, key: str, payload: bytes, outgoing: list[tuple[Any, bytes]]) -> None:
+        """One RawBatch: its AttitudeBatch goes into ``outgoing`` (published by the worker, in
+        order), a rejection to the device's diagnostics."""
         name = self._device_of(key)
         self.counters["batches_in"] += 1
         seq: int | None = None
@@ -468,7 +486,7 @@ class AlignerService:
         if pub is None:
             pub = self._session.declare_publisher(f"{self.settings.imu_prefix}/{name}/attitude", encoding=_ENC)  # type: ignore[union-attr]
             self._publishers[name] = pub
-        pub.put(wire)
+        outgoing.append((pub, wire))
         if dev.pending_auto is not None:
             cal, dev.pending_auto = dev.pending_auto, None
             self._store(dev, cal, "auto")
