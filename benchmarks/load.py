@@ -9,7 +9,7 @@ generator and the receiver (one process, two zenoh sessions, so that send and re
 share a clock), all on tcp/127.0.0.1. The generator publishes pre-encoded RawBatches paced in
 real time with congestion control BLOCK; the receiver subscribes to ``imu/*/attitude``.
 
-Reported per run: offered and sustained samples/s in, attitude rows/s out, loss (by ``seq``),
+Reported per run: offered and sustained samples/s in, attitude rows/s out, loss (by ``seq``: share and count of batches never answered),
 latency put → AttitudeBatch receipt (p50, p99, max), the server's CPU seconds per 1,000
 samples (from /proc), its resident memory and the growth per device. The same load is run
 against a pass-through (a process that only decodes each RawBatch and re-puts it) so that
@@ -116,6 +116,7 @@ class Result:
     sent_sps: float
     rows_sps: float
     loss: float
+    lost: int
     p50_ms: float
     p99_ms: float
     max_ms: float
@@ -159,7 +160,6 @@ def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: 
     """One run against ``server`` ("aligner" or "passthrough"). With ``calm`` = (devices, s),
     the load then falls to that many devices for that long, and ``recovery_s`` says how soon
     after the fall every batch was answered within 10 ms again (the backlog gone)."""
-    import zenoh
 
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -169,6 +169,17 @@ def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: 
         proc = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.PIPE)
     else:
         proc = subprocess.Popen([sys.executable, __file__, "--passthrough", endpoint], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    try:
+        return _measure(proc, server, endpoint, devices, batch, rate_hz, duration_s, calm)
+    finally:
+        if proc.poll() is None:  # a run that failed leaves no server behind
+            proc.kill()
+            proc.wait(10)
+
+
+def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices: int, batch: int, rate_hz: float, duration_s: float, calm: tuple[int, float] | None) -> Result:
+    import zenoh
+
     payloads, per_device = _payloads(devices, batch, rate_hz, duration_s)
     calm_devices, calm_s = calm if calm is not None else (0, 0.0)
     calm_payloads, calm_n = _payloads(calm_devices, batch, rate_hz, duration_s + calm_s) if calm_devices else ([], per_device)
@@ -259,6 +270,7 @@ def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: 
         sent_sps=samples / send_s,
         rows_sps=rows[0] / elapsed,
         loss=1.0 - float(ok.mean()),
+        lost=int(ok.size - np.count_nonzero(ok)),
         p50_ms=float(np.percentile(lat, 50)) if lat.size else float("nan"),
         p99_ms=float(np.percentile(lat, 99)) if lat.size else float("nan"),
         max_ms=float(lat.max()) if lat.size else float("nan"),
@@ -272,13 +284,13 @@ def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: 
 
 def _row(r: Result) -> str:
     return (
-        f"{r.server:11s} {r.devices:5d} {r.batch:5d} {r.offered_sps:10.0f} {r.sent_sps:10.0f} {r.rows_sps:10.0f} {100 * r.loss:6.2f} "
+        f"{r.server:11s} {r.devices:5d} {r.batch:5d} {r.offered_sps:10.0f} {r.sent_sps:10.0f} {r.rows_sps:10.0f} {100 * r.loss:7.3f} {r.lost:6d} "
         f"{r.p50_ms:8.2f} {r.p99_ms:8.2f} {r.max_ms:8.1f} {r.cpu_us_per_sample:9.2f} {r.rss_mb:7.1f} {r.kb_per_device:8.1f} {r.dropped:7d}"
     )
 
 
 HEADER = (
-    f"{'server':11s} {'dev':>5s} {'batch':>5s} {'offered/s':>10s} {'sent/s':>10s} {'rows/s':>10s} {'loss%':>6s} "
+    f"{'server':11s} {'dev':>5s} {'batch':>5s} {'offered/s':>10s} {'sent/s':>10s} {'rows/s':>10s} {'loss%':>7s} {'lost':>6s} "
     f"{'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'cpu µs/s':>9s} {'RSS MB':>7s} {'KB/dev':>8s} {'dropped':>7s}"
 )
 

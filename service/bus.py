@@ -43,6 +43,7 @@ from service.zenoh_config import make_config
 log = logging.getLogger("imu_aligner")
 _POLL_MIN_S, _POLL_MAX_S = 1e-4, 1e-3  # the idle worker's poll of the raw channel
 _RUN_BATCHES = 32  # batches handled between two looks at the raw channel, the clock and the store
+_TX_DATA_BATCHES = 16  # zenoh's transmit queue for data, in 64 KB batches (embedded config; its maximum)
 _PUT_GROUP = 8  # AttitudeBatches published together (at most this many batches of delay)
 _ENC = zenoh.Encoding(ENCODING)
 
@@ -142,14 +143,13 @@ class AlignerService:
         s = self.settings
         if self._session is None:
             mode = s.mode if s.mode is not None else (None if s.zenoh_config is not None else "router")
-            self._session = zenoh.open(
-                make_config(
-                    mode=mode,
-                    listen=s.listen if s.listen else None,
-                    connect=s.connect if s.connect else None,
-                    config_file=s.zenoh_config,
-                )
-            )
+            cfg = make_config(mode=mode, listen=s.listen if s.listen else None, connect=s.connect if s.connect else None, config_file=s.zenoh_config)
+            if s.zenoh_config is None:
+                # the embedded default: room for a burst of AttitudeBatches (1,000 devices'
+                # batches of 10 are 1.6 MB) before congestion control DROP drops any; zenoh's
+                # default is 2 batches of 64 KB per priority
+                cfg.insert_json5("transport/link/tx/queue/size/data", json.dumps(_TX_DATA_BATCHES))
+            self._session = zenoh.open(cfg)
         sess = self._session
         # compile (first run on a machine) or load (later) the mekf kernel off the hot path
         threading.Thread(target=self._warm_up, name="kernel-warm-up", daemon=True).start()
