@@ -25,9 +25,9 @@ from numba import njit
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
-# what an estimator's ``run_wire`` returns: (code, seq, status, rows, summary, AttitudeBatch
-# array bytes, their count, first t, last t, samples); see ``mekf_kernel.run_wire``
-WireResult = tuple[int, int, int, FloatArray, FloatArray, NDArray[np.uint8], int, float, float, int]
+# what an estimator's ``run_wire`` returns: (code, seq, status, AttitudeBatch array bytes,
+# their count, first t, last t, samples); see ``mekf_kernel.run_wire``
+WireResult = tuple[int, int, int, NDArray[np.uint8], int, float, float, int]
 
 ROW_Q, ROW_RPY, ROW_COV, ROW_BIAS, ROW_BSIG = 0, 4, 7, 16, 19
 ROW_INIT, ROW_RESTART, ROW_ACCD, ROW_MAGU, ROW_OK, ROW_GUARD = 22, 23, 24, 25, 26, 27
@@ -106,7 +106,20 @@ class BatchEstimator:
     def run_device(self, t_s: FloatArray, acc_m_s2: FloatArray, gyr_rad_s: FloatArray, mag_uT: FloatArray | None, frame_m: FloatArray, cal: FloatArray, calibrated: bool) -> FloatArray:
         raise NotImplementedError
 
-    def run_wire(self, buf: NDArray[np.uint8], cal: FloatArray, calibrated: bool, frame: int, has_last: bool, last_seq: int, last_t: float, thr: FloatArray, align: FloatArray) -> WireResult:
+    def run_wire(
+        self,
+        buf: NDArray[np.uint8],
+        cal: FloatArray,
+        calibrated: bool,
+        frame: int,
+        has_last: bool,
+        last_seq: int,
+        last_t: float,
+        thr: FloatArray,
+        align: FloatArray,
+        summary: FloatArray,
+        last: FloatArray,
+    ) -> WireResult:
         raise NotImplementedError
 
     def process(self, t_s: FloatArray, acc_frd_m_s2: FloatArray, gyr_frd_rad_s: FloatArray, mag_frd_uT: FloatArray | None) -> BatchOutput:

@@ -19,6 +19,8 @@ from schemas.errors import ProtocolError
 from schemas.messages import DeviceInfo, RawArrays, RawBatch, fast_raw_arrays
 from service.core.batch_kernel import (
     ALIGN_AT,
+    N_ROW,
+    N_SUMMARY,
     ROW_COV,
     ROW_Q,
     ROW_RPY,
@@ -379,8 +381,10 @@ class Device:
     def _restart_alignment(self) -> None:
         self.first_t: float | None = None
         self._align = np.array([math.nan, 0.0])  # batch_kernel ALIGN_*: aligned_at, degraded latch
-        # the last batch's rows and summary (kept, not copied: each batch makes new ones)
-        self._last: tuple[FloatArray, FloatArray] | None = None
+        # the last batch's summary and last row (written by the kernels; what a state query reports)
+        self._summary = np.zeros(N_SUMMARY)
+        self._last_row = np.zeros(N_ROW)
+        self._reported = False
         self.status = "initializing"
         self._flag_bits: tuple[bool, ...] = (False,) * 5
 
@@ -444,7 +448,8 @@ class Device:
         """``process`` for a batch already validated as arrays (``wire_kernel.decode_raw``,
         ``raw_arrays`` or the RawBatch model): device axes, raw magnetometer with NaN rows where
         there is none. Out-of-order input raises before anything changes."""
-        rows, summary, _, _ = self._run_batch(seq, frame, t, acc, gyr, mag)
+        rows, _, _ = self._run_batch(seq, frame, t, acc, gyr, mag)
+        summary = self._summary
         return {
             "v": 1,
             "device": self.name,
@@ -478,7 +483,7 @@ class Device:
     def process_to_wire(self, seq: int, frame: str | None, t: FloatArray, acc: FloatArray, gyr: FloatArray, mag: FloatArray | None) -> bytes:
         """``process_arrays``, straight to the AttitudeBatch's MessagePack bytes (the same bytes
         as ``encode(process_arrays(...))``; the float arrays are written by ``wire_kernel``)."""
-        _, _, out, size = self._run_batch(seq, frame, t, acc, gyr, mag)
+        _, out, size = self._run_batch(seq, frame, t, acc, gyr, mag)
         return self._wire(seq, out, size)
 
     def wire_from_payload(self, payload: bytes) -> tuple[bytes, int] | None:
@@ -491,14 +496,14 @@ class Device:
             return None
         has_last = self.last_seq is not None
         calibrated = self.calibration is not None
-        code, seq, status, rows, summary, out, size, t0, t1, n = self.filter.run_wire(
-            np.frombuffer(payload, dtype=np.uint8), self._cal, calibrated, self._frame_code, has_last, self.last_seq or 0, self.last_t or 0.0, self._thr, self._align
+        code, seq, status, out, size, t0, t1, n = self.filter.run_wire(
+            np.frombuffer(payload, dtype=np.uint8), self._cal, calibrated, self._frame_code, has_last, self.last_seq or 0, self.last_t or 0.0, self._thr, self._align, self._summary, self._last_row
         )
         if code != WIRE_OK:
             return None
         if has_last and seq > self.last_seq + 1:  # type: ignore[operator]
             self.gaps += seq - self.last_seq - 1  # type: ignore[operator]
-        self._account(seq, t0, t1, n, rows, summary, status, calibrated)
+        self._account(seq, t0, t1, n, status, calibrated)
         return self._wire(seq, out, size), n
 
     def _wire(self, seq: int, out: NDArray[np.uint8], size: int) -> bytes:
@@ -511,9 +516,9 @@ class Device:
             tail = self._wire_tails[key] = msgpack.packb({"status": self.status, "flags": self.flags, "filter": self.filter_name})[1:]
         return b"".join((self._wire_head, msgpack.packb(seq), out[:size].tobytes(), tail))
 
-    def _run_batch(self, seq: int, frame: str | None, t: FloatArray, acc: FloatArray, gyr: FloatArray, mag: FloatArray | None) -> tuple[FloatArray, FloatArray, NDArray[np.uint8], int]:
+    def _run_batch(self, seq: int, frame: str | None, t: FloatArray, acc: FloatArray, gyr: FloatArray, mag: FloatArray | None) -> tuple[FloatArray, NDArray[np.uint8], int]:
         """Order, collection, the estimator, thresholds, status and the AttitudeBatch's float
-        arrays (``wire_kernel.close_batch``): (rows, summary, bytes buffer, byte count)."""
+        arrays (``wire_kernel.close_batch``): (rows, bytes buffer, byte count)."""
         restart = self.check_order(seq, float(t[0]))
         if restart:
             self.filter.reset(keep_drift=False)
@@ -528,11 +533,11 @@ class Device:
                 self._auto_collect(t, mag)
         mag_calibrated = self.calibration is not None
         rows = self.filter.run_device(t, acc, gyr, mag, m, self._cal, mag_calibrated)
-        status, summary, out, size = close_batch(rows, t, self._thr, mag_calibrated, isinstance(self.filter, PaperFilter), m, self._align)
-        self._account(seq, float(t[0]), float(t[-1]), len(t), rows, summary, status, mag_calibrated)
-        return rows, summary, out, size
+        status, out, size = close_batch(rows, t, self._thr, mag_calibrated, isinstance(self.filter, PaperFilter), m, self._align, self._summary, self._last_row)
+        self._account(seq, float(t[0]), float(t[-1]), len(t), status, mag_calibrated)
+        return rows, out, size
 
-    def _account(self, seq: int, t0: float, t1: float, n: int, rows: FloatArray, summary: FloatArray, status: int, mag_calibrated: bool) -> None:
+    def _account(self, seq: int, t0: float, t1: float, n: int, status: int, mag_calibrated: bool) -> None:
         """The bookkeeping after a batch ran (both paths)."""
         if self.first_t is None:
             self.first_t = t0
@@ -542,8 +547,9 @@ class Device:
         self.last_t = t1
         self.streamed = True
         self.status = STATUS_NAMES[status]
+        summary = self._summary
         self._flag_bits = (mag_calibrated, bool(summary[SUM_ANY_MAGU]), self.filter.at_rest, bool(summary[SUM_ANY_ACCD]), self.filter.mag_disturbed)
-        self._last = (rows, summary)
+        self._reported = True
 
     def reject(self) -> None:
         """Count a rejected batch (it changes nothing else)."""
@@ -693,9 +699,8 @@ class Device:
     def state(self) -> dict[str, Any]:
         """The DeviceState map."""
         latest: dict[str, Any] = {"t": None, "q": None, "rpy": None, "cov": None, "gyro_bias": None, "gyro_bias_sigma": None}
-        if self._last is not None:
-            rows, summary = self._last
-            last = rows[-1]
+        if self._reported:
+            summary, last = self._summary, self._last_row
             latest = {
                 "t": self.last_t,
                 "q": last[ROW_Q : ROW_Q + 4].tolist(),

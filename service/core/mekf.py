@@ -204,11 +204,24 @@ class Mekf(BatchEstimator):
         kernel.run_device(self._par, s.sc, s.q, s.bias, s.p, s.pb, s.acc_lp_n, s.gyr_lp, s.acc_lp, frame_m, cal, calibrated, t_s, acc_m_s2, gyr_rad_s, mag, rows)
         return rows
 
-    def run_wire(self, buf: NDArray[np.uint8], cal: FloatArray, calibrated: bool, frame: int, has_last: bool, last_seq: int, last_t: float, thr: FloatArray, align: FloatArray) -> WireResult:
+    def run_wire(
+        self,
+        buf: NDArray[np.uint8],
+        cal: FloatArray,
+        calibrated: bool,
+        frame: int,
+        has_last: bool,
+        last_seq: int,
+        last_t: float,
+        thr: FloatArray,
+        align: FloatArray,
+        summary: FloatArray,
+        last: FloatArray,
+    ) -> WireResult:
         """``mekf_kernel.run_wire``: RawBatch bytes to AttitudeBatch arrays, one compiled call."""
         s = self.state
         s.sc[kernel.FIXED_REF] = self.mag_ref_norm_uT or 0.0
-        return kernel.run_wire(self._par, s.sc, s.q, s.bias, s.p, s.pb, s.acc_lp_n, s.gyr_lp, s.acc_lp, cal, calibrated, frame, buf, has_last, last_seq, last_t, thr, align)  # type: ignore[no-any-return]
+        return kernel.run_wire(self._par, s.sc, s.q, s.bias, s.p, s.pb, s.acc_lp_n, s.gyr_lp, s.acc_lp, cal, calibrated, frame, buf, has_last, last_seq, last_t, thr, align, summary, last)  # type: ignore[no-any-return]
 
 
 def euler_jacobian(q: FloatArray) -> FloatArray:

@@ -707,11 +707,14 @@ def run_wire(
     last_t: float,
     thr: np.ndarray,
     align: np.ndarray,
-) -> tuple[int, int, int, np.ndarray, np.ndarray, np.ndarray, int, float, float, int]:
+    summary: np.ndarray,
+    last: np.ndarray,
+) -> tuple[int, int, int, np.ndarray, int, float, float, int]:
     """RawBatch bytes to the AttitudeBatch's float arrays in one call (the service's hot path):
     ``open_batch``, ``run_device`` in the batch's frame (else ``frame``, the device's),
-    ``close_batch``. Returns (code, seq, status, rows, summary, bytes, byte count, first t,
-    last t, samples); any code but OK has changed nothing (``wire_kernel.no_batch``)."""
+    ``close_batch`` (the summary and the last row into the device's ``summary`` and ``last``).
+    Returns (code, seq, status, bytes, byte count, first t, last t, samples); any code but OK
+    has changed nothing (``wire_kernel.no_batch``)."""
     code, seq, fc, t, acc, gyr, mag, _ = open_batch(buf, has_last, last_seq, last_t)
     if code != OK:
         return no_batch(code, seq)
@@ -719,5 +722,5 @@ def run_wire(
     frame_m = FRD_FROM_CODE[fc if fc >= 0 else frame]
     rows = np.zeros((n, N_ROW))
     run_device(par, sc, q, bias, p, pb, acc_lp_n, gyr_lp, acc_lp, frame_m, cal, calibrated, t, acc, gyr, mag, rows)
-    status, summary, out, size = close_batch(rows, t, thr, calibrated, False, frame_m, align)
-    return code, seq, status, rows, summary, out, size, t[0], t[n - 1], n
+    status, out, size = close_batch(rows, t, thr, calibrated, False, frame_m, align, summary, last)
+    return code, seq, status, out, size, t[0], t[n - 1], n

@@ -142,9 +142,22 @@ class PaperFilter(BatchEstimator):
         self._take_status()
         return rows
 
-    def run_wire(self, buf: NDArray[np.uint8], cal: FloatArray, calibrated: bool, frame: int, has_last: bool, last_seq: int, last_t: float, thr: FloatArray, align: FloatArray) -> WireResult:
+    def run_wire(
+        self,
+        buf: NDArray[np.uint8],
+        cal: FloatArray,
+        calibrated: bool,
+        frame: int,
+        has_last: bool,
+        last_seq: int,
+        last_t: float,
+        thr: FloatArray,
+        align: FloatArray,
+        summary: FloatArray,
+        last: FloatArray,
+    ) -> WireResult:
         """``paper_kernel.run_wire``: RawBatch bytes to AttitudeBatch arrays, one compiled call."""
-        res: WireResult = kernel.run_wire(self._par, self._mpar, self.state.x, self.state.ref, cal, calibrated, frame, buf, has_last, last_seq, last_t, thr, align, self._status)
+        res: WireResult = kernel.run_wire(self._par, self._mpar, self.state.x, self.state.ref, cal, calibrated, frame, buf, has_last, last_seq, last_t, thr, align, summary, last, self._status)
         if res[0] == 0:  # wire_kernel.OK: the filter ran
             self._take_status()
         return res

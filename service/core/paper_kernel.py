@@ -328,8 +328,10 @@ def run_wire(
     last_t: float,
     thr: np.ndarray,
     align: np.ndarray,
+    summary: np.ndarray,
+    last: np.ndarray,
     status: np.ndarray,
-) -> tuple[int, int, int, np.ndarray, np.ndarray, np.ndarray, int, float, float, int]:
+) -> tuple[int, int, int, np.ndarray, int, float, float, int]:
     """RawBatch bytes to the AttitudeBatch's float arrays in one call, as
     ``mekf_kernel.run_wire`` (``status`` as ``run_device``'s)."""
     code, seq, fc, t, acc, gyr, mag, has_mag = open_batch(buf, has_last, last_seq, last_t)
@@ -339,5 +341,5 @@ def run_wire(
     frame_m = FRD_FROM_CODE[fc if fc >= 0 else frame]
     rows = np.zeros((n, N_ROW))
     run_device(par, mpar, st, ref, frame_m, cal, calibrated, t, acc, gyr, mag if has_mag else acc, has_mag, rows, status)
-    st_code, summary, out, size = close_batch(rows, t, thr, calibrated, True, frame_m, align)
-    return code, seq, st_code, rows, summary, out, size, t[0], t[n - 1], n
+    st_code, out, size = close_batch(rows, t, thr, calibrated, True, frame_m, align, summary, last)
+    return code, seq, st_code, out, size, t[0], t[n - 1], n

@@ -21,7 +21,7 @@ import msgpack
 import numpy as np
 from numba import njit
 
-from service.core.batch_kernel import N_ROW, N_SUMMARY, ROW_COV, ROW_Q, ROW_RPY, SUM_BIAS_IN, SUM_BSIG_IN, batch_status, check_batch, finish_rows
+from service.core.batch_kernel import ROW_COV, ROW_Q, ROW_RPY, SUM_BIAS_IN, SUM_BSIG_IN, batch_status, check_batch, finish_rows
 from service.core.rotations import FRD_FROM_FRAME
 
 OK, FALLBACK, RESTART, OUT_OF_ORDER = 0, 1, 2, 3  # RESTART, OUT_OF_ORDER: ``open_batch`` only
@@ -335,18 +335,21 @@ def open_batch(buf: np.ndarray, has_last: bool, last_seq: int, last_t: float) ->
 
 
 @njit(cache=True)
-def close_batch(rows: np.ndarray, t: np.ndarray, thr: np.ndarray, use_yaw: bool, guard_on: bool, frame_m: np.ndarray, align: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, int]:
-    """After the estimator: ``finish_rows``, ``batch_status`` and the AttitudeBatch's float
-    arrays (``encode_rows``); returns (status, summary, bytes buffer, byte count)."""
-    summary = np.empty(N_SUMMARY)
+def close_batch(
+    rows: np.ndarray, t: np.ndarray, thr: np.ndarray, use_yaw: bool, guard_on: bool, frame_m: np.ndarray, align: np.ndarray, summary: np.ndarray, last: np.ndarray
+) -> tuple[int, np.ndarray, int]:
+    """After the estimator: ``finish_rows`` (into the device's ``summary``), the last row into
+    the device's ``last`` (what a state query reports), ``batch_status`` and the AttitudeBatch's
+    float arrays (``encode_rows``); returns (status, bytes buffer, byte count)."""
     finish_rows(rows, thr, use_yaw, guard_on, frame_m, summary)
+    last[:] = rows[rows.shape[0] - 1]
     status = batch_status(rows, summary, t, align)
     out = np.empty(t.shape[0] * 160 + 128, dtype=np.uint8)
     size = encode_rows(t, rows, summary, ATT_COLS, ATT_KEYS, out)
-    return status, summary, out, size
+    return status, out, size
 
 
 @njit(cache=True)
-def no_batch(code: int, seq: int) -> tuple[int, int, int, np.ndarray, np.ndarray, np.ndarray, int, float, float, int]:
+def no_batch(code: int, seq: int) -> tuple[int, int, int, np.ndarray, int, float, float, int]:
     """What a fused ``run_wire`` returns when ``open_batch`` did not give OK."""
-    return code, seq, 0, np.zeros((0, N_ROW)), np.zeros(N_SUMMARY), np.zeros(0, dtype=np.uint8), 0, 0.0, 0.0, 0
+    return code, seq, 0, np.zeros(0, dtype=np.uint8), 0, 0.0, 0.0, 0
