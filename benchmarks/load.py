@@ -250,7 +250,12 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
     sub_s.close()
     proc.stdin.close()  # type: ignore[union-attr]
     proc.terminate()
-    proc.wait(20)
+    try:
+        proc.wait(20)
+    except subprocess.TimeoutExpired:  # reported, not hidden: the figures above stand
+        print(f"warning: the {server} did not exit within 20 s of SIGTERM; killed", file=sys.stderr, flush=True)
+        proc.kill()
+        proc.wait(10)
     recovery_s = float("nan")
     if calm_devices:
         late = (calm_recv <= 0) | (calm_recv - calm_sent > 0.010)  # lost, or answered after 10 ms
