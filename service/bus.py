@@ -117,7 +117,8 @@ class AlignerService:
         self._diag_limit = _RateLimiter(settings.diagnostics_per_s, max(settings.diagnostics_per_s, 5.0))
         self.started_mono = time.monotonic()
         self.counters = {"samples_in": 0, "batches_in": 0, "batches_rejected": 0, "batches_dropped": 0}
-        self._rate_window: collections.deque[tuple[float, int]] = collections.deque()
+        self._rate_window: collections.deque[list[float]] = collections.deque()  # [start, samples] per 0.1 s
+        self._routes: dict[str, tuple[Device, Any]] = {}  # raw key → device and its attitude publisher
         self._dropped: dict[str, int] = {}
         self._dropped_reported = time.monotonic()
         p = settings.imu_prefix
@@ -450,14 +451,25 @@ class AlignerService:
     def _handle_batch(self, key: str, payload: bytes, outgoing: list[tuple[Any, bytes]]) -> None:
         """One RawBatch: its AttitudeBatch goes into ``outgoing`` (published by the worker, in
         order), a rejection to the device's diagnostics."""
+        route = self._routes.get(key)
+        if route is not None:  # a device seen before, whose plain in-order batch takes the hot path
+            known, pub = route
+            done = known.wire_from_payload(payload)
+            if done is not None:
+                self.counters["batches_in"] += 1
+                self.counters["samples_in"] += done[1]
+                self._count_rate(done[1])
+                outgoing.append((pub, done[0]))
+                return
+        # the full path: a new device, or a batch the hot path declined (it changed nothing)
         name = self._device_of(key)
         self.counters["batches_in"] += 1
         seq: int | None = None
         try:
-            dev = self.devices.get(name)
+            dev: Device | None = self.devices.get(name)
             # one compiled call for a plain, in-order batch; anything else takes the full path,
             # which gives the same bytes or names the error
-            done = dev.wire_from_payload(payload) if dev is not None else None
+            done = dev.wire_from_payload(payload) if dev is not None and route is None else None
             if dev is not None and done is not None:
                 wire, n = done
             else:
@@ -478,14 +490,12 @@ class AlignerService:
             self._diagnose(name, err, seq)
             return
         self.counters["samples_in"] += n
-        now = time.monotonic()
-        self._rate_window.append((now, n))
-        while self._rate_window and now - self._rate_window[0][0] > 5.0:
-            self._rate_window.popleft()
+        now = self._count_rate(n)
         pub = self._publishers.get(name)
         if pub is None:
             pub = self._session.declare_publisher(f"{self.settings.imu_prefix}/{name}/attitude", encoding=_ENC)  # type: ignore[union-attr]
             self._publishers[name] = pub
+            self._routes[key] = (dev, pub)
         outgoing.append((pub, wire))
         if dev.pending_auto is not None:
             cal, dev.pending_auto = dev.pending_auto, None
@@ -498,6 +508,18 @@ class AlignerService:
             self._calib_dirty.add(name)
             if now - self._snap_calib_t.get(name, 0.0) >= 0.5:
                 self._refresh_calib(name)
+
+    def _count_rate(self, n: int) -> float:
+        """Samples in per 0.1 s over the last 5 s (for ``samples_per_s``); returns the time."""
+        now = time.monotonic()
+        window = self._rate_window
+        if window and now - window[-1][0] < 0.1:
+            window[-1][1] += n
+        else:
+            window.append([now, n])
+            while now - window[0][0] > 5.0:
+                window.popleft()
+        return now
 
     def _handle_command(self, kind: str, arg: Any) -> None:
         if kind == "info":
