@@ -35,7 +35,7 @@ from schemas.messages import CalibrationCommand, DeviceInfo, valid_device
 from service import __version__
 from service.core.batch_kernel import check_batch
 from service.core.calibration import MagCalibration
-from service.core.device import FILTERS, Device, StoredCalibration, calibration_record, decode_batch, fit_and_gate
+from service.core.device import FILTERS, WIRE_BUFFER_BYTES, Device, StoredCalibration, calibration_record, decode_batch, fit_and_gate
 from service.settings import ServiceSettings
 from service.store import CalibrationStore
 from service.zenoh_config import make_config
@@ -119,6 +119,7 @@ class AlignerService:
         self.counters = {"samples_in": 0, "batches_in": 0, "batches_rejected": 0, "batches_dropped": 0}
         self._rate_window: collections.deque[list[float]] = collections.deque()  # [start, samples] per 0.1 s
         self._routes: dict[str, tuple[Device, Any]] = {}  # raw key → device and its attitude publisher
+        self._wire_buffer = np.empty(WIRE_BUFFER_BYTES, dtype=np.uint8)  # the worker's encoder scratch
         self._dropped: dict[str, int] = {}
         self._dropped_reported = time.monotonic()
         p = settings.imu_prefix
@@ -454,7 +455,7 @@ class AlignerService:
         route = self._routes.get(key)
         if route is not None:  # a device seen before, whose plain in-order batch takes the hot path
             known, pub = route
-            done = known.wire_from_payload(payload)
+            done = known.wire_from_payload(payload, self._wire_buffer)
             if done is not None:
                 self.counters["batches_in"] += 1
                 self.counters["samples_in"] += done[1]
@@ -469,7 +470,7 @@ class AlignerService:
             dev: Device | None = self.devices.get(name)
             # one compiled call for a plain, in-order batch; anything else takes the full path,
             # which gives the same bytes or names the error
-            done = dev.wire_from_payload(payload) if dev is not None and route is None else None
+            done = dev.wire_from_payload(payload, self._wire_buffer) if dev is not None and route is None else None
             if dev is not None and done is not None:
                 wire, n = done
             else:

@@ -267,10 +267,12 @@ def test_overload_drops_oldest_whole_batches_counts_them_and_recovers(tmp_path: 
         att = Collector(session, "imu/flood/attitude")
         diags = Collector(session, "imu/flood/diagnostics")
         rec = simulate(simulated_phone(3, 200.0), 4096 * 60 / 200.0, "static", seed=4)
-        n = 0
-        for msg in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 4096):
-            session.put("imu/flood/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
-            n += 1
+        # encoded first, so that the puts come back to back, far faster than 4096-sample batches
+        # are processed
+        payloads = [encode(msg) for msg in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 4096)]
+        for payload in payloads:
+            session.put("imu/flood/raw", payload, encoding=ENC, congestion_control=BLOCK)
+        n = len(payloads)
 
         def settled() -> dict[str, Any] | None:
             st = get_replies(session, "aligner/test/status")[0][2]

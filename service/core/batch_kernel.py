@@ -25,9 +25,9 @@ from numba import njit
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
-# what an estimator's ``run_wire`` returns: (code, seq, status, AttitudeBatch array bytes,
-# their count, first t, last t, samples); see ``mekf_kernel.run_wire``
-WireResult = tuple[int, int, int, NDArray[np.uint8], int, float, float, int]
+# what an estimator's ``run_wire`` returns: (code, seq, status, count of AttitudeBatch array
+# bytes written, first t, last t, samples); see ``mekf_kernel.run_wire``
+WireResult = tuple[int, int, int, int, float, float, int]
 
 ROW_Q, ROW_RPY, ROW_COV, ROW_BIAS, ROW_BSIG = 0, 4, 7, 16, 19
 ROW_INIT, ROW_RESTART, ROW_ACCD, ROW_MAGU, ROW_OK, ROW_GUARD = 22, 23, 24, 25, 26, 27
@@ -119,6 +119,7 @@ class BatchEstimator:
         align: FloatArray,
         summary: FloatArray,
         last: FloatArray,
+        out: NDArray[np.uint8],
     ) -> WireResult:
         raise NotImplementedError
 

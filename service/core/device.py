@@ -7,6 +7,7 @@ publishes what it returns.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -47,11 +48,23 @@ from service.core.calibration import (
 from service.core.mekf import Mekf, MekfParams
 from service.core.paper_filter import PaperFilter, PaperFilterParams
 from service.core.rotations import FRD_FROM_FRAME
-from service.core.wire_kernel import FRAME_CODES, close_batch, decode_raw
+from service.core.wire_kernel import FRAME_CODES, MAX_SAMPLES, close_batch, decode_raw
 from service.core.wire_kernel import FRAME_NAMES as WIRE_FRAMES
 from service.core.wire_kernel import OK as WIRE_OK
 
 _INT64_MAX = 2**63 - 1
+WIRE_BUFFER_BYTES = MAX_SAMPLES * 160 + 128  # room for the largest batch's AttitudeBatch arrays (wire_kernel.out_size)
+_SCRATCH = threading.local()
+
+
+def _thread_buffer() -> NDArray[np.uint8]:
+    """This thread's encoder scratch (``wire_from_payload`` without one of its own)."""
+    buf: NDArray[np.uint8] | None = getattr(_SCRATCH, "buf", None)
+    if buf is None:
+        buf = _SCRATCH.buf = np.empty(WIRE_BUFFER_BYTES, dtype=np.uint8)
+    return buf
+
+
 _FLAG_NAMES = ("mag_calibrated", "mag_used", "at_rest", "accel_disturbed", "mag_disturbed")
 
 FloatArray = NDArray[np.float64]
@@ -486,18 +499,32 @@ class Device:
         _, out, size = self._run_batch(seq, frame, t, acc, gyr, mag)
         return self._wire(seq, out, size)
 
-    def wire_from_payload(self, payload: bytes) -> tuple[bytes, int] | None:
+    def wire_from_payload(self, payload: bytes, out: NDArray[np.uint8] | None = None) -> tuple[bytes, int] | None:
         """RawBatch bytes → (AttitudeBatch bytes, samples) through one compiled call (the
         estimator's ``run_wire``): the service's hot path. ``None`` when the batch needs the
         full path (``decode_batch`` then ``process_to_wire``), which gives the same result or
         names the error: any form but the plain one, a restart, out-of-order times, a
-        calibration being collected; nothing has changed then."""
+        calibration being collected; nothing has changed then. ``out``: scratch for the
+        encoder, ``WIRE_BUFFER_BYTES`` (the service's worker keeps one)."""
         if self.collect is not None or self.auto or (self.last_seq is not None and self.last_seq > _INT64_MAX):
             return None
         has_last = self.last_seq is not None
         calibrated = self.calibration is not None
-        code, seq, status, out, size, t0, t1, n = self.filter.run_wire(
-            np.frombuffer(payload, dtype=np.uint8), self._cal, calibrated, self._frame_code, has_last, self.last_seq or 0, self.last_t or 0.0, self._thr, self._align, self._summary, self._last_row
+        if out is None:
+            out = _thread_buffer()
+        code, seq, status, size, t0, t1, n = self.filter.run_wire(
+            np.frombuffer(payload, dtype=np.uint8),
+            self._cal,
+            calibrated,
+            self._frame_code,
+            has_last,
+            self.last_seq or 0,
+            self.last_t or 0.0,
+            self._thr,
+            self._align,
+            self._summary,
+            self._last_row,
+            out,
         )
         if code != WIRE_OK:
             return None
@@ -533,7 +560,8 @@ class Device:
                 self._auto_collect(t, mag)
         mag_calibrated = self.calibration is not None
         rows = self.filter.run_device(t, acc, gyr, mag, m, self._cal, mag_calibrated)
-        status, out, size = close_batch(rows, t, self._thr, mag_calibrated, isinstance(self.filter, PaperFilter), m, self._align, self._summary, self._last_row)
+        out = np.empty(len(t) * 160 + 128, dtype=np.uint8)  # wire_kernel.out_size
+        status, size = close_batch(rows, t, self._thr, mag_calibrated, isinstance(self.filter, PaperFilter), m, self._align, self._summary, self._last_row, out)
         self._account(seq, float(t[0]), float(t[-1]), len(t), status, mag_calibrated)
         return rows, out, size
 

@@ -217,11 +217,12 @@ class Mekf(BatchEstimator):
         align: FloatArray,
         summary: FloatArray,
         last: FloatArray,
+        out: NDArray[np.uint8],
     ) -> WireResult:
         """``mekf_kernel.run_wire``: RawBatch bytes to AttitudeBatch arrays, one compiled call."""
         s = self.state
         s.sc[kernel.FIXED_REF] = self.mag_ref_norm_uT or 0.0
-        return kernel.run_wire(self._par, s.sc, s.q, s.bias, s.p, s.pb, s.acc_lp_n, s.gyr_lp, s.acc_lp, cal, calibrated, frame, buf, has_last, last_seq, last_t, thr, align, summary, last)  # type: ignore[no-any-return]
+        return kernel.run_wire(self._par, s.sc, s.q, s.bias, s.p, s.pb, s.acc_lp_n, s.gyr_lp, s.acc_lp, cal, calibrated, frame, buf, has_last, last_seq, last_t, thr, align, summary, last, out)  # type: ignore[no-any-return]
 
 
 def euler_jacobian(q: FloatArray) -> FloatArray:

@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 
 from service.core.batch_kernel import N_ROW, ROW_ACCD, ROW_BIAS, ROW_BSIG, ROW_COV, ROW_INIT, ROW_MAGU, ROW_Q, ROW_RESTART, ROW_RPY, to_frd
-from service.core.wire_kernel import FRD_FROM_CODE, OK, close_batch, no_batch, open_batch
+from service.core.wire_kernel import FALLBACK, FRD_FROM_CODE, OK, close_batch, no_batch, open_batch, out_size
 
 GRAVITY_M_S2 = 9.80665
 
@@ -709,18 +709,22 @@ def run_wire(
     align: np.ndarray,
     summary: np.ndarray,
     last: np.ndarray,
-) -> tuple[int, int, int, np.ndarray, int, float, float, int]:
+    out: np.ndarray,
+) -> tuple[int, int, int, int, float, float, int]:
     """RawBatch bytes to the AttitudeBatch's float arrays in one call (the service's hot path):
     ``open_batch``, ``run_device`` in the batch's frame (else ``frame``, the device's),
     ``close_batch`` (the summary and the last row into the device's ``summary`` and ``last``).
-    Returns (code, seq, status, bytes, byte count, first t, last t, samples); any code but OK
-    has changed nothing (``wire_kernel.no_batch``)."""
+    The AttitudeBatch's float arrays go into ``out``. Returns (code, seq, status, byte count,
+    first t, last t, samples); any code but OK has changed nothing (``wire_kernel.no_batch``;
+    ``FALLBACK`` also when ``out`` is too small)."""
     code, seq, fc, t, acc, gyr, mag, _ = open_batch(buf, has_last, last_seq, last_t)
     if code != OK:
         return no_batch(code, seq)
     n = t.shape[0]
+    if out.shape[0] < out_size(n):
+        return no_batch(FALLBACK, seq)
     frame_m = FRD_FROM_CODE[fc if fc >= 0 else frame]
     rows = np.zeros((n, N_ROW))
     run_device(par, sc, q, bias, p, pb, acc_lp_n, gyr_lp, acc_lp, frame_m, cal, calibrated, t, acc, gyr, mag, rows)
-    status, out, size = close_batch(rows, t, thr, calibrated, False, frame_m, align, summary, last)
-    return code, seq, status, out, size, t[0], t[n - 1], n
+    status, size = close_batch(rows, t, thr, calibrated, False, frame_m, align, summary, last, out)
+    return code, seq, status, size, t[0], t[n - 1], n

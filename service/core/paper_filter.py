@@ -155,9 +155,10 @@ class PaperFilter(BatchEstimator):
         align: FloatArray,
         summary: FloatArray,
         last: FloatArray,
+        out: NDArray[np.uint8],
     ) -> WireResult:
         """``paper_kernel.run_wire``: RawBatch bytes to AttitudeBatch arrays, one compiled call."""
-        res: WireResult = kernel.run_wire(self._par, self._mpar, self.state.x, self.state.ref, cal, calibrated, frame, buf, has_last, last_seq, last_t, thr, align, summary, last, self._status)
+        res: WireResult = kernel.run_wire(self._par, self._mpar, self.state.x, self.state.ref, cal, calibrated, frame, buf, has_last, last_seq, last_t, thr, align, summary, last, out, self._status)
         if res[0] == 0:  # wire_kernel.OK: the filter ran
             self._take_status()
         return res

@@ -20,7 +20,7 @@ import numpy as np
 from numba import njit
 
 from service.core.batch_kernel import N_ROW, ROW_ACCD, ROW_BIAS, ROW_BSIG, ROW_COV, ROW_INIT, ROW_MAGU, ROW_Q, ROW_RESTART, ROW_RPY, to_frd
-from service.core.wire_kernel import FRD_FROM_CODE, OK, close_batch, no_batch, open_batch
+from service.core.wire_kernel import FALLBACK, FRD_FROM_CODE, OK, close_batch, no_batch, open_batch, out_size
 
 ANGLE, DRIFT, P00, P01, P11, SUM, SUMSQ = 0, 3, 6, 9, 12, 15, 18
 TILT_INIT, YAW_INIT, INIT_DONE, INIT_START, INIT_N, LAST_T = 21, 22, 23, 24, 25, 26
@@ -330,16 +330,19 @@ def run_wire(
     align: np.ndarray,
     summary: np.ndarray,
     last: np.ndarray,
+    out: np.ndarray,
     status: np.ndarray,
-) -> tuple[int, int, int, np.ndarray, int, float, float, int]:
+) -> tuple[int, int, int, int, float, float, int]:
     """RawBatch bytes to the AttitudeBatch's float arrays in one call, as
     ``mekf_kernel.run_wire`` (``status`` as ``run_device``'s)."""
     code, seq, fc, t, acc, gyr, mag, has_mag = open_batch(buf, has_last, last_seq, last_t)
     if code != OK:
         return no_batch(code, seq)
     n = t.shape[0]
+    if out.shape[0] < out_size(n):
+        return no_batch(FALLBACK, seq)
     frame_m = FRD_FROM_CODE[fc if fc >= 0 else frame]
     rows = np.zeros((n, N_ROW))
     run_device(par, mpar, st, ref, frame_m, cal, calibrated, t, acc, gyr, mag if has_mag else acc, has_mag, rows, status)
-    st_code, out, size = close_batch(rows, t, thr, calibrated, True, frame_m, align, summary, last)
-    return code, seq, st_code, out, size, t[0], t[n - 1], n
+    st_code, size = close_batch(rows, t, thr, calibrated, True, frame_m, align, summary, last, out)
+    return code, seq, st_code, size, t[0], t[n - 1], n

@@ -336,20 +336,27 @@ def open_batch(buf: np.ndarray, has_last: bool, last_seq: int, last_t: float) ->
 
 @njit(cache=True)
 def close_batch(
-    rows: np.ndarray, t: np.ndarray, thr: np.ndarray, use_yaw: bool, guard_on: bool, frame_m: np.ndarray, align: np.ndarray, summary: np.ndarray, last: np.ndarray
-) -> tuple[int, np.ndarray, int]:
+    rows: np.ndarray, t: np.ndarray, thr: np.ndarray, use_yaw: bool, guard_on: bool, frame_m: np.ndarray, align: np.ndarray, summary: np.ndarray, last: np.ndarray, out: np.ndarray
+) -> tuple[int, int]:
     """After the estimator: ``finish_rows`` (into the device's ``summary``), the last row into
     the device's ``last`` (what a state query reports), ``batch_status`` and the AttitudeBatch's
-    float arrays (``encode_rows``); returns (status, bytes buffer, byte count)."""
+    float arrays into ``out`` (``encode_rows``; at least ``out_size(n)`` bytes); returns
+    (status, byte count). Nothing is allocated or returned as an array: boxing an array for
+    Python costs an unpickle per call."""
     finish_rows(rows, thr, use_yaw, guard_on, frame_m, summary)
     last[:] = rows[rows.shape[0] - 1]
     status = batch_status(rows, summary, t, align)
-    out = np.empty(t.shape[0] * 160 + 128, dtype=np.uint8)
     size = encode_rows(t, rows, summary, ATT_COLS, ATT_KEYS, out)
-    return status, out, size
+    return status, size
 
 
 @njit(cache=True)
-def no_batch(code: int, seq: int) -> tuple[int, int, int, np.ndarray, int, float, float, int]:
+def no_batch(code: int, seq: int) -> tuple[int, int, int, int, float, float, int]:
     """What a fused ``run_wire`` returns when ``open_batch`` did not give OK."""
-    return code, seq, 0, np.zeros(0, dtype=np.uint8), 0, 0.0, 0.0, 0
+    return code, seq, 0, 0, 0.0, 0.0, 0
+
+
+@njit(cache=True)
+def out_size(n: int) -> int:
+    """Bytes an AttitudeBatch's float arrays of ``n`` rows can take (``encode_rows``)."""
+    return n * 160 + 128
