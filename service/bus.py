@@ -44,6 +44,7 @@ log = logging.getLogger("imu_aligner")
 _POLL_MIN_S, _POLL_MAX_S = 1e-4, 1e-3  # the idle worker's poll of the raw channel
 _RUN_BATCHES = 32  # batches handled between two looks at the raw channel, the clock and the store
 _TX_DATA_BATCHES = 16  # zenoh's transmit queue for data, in 64 KB batches (embedded config; its maximum)
+_SIGNAL_POLL_S = 0.2  # how often the main thread looks for a signal while it waits
 _PUT_GROUP = 8  # AttitudeBatches published together (at most this many batches of delay)
 _ENC = zenoh.Encoding(ENCODING)
 
@@ -234,8 +235,13 @@ class AlignerService:
         )
 
     def wait(self) -> None:
-        """Block until ``stop`` is requested from another thread or a signal."""
-        self._stop.wait()
+        """Block until ``stop`` is requested from another thread or a signal.
+
+        In short waits: Python runs a signal handler in the main thread only, when it next runs
+        Python code, and the kernel may deliver SIGTERM to any of zenoh's threads; an untimed
+        wait would then never wake (seen once here: an aligner that ignored SIGTERM)."""
+        while not self._stop.wait(_SIGNAL_POLL_S):
+            pass
 
     def request_stop(self) -> None:
         """Ask ``wait`` to return (safe from a signal handler)."""

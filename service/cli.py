@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import signal
 import sys
 import threading
@@ -149,7 +150,10 @@ def cmd_watch(args: argparse.Namespace) -> int:
 
     with _client_session(args) as session:
         sub = session.declare_subscriber(f"{args.prefix}/{args.device}/attitude", on_sample)
-        stop.wait(args.timeout if args.timeout else None)
+        # short waits, so a signal delivered to one of zenoh's threads is still handled
+        deadline = time.monotonic() + args.timeout if args.timeout else math.inf
+        while not stop.wait(min(0.2, max(deadline - time.monotonic(), 0.0))) and time.monotonic() < deadline:
+            pass
         sub.undeclare()
     return 0 if count[0] > 0 or not args.count else 1
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -15,7 +17,7 @@ from clients.publish import device_info, raw_batches, simulated_phone
 from clients.simulation import simulate
 from schemas.codec import encode
 from schemas.messages import AttitudeBatch, CalibrationRecord, DeviceState, ErrorMessage, ServiceStatus
-from tests.conftest import Collector, ServiceProcess, client_config, get_replies, wait_for
+from tests.conftest import Collector, ServiceProcess, client_config, free_port, get_replies, wait_for
 
 ENC = zenoh.Encoding("application/msgpack")
 BLOCK = zenoh.CongestionControl.BLOCK  # a plain put drops under load; the tests must not
@@ -295,3 +297,31 @@ def test_overload_drops_oldest_whole_batches_counts_them_and_recovers(tmp_path: 
     finally:
         session.close()
         svc.stop()
+
+
+def test_sigterm_landing_on_another_thread_still_stops_the_aligner(tmp_path: Path) -> None:
+    """The kernel may hand SIGTERM to any of zenoh's threads, and Python runs the handler in the
+    main thread only when it next runs Python code: ``AlignerService.wait`` must wake up by
+    itself. Here the signal is sent to a non-main thread on purpose (``pthread_kill``); an
+    untimed wait never returned."""
+    port = free_port()
+    script = f"""
+import signal, sys, threading, time
+sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
+from service.bus import AlignerService
+from service.settings import ServiceSettings
+svc = AlignerService(ServiceSettings(listen=["tcp/127.0.0.1:{port}"], store={str(tmp_path / "c.sqlite3")!r}, instance="sig"))
+signal.signal(signal.SIGTERM, lambda *_: svc.request_stop())
+svc.start()
+def poke():
+    time.sleep(0.5)
+    signal.pthread_kill(threading.get_ident(), signal.SIGTERM)  # delivered to this thread, not main
+    time.sleep(30)
+threading.Thread(target=poke, daemon=True).start()
+svc.wait()
+svc.stop()
+print("stopped", flush=True)
+"""
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 0, proc.stderr
+    assert "stopped" in proc.stdout
