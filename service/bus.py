@@ -42,6 +42,7 @@ from service.zenoh_config import make_config
 
 log = logging.getLogger("imu_aligner")
 _POLL_MIN_S, _POLL_MAX_S = 1e-4, 1e-3  # the idle worker's poll of the raw channel
+_POLL_BUSY_S, _BUSY_FOR_S = 2e-4, 0.1  # the poll's ceiling while batches came in the last 0.1 s
 _RUN_BATCHES = 32  # batches handled between two looks at the raw channel, the clock and the store
 _TX_DATA_BATCHES = 16  # zenoh's transmit queue for data, in 64 KB batches (embedded config; its maximum)
 _SIGNAL_POLL_S = 0.2  # how often the main thread looks for a signal while it waits
@@ -366,7 +367,8 @@ class AlignerService:
     # ----- worker --------------------------------------------------------------------
     def _run(self) -> None:
         idle_wait = _POLL_MIN_S
-        while True:
+        busy_until = 0.0  # while batches keep coming the poll stays short: a stream's next batch
+        while True:  # is expected within milliseconds, and a 1-ms poll would add up to 1 ms to it
             stopping = self._stop.is_set()
             if not stopping and self._raw_sub is not None:
                 self._pull_raw()
@@ -382,7 +384,7 @@ class AlignerService:
                     # nothing to do: poll the raw channel again soon (backing off to 1 ms);
                     # a command notifies at once
                     self._cv.wait(idle_wait)
-                    idle_wait = min(2.0 * idle_wait, _POLL_MAX_S)
+                    idle_wait = min(2.0 * idle_wait, _POLL_BUSY_S if time.monotonic() < busy_until else _POLL_MAX_S)
                     continue
                 idle_wait = _POLL_MIN_S
                 command = self._commands.popleft() if self._commands else None
@@ -396,6 +398,7 @@ class AlignerService:
                 continue
             # a run of batches without the loop's checks; a command waiting ends the run
             batches, commands, stop = self._batches, self._commands, self._stop
+            busy_until = time.monotonic() + _BUSY_FOR_S
             outgoing: list[tuple[Any, bytes]] = []
             for _ in range(_RUN_BATCHES):
                 if not batches or commands or stop.is_set():
