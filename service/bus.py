@@ -42,7 +42,7 @@ from service.zenoh_config import make_config
 
 log = logging.getLogger("imu_aligner")
 _POLL_MIN_S, _POLL_MAX_S = 1e-4, 1e-3  # the idle worker's poll of the raw channel
-_POLL_BUSY_S, _BUSY_FOR_S = 2e-4, 0.1  # the poll's ceiling while batches came in the last 0.1 s
+_POLL_BUSY_S, _BUSY_FOR_S = 2e-4, 0.1  # the poll's ceiling for 0.1 s after a run of several batches
 _RUN_BATCHES = 32  # batches handled between two looks at the raw channel, the clock and the store
 _TX_DATA_BATCHES = 16  # zenoh's transmit queue for data, in 64 KB batches (embedded config; its maximum)
 _SIGNAL_POLL_S = 0.2  # how often the main thread looks for a signal while it waits
@@ -367,8 +367,11 @@ class AlignerService:
     # ----- worker --------------------------------------------------------------------
     def _run(self) -> None:
         idle_wait = _POLL_MIN_S
-        busy_until = 0.0  # while batches keep coming the poll stays short: a stream's next batch
-        while True:  # is expected within milliseconds, and a 1-ms poll would add up to 1 ms to it
+        # after a run of several batches (they come faster than one per poll) the poll stays short
+        # for a while: the next ones are expected within milliseconds, and a 1-ms poll would add
+        # up to 1 ms to them; a trickle of single batches lets it back off (idle CPU)
+        busy_until = 0.0
+        while True:
             stopping = self._stop.is_set()
             if not stopping and self._raw_sub is not None:
                 self._pull_raw()
@@ -398,8 +401,9 @@ class AlignerService:
                 continue
             # a run of batches without the loop's checks; a command waiting ends the run
             batches, commands, stop = self._batches, self._commands, self._stop
-            busy_until = time.monotonic() + _BUSY_FOR_S
             outgoing: list[tuple[Any, bytes]] = []
+            if len(batches) >= 2:
+                busy_until = time.monotonic() + _BUSY_FOR_S
             for _ in range(_RUN_BATCHES):
                 if not batches or commands or stop.is_set():
                     break
