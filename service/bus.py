@@ -4,11 +4,13 @@ Threads:
 - raw batches arrive in a zenoh FIFO channel that the worker itself drains: no Python
   callback thread per message, so the worker never waits for the GIL behind one (each
   ``put`` releases the GIL; a callback thread would take it every time). When there is no
-  work the worker polls the channel at 0.1-1 ms (commands wake it at once).
-- zenoh's callback threads only enqueue (info samples, calibration commands) or answer
-  read-only queries from snapshots; they never run numerics.
-- one worker thread owns every ``Device``: it drains commands first, then batches, runs
-  the core, writes the store and publishes. Single writer, no locks around filter state.
+  work the worker polls the channel at 0.1-1 ms, and at 0.1-0.2 ms for 0.1 s after a run of
+  several batches (commands wake it at once).
+- zenoh's callback threads only enqueue (info samples, state queries, calibration commands)
+  or answer read-only calibration and status queries from snapshots; they never run numerics.
+- one worker thread owns every ``Device``: it drains commands (state queries among them)
+  first, then runs of up to 32 batches: the core, the store, and the run's AttitudeBatches
+  published back to back. Single writer, no locks around filter state.
 
 Overload policy: the batch queue holds at most ``queue_batches`` batches; when full, the
 oldest queued batch is dropped whole (never half a batch), counted in ``batches_dropped``
