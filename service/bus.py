@@ -114,7 +114,6 @@ class AlignerService:
         self._worker: threading.Thread | None = None
         self._decl: list[Any] = []
         self._publishers: dict[str, Any] = {}
-        self._stated: set[str] = set()  # devices with a state to report: streamed or rejected
         self._snap_calib: dict[str, dict[str, Any]] = {}
         self._snap_calib_t: dict[str, float] = {}
         self._calib_dirty: set[str] = set()
@@ -301,13 +300,14 @@ class AlignerService:
 
     def _answer_state(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
-        names = self._matching(query.key_expr, "state", sorted(self._stated | set(self._snap_calib)))
+        reported = self._reported_names()
+        names = self._matching(query.key_expr, "state", sorted(set(reported) | set(self._snap_calib)))
         if self._is_literal(key) and not names:
             self._reply_err(query, ProtocolError("unknown_device", f"no device {self._device_of(key)!r} has streamed to this aligner", device=self._device_of(key)))
             return
         for name in names:
             # a device known from the store only has not streamed: its state is a fresh one's
-            state = self.devices[name].state() if name in self._stated else Device(name, self.defaults).state()
+            state = self.devices[name].state() if name in reported else Device(name, self.defaults).state()
             query.reply(f"{self.settings.imu_prefix}/{name}/state", encode(state), encoding=_ENC)
 
     def _on_calib_query(self, query: zenoh.Query) -> None:
@@ -322,7 +322,7 @@ class AlignerService:
                 self._cv.notify()
             return
         snaps = dict(self._snap_calib)
-        names = self._matching(query.key_expr, "calibration", sorted(set(snaps) | set(tuple(self._stated))))
+        names = self._matching(query.key_expr, "calibration", sorted(set(snaps) | set(self._reported_names())))
         if self._is_literal(key):
             device = self._device_of(key)
             if not valid_device(device):
@@ -361,9 +361,8 @@ class AlignerService:
         }
         params = query.parameters
         if params.get("devices") in ("true", "1", ""):
-            devices = self.devices
             # plain counters, read without the worker: each is whole, a batch may be between them
-            status["per_device"] = {name: {"samples": d.samples, "batches": d.batches, "rejected": d.rejected, "gaps": d.gaps} for name in tuple(self._stated) if (d := devices.get(name)) is not None}
+            status["per_device"] = {name: {"samples": d.samples, "batches": d.batches, "rejected": d.rejected, "gaps": d.gaps} for name, d in list(self.devices.items()) if d.batches or d.rejected}
         query.reply(self.key_status, encode(status), encoding=_ENC)
 
     # ----- worker --------------------------------------------------------------------
@@ -482,27 +481,21 @@ class AlignerService:
         self.counters["batches_in"] += 1
         seq: int | None = None
         try:
-            dev: Device | None = self.devices.get(name)
-            # one compiled call for a plain, in-order batch; anything else takes the full path,
-            # which gives the same bytes or names the error
-            done = dev.wire_from_payload(payload, self._wire_buffer) if dev is not None and route is None else None
-            if dev is not None and done is not None:
-                wire, n = done
-            else:
-                if dev is None and not valid_device(name):
-                    raise ProtocolError("bad_request", f"device name {name!r} must match [A-Za-z0-9_.-]{{1,64}}")
-                arrays = decode_batch(payload)
-                seq = arrays[0]
-                dev = self._device(name)
-                wire = dev.process_to_wire(*arrays)
-                n = len(arrays[2])
+            # the same kernels as the hot path; anything the hot path declines is decoded here
+            # with msgpack and the model, which gives the same bytes or names the error
+            if name not in self.devices and not valid_device(name):
+                raise ProtocolError("bad_request", f"device name {name!r} must match [A-Za-z0-9_.-]{{1,64}}")
+            arrays = decode_batch(payload)
+            seq = arrays[0]
+            dev = self._device(name)
+            wire = dev.process_to_wire(*arrays)
+            n = len(arrays[2])
         except ProtocolError as err:
             if seq is None:
                 seq = _readable_seq(payload)
             self.counters["batches_rejected"] += 1
             if valid_device(name):
                 self._device(name).reject()
-                self._stated.add(name)
             self._diagnose(name, err, seq)
             return
         self.counters["samples_in"] += n
@@ -517,13 +510,17 @@ class AlignerService:
             cal, dev.pending_auto = dev.pending_auto, None
             self._store(dev, cal, "auto")
             log.info("device %s: automatic calibration stored as revision %d (residual %.2f µT, coverage %.2f)", name, dev.revision, cal.residual_uT, cal.coverage)
-        self._stated.add(name)
         if dev.collect is not None:
             # collecting progress needs a provisional fit of everything collected: refreshed at
             # most twice a second under load, and whenever the worker runs out of work
             self._calib_dirty.add(name)
             if now - self._snap_calib_t.get(name, 0.0) >= 0.5:
                 self._refresh_calib(name)
+
+    def _reported_names(self) -> list[str]:
+        """Devices with a state to report: they streamed, or had a batch rejected. A list of
+        the dict's items is taken in one step, so zenoh's threads may call this too."""
+        return [name for name, d in list(self.devices.items()) if d.batches or d.rejected]
 
     def _count_rate(self, n: int) -> float:
         """Samples in per 0.1 s over the last 5 s (for ``samples_per_s``); returns the time."""

@@ -48,12 +48,12 @@ from service.core.calibration import (
 from service.core.mekf import Mekf, MekfParams
 from service.core.paper_filter import PaperFilter, PaperFilterParams
 from service.core.rotations import FRD_FROM_FRAME
-from service.core.wire_kernel import FRAME_CODES, MAX_SAMPLES, close_batch, decode_raw
+from service.core.wire_kernel import FRAME_CODES, MAX_SAMPLES, close_batch, decode_raw, out_size
 from service.core.wire_kernel import FRAME_NAMES as WIRE_FRAMES
 from service.core.wire_kernel import OK as WIRE_OK
 
 _INT64_MAX = 2**63 - 1
-WIRE_BUFFER_BYTES = MAX_SAMPLES * 160 + 128  # room for the largest batch's AttitudeBatch arrays (wire_kernel.out_size)
+WIRE_BUFFER_BYTES = out_size(MAX_SAMPLES)  # room for the largest batch's AttitudeBatch arrays
 _SCRATCH = threading.local()
 
 
@@ -394,10 +394,10 @@ class Device:
     def _restart_alignment(self) -> None:
         self.first_t: float | None = None
         self._align = np.array([math.nan, 0.0])  # batch_kernel ALIGN_*: aligned_at, degraded latch
-        # the last batch's summary and last row (written by the kernels; what a state query reports)
+        # the last batch's summary and last row (written by the kernels; what a state query reports
+        # once a batch ran since the restart, i.e. ``first_t`` is set)
         self._summary = np.zeros(N_SUMMARY)
         self._last_row = np.zeros(N_ROW)
-        self._reported = False
         self.status = "initializing"
         self._flag_bits: tuple[bool, ...] = (False,) * 5
 
@@ -528,9 +528,7 @@ class Device:
         )
         if code != WIRE_OK:
             return None
-        if has_last and seq > self.last_seq + 1:  # type: ignore[operator]
-            self.gaps += seq - self.last_seq - 1  # type: ignore[operator]
-        self._account(seq, t0, t1, n, status, calibrated)
+        self._account(seq, False, t0, t1, n, status, calibrated)  # a restart takes the full path
         return self._wire(seq, out, size), n
 
     def _wire(self, seq: int, out: NDArray[np.uint8], size: int) -> bytes:
@@ -550,8 +548,6 @@ class Device:
         if restart:
             self.filter.reset(keep_drift=False)
             self._restart_alignment()
-        elif self.last_seq is not None and seq > self.last_seq + 1:
-            self.gaps += seq - self.last_seq - 1
         m = FRD_FROM_FRAME[frame or self.frame]
         if mag is not None:
             if self.collect is not None:
@@ -560,13 +556,15 @@ class Device:
                 self._auto_collect(t, mag)
         mag_calibrated = self.calibration is not None
         rows = self.filter.run_device(t, acc, gyr, mag, m, self._cal, mag_calibrated)
-        out = np.empty(len(t) * 160 + 128, dtype=np.uint8)  # wire_kernel.out_size
+        out = np.empty(out_size(len(t)), dtype=np.uint8)
         status, size = close_batch(rows, t, self._thr, mag_calibrated, isinstance(self.filter, PaperFilter), m, self._align, self._summary, self._last_row, out)
-        self._account(seq, float(t[0]), float(t[-1]), len(t), status, mag_calibrated)
+        self._account(seq, restart, float(t[0]), float(t[-1]), len(t), status, mag_calibrated)
         return rows, out, size
 
-    def _account(self, seq: int, t0: float, t1: float, n: int, status: int, mag_calibrated: bool) -> None:
-        """The bookkeeping after a batch ran (both paths)."""
+    def _account(self, seq: int, restart: bool, t0: float, t1: float, n: int, status: int, mag_calibrated: bool) -> None:
+        """The bookkeeping after a batch ran (both paths): gaps in ``seq``, counters, status."""
+        if not restart and self.last_seq is not None and seq > self.last_seq + 1:
+            self.gaps += seq - self.last_seq - 1
         if self.first_t is None:
             self.first_t = t0
         self.samples += n
@@ -577,7 +575,6 @@ class Device:
         self.status = STATUS_NAMES[status]
         summary = self._summary
         self._flag_bits = (mag_calibrated, bool(summary[SUM_ANY_MAGU]), self.filter.at_rest, bool(summary[SUM_ANY_ACCD]), self.filter.mag_disturbed)
-        self._reported = True
 
     def reject(self) -> None:
         """Count a rejected batch (it changes nothing else)."""
@@ -727,7 +724,7 @@ class Device:
     def state(self) -> dict[str, Any]:
         """The DeviceState map."""
         latest: dict[str, Any] = {"t": None, "q": None, "rpy": None, "cov": None, "gyro_bias": None, "gyro_bias_sigma": None}
-        if self._reported:
+        if self.first_t is not None:
             summary, last = self._summary, self._last_row
             latest = {
                 "t": self.last_t,

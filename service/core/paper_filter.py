@@ -51,6 +51,7 @@ from numpy.typing import NDArray
 from service.core import paper_kernel as kernel
 from service.core.batch_kernel import N_ROW, BatchEstimator, WireResult
 from service.core.params import SensorParams
+from service.core.wire_kernel import OK as WIRE_OK
 
 FloatArray = NDArray[np.float64]
 GRAVITY_M_S2 = 9.80665
@@ -159,7 +160,7 @@ class PaperFilter(BatchEstimator):
     ) -> WireResult:
         """``paper_kernel.run_wire``: RawBatch bytes to AttitudeBatch arrays, one compiled call."""
         res: WireResult = kernel.run_wire(self._par, self._mpar, self.state.x, self.state.ref, cal, calibrated, frame, buf, has_last, last_seq, last_t, thr, align, summary, last, out, self._status)
-        if res[0] == 0:  # wire_kernel.OK: the filter ran
+        if res[0] == WIRE_OK:  # the filter ran
             self._take_status()
         return res
 
