@@ -300,8 +300,8 @@ class AlignerService:
 
     def _answer_state(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
-        reported = self._reported_names()
-        names = self._matching(query.key_expr, "state", sorted(set(reported) | set(self._snap_calib)))
+        reported = set(self._reported_names())
+        names = self._matching(query.key_expr, "state", sorted(reported | set(self._snap_calib)))
         if self._is_literal(key) and not names:
             self._reply_err(query, ProtocolError("unknown_device", f"no device {self._device_of(key)!r} has streamed to this aligner", device=self._device_of(key)))
             return

@@ -1,9 +1,10 @@
 """What every estimator's batch leaves behind, in one array, and the compiled steps around it.
 
-The service's hot path per batch is: check the arrays (``check_batch``), run the estimator
-(``mekf_kernel.run_device`` or ``PaperFilter.run_device``), which fills ``rows``, then
-``finish_rows`` (alignment thresholds per row and a summary). One compiled call each, so a
-batch of one sample costs about as much Python as a batch of a thousand.
+Per batch: the estimator's ``run_device`` (``mekf_kernel`` or ``paper_kernel``) fills
+``rows``, then ``finish_rows`` (alignment thresholds per row and a summary) and
+``batch_status``. The service's hot path does it all, from the RawBatch bytes to the
+AttitudeBatch arrays, in one compiled call (``run_wire``, with ``wire_kernel.open_batch`` and
+``close_batch``); the full path (any other batch) calls the same kernels after ``check_batch``.
 
 ``rows`` (float64, N × N_ROW), per input sample:
     ROW_Q (4)      quaternion w, x, y, z, ned_from_body (FRD), w ≥ 0
