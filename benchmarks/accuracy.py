@@ -14,6 +14,10 @@ Tyrex: ``t_qualisys = t_phone + timeAlignment.txt``; estimates are sampled at th
 (nearest sample), and one constant rotation phone → marker, fitted on the first 10 s only,
 is removed before scoring. The phone's raw streams are used: uncalibrated gyroscope, and the
 magnetometer corrected by the hard-iron offset Android itself started from (first bias row).
+``mekf·warm`` (tyrex only) is ``mekf`` whose start begins from the gyro bias Android itself
+started from (first drift row of ``gyroscope.txt``), widened by the run-to-run repeatability:
+what the service does for a device whose bias it saved in an earlier run. The gyro stream it
+is fed stays the uncalibrated one; ``mekf`` (cold, zero bias) is the row beside it.
 """
 
 from __future__ import annotations
@@ -30,8 +34,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from clients.recordings import SensorLog, android_mag_bias_uT, load_broad, load_tyrex  # noqa: E402
+from clients.recordings import SensorLog, android_gyro_bias_rad_s, android_mag_bias_uT, load_broad, load_tyrex  # noqa: E402
 from service.core.device import make_filter  # noqa: E402
+from service.core.mekf import Mekf  # noqa: E402
 from service.core.rotations import (  # noqa: E402
     FRD_FROM_FRAME,
     euler_to_quat,
@@ -54,6 +59,7 @@ TYREX = "tyrex/Thibaud_Nexus5_NoDist_Texting"
 ENU_FROM_NED = matrix_to_quat(np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]))
 ENU_FROM_NWU = matrix_to_quat(np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]))
 OURS = ("paper", "mekf")
+WARM = "mekf·warm"  # mekf started from a remembered gyro bias (tyrex: the one Android started from)
 PEERS = ("vqf", "imufusion", "madgwick")
 
 
@@ -90,10 +96,16 @@ def load_trials(data: Path, quick: bool) -> list[Trial]:
     return trials
 
 
-def run_ours(name: str, log: SensorLog) -> tuple[np.ndarray, np.ndarray, float]:
-    """Our estimator over the whole log: (q sensor → ENU (N, 4), rpy covariance (N, 3, 3), µs/sample)."""
+def run_ours(name: str, log: SensorLog, start_bias_rad_s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    """Our estimator over the whole log: (q sensor → ENU (N, 4), rpy covariance (N, 3, 3), µs/sample).
+    ``start_bias_rad_s`` (sensor axes): a remembered gyro bias the ``mekf`` start begins from
+    (``Mekf.start_from_bias``, widened by the run-to-run repeatability), as the service does
+    for a device whose bias it saved in an earlier run."""
     m = FRD_FROM_FRAME[log.frame]
     est = make_filter(name)
+    if start_bias_rad_s is not None:
+        assert isinstance(est, Mekf)
+        est.start_from_bias(m @ start_bias_rad_s, np.zeros(3))
     t0 = time.perf_counter()
     out = est.process(log.t_s, log.acc_m_s2 @ m.T, log.gyr_rad_s @ m.T, log.mag_uT @ m.T)
     us = (time.perf_counter() - t0) / len(log.t_s) * 1e6
@@ -199,7 +211,7 @@ def main() -> None:
     parser.add_argument("--no-service", action="store_true", help="skip the replay through a running aligner")
     args = parser.parse_args()
     trials = load_trials(args.data, args.quick)
-    names = [*OURS, *PEERS, "android"]
+    names = [*OURS, WARM, *PEERS, "android"]
     table: dict[str, dict[str, dict[str, float]]] = {n: {} for n in names}
     speed: dict[str, list[float]] = {n: [] for n in names}
     for trial in trials:
@@ -213,6 +225,10 @@ def main() -> None:
                 table[name][trial.name] = score(trial, res[0])
                 speed[name].append(res[1])
         if trial.name == "tyrex_texting":
+            # the start Android's fusion had: the gyro bias it had stored before the recording
+            # (its first gyroscope.txt drift row), as the service remembers one per device
+            q, cov, us = run_ours("mekf", trial.log, android_gyro_bias_rad_s(args.data / TYREX)[0])
+            table[WARM][trial.name] = score(trial, q, cov)
             rv = np.loadtxt(args.data / TYREX / "rotation-vector.txt")
             q_android = np.stack([rv[:, 4], rv[:, 1], rv[:, 2], rv[:, 3]], axis=1)
             idx = np.clip(np.searchsorted(rv[:, 0], trial.log.t_s), 0, len(rv) - 1)

@@ -121,6 +121,12 @@ def load_recording(path: str | Path) -> SensorLog:
     raise ValueError(f"{p}: not a BROAD .npz, a tyrex folder or an x-io .csv")
 
 
+def android_gyro_bias_rad_s(folder: str | Path) -> FloatArray:
+    """Android's own gyro drift estimates from a tyrex ``gyroscope.txt`` (uncalibrated), rad/s,
+    device axes, (N, 3); the first row is the bias Android's fusion started the recording from."""
+    return _table(Path(folder) / "gyroscope.txt", 7)[:, 4:7]
+
+
 def android_mag_bias_uT(folder: str | Path) -> FloatArray:
     """Android's own hard-iron estimates from a tyrex ``magnetometer.txt``, µT, (N, 3)."""
     return _table(Path(folder) / "magnetometer.txt", 7)[:, 4:7]

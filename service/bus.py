@@ -125,6 +125,10 @@ class AlignerService:
         self._wire_buffer = np.empty(WIRE_BUFFER_BYTES, dtype=np.uint8)  # the worker's encoder scratch
         self._dropped: dict[str, int] = {}
         self._dropped_reported = time.monotonic()
+        self._stored_biases: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # for devices not seen yet
+        self._bias_saved_at: dict[str, int] = {}  # device → its batch count when its bias was last saved
+        self._bias_due = time.monotonic() + settings.gyro_bias_save_s
+        self._bias_writer: threading.Thread | None = None
         p = settings.imu_prefix
         self.key_raw = f"{p}/*/raw"
         self.key_info = f"{p}/*/info"
@@ -139,6 +143,40 @@ class AlignerService:
             dev = self._device(name, log_new=False)
             dev.set_calibration(stored, revision)
             self._snap_calib[name] = dev.record()
+        # a remembered bias does not make a device known (no state, no calibration record): it
+        # waits for the device's first message
+        for name, (bias, sigma, _saved) in self.store.load_biases().items():
+            if name in self.devices:
+                self.devices[name].set_remembered_bias(bias, sigma)
+            else:
+                self._stored_biases[name] = (bias, sigma)
+
+    def _save_biases(self, wait: bool) -> None:
+        """Save the gyro bias of every device that streamed since its last save and whose bias
+        is known well (``Device.remember_bias``), in one transaction; off the worker thread
+        unless ``wait`` (at stop). A crash loses at most ``gyro_bias_save_s`` of them."""
+        rows = []
+        for name, dev in self.devices.items():
+            if dev.batches == self._bias_saved_at.get(name, 0):
+                continue
+            known = dev.remember_bias()
+            if known is not None:
+                rows.append((name, known[0].tolist(), known[1].tolist()))
+                self._bias_saved_at[name] = dev.batches
+        if self._bias_writer is not None:
+            self._bias_writer.join()  # one save at a time (they take milliseconds, once a minute)
+            self._bias_writer = None
+        if wait:
+            self.store.save_biases(rows)
+        elif rows:
+            self._bias_writer = threading.Thread(target=self._write_biases, args=(rows,), name="bias-writer", daemon=True)
+            self._bias_writer.start()
+
+    def _write_biases(self, rows: list[tuple[str, list[float], list[float]]]) -> None:
+        try:
+            self.store.save_biases(rows)
+        except Exception:  # a failed save loses remembered biases only; the service goes on
+            log.exception("saving %d gyro biases failed", len(rows))
 
     def start(self) -> None:
         """Open the session (unless given one) and declare everything."""
@@ -229,6 +267,10 @@ class AlignerService:
                 pass
         if abandoned:
             log.info("stopping: %d queued batches not processed", abandoned)
+        try:
+            self._save_biases(wait=True)
+        except Exception:
+            log.exception("saving the gyro biases at stop failed")
         self.store.close()
         if self._own_session and self._session is not None:
             self._session.close()
@@ -378,6 +420,9 @@ class AlignerService:
                 self._pull_raw()
             if self._dropped and time.monotonic() - self._dropped_reported >= 1.0:
                 self._report_dropped()
+            if time.monotonic() >= self._bias_due:
+                self._bias_due = time.monotonic() + self.settings.gyro_bias_save_s
+                self._save_biases(wait=False)
             if self._calib_dirty and not self._batches:
                 for name in list(self._calib_dirty):
                     self._refresh_calib(name)
@@ -444,6 +489,9 @@ class AlignerService:
         if dev is None:
             dev = Device(name, self.defaults)
             self.devices[name] = dev
+            remembered = self._stored_biases.pop(name, None)
+            if remembered is not None:
+                dev.set_remembered_bias(*remembered)
             if log_new:
                 log.info("new device %s", name)
         return dev

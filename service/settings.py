@@ -91,6 +91,7 @@ class ServiceSettings(BaseModel):
     store: Path = Field(default_factory=default_store_path)
     queue_batches: int = Field(10000, ge=1)
     diagnostics_per_s: float = Field(20.0, gt=0)
+    gyro_bias_save_s: float = Field(60.0, gt=0)  # how often the well-known gyro biases are saved
     filter: FilterSettings = Field(default_factory=FilterSettings)
     calibration: CalibrationSettings = Field(default_factory=CalibrationSettings)
 

@@ -4,6 +4,10 @@ History is kept; the latest revision of a device applies. A ``reset`` is stored 
 revision whose model is NULL (a tombstone), so revisions never repeat. Every write is one
 transaction committed with ``synchronous=FULL`` before the caller replies, so a stored
 calibration survives ``kill -9`` and power loss alike.
+
+The same file keeps each device's last well-known gyro bias (``gyro_biases``, one row per
+device, no history): the aligner saves them all in one transaction every
+``gyro_bias_save_s`` and when it stops, and a device's filter starts from its row.
 """
 
 from __future__ import annotations
@@ -33,6 +37,12 @@ CREATE TABLE IF NOT EXISTS calibrations (
     source TEXT NOT NULL,
     updated_unix_s REAL NOT NULL,
     PRIMARY KEY (device, revision)
+);
+CREATE TABLE IF NOT EXISTS gyro_biases (
+    device TEXT PRIMARY KEY,
+    bias_frd_rad_s TEXT NOT NULL,   -- JSON float[3], the filter's body frame FRD
+    sigma_frd_rad_s TEXT NOT NULL,  -- JSON float[3], its 1-σ when it was saved
+    updated_unix_s REAL NOT NULL
 );
 """
 
@@ -116,6 +126,31 @@ class CalibrationStore:
         with self._lock:
             rows = self._db.execute("SELECT * FROM calibrations WHERE device = ? ORDER BY revision DESC", (device,)).fetchall()
         return [(_row_to_stored(r), int(r[1])) for r in rows]
+
+    def save_biases(self, rows: list[tuple[str, list[float], list[float]]]) -> None:
+        """Replace the remembered gyro bias of each (device, bias FRD rad/s, 1-σ rad/s), in
+        one transaction."""
+        if not rows:
+            return
+        now = time.time()
+        with self._lock:
+            cur = self._db.cursor()
+            cur.execute("BEGIN IMMEDIATE")
+            try:
+                cur.executemany(
+                    "INSERT OR REPLACE INTO gyro_biases VALUES (?, ?, ?, ?)",
+                    [(device, json.dumps(bias), json.dumps(sigma), now) for device, bias, sigma in rows],
+                )
+                cur.execute("COMMIT")
+            except BaseException:
+                cur.execute("ROLLBACK")
+                raise
+
+    def load_biases(self) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
+        """device → (bias FRD rad/s, 1-σ rad/s, saved at unix s)."""
+        with self._lock:
+            rows = self._db.execute("SELECT device, bias_frd_rad_s, sigma_frd_rad_s, updated_unix_s FROM gyro_biases").fetchall()
+        return {d: (np.array(json.loads(b), dtype=np.float64), np.array(json.loads(s), dtype=np.float64), float(u)) for d, b, s, u in rows}
 
 
 def _row_to_stored(row: tuple) -> StoredCalibration | None:  # type: ignore[type-arg]

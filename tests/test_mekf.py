@@ -83,6 +83,46 @@ def test_a_disturbed_field_never_tilts_roll_and_pitch() -> None:
     assert np.all(runs["bad"][1] <= runs["none"][1] + 0.05)
 
 
+def test_a_remembered_gyro_bias_shortens_the_heading_transient() -> None:
+    """A hand-held phone whose raw gyro reads 4 °/s of bias about z (as the Nexus 5 of the tyrex
+    recording does): a cold start turns the heading by it until the magnetometer has taught the
+    bias; a start from a remembered bias that is 0.3 °/s off on every axis (within the run-to-run
+    repeatability it is widened by) keeps the first 5 s' heading error at a fraction of that."""
+    phone = SimulatedPhone(gyro_bias_rad_s=np.radians([0.5, -0.3, 4.0]))
+    rec = simulate(phone, 10.0, "wave", seed=4)
+    mag = to_frd(rec.mag_uT - phone.hard_iron_uT, rec.frame)
+    first = int(5 * phone.rate_hz)
+    rms = {}
+    for label in ("cold", "warm"):
+        f = Mekf(_hinted(phone))
+        if label == "warm":
+            f.start_from_bias(to_frd(phone.gyro_bias_rad_s, rec.frame) + math.radians(0.3), np.zeros(3))
+            assert np.allclose(np.degrees(np.sqrt(np.diag(f.state.p)[3:])), 0.5)  # widened by the repeatability
+        out = f.process(rec.t_s, to_frd(rec.acc_m_s2, rec.frame), to_frd(rec.gyr_rad_s, rec.frame), mag)
+        yaw_err = np.degrees(np.abs(np.angle(np.exp(1j * (out.rpy_rad[:first, 2] - rec.truth_rpy_rad[:first, 2])))))
+        rms[label] = float(np.sqrt(np.mean(yaw_err**2)))
+    assert rms["cold"] > 2.5, rms  # the transient is real (3.6° when written)
+    assert rms["warm"] < 1.2 and rms["warm"] < 0.35 * rms["cold"], rms  # 0.75° when written
+
+
+def test_a_restart_begins_from_the_bias_the_device_learned() -> None:
+    """A device that learned its gyro bias at rest restarts (seq 0): its first AttitudeBatch
+    already carries that bias, with the 1-σ of a remembered one; a fresh device starts from 0."""
+    rec = simulate(S5, 6.0, "static", seed=25)
+    dev = Device("d", DeviceDefaults(filter="mekf"))
+    for i, start in enumerate(range(0, len(rec.t_s), 10)):
+        sl = slice(start, start + 10)
+        dev.process(RawBatch(v=1, seq=i, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], frame=rec.frame))
+    known = dev.remember_bias()
+    assert known is not None and np.all(np.degrees(known[1]) < 0.25)
+    later = simulate(S5, 0.1, "static", seed=26, t0_s=100.0)
+    first = dev.process(RawBatch(v=1, seq=0, t=later.t_s, acc=later.acc_m_s2, gyr=later.gyr_rad_s, frame=later.frame))
+    assert np.degrees(np.abs(np.array(first["gyro_bias"]) - S5.gyro_bias_rad_s)).max() < 0.05, first["gyro_bias"]
+    assert np.all(np.degrees(first["gyro_bias_sigma"]) > 0.45)  # remembered, not re-learned: widened
+    fresh = Device("e", DeviceDefaults(filter="mekf")).process(RawBatch(v=1, seq=0, t=later.t_s, acc=later.acc_m_s2, gyr=later.gyr_rad_s, frame=later.frame))
+    assert np.allclose(fresh["gyro_bias"], 0.0, atol=math.radians(0.05))
+
+
 BROAD = DATA / "broad"
 # Total RMSE (°), share of errors within 2σ (%) and mean NEES (ideal 3) reached when this test
 # was written (benchmarks/accuracy.py). The RMSE must stay below 1.1 × these; the consistency

@@ -257,6 +257,44 @@ def test_history_rollback_and_refusal_survive_kill_9(tmp_path: Path) -> None:
         svc.stop()
 
 
+def test_a_learned_gyro_bias_survives_kill_9_and_starts_the_next_run(tmp_path: Path) -> None:
+    """A device that learned its gyro bias keeps it across an abrupt restart of the aligner (saved
+    every ``--gyro-bias-save-s``): its first AttitudeBatch afterwards carries the bias, widened to
+    the run-to-run repeatability; a device the store does not know starts from zero; a remembered
+    bias alone does not make a device known."""
+    svc = ServiceProcess(tmp_path, extra=["--gyro-bias-save-s", "0.3"]).start()
+    session = zenoh.open(client_config(svc.endpoint))
+    phone = simulated_phone(3, 100.0)
+    assert np.degrees(np.abs(phone.gyro_bias_rad_s)).max() > 0.5  # a bias a cold start cannot have learned in 0.1 s
+    try:
+        _ready(session)
+        _stream(session, "steady", simulate(phone, 6.0, "static", seed=31))
+        state = wait_for(lambda: (st := get_replies(session, "imu/steady/state")[0][2]).get("samples") == 600 and st, 10, what="600 samples")
+        assert np.degrees(np.abs(np.array(state["gyro_bias"]) - phone.gyro_bias_rad_s)).max() < 0.05 and np.degrees(max(state["gyro_bias_sigma"])) < 0.25
+        time.sleep(1.0)  # past at least one save
+        svc.kill9()
+        session.close()
+        svc2 = ServiceProcess(tmp_path, store=svc.store).start()
+        session = zenoh.open(client_config(svc2.endpoint))
+        _ready(session)
+        assert {k for k, ok, _ in get_replies(session, "imu/*/state") if ok} == set()
+        att = Collector(session, "imu/*/attitude")
+        later = simulate(phone, 0.1, "static", seed=32, t0_s=50.0)
+        for name in ("steady", "stranger"):
+            _stream(session, name, later)
+        wait_for(lambda: att.rows("imu/steady/attitude") == 10 and att.rows("imu/stranger/attitude") == 10, 10, what="both first batches")
+        first = att.messages["imu/steady/attitude"][0]
+        assert np.degrees(np.abs(np.array(first["gyro_bias"]) - phone.gyro_bias_rad_s)).max() < 0.05, first["gyro_bias"]
+        assert 0.45 < np.degrees(min(first["gyro_bias_sigma"])) and np.degrees(max(first["gyro_bias_sigma"])) < 0.6
+        stranger = att.messages["imu/stranger/attitude"][0]
+        assert np.degrees(np.abs(stranger["gyro_bias"])).max() < 0.05 and np.degrees(min(stranger["gyro_bias_sigma"])) > 0.6
+        att.close()
+        svc2.stop()
+    finally:
+        session.close()
+        svc.stop()
+
+
 def test_overload_drops_oldest_whole_batches_counts_them_and_recovers(tmp_path: Path) -> None:
     """A queue of 4 batches flooded with 4096-sample batches: the oldest queued batches are dropped
     whole (every published AttitudeBatch has all 4096 rows), counted in the status, reported as

@@ -37,3 +37,23 @@ def test_revisions_history_and_reset_survive_reopening(tmp_path: Path) -> None:
     with sqlite3.connect(path) as db:
         assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
         assert db.execute("SELECT COUNT(*) FROM calibrations").fetchone()[0] == 5
+
+
+def test_remembered_gyro_biases_are_replaced_per_device_and_survive_reopening(tmp_path: Path) -> None:
+    """One row per device: a later save replaces it; what was saved is there after reopening,
+    beside the calibrations."""
+    path = tmp_path / "c.sqlite3"
+    store = CalibrationStore(path)
+    store.save_biases([("a", [0.01, -0.02, 0.03], [1e-3, 1e-3, 2e-3]), ("b", [0.0, 0.0, 0.07], [3e-3, 3e-3, 3e-3])])
+    store.save_biases([("a", [0.011, -0.021, 0.031], [5e-4, 5e-4, 5e-4])])
+    store.save_biases([])
+    assert store.store("a", _cal(1.0), "command")[1] == 1
+    store.close()
+    again = CalibrationStore(path)
+    biases = again.load_biases()
+    assert set(biases) == {"a", "b"}
+    bias_a, sigma_a, saved = biases["a"]
+    assert np.allclose(bias_a, [0.011, -0.021, 0.031]) and np.allclose(sigma_a, 5e-4) and saved > 1e9
+    assert np.allclose(biases["b"][0], [0.0, 0.0, 0.07])
+    assert again.load_latest()["a"][1] == 1
+    again.close()

@@ -384,6 +384,9 @@ class Device:
         self.auto_misfit_since: float | None = None
         self.auto_flushed = False
         self.pending_auto: MagCalibration | None = None
+        # the last gyro bias known well for this device (FRD, rad/s: bias, 1-σ), from this run or
+        # the store: every start of a ``mekf`` filter begins from it (``Mekf.start_from_bias``)
+        self.remembered_bias: tuple[FloatArray, FloatArray] | None = None
         thr = defaults.thresholds
         self._thr = np.radians([thr.roll_pitch_sigma_deg, thr.yaw_sigma_deg, thr.gyro_bias_sigma_deg_s, thr.pitch_guard_deg])
         self._wire_head: bytes | None = None
@@ -391,7 +394,25 @@ class Device:
         self._apply_reference()
         self._restart_alignment()
 
+    def remember_bias(self) -> tuple[FloatArray, FloatArray] | None:
+        """Keep the filter's gyro bias for the device's next start when it is known well
+        (``Mekf.known_bias``); returns what is remembered now (the earlier one otherwise)."""
+        if isinstance(self.filter, Mekf):
+            known = self.filter.known_bias()
+            if known is not None:
+                self.remembered_bias = known
+        return self.remembered_bias
+
+    def set_remembered_bias(self, bias_frd_rad_s: FloatArray, sigma_frd_rad_s: FloatArray) -> None:
+        """A bias from the store: the next start begins from it, and so does the current one
+        while it has seen no sample."""
+        self.remembered_bias = (np.asarray(bias_frd_rad_s, dtype=np.float64), np.asarray(sigma_frd_rad_s, dtype=np.float64))
+        if self.first_t is None and isinstance(self.filter, Mekf) and not self.filter.state.initialised:
+            self.filter.start_from_bias(*self.remembered_bias)
+
     def _restart_alignment(self) -> None:
+        if isinstance(self.filter, Mekf) and self.remembered_bias is not None and not self.filter.state.initialised:
+            self.filter.start_from_bias(*self.remembered_bias)
         self.first_t: float | None = None
         self._align = np.array([math.nan, 0.0])  # batch_kernel ALIGN_*: aligned_at, degraded latch
         # the last batch's summary and last row (written by the kernels; what a state query reports
@@ -417,6 +438,7 @@ class Device:
         if info.auto_calibration is not None:
             self.auto = info.auto_calibration
         if changed:
+            self.remember_bias()
             self.filter_name = name
             self.filter = make_filter(name, self.defaults, info)
             self._apply_reference()
@@ -546,6 +568,7 @@ class Device:
         arrays (``wire_kernel.close_batch``): (rows, bytes buffer, byte count)."""
         restart = self.check_order(seq, float(t[0]))
         if restart:
+            self.remember_bias()
             self.filter.reset(keep_drift=False)
             self._restart_alignment()
         m = FRD_FROM_FRAME[frame or self.frame]

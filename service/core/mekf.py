@@ -94,6 +94,11 @@ class MekfParams(SensorParams):
         the gyro's scale error (fraction) and the horizon over which it adds coherently (s),
         the angle random walk per radian turned (rad/√rad), the magnetometer's slowly varying
         heading error (rad).
+        bias_known_rad_s: a bias estimate whose 1-σ is below this on every axis is worth
+            remembering for the device's next start (``known_bias``), rad/s.
+        bias_repeatability_rad_s: how far a MEMS gyro's bias moves between one run and the next
+            (turn-on repeatability, temperature; consumer parts 0.1-1 °/s): the 1-σ added to a
+            remembered bias when a start begins from it (``start_from_bias``), rad/s.
     """
 
     gyr_scale_error: float = 0.02
@@ -114,6 +119,8 @@ class MekfParams(SensorParams):
     budget_scale_horizon_s: float = 0.25
     budget_rotation_walk: float = 0.003
     budget_mag_heading_rad: float = math.radians(0.8)
+    bias_known_rad_s: float = math.radians(0.25)
+    bias_repeatability_rad_s: float = math.radians(0.5)
 
 
 @dataclass
@@ -172,6 +179,33 @@ class Mekf(BatchEstimator):
         for i in (kernel.MAG_REF_NORM, kernel.MAG_REF_DIP, kernel.MAG_REF_N):
             fresh.sc[i] = s.sc[i]
         self.state = fresh
+
+    def known_bias(self) -> tuple[FloatArray, FloatArray] | None:
+        """(bias, 1-σ), rad/s, FRD, when the estimate is good enough to start the device's next
+        run from (every axis' σ of the published budget below ``bias_known_rad_s``)."""
+        s = self.state
+        if not s.initialised:
+            return None
+        sigma = np.sqrt(np.maximum(np.diag(s.pb)[3:], 0.0))
+        if not np.all(sigma < self.params.bias_known_rad_s):
+            return None
+        return s.bias.copy(), sigma
+
+    def start_from_bias(self, bias_frd_rad_s: FloatArray, sigma_frd_rad_s: FloatArray) -> None:
+        """Begin the next start (before its first sample) from a remembered gyro bias: the
+        bias, and its variance widened by the run-to-run repeatability. A cold start assumes
+        zero ± ``bias_prior_rad_s`` instead; a gyro whose bias is several °/s (raw phone gyros)
+        then turns its heading by that much per second until the magnetometer has taught the
+        filter otherwise, which takes seconds (Android's own fusion starts from the bias it
+        stored in an earlier run, too)."""
+        s = self.state
+        if s.initialised:
+            raise RuntimeError("start_from_bias applies before the first sample of a start")
+        var = np.asarray(sigma_frd_rad_s, dtype=np.float64) ** 2 + self.params.bias_repeatability_rad_s**2
+        s.bias[:] = bias_frd_rad_s
+        s.p[3:, 3:] = np.diag(var)
+        s.pb[3:, 3:] = np.diag(var)
+        s.sc[kernel.KEEP_BIAS] = 1.0
 
     def _param_array(self) -> FloatArray:
         return np.array([float(getattr(self.params, name)) for name in kernel.PARAMS])
