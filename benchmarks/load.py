@@ -124,7 +124,9 @@ class Result:
     rss_mb: float
     kb_per_device: float
     dropped: int
-    recovery_s: float = float("nan")
+    recovery_s: float = float("nan")  # from the overload's end to the tick after the last late batch
+    caught_up_s: float = float("nan")  # from the overload's end to the first tick answered on time
+    late_after: int = 0  # late or lost batches after catching up
 
 
 def _payloads(devices: int, batch: int, rate_hz: float, duration_s: float) -> tuple[list[list[bytes]], int]:
@@ -256,10 +258,18 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
         print(f"warning: the {server} did not exit within 20 s of SIGTERM; killed", file=sys.stderr, flush=True)
         proc.kill()
         proc.wait(10)
-    recovery_s = float("nan")
+    recovery_s = caught_up_s = float("nan")
+    late_after = 0
     if calm_devices:
         late = (calm_recv <= 0) | (calm_recv - calm_sent > 0.010)  # lost, or answered after 10 ms
-        late_k = np.flatnonzero(late.any(axis=0))
+        late_tick = late.any(axis=0)
+        # the queue is FIFO: the first tick whose batches all came back within 10 ms had no
+        # backlog ahead of it (caught up); a later late batch is a pause, not backlog
+        on_time = np.flatnonzero(~late_tick)
+        if on_time.size:
+            caught_up_s = float(calm_sent[:, on_time[0]].min() - flood_end)
+            late_after = int(np.count_nonzero(late[:, on_time[0] :]))
+        late_k = np.flatnonzero(late_tick)
         first_ok = int(late_k[-1]) + 1 if late_k.size else 0
         if first_ok < calm_n:
             recovery_s = float(calm_sent[:, first_ok].min() - flood_end)
@@ -284,6 +294,8 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
         kb_per_device=(rss - rss_empty) / devices,
         dropped=dropped,
         recovery_s=recovery_s,
+        caught_up_s=caught_up_s,
+        late_after=late_after,
     )
 
 
@@ -332,7 +344,9 @@ def overload(args: argparse.Namespace, extra: list[str]) -> None:
     print(HEADER)
     r = run_load("aligner", 1000, 1, 200.0, 3.0, [*extra, "--queue-batches", "2000"], calm=(10, 3.0))
     print(_row(r), flush=True)
-    print(f"then 10 devices × 200 Hz × batch 1 (under capacity) for 3 s: every batch answered within 10 ms again {r.recovery_s:.2f} s after the overload ended")
+    print("then 10 devices × 200 Hz × batch 1 (under capacity) for 3 s:")
+    print(f"  backlog gone (the first tick whose batches all came back within 10 ms) {r.caught_up_s:.2f} s after the overload ended")
+    print(f"  every later batch within 10 ms from {r.recovery_s:.2f} s after it ({r.late_after} of {10 * round(3.0 * 200)} batches after catching up later than 10 ms or lost)")
 
 
 if __name__ == "__main__":

@@ -48,6 +48,7 @@ _POLL_BUSY_S, _BUSY_FOR_S = 2e-4, 0.1  # the poll's ceiling for 0.1 s after a ru
 _RUN_BATCHES = 32  # batches handled between two looks at the raw channel, the clock and the store
 _TX_DATA_BATCHES = 16  # zenoh's transmit queue for data, in 64 KB batches (embedded config; its maximum)
 _SIGNAL_POLL_S = 0.2  # how often the main thread looks for a signal while it waits
+_DIAG_PER_PASS = 8  # drop diagnostics sent per pass of the worker's loop
 _PUT_GROUP = 8  # AttitudeBatches published together (at most this many batches of delay)
 _ENC = zenoh.Encoding(ENCODING)
 
@@ -123,7 +124,8 @@ class AlignerService:
         self._rate_window: collections.deque[list[float]] = collections.deque()  # [start, samples] per 0.1 s
         self._routes: dict[str, tuple[Device, Any]] = {}  # raw key → device and its attitude publisher
         self._wire_buffer = np.empty(WIRE_BUFFER_BYTES, dtype=np.uint8)  # the worker's encoder scratch
-        self._dropped: dict[str, int] = {}
+        self._dropped: dict[str, int] = {}  # raw key → batches dropped since the last collection
+        self._drop_reports: dict[str, int] = {}  # raw key → dropped batches to report
         self._dropped_reported = time.monotonic()
         self._stored_biases: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # for devices not seen yet
         self._bias_saved_at: dict[str, int] = {}  # device → its batch count when its bias was last saved
@@ -419,6 +421,8 @@ class AlignerService:
             if not stopping and self._raw_sub is not None:
                 self._pull_raw()
             if self._dropped and time.monotonic() - self._dropped_reported >= 1.0:
+                self._collect_dropped()
+            if self._drop_reports:
                 self._report_dropped()
             if time.monotonic() >= self._bias_due:
                 self._bias_due = time.monotonic() + self.settings.gyro_bias_save_s
@@ -473,10 +477,21 @@ class AlignerService:
                 log.warning("an AttitudeBatch could not be published: its publisher is gone")
         outgoing.clear()
 
-    def _report_dropped(self) -> None:
-        dropped, self._dropped = self._dropped, {}
+    def _collect_dropped(self) -> None:
+        """Once a second: the drops counted since, per device, join the reports to be sent."""
+        for key, count in self._dropped.items():
+            self._drop_reports[key] = self._drop_reports.get(key, 0) + count
+        self._dropped = {}
         self._dropped_reported = time.monotonic()
-        for key, count in dropped.items():
+
+    def _report_dropped(self) -> None:
+        """A few devices' drop diagnostics per pass of the loop: after an overload of a thousand
+        devices, their thousand diagnostics sent at once would stall the batches that come next
+        by tens of milliseconds (a backlog of its own)."""
+        reports = self._drop_reports
+        for _ in range(min(_DIAG_PER_PASS, len(reports))):
+            key = next(iter(reports))
+            count = reports.pop(key)
             self._diagnose(self._device_of(key), ProtocolError("overloaded", f"the aligner's queue was full; {count} of this device's oldest queued batches were dropped whole", dropped=count))
 
     def _refresh_calib(self, name: str) -> None:
