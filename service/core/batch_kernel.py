@@ -94,6 +94,8 @@ class BatchEstimator:
     identity frame and no calibration, shaped as a BatchOutput. Subclasses provide
     ``run_device`` and keep ``at_rest`` and ``mag_disturbed`` current."""
 
+    __slots__ = ()  # the estimators have slots: one per device, no attribute dict each
+
     @property
     def at_rest(self) -> bool:
         """At rest at the end of the last batch."""

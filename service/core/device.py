@@ -337,12 +337,15 @@ def make_filter(name: str, defaults: DeviceDefaults | None = None, info: DeviceI
     d = defaults or DeviceDefaults()
     params: PaperFilterParams | MekfParams
     if name == "paper":
-        params = replace(d.filter_params)
+        params = d.filter_params
     elif name == "mekf":
-        params = replace(d.mekf_params)
+        params = d.mekf_params
     else:
         raise ProtocolError("bad_request", f"filter {name!r} is not offered; choose one of {list(FILTERS)}", field="filter")
-    if info is not None:
+    # without hints every device shares the defaults' settings (nothing writes to them); hints
+    # get a copy of their own
+    if info is not None and (info.acc_noise_m_s2 is not None or info.gyr_noise_rad_s is not None or info.mag_noise_uT is not None):
+        params = replace(params)
         if info.acc_noise_m_s2 is not None:
             params.acc_noise_m_s2 = info.acc_noise_m_s2
         if info.gyr_noise_rad_s is not None:
@@ -356,6 +359,15 @@ def make_filter(name: str, defaults: DeviceDefaults | None = None, info: DeviceI
 
 class Device:
     """Everything the aligner keeps for one device."""
+
+    # slots: a thousand devices without a thousand attribute dicts (1.6 KB each)
+    __slots__ = (
+        "_align", "_cal", "_flag_bits", "_last_row", "_summary", "_thr", "_wire_head", "_wire_tails",
+        "auto", "auto_buffer", "auto_centre", "auto_flushed", "auto_last_t", "auto_live_residual", "auto_misfit_since", "auto_new",
+        "batches", "calibration", "collect", "collect_n", "defaults", "filter", "filter_name", "first_t",
+        "frame", "gaps", "info", "last_seq", "last_t", "name", "pending_auto", "rejected",
+        "remembered_bias", "revision", "samples", "status", "streamed",
+    )  # fmt: skip
 
     def __init__(self, name: str, defaults: DeviceDefaults) -> None:
         self.name = name

@@ -70,6 +70,7 @@ from service.core.params import SensorParams
 FloatArray = NDArray[np.float64]
 GRAVITY_M_S2 = 9.80665
 _NAN_ROWS: dict[int, FloatArray] = {}
+_PARAM_ARRAYS: dict[tuple[float, ...], FloatArray] = {}
 
 
 @dataclass
@@ -123,7 +124,7 @@ class MekfParams(SensorParams):
     bias_repeatability_rad_s: float = math.radians(0.5)
 
 
-@dataclass
+@dataclass(slots=True)
 class MekfState:
     """Snapshot of the filter: nominal state, covariance and the detectors' memories.
 
@@ -160,6 +161,7 @@ class Mekf(BatchEstimator):
     """
 
     name = "mekf"
+    __slots__ = ("_par", "mag_ref_norm_uT", "params", "state")
 
     def __init__(self, params: MekfParams | None = None, mag_ref_norm_uT: float | None = None) -> None:
         self.params = params or MekfParams()
@@ -208,7 +210,15 @@ class Mekf(BatchEstimator):
         s.sc[kernel.KEEP_BIAS] = 1.0
 
     def _param_array(self) -> FloatArray:
-        return np.array([float(getattr(self.params, name)) for name in kernel.PARAMS])
+        """The settings as the kernel takes them; filters with equal settings share one array
+        (the kernel only reads it)."""
+        values = tuple(float(getattr(self.params, name)) for name in kernel.PARAMS)
+        par = _PARAM_ARRAYS.get(values)
+        if par is None:
+            par = np.array(values)
+            if len(_PARAM_ARRAYS) < 256:
+                _PARAM_ARRAYS[values] = par
+        return par
 
     @property
     def at_rest(self) -> bool:

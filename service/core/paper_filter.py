@@ -76,7 +76,7 @@ class PaperFilterParams(SensorParams):
     accel_disturbance_m_s2: float = 1.0
 
 
-@dataclass
+@dataclass(slots=True)
 class PaperFilterState:
     """Snapshot of the three 2-state filters: the vector ``x`` laid out as ``paper_kernel``
     documents it, and the magnetic references ``ref`` (field strength µT, dip rad; NaN: not
@@ -118,6 +118,8 @@ class PaperFilter(BatchEstimator):
     """The paper's filter over whole batches; see the module docstring for the equations."""
 
     name = "paper"
+
+    __slots__ = ("_mag_disturbed", "_mpar", "_par", "_status", "params", "state")
 
     def __init__(self, params: PaperFilterParams | None = None) -> None:
         self.params = params or PaperFilterParams()
