@@ -154,6 +154,25 @@ def test_broad_regression(trial: str) -> None:
     assert 0.7 * nees <= result["nees"] <= 1.5 * nees, result
 
 
+TYREX = DATA / "tyrex" / "Thibaud_Nexus5_NoDist_Texting"
+
+
+@pytest.mark.skipif(not TYREX.exists(), reason="../shared/data is not beside the project")
+def test_tyrex_texting_regression_cold_and_from_a_remembered_bias() -> None:
+    """The tyrex texting trial scored as benchmarks/accuracy.py does (raw gyro, one phone → marker
+    rotation fitted on the first 10 s): the total RMSE stays below 1.1 × what we reached, from a
+    cold start (10.23° when written) and from the gyro bias Android started from (5.85°, below
+    Android's own fusion at 6.77°)."""
+    from benchmarks.accuracy import load_trials, run_ours, score
+    from clients.recordings import android_gyro_bias_rad_s
+
+    (t,) = [x for x in load_trials(Path(DATA), quick=True) if x.name == "tyrex_texting"]
+    cold = score(t, *run_ours("mekf", t.log)[:2])
+    warm = score(t, *run_ours("mekf", t.log, android_gyro_bias_rad_s(TYREX)[0])[:2])
+    assert cold["total"] < 1.1 * 10.23, cold
+    assert warm["total"] < 1.1 * 5.85 and warm["total"] < 6.77, warm
+
+
 @pytest.mark.skipif(not BROAD.exists(), reason="../shared/data is not beside the project")
 def test_broad_32_magnet_is_flagged_and_handling_lowers_the_heading_error() -> None:
     """BROAD trial 32 (a magnet 1 cm from the sensor) through a device with automatic calibration
