@@ -105,6 +105,24 @@ def test_a_remembered_gyro_bias_shortens_the_heading_transient() -> None:
     assert rms["warm"] < 1.2 and rms["warm"] < 0.35 * rms["cold"], rms  # 0.75° when written
 
 
+def test_a_remembered_bias_the_still_gyro_contradicts_is_forgotten() -> None:
+    """A start from a remembered bias 3 °/s off on two axes (another gyro under the same name): the
+    first time the device holds still, the gyro's mean contradicts it and the bias variance reopens
+    to the cold prior, so rest teaches the bias afresh; without that check the error stayed above
+    12° for the whole 20 s (measured when written)."""
+    rec = simulate(S5, 20.0, "static", seed=27)
+    wrong = to_frd(S5.gyro_bias_rad_s, rec.frame) + math.radians(3.0) * np.array([1.0, 0.0, 1.0])
+    f = Mekf(_hinted(S5))
+    f.start_from_bias(wrong, np.zeros(3))
+    mag = to_frd(rec.mag_uT - S5.hard_iron_uT, rec.frame)
+    out = f.process(rec.t_s, to_frd(rec.acc_m_s2, rec.frame), to_frd(rec.gyr_rad_s, rec.frame), mag)
+    err = np.degrees(np.abs(np.angle(np.exp(1j * (out.rpy_rad - rec.truth_rpy_rad)))))
+    after = int(5 * S5.rate_hz)
+    assert err[after:].max() < 1.0, err[after:].max(axis=0)
+    assert np.degrees(np.abs(out.bias_rad_s[-1] - to_frd(S5.gyro_bias_rad_s, rec.frame))).max() < 0.05
+    assert out.at_rest
+
+
 def test_a_restart_begins_from_the_bias_the_device_learned() -> None:
     """A device that learned its gyro bias at rest restarts (seq 0): its first AttitudeBatch
     already carries that bias, with the 1-σ of a remembered one; a fresh device starts from 0."""

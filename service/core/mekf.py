@@ -208,6 +208,7 @@ class Mekf(BatchEstimator):
         s.p[3:, 3:] = np.diag(var)
         s.pb[3:, 3:] = np.diag(var)
         s.sc[kernel.KEEP_BIAS] = 1.0
+        s.sc[kernel.WARM] = 1.0  # checked the first time the device holds still (mekf_kernel)
 
     def _param_array(self) -> FloatArray:
         """The settings as the kernel takes them; filters with equal settings share one array

@@ -29,7 +29,8 @@ GRAVITY_M_S2 = 9.80665
 # scalar slots of the state
 INITIALISED, YAW_KNOWN, KEEP_BIAS, LAST_T, ACC_VAR, REST_SINCE, AT_REST, MAG_DISTURBED = range(8)
 MAG_REF_NORM, MAG_REF_DIP, MAG_REF_N, MAG_CAND_NORM, MAG_CAND_DIP, MAG_CAND_SINCE, MAG_LAST_T, FIXED_REF = range(8, 16)
-N_SCALARS = 16
+WARM, STILL_SINCE = 16, 17  # started from a remembered bias, not yet checked; still since
+N_SCALARS = 18
 
 PARAMS = (
     "acc_noise_m_s2",
@@ -88,7 +89,7 @@ PARAMS = (
 def new_scalars() -> np.ndarray:
     """A fresh scalar block: nothing initialised, no times, no references."""
     sc = np.zeros(N_SCALARS)
-    for i in (LAST_T, REST_SINCE, MAG_CAND_SINCE, MAG_LAST_T):
+    for i in (LAST_T, REST_SINCE, MAG_CAND_SINCE, MAG_LAST_T, STILL_SINCE):
         sc[i] = math.nan
     return sc
 
@@ -399,7 +400,7 @@ def _reset(sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np.ndarray, pb: n
     refs = sc[MAG_REF_NORM], sc[MAG_REF_DIP], sc[MAG_REF_N], sc[FIXED_REF]
     for i in range(len(sc)):
         sc[i] = 0.0
-    sc[LAST_T] = sc[REST_SINCE] = sc[MAG_CAND_SINCE] = sc[MAG_LAST_T] = math.nan
+    sc[LAST_T] = sc[REST_SINCE] = sc[MAG_CAND_SINCE] = sc[MAG_LAST_T] = sc[STILL_SINCE] = math.nan
     sc[MAG_REF_NORM], sc[MAG_REF_DIP], sc[MAG_REF_N], sc[FIXED_REF] = refs
     q[:] = 0.0
     q[0] = 1.0
@@ -553,11 +554,29 @@ def run_batch(
             for i in range(3):
                 gyr_lp[i] += alpha * (w_raw[i] - gyr_lp[i])
                 acc_lp[i] += alpha * (f[i] - acc_lp[i])
+            still = True  # gyro and accelerometer steady, whatever the bias
             for i in range(3):
                 if abs(w_raw[i] - gyr_lp[i]) >= par[P_RESTGYR] or abs(f[i] - acc_lp[i]) >= par[P_RESTACC]:
+                    still = False
                     steady = False
                 if abs(gyr_lp[i] - bias[i]) >= par[P_RESTRATE] + 3.0 * bias_sigma:
                     steady = False
+            if sc[WARM] > 0:
+                # a start from a remembered bias is checked the first time the device holds still:
+                # a steady gyro whose mean the bias does not explain (the gyro changed more than
+                # its repeatability, or it is another gyro under the same name) reopens the bias
+                # variance to the cold prior, so rest and the field teach it afresh
+                if not still:
+                    sc[STILL_SINCE] = math.nan
+                elif math.isnan(sc[STILL_SINCE]):
+                    sc[STILL_SINCE] = tk
+                elif tk - sc[STILL_SINCE] >= par[P_RESTMIN]:
+                    if not steady:
+                        v = par[P_BPRIOR] ** 2
+                        for i in range(3):
+                            p[3 + i, 3 + i] = max(p[3 + i, 3 + i], v)  # P + a diagonal ≥ 0: still a covariance
+                            pb[3 + i, 3 + i] = max(pb[3 + i, 3 + i], v)
+                    sc[WARM] = 0.0
             if not steady:
                 sc[REST_SINCE] = math.nan
             elif math.isnan(sc[REST_SINCE]):
