@@ -11,10 +11,13 @@ Threads:
 - one worker thread owns every ``Device``: it drains commands (state queries among them)
   first, then runs of up to 32 batches: the core, the store, and the run's AttitudeBatches
   published back to back. Single writer, no locks around filter state.
+- a short-lived writer thread saves the well-known gyro biases the worker collected, every
+  ``gyro_bias_save_s`` (one transaction; at stop the worker's last ones are saved in place).
 
 Overload policy: the batch queue holds at most ``queue_batches`` batches; when full, the
 oldest queued batch is dropped whole (never half a batch), counted in ``batches_dropped``
-and reported to its device as an ``overloaded`` diagnostic.
+and reported to its device as an ``overloaded`` diagnostic, a few devices per pass of the
+worker's loop (a thousand at once would stall the batches after them).
 """
 
 from __future__ import annotations
