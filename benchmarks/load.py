@@ -26,7 +26,6 @@ import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -204,20 +203,13 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
     recv_at = np.zeros((devices, per_device))
     calm_sent = np.zeros((calm_devices, max(calm_n, 0)))
     calm_recv = np.zeros((calm_devices, max(calm_n, 0)))
-    rows = [0]
-    lock = threading.Lock()
+    # the callback only notes the time and keeps the bytes: zenoh runs the callbacks one after
+    # another, so decoding here would delay the receipt of every message behind it (by up to
+    # 100 decodes for the last device of a tick); they are decoded after the run
+    received: list[tuple[float, str, bytes]] = []
 
     def on_att(sample: zenoh.Sample) -> None:
-        now = time.perf_counter()
-        key = str(sample.key_expr)
-        d = int(key.split("/")[1][3:])
-        msg = msgpack.unpackb(sample.payload.to_bytes())
-        if msg["seq"] < per_device:
-            recv_at[d, msg["seq"]] = now
-        else:
-            calm_recv[d, msg["seq"] - per_device] = now
-        with lock:
-            rows[0] += len(msg["t"])
+        received.append((time.perf_counter(), str(sample.key_expr), sample.payload.to_bytes()))
 
     sub = sub_s.declare_subscriber("imu/*/attitude", on_att)
     pubs = [pub_s.declare_publisher(f"imu/dev{d}/raw", congestion_control=zenoh.CongestionControl.BLOCK) for d in range(devices)]
@@ -232,12 +224,11 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
         _paced_puts(pubs[:calm_devices], calm_payloads, per_device, calm_n, period, calm_sent)
     # wait for the tail, at most 10 s after the last put
     last = time.perf_counter()
+    expected = devices * per_device + calm_devices * max(calm_n, 0)
     while time.perf_counter() - last < 10.0:
-        got = int(np.count_nonzero(recv_at))
-        if got == devices * per_device:
+        if len(received) >= expected:
             break
         time.sleep(0.05)
-    elapsed = max(float(np.max(recv_at)) - t0, send_s)
     cpu1 = _proc_cpu_s(proc.pid)
     rss = _proc_rss_kb(proc.pid)
     dropped = 0
@@ -246,6 +237,16 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
             if r.ok is not None:
                 dropped = int(msgpack.unpackb(r.ok.payload.to_bytes())["batches_dropped"])
     sub.undeclare()
+    rows = 0
+    for now, key, payload in list(received):
+        d = int(key.split("/")[1][3:])
+        msg = msgpack.unpackb(payload)
+        if msg["seq"] < per_device:
+            recv_at[d, msg["seq"]] = now
+        else:
+            calm_recv[d, msg["seq"] - per_device] = now
+        rows += len(msg["t"])
+    elapsed = max(float(np.max(recv_at)) - t0, send_s)
     for p in pubs:
         p.undeclare()
     pub_s.close()
@@ -283,7 +284,7 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
         rate_hz=rate_hz,
         offered_sps=devices * rate_hz,
         sent_sps=samples / send_s,
-        rows_sps=rows[0] / elapsed,
+        rows_sps=rows / elapsed,
         loss=1.0 - float(ok.mean()),
         lost=int(ok.size - np.count_nonzero(ok)),
         p50_ms=float(np.percentile(lat, 50)) if lat.size else float("nan"),
