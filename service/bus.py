@@ -29,6 +29,7 @@ import logging
 import sys
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -54,6 +55,14 @@ _SIGNAL_POLL_S = 0.2  # how often the main thread looks for a signal while it wa
 _DIAG_PER_PASS = 8  # drop diagnostics sent per pass of the worker's loop
 _PUT_GROUP = 8  # AttitudeBatches published together (at most this many batches of delay)
 _ENC = zenoh.Encoding(ENCODING)
+
+
+def _kernels_cached() -> bool:
+    """Whether numba's cache holds the hot path's kernel (it may still be stale)."""
+    from service.core import mekf_kernel
+
+    cache = Path(mekf_kernel.__file__).parent / "__pycache__"
+    return any(cache.glob("mekf_kernel.run_wire-*.nbi"))
 
 
 def _warm_up_kernels() -> None:
@@ -200,6 +209,8 @@ class AlignerService:
             self._session = zenoh.open(cfg)
         sess = self._session
         # compile (first run on a machine) or load (later) the mekf kernel off the hot path
+        if not _kernels_cached():
+            log.info("first run on this machine: compiling the numerical kernels (about 35 s on 2 cores); batches wait in the queue meanwhile")
         threading.Thread(target=self._warm_up, name="kernel-warm-up", daemon=True).start()
         # the channel must not fill while the worker is inside one batch: a full channel would
         # push back on the publishers instead of letting the queue drop its oldest batches
@@ -226,7 +237,11 @@ class AlignerService:
 
     @staticmethod
     def _warm_up() -> None:
+        t0 = time.monotonic()
         _warm_up_kernels()
+        took = time.monotonic() - t0
+        if took > 2.0:  # compiled, not loaded: say why the first batches waited
+            log.info("numerical kernels compiled in %.0f s (the first run on this machine; later runs load them from numba's cache in under a second)", took)
         # numba and zenoh leave a few hundred thousand long-lived objects: moved out of the
         # cyclic collector's view, so its full passes (tens of ms each) stop pausing the worker;
         # per-batch garbage is acyclic and freed by reference counting anyway
