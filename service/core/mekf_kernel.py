@@ -742,7 +742,9 @@ def run_wire(
     n = t.shape[0]
     if out.shape[0] < out_size(n):
         return no_batch(FALLBACK, seq)
-    frame_m = FRD_FROM_CODE[fc if fc >= 0 else frame]
+    # a copy: a global array is read-only in numba, and a read-only frame would compile a
+    # second run_device (and what it calls) beside the one the full path uses
+    frame_m = FRD_FROM_CODE[fc if fc >= 0 else frame].copy()
     rows = np.zeros((n, N_ROW))
     run_device(par, sc, q, bias, p, pb, acc_lp_n, gyr_lp, acc_lp, frame_m, cal, calibrated, t, acc, gyr, mag, rows)
     status, size = close_batch(rows, t, thr, calibrated, False, frame_m, align, summary, last, out)

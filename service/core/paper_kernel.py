@@ -341,7 +341,9 @@ def run_wire(
     n = t.shape[0]
     if out.shape[0] < out_size(n):
         return no_batch(FALLBACK, seq)
-    frame_m = FRD_FROM_CODE[fc if fc >= 0 else frame]
+    # a copy: a global array is read-only in numba, and a read-only frame would compile a
+    # second run_device (and what it calls) beside the one the full path uses
+    frame_m = FRD_FROM_CODE[fc if fc >= 0 else frame].copy()
     rows = np.zeros((n, N_ROW))
     run_device(par, mpar, st, ref, frame_m, cal, calibrated, t, acc, gyr, mag if has_mag else acc, has_mag, rows, status)
     st_code, size = close_batch(rows, t, thr, calibrated, True, frame_m, align, summary, last, out)
