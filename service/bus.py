@@ -438,12 +438,13 @@ class AlignerService:
             stopping = self._stop.is_set()
             if not stopping and self._raw_sub is not None:
                 self._pull_raw()
-            if self._dropped and time.monotonic() - self._dropped_reported >= 1.0:
+            now = time.monotonic()
+            if self._dropped and now - self._dropped_reported >= 1.0:
                 self._collect_dropped()
             if self._drop_reports:
                 self._report_dropped()
-            if time.monotonic() >= self._bias_due:
-                self._bias_due = time.monotonic() + self.settings.gyro_bias_save_s
+            if now >= self._bias_due:
+                self._bias_due = now + self.settings.gyro_bias_save_s
                 self._save_biases(wait=False)
             if self._calib_dirty and not self._batches:
                 for name in list(self._calib_dirty):

@@ -419,12 +419,15 @@ class Device:
         """A bias from the store: the next start begins from it, and so does the current one
         while it has seen no sample."""
         self.remembered_bias = (np.asarray(bias_frd_rad_s, dtype=np.float64), np.asarray(sigma_frd_rad_s, dtype=np.float64))
-        if self.first_t is None and isinstance(self.filter, Mekf) and not self.filter.state.initialised:
+        self._start_from_remembered()
+
+    def _start_from_remembered(self) -> None:
+        """A ``mekf`` filter that has seen no sample yet begins from the remembered bias."""
+        if isinstance(self.filter, Mekf) and self.remembered_bias is not None and not self.filter.state.initialised:
             self.filter.start_from_bias(*self.remembered_bias)
 
     def _restart_alignment(self) -> None:
-        if isinstance(self.filter, Mekf) and self.remembered_bias is not None and not self.filter.state.initialised:
-            self.filter.start_from_bias(*self.remembered_bias)
+        self._start_from_remembered()
         self.first_t: float | None = None
         self._align = np.array([math.nan, 0.0])  # batch_kernel ALIGN_*: aligned_at, degraded latch
         # the last batch's summary and last row (written by the kernels; what a state query reports

@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 
 from service.core.batch_kernel import N_ROW, ROW_ACCD, ROW_BIAS, ROW_BSIG, ROW_COV, ROW_INIT, ROW_MAGU, ROW_Q, ROW_RESTART, ROW_RPY, to_frd
-from service.core.wire_kernel import FALLBACK, FRD_FROM_CODE, OK, close_batch, no_batch, open_batch, out_size
+from service.core.wire_kernel import OK, close_batch, no_batch, open_batch
 
 GRAVITY_M_S2 = 9.80665
 
@@ -736,15 +736,10 @@ def run_wire(
     The AttitudeBatch's float arrays go into ``out``. Returns (code, seq, status, byte count,
     first t, last t, samples); any code but OK has changed nothing (``wire_kernel.no_batch``;
     ``FALLBACK`` also when ``out`` is too small)."""
-    code, seq, fc, t, acc, gyr, mag, _ = open_batch(buf, has_last, last_seq, last_t)
+    code, seq, frame_m, t, acc, gyr, mag, _ = open_batch(buf, has_last, last_seq, last_t, frame, out)
     if code != OK:
         return no_batch(code, seq)
     n = t.shape[0]
-    if out.shape[0] < out_size(n):
-        return no_batch(FALLBACK, seq)
-    # a copy: a global array is read-only in numba, and a read-only frame would compile a
-    # second run_device (and what it calls) beside the one the full path uses
-    frame_m = FRD_FROM_CODE[fc if fc >= 0 else frame].copy()
     rows = np.zeros((n, N_ROW))
     run_device(par, sc, q, bias, p, pb, acc_lp_n, gyr_lp, acc_lp, frame_m, cal, calibrated, t, acc, gyr, mag, rows)
     status, size = close_batch(rows, t, thr, calibrated, False, frame_m, align, summary, last, out)

@@ -20,7 +20,7 @@ import numpy as np
 from numba import njit
 
 from service.core.batch_kernel import N_ROW, ROW_ACCD, ROW_BIAS, ROW_BSIG, ROW_COV, ROW_INIT, ROW_MAGU, ROW_Q, ROW_RESTART, ROW_RPY, to_frd
-from service.core.wire_kernel import FALLBACK, FRD_FROM_CODE, OK, close_batch, no_batch, open_batch, out_size
+from service.core.wire_kernel import OK, close_batch, no_batch, open_batch
 
 ANGLE, DRIFT, P00, P01, P11, SUM, SUMSQ = 0, 3, 6, 9, 12, 15, 18
 TILT_INIT, YAW_INIT, INIT_DONE, INIT_START, INIT_N, LAST_T = 21, 22, 23, 24, 25, 26
@@ -335,15 +335,10 @@ def run_wire(
 ) -> tuple[int, int, int, int, float, float, int]:
     """RawBatch bytes to the AttitudeBatch's float arrays in one call, as
     ``mekf_kernel.run_wire`` (``status`` as ``run_device``'s)."""
-    code, seq, fc, t, acc, gyr, mag, has_mag = open_batch(buf, has_last, last_seq, last_t)
+    code, seq, frame_m, t, acc, gyr, mag, has_mag = open_batch(buf, has_last, last_seq, last_t, frame, out)
     if code != OK:
         return no_batch(code, seq)
     n = t.shape[0]
-    if out.shape[0] < out_size(n):
-        return no_batch(FALLBACK, seq)
-    # a copy: a global array is read-only in numba, and a read-only frame would compile a
-    # second run_device (and what it calls) beside the one the full path uses
-    frame_m = FRD_FROM_CODE[fc if fc >= 0 else frame].copy()
     rows = np.zeros((n, N_ROW))
     run_device(par, mpar, st, ref, frame_m, cal, calibrated, t, acc, gyr, mag if has_mag else acc, has_mag, rows, status)
     st_code, size = close_batch(rows, t, thr, calibrated, True, frame_m, align, summary, last, out)

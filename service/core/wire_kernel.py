@@ -318,20 +318,27 @@ def encode_rows(t: np.ndarray, rows: np.ndarray, summary: np.ndarray, cols: np.n
 
 
 @njit(cache=True)
-def open_batch(buf: np.ndarray, has_last: bool, last_seq: int, last_t: float) -> tuple[int, int, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
-    """``decode_raw``, then the order against the device's last batch: ``RESTART`` (seq 0 after
-    a stream) and ``OUT_OF_ORDER`` (a first time not after the last one) are left to the
-    caller's full path, as is ``FALLBACK``; nothing has changed then. Without a magnetometer
-    the ``mag`` rows are NaN (no sample)."""
-    code, seq, frame, t, acc, gyr, mag, has_mag = decode_raw(buf)
+def open_batch(buf: np.ndarray, has_last: bool, last_seq: int, last_t: float, frame: int, out: np.ndarray) -> tuple[int, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+    """The start of every ``run_wire``: ``decode_raw``, then the order against the device's last
+    batch: ``RESTART`` (seq 0 after a stream) and ``OUT_OF_ORDER`` (a first time not after the
+    last one) are left to the caller's full path, as are ``FALLBACK`` and a batch whose
+    AttitudeBatch would not fit ``out``; nothing has changed then. Returns (code, seq, FRD from
+    the batch's frame (else ``frame``, the device's), t, acc, gyr, mag, has_mag); without a
+    magnetometer the ``mag`` rows are NaN (no sample)."""
+    code, seq, fc, t, acc, gyr, mag, has_mag = decode_raw(buf)
     if code == OK and has_last:
         if seq == 0:
             code = RESTART
         elif not t[0] > last_t:
             code = OUT_OF_ORDER
+    if code == OK and out.shape[0] < out_size(t.shape[0]):
+        code = FALLBACK
     if code == OK and not has_mag:
         mag[:, :] = math.nan
-    return code, seq, frame, t, acc, gyr, mag, has_mag
+    # a copy: a global array is read-only in numba, and a read-only frame would compile a
+    # second run_device (and what it calls) beside the one the full path uses
+    frame_m = FRD_FROM_CODE[fc if fc >= 0 else frame].copy()
+    return code, seq, frame_m, t, acc, gyr, mag, has_mag
 
 
 @njit(cache=True)
