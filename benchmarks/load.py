@@ -10,7 +10,10 @@ share a clock), all on tcp/127.0.0.1. The generator publishes pre-encoded RawBat
 real time with congestion control BLOCK; the receiver subscribes to ``imu/*/attitude``.
 
 Reported per run: offered and sustained samples/s in, attitude rows/s out, loss (by ``seq``: share and count of batches never answered),
-latency put → AttitudeBatch receipt (p50, p99, max), the server's CPU seconds per 1,000
+latency put → AttitudeBatch receipt (p50, p99, max; over the run after its first ``--warmup``
+seconds, whose own worst latency is printed in the last column: every device starts in the same
+5 ms and is new to both sessions, a transient of a few tens of milliseconds that a building's
+phones, coming and going at random, never produce together), the server's CPU seconds per 1,000
 samples (from /proc), its resident memory and the growth per device. The same load is run
 against a pass-through (a process that only decodes each RawBatch and re-puts it) so that
 each figure has the bus's own ceiling beside it, measured in the same run.
@@ -126,6 +129,7 @@ class Result:
     recovery_s: float = float("nan")  # from the overload's end to the tick after the last late batch
     caught_up_s: float = float("nan")  # from the overload's end to the first tick answered on time
     late_after: int = 0  # late or lost batches after catching up
+    warmup_max_ms: float = float("nan")  # the worst latency of the warm-up (not in p50/p99/max)
 
 
 def _payloads(devices: int, batch: int, rate_hz: float, duration_s: float) -> tuple[list[list[bytes]], int]:
@@ -157,10 +161,11 @@ def _paced_puts(pubs: list[Any], payloads: list[list[bytes]], first: int, count:
             pub.put(payloads[d][first + k])
 
 
-def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: float, extra: list[str] | None = None, calm: tuple[int, float] | None = None) -> Result:
+def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: float, extra: list[str] | None = None, calm: tuple[int, float] | None = None, warmup_s: float = 0.5) -> Result:
     """One run against ``server`` ("aligner" or "passthrough"). With ``calm`` = (devices, s),
     the load then falls to that many devices for that long, and ``recovery_s`` says how soon
-    after the fall every batch was answered within 10 ms again (the backlog gone)."""
+    after the fall every batch was answered within 10 ms again (the backlog gone). Latency
+    percentiles leave out the batches put in the first ``warmup_s`` (loss counts them)."""
 
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -171,14 +176,14 @@ def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: 
     else:
         proc = subprocess.Popen([sys.executable, __file__, "--passthrough", endpoint], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
     try:
-        return _measure(proc, server, endpoint, devices, batch, rate_hz, duration_s, calm)
+        return _measure(proc, server, endpoint, devices, batch, rate_hz, duration_s, calm, warmup_s)
     finally:
         if proc.poll() is None:  # a run that failed leaves no server behind
             proc.kill()
             proc.wait(10)
 
 
-def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices: int, batch: int, rate_hz: float, duration_s: float, calm: tuple[int, float] | None) -> Result:
+def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices: int, batch: int, rate_hz: float, duration_s: float, calm: tuple[int, float] | None, warmup_s: float) -> Result:
     import zenoh
 
     payloads, per_device = _payloads(devices, batch, rate_hz, duration_s)
@@ -275,7 +280,9 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
         if first_ok < calm_n:
             recovery_s = float(calm_sent[:, first_ok].min() - flood_end)
     ok = recv_at > 0
-    lat = (recv_at - sent_at)[ok] * 1e3
+    warm = min(int(np.ceil(warmup_s * rate_hz / batch)), per_device - 1)  # the warm-up's rounds
+    lat = (recv_at - sent_at)[:, warm:][ok[:, warm:]] * 1e3
+    warm_lat = (recv_at - sent_at)[:, :warm][ok[:, :warm]] * 1e3
     samples = devices * per_device * batch
     return Result(
         server=server,
@@ -297,19 +304,20 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
         recovery_s=recovery_s,
         caught_up_s=caught_up_s,
         late_after=late_after,
+        warmup_max_ms=float(warm_lat.max()) if warm_lat.size else float("nan"),
     )
 
 
 def _row(r: Result) -> str:
     return (
         f"{r.server:11s} {r.devices:5d} {r.batch:5d} {r.offered_sps:10.0f} {r.sent_sps:10.0f} {r.rows_sps:10.0f} {100 * r.loss:7.3f} {r.lost:6d} "
-        f"{r.p50_ms:8.2f} {r.p99_ms:8.2f} {r.max_ms:8.1f} {r.cpu_us_per_sample:9.2f} {r.rss_mb:7.1f} {r.kb_per_device:8.1f} {r.dropped:7d}"
+        f"{r.p50_ms:8.2f} {r.p99_ms:8.2f} {r.max_ms:8.1f} {r.cpu_us_per_sample:9.2f} {r.rss_mb:7.1f} {r.kb_per_device:8.1f} {r.dropped:7d} {r.warmup_max_ms:9.1f}"
     )
 
 
 HEADER = (
     f"{'server':11s} {'dev':>5s} {'batch':>5s} {'offered/s':>10s} {'sent/s':>10s} {'rows/s':>10s} {'loss%':>7s} {'lost':>6s} "
-    f"{'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'cpu µs/s':>9s} {'RSS MB':>7s} {'KB/dev':>8s} {'dropped':>7s}"
+    f"{'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'cpu µs/s':>9s} {'RSS MB':>7s} {'KB/dev':>8s} {'dropped':>7s} {'warm max':>9s}"
 )
 
 
@@ -320,7 +328,8 @@ def main() -> None:
     parser.add_argument("--batch", type=int, nargs="*", default=[1, 10, 50])
     parser.add_argument("--rate", type=float, default=200.0, help="per-device sample rate, Hz (default 200)")
     parser.add_argument("--duration", type=float, default=5.0, help="seconds of load per run (default 5)")
-    parser.add_argument("--filter", default="paper", choices=["paper", "mekf"])
+    parser.add_argument("--filter", default="mekf", choices=["paper", "mekf"], help="the aligner's default estimator (default mekf, the service's default)")
+    parser.add_argument("--warmup", type=float, default=0.5, help="seconds at the start of each run left out of the latency percentiles; their worst latency is the last column (default 0.5)")
     parser.add_argument("--overload", action="store_true", help="run the overload/recovery scenario instead of the sweep")
     args = parser.parse_args()
     if args.passthrough:
@@ -331,12 +340,13 @@ def main() -> None:
     if args.overload:
         overload(args, extra)
         return
-    print(f"rate {args.rate:.0f} Hz per device, {args.duration:.0f} s per run, filter {args.filter}; cpu µs/s = server CPU µs per sample")
+    print(f"rate {args.rate:.0f} Hz per device, {args.duration:.0f} s per run, filter {args.filter}; cpu µs/s = server CPU µs per sample;")
+    print(f"latency p50/p99/max after the first {args.warmup:.2f} s of each run; warm max = the worst latency in those first {args.warmup:.2f} s")
     print(HEADER)
     for devices in args.devices:
         for batch in args.batch:
             for server in ("passthrough", "aligner"):
-                print(_row(run_load(server, devices, batch, args.rate, args.duration, extra)), flush=True)
+                print(_row(run_load(server, devices, batch, args.rate, args.duration, extra, warmup_s=args.warmup)), flush=True)
 
 
 def overload(args: argparse.Namespace, extra: list[str]) -> None:
