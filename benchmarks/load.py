@@ -22,6 +22,7 @@ each figure has the bus's own ceiling beside it, measured in the same run.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import multiprocessing as mp
 import os
@@ -76,6 +77,7 @@ def passthrough_main(endpoint: str) -> None:
         pub.put(msgpack.packb({"v": 1, "seq": msg["seq"], "t": msg["t"]}))
 
     sub = session.declare_subscriber("imu/*/raw", on_raw)
+    gc.freeze()  # the same care as the aligner's (``AlignerService._warm_up``): no full passes over startup objects
     sys.stdout.write("started\n")
     sys.stdout.flush()
     sys.stdin.read()  # until the parent closes our stdin
@@ -217,6 +219,11 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
         received.append((time.perf_counter(), str(sample.key_expr), sample.payload.to_bytes()))
 
     sub = sub_s.declare_subscriber("imu/*/attitude", on_att)
+    # the receipts are 100,000s of tuples: the cyclic collector's full passes over them took up
+    # to 19 ms here, during which this process neither puts nor notes receipts (seen as server
+    # latency); nothing here makes cycles, so it stays off until the run's figures are taken
+    gc.collect()
+    gc.disable()
     pubs = [pub_s.declare_publisher(f"imu/dev{d}/raw", congestion_control=zenoh.CongestionControl.BLOCK) for d in range(devices)]
     time.sleep(0.5)
     cpu0 = _proc_cpu_s(proc.pid)
@@ -235,6 +242,7 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
             break
         time.sleep(0.05)
     cpu1 = _proc_cpu_s(proc.pid)
+    gc.enable()
     rss = _proc_rss_kb(proc.pid)
     dropped = 0
     if server == "aligner":
