@@ -11,11 +11,12 @@ real time with congestion control BLOCK; the receiver subscribes to ``imu/*/atti
 
 Reported per run: offered and sustained samples/s in, attitude rows/s out, loss (by ``seq``: share and count of batches never answered),
 latency put → AttitudeBatch receipt (p50, p99, max; over the run after its first ``--warmup``
-seconds, whose own worst latency is printed in the last column: every device starts in the same
+seconds, whose own worst latency is the ``warm max`` column: every device starts in the same
 5 ms and is new to both sessions, a transient of a few tens of milliseconds that a building's
 phones, coming and going at random, never produce together), the server's CPU seconds per 1,000
-samples (from /proc), its resident memory and the growth per device. The same load is run
-against a pass-through (a process that only decodes each RawBatch and re-puts it) so that
+samples (from /proc), its resident memory and the growth per device, and the hypervisor's
+steal during the run (this VM pauses whole for tens of milliseconds now and then, idle or
+not). The same load is run against a pass-through (a process that only decodes each RawBatch and re-puts it) so that
 each figure has the bus's own ceiling beside it, measured in the same run.
 """
 
@@ -85,6 +86,14 @@ def passthrough_main(endpoint: str) -> None:
     session.close()
 
 
+def _steal_s() -> float:
+    """CPU time the hypervisor took from this VM so far, all CPUs (``/proc/stat``'s steal). On
+    this machine an idle C loop sleeping 0.2 ms at a time saw single pauses of 29 and 88 ms in
+    120 s, with 0.18 s of steal counted: a run it falls in is not a figure of the software."""
+    fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+    return int(fields[8]) / CLK_TCK if len(fields) > 8 else 0.0
+
+
 def _proc_cpu_s(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / CLK_TCK
@@ -128,6 +137,7 @@ class Result:
     rss_mb: float
     kb_per_device: float
     dropped: int
+    steal_ms: float = 0.0  # the hypervisor's steal during the run (all CPUs; 10-ms ticks)
     recovery_s: float = float("nan")  # from the overload's end to the tick after the last late batch
     caught_up_s: float = float("nan")  # from the overload's end to the first tick answered on time
     late_after: int = 0  # late or lost batches after catching up
@@ -227,6 +237,7 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
     pubs = [pub_s.declare_publisher(f"imu/dev{d}/raw", congestion_control=zenoh.CongestionControl.BLOCK) for d in range(devices)]
     time.sleep(0.5)
     cpu0 = _proc_cpu_s(proc.pid)
+    steal0 = _steal_s()
     period = batch / rate_hz
     t0 = time.perf_counter()
     _paced_puts(pubs, payloads, 0, per_device, period, sent_at)
@@ -242,6 +253,7 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
             break
         time.sleep(0.05)
     cpu1 = _proc_cpu_s(proc.pid)
+    steal1 = _steal_s()
     gc.enable()
     rss = _proc_rss_kb(proc.pid)
     dropped = 0
@@ -309,6 +321,7 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
         rss_mb=rss / 1024.0,
         kb_per_device=(rss - rss_empty) / devices,
         dropped=dropped,
+        steal_ms=(steal1 - steal0) * 1e3,
         recovery_s=recovery_s,
         caught_up_s=caught_up_s,
         late_after=late_after,
@@ -319,13 +332,13 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
 def _row(r: Result) -> str:
     return (
         f"{r.server:11s} {r.devices:5d} {r.batch:5d} {r.offered_sps:10.0f} {r.sent_sps:10.0f} {r.rows_sps:10.0f} {100 * r.loss:7.3f} {r.lost:6d} "
-        f"{r.p50_ms:8.2f} {r.p99_ms:8.2f} {r.max_ms:8.1f} {r.cpu_us_per_sample:9.2f} {r.rss_mb:7.1f} {r.kb_per_device:8.1f} {r.dropped:7d} {r.warmup_max_ms:9.1f}"
+        f"{r.p50_ms:8.2f} {r.p99_ms:8.2f} {r.max_ms:8.1f} {r.cpu_us_per_sample:9.2f} {r.rss_mb:7.1f} {r.kb_per_device:8.1f} {r.dropped:7d} {r.warmup_max_ms:9.1f} {r.steal_ms:8.0f}"
     )
 
 
 HEADER = (
     f"{'server':11s} {'dev':>5s} {'batch':>5s} {'offered/s':>10s} {'sent/s':>10s} {'rows/s':>10s} {'loss%':>7s} {'lost':>6s} "
-    f"{'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'cpu µs/s':>9s} {'RSS MB':>7s} {'KB/dev':>8s} {'dropped':>7s} {'warm max':>9s}"
+    f"{'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'cpu µs/s':>9s} {'RSS MB':>7s} {'KB/dev':>8s} {'dropped':>7s} {'warm max':>9s} {'steal ms':>8s}"
 )
 
 
@@ -349,7 +362,8 @@ def main() -> None:
         overload(args, extra)
         return
     print(f"rate {args.rate:.0f} Hz per device, {args.duration:.0f} s per run, filter {args.filter}; cpu µs/s = server CPU µs per sample;")
-    print(f"latency p50/p99/max after the first {args.warmup:.2f} s of each run; warm max = the worst latency in those first {args.warmup:.2f} s")
+    print(f"latency p50/p99/max after the first {args.warmup:.2f} s of each run; warm max = the worst latency in those first {args.warmup:.2f} s;")
+    print("steal ms = CPU time the hypervisor took from this VM during the run (all CPUs): a run with steal had a machine-wide pause")
     print(HEADER)
     for devices in args.devices:
         for batch in args.batch:
