@@ -14,9 +14,10 @@ latency put → AttitudeBatch receipt (p50, p99, max; over the run after its fir
 seconds, whose own worst latency is the ``warm max`` column: every device starts in the same
 5 ms and is new to both sessions, a transient of a few tens of milliseconds that a building's
 phones, coming and going at random, never produce together), the server's CPU seconds per 1,000
-samples (from /proc), its resident memory and the growth per device, and the hypervisor's
-steal during the run (this VM pauses whole for tens of milliseconds now and then, idle or
-not). The same load is run against a pass-through (a process that only decodes each RawBatch and re-puts it) so that
+samples (from /proc), its resident memory and the growth per device, and the longest pause a
+bystander saw (a fourth process that only sleeps 1 ms at a time: this VM pauses whole for tens
+of milliseconds now and then, idle or not, and a run such a pause falls in is not a figure of
+the software). The same load is run against a pass-through (a process that only decodes each RawBatch and re-puts it) so that
 each figure has the bus's own ceiling beside it, measured in the same run.
 """
 
@@ -86,12 +87,21 @@ def passthrough_main(endpoint: str) -> None:
     session.close()
 
 
-def _steal_s() -> float:
-    """CPU time the hypervisor took from this VM so far, all CPUs (``/proc/stat``'s steal). On
-    this machine an idle C loop sleeping 0.2 ms at a time saw single pauses of 29 and 88 ms in
-    120 s, with 0.18 s of steal counted: a run it falls in is not a figure of the software."""
-    fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
-    return int(fields[8]) / CLK_TCK if len(fields) > 8 else 0.0
+# the bystander: sleeps 1 ms at a time until its stdin closes, then prints its longest extra
+# wake-up delay in ms. Under this benchmark's own load the scheduler delays it by up to ~8 ms
+# (2 cores, more runnable threads); an idle C loop here saw single pauses of 29 and 88 ms in
+# 120 s with nothing else running: the host's, counted only coarsely in /proc/stat's steal
+_BYSTANDER = """
+import sys, threading, time
+done = threading.Event()
+threading.Thread(target=lambda: (sys.stdin.read(), done.set()), daemon=True).start()
+worst, last = 0.0, time.perf_counter()
+while not done.is_set():
+    time.sleep(0.001)
+    now = time.perf_counter()
+    worst, last = max(worst, now - last - 0.001), now
+print(worst * 1e3)
+"""
 
 
 def _proc_cpu_s(pid: int) -> float:
@@ -137,7 +147,7 @@ class Result:
     rss_mb: float
     kb_per_device: float
     dropped: int
-    steal_ms: float = 0.0  # the hypervisor's steal during the run (all CPUs; 10-ms ticks)
+    pause_ms: float = float("nan")  # the bystander's longest extra wake-up delay during the run
     recovery_s: float = float("nan")  # from the overload's end to the tick after the last late batch
     caught_up_s: float = float("nan")  # from the overload's end to the first tick answered on time
     late_after: int = 0  # late or lost batches after catching up
@@ -235,9 +245,9 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
     gc.collect()
     gc.disable()
     pubs = [pub_s.declare_publisher(f"imu/dev{d}/raw", congestion_control=zenoh.CongestionControl.BLOCK) for d in range(devices)]
+    bystander = subprocess.Popen([sys.executable, "-c", _BYSTANDER], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     time.sleep(0.5)
     cpu0 = _proc_cpu_s(proc.pid)
-    steal0 = _steal_s()
     period = batch / rate_hz
     t0 = time.perf_counter()
     _paced_puts(pubs, payloads, 0, per_device, period, sent_at)
@@ -253,7 +263,7 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
             break
         time.sleep(0.05)
     cpu1 = _proc_cpu_s(proc.pid)
-    steal1 = _steal_s()
+    pause_ms = float(bystander.communicate(timeout=10)[0])
     gc.enable()
     rss = _proc_rss_kb(proc.pid)
     dropped = 0
@@ -321,7 +331,7 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
         rss_mb=rss / 1024.0,
         kb_per_device=(rss - rss_empty) / devices,
         dropped=dropped,
-        steal_ms=(steal1 - steal0) * 1e3,
+        pause_ms=pause_ms,
         recovery_s=recovery_s,
         caught_up_s=caught_up_s,
         late_after=late_after,
@@ -332,13 +342,13 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
 def _row(r: Result) -> str:
     return (
         f"{r.server:11s} {r.devices:5d} {r.batch:5d} {r.offered_sps:10.0f} {r.sent_sps:10.0f} {r.rows_sps:10.0f} {100 * r.loss:7.3f} {r.lost:6d} "
-        f"{r.p50_ms:8.2f} {r.p99_ms:8.2f} {r.max_ms:8.1f} {r.cpu_us_per_sample:9.2f} {r.rss_mb:7.1f} {r.kb_per_device:8.1f} {r.dropped:7d} {r.warmup_max_ms:9.1f} {r.steal_ms:8.0f}"
+        f"{r.p50_ms:8.2f} {r.p99_ms:8.2f} {r.max_ms:8.1f} {r.cpu_us_per_sample:9.2f} {r.rss_mb:7.1f} {r.kb_per_device:8.1f} {r.dropped:7d} {r.warmup_max_ms:9.1f} {r.pause_ms:8.1f}"
     )
 
 
 HEADER = (
     f"{'server':11s} {'dev':>5s} {'batch':>5s} {'offered/s':>10s} {'sent/s':>10s} {'rows/s':>10s} {'loss%':>7s} {'lost':>6s} "
-    f"{'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'cpu µs/s':>9s} {'RSS MB':>7s} {'KB/dev':>8s} {'dropped':>7s} {'warm max':>9s} {'steal ms':>8s}"
+    f"{'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'cpu µs/s':>9s} {'RSS MB':>7s} {'KB/dev':>8s} {'dropped':>7s} {'warm max':>9s} {'pause ms':>8s}"
 )
 
 
@@ -363,7 +373,7 @@ def main() -> None:
         return
     print(f"rate {args.rate:.0f} Hz per device, {args.duration:.0f} s per run, filter {args.filter}; cpu µs/s = server CPU µs per sample;")
     print(f"latency p50/p99/max after the first {args.warmup:.2f} s of each run; warm max = the worst latency in those first {args.warmup:.2f} s;")
-    print("steal ms = CPU time the hypervisor took from this VM during the run (all CPUs): a run with steal had a machine-wide pause")
+    print("pause ms = the longest extra wake-up delay of a bystander process sleeping 1 ms at a time (this load delays it by up to ~8 ms; tens of ms is the host)")
     print(HEADER)
     for devices in args.devices:
         for batch in args.batch:
