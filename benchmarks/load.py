@@ -15,7 +15,7 @@ seconds, whose own worst latency is the ``warm max`` column: every device starts
 5 ms and is new to both sessions, a transient of a few tens of milliseconds that a building's
 phones, coming and going at random, never produce together), the server's CPU seconds per 1,000
 samples (from /proc), its resident memory and the growth per device, and the longest pause a
-bystander saw (a fourth process that only sleeps 1 ms at a time: this VM pauses whole for tens
+bystander saw (a fourth process that only sleeps 5 ms at a time: this VM pauses whole for tens
 of milliseconds now and then, idle or not, and a run such a pause falls in is not a figure of
 the software). The same load is run against a pass-through (a process that only decodes each RawBatch and re-puts it) so that
 each figure has the bus's own ceiling beside it, measured in the same run.
@@ -87,8 +87,9 @@ def passthrough_main(endpoint: str) -> None:
     session.close()
 
 
-# the bystander: sleeps 1 ms at a time until its stdin closes, then prints its longest extra
-# wake-up delay in ms. Under this benchmark's own load the scheduler delays it by up to ~8 ms
+# the bystander: sleeps 5 ms at a time until its stdin closes, then prints its longest extra
+# wake-up delay in ms (at 1 ms it added about 0.3 ms to the aligner's p99 here). Under this
+# benchmark's own load the scheduler delays it by up to ~8 ms
 # (2 cores, more runnable threads); an idle C loop here saw single pauses of 29 and 88 ms in
 # 120 s with nothing else running: the host's, counted only coarsely in /proc/stat's steal
 _BYSTANDER = """
@@ -97,9 +98,9 @@ done = threading.Event()
 threading.Thread(target=lambda: (sys.stdin.read(), done.set()), daemon=True).start()
 worst, last = 0.0, time.perf_counter()
 while not done.is_set():
-    time.sleep(0.001)
+    time.sleep(0.005)
     now = time.perf_counter()
-    worst, last = max(worst, now - last - 0.001), now
+    worst, last = max(worst, now - last - 0.005), now
 print(worst * 1e3)
 """
 
@@ -373,7 +374,7 @@ def main() -> None:
         return
     print(f"rate {args.rate:.0f} Hz per device, {args.duration:.0f} s per run, filter {args.filter}; cpu µs/s = server CPU µs per sample;")
     print(f"latency p50/p99/max after the first {args.warmup:.2f} s of each run; warm max = the worst latency in those first {args.warmup:.2f} s;")
-    print("pause ms = the longest extra wake-up delay of a bystander process sleeping 1 ms at a time (this load delays it by up to ~8 ms; tens of ms is the host)")
+    print("pause ms = the longest extra wake-up delay of a bystander process sleeping 5 ms at a time (this load delays it by up to ~8 ms; tens of ms is the host)")
     print(HEADER)
     for devices in args.devices:
         for batch in args.batch:
