@@ -284,8 +284,6 @@ class AlignerService:
                 d.undeclare()
             except zenoh.ZError:  # already gone with a closed session
                 pass
-            except RuntimeError:  # the raw subscriber, if its receiver never woke: left to the session
-                log.warning("the raw subscriber could not be undeclared: its receiver is still waiting in recv")
         self._decl.clear()
         self._stop.set()
         with self._cv:
