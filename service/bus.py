@@ -1,11 +1,11 @@
 """The one module that owns the bus: subscribers, queryables, publishers, liveliness.
 
 Threads:
-- raw batches arrive in a zenoh FIFO channel. A receiver thread waits in the channel's
-  ``recv`` (zenoh releases the GIL there), then moves everything the channel holds into the
-  worker's queue at once and wakes the worker: one GIL hand-over per wake, not one per
-  message as a Python callback would take, and no polling (the worker sleeps until there is
-  work; a poll every 0.1-0.2 ms had cost 8 % of a core at 100 devices × 20 Hz batches).
+- raw batches arrive in a zenoh FIFO channel that the worker itself drains: no Python
+  callback thread per message, so the worker never waits for the GIL behind one (each
+  ``put`` releases the GIL; a callback thread would take it every time). When there is no
+  work the worker polls the channel at 0.1-1 ms, and at 0.1-0.2 ms for 0.1 s after a run of
+  several batches (commands wake it at once).
 - zenoh's callback threads only enqueue (info samples, state queries, calibration commands)
   or answer read-only calibration and status queries from snapshots; they never run numerics.
 - one worker thread owns every ``Device``: it drains commands (state queries among them)
@@ -47,9 +47,9 @@ from service.store import CalibrationStore
 from service.zenoh_config import make_config
 
 log = logging.getLogger("imu_aligner")
-_WAKE_DEVICE = "~wake"  # stop()'s session-local wake-up for the receiver: never a valid device name
-_IDLE_WAIT_S = 0.05  # the idle worker's sleep between looks at the clock (drops, gyro biases)
-_RUN_BATCHES = 32  # batches handled between two looks at the commands, the clock and the store
+_POLL_MIN_S, _POLL_MAX_S = 1e-4, 1e-3  # the idle worker's poll of the raw channel
+_POLL_BUSY_S, _BUSY_FOR_S = 2e-4, 0.1  # the poll's ceiling for 0.1 s after a run of several batches
+_RUN_BATCHES = 32  # batches handled between two looks at the raw channel, the clock and the store
 _TX_DATA_BATCHES = 16  # zenoh's transmit queue for data, in 64 KB batches (embedded config; its maximum)
 _SIGNAL_POLL_S = 0.2  # how often the main thread looks for a signal while it waits
 _DIAG_PER_PASS = 8  # drop diagnostics sent per pass of the worker's loop
@@ -117,10 +117,8 @@ class AlignerService:
         self.store = CalibrationStore(settings.store)
         self._own_session = session is None
         self._session = session
-        self._batches: collections.deque[zenoh.Sample] = collections.deque()  # receiver → worker
+        self._batches: collections.deque[zenoh.Sample] = collections.deque()  # the worker's own
         self._raw_sub: Any = None
-        self._receiver: threading.Thread | None = None
-        self._receiving = threading.Event()  # cleared when the receiver must end
         self._channel_batches = 0
         self._commands: collections.deque[tuple[str, Any]] = collections.deque()
         self._cv = threading.Condition()
@@ -226,9 +224,6 @@ class AlignerService:
         self._decl.append(sess.liveliness().declare_token(f"{s.aligner_prefix}/{s.instance}"))
         self._worker = threading.Thread(target=self._run, name="aligner-worker", daemon=True)
         self._worker.start()
-        self._receiving.set()
-        self._receiver = threading.Thread(target=self._receive, name="aligner-receiver", daemon=True)
-        self._receiver.start()
         log.info(
             "imu-aligner %s started: instance=%s mode=%s listen=%s connect=%s store=%s devices_in_store=%d",
             __version__,
@@ -270,15 +265,6 @@ class AlignerService:
         if self._stopped:
             return
         self._stopped = True
-        if self._receiver is not None:
-            # the receiver holds the raw subscriber in ``recv`` and zenoh will not undeclare it
-            # meanwhile ("Already borrowed"): a sample that only this session sees wakes it
-            self._receiving.clear()
-            try:
-                self._session.put(f"{self.settings.imu_prefix}/{_WAKE_DEVICE}/raw", b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)  # type: ignore[union-attr]
-            except zenoh.ZError:  # a closed session: its channel is closed too
-                pass
-            self._receiver.join(timeout=10)
         for d in reversed(self._decl):
             try:
                 d.undeclare()
@@ -326,36 +312,25 @@ class AlignerService:
         self._stop.set()
 
     # ----- zenoh callbacks: enqueue only ---------------------------------------------
-    def _receive(self) -> None:
-        """The receiver thread: wait for a raw batch, then move what the channel holds into the
-        worker's queue and wake the worker. Overload: when the queue is full the oldest queued
-        batch goes, whole; counted here, reported by the worker once a second per device (never
-        one message per drop: that would feed the overload). Ends when ``stop`` wakes the
-        subscriber's recv with a session-local sample."""
-        sub, batches, cap, cv = self._raw_sub, self._batches, self.settings.queue_batches, self._cv
-        while True:
+    def _pull_raw(self) -> None:
+        """Move what the raw channel holds into the worker's queue. Overload: when the queue is
+        full the oldest queued batch goes, whole; counted here, reported by the worker once a
+        second per device (never one message per drop: that would feed the overload)."""
+        sub, batches, cap = self._raw_sub, self._batches, self.settings.queue_batches
+        n = 0
+        while n < self._channel_batches:
             try:
-                sample = sub.recv()  # the GIL is released while it waits
-            except zenoh.ZError:  # the channel closed (the session closed under us)
-                return
-            if not self._receiving.is_set():  # woken by stop()
-                return
-            with cv:
-                n = 0
-                while sample is not None:
-                    if len(batches) >= cap:
-                        key = str(batches.popleft().key_expr)
-                        self.counters["batches_dropped"] += 1
-                        self._dropped[key] = self._dropped.get(key, 0) + 1
-                    batches.append(sample)
-                    n += 1
-                    if n >= self._channel_batches:
-                        break
-                    try:
-                        sample = sub.try_recv()
-                    except zenoh.ZError:
-                        sample = None
-                cv.notify()
+                sample = sub.try_recv()
+            except zenoh.ZError:  # undeclared by stop()
+                break
+            if sample is None:
+                break
+            if len(batches) >= cap:
+                key = str(batches.popleft().key_expr)
+                self.counters["batches_dropped"] += 1
+                self._dropped[key] = self._dropped.get(key, 0) + 1
+            batches.append(sample)
+            n += 1
 
     def _on_info(self, sample: zenoh.Sample) -> None:
         with self._cv:
@@ -454,8 +429,15 @@ class AlignerService:
 
     # ----- worker --------------------------------------------------------------------
     def _run(self) -> None:
+        idle_wait = _POLL_MIN_S
+        # after a run of several batches (they come faster than one per poll) the poll stays short
+        # for a while: the next ones are expected within milliseconds, and a 1-ms poll would add
+        # up to 1 ms to them; a trickle of single batches lets it back off (idle CPU)
+        busy_until = 0.0
         while True:
             stopping = self._stop.is_set()
+            if not stopping and self._raw_sub is not None:
+                self._pull_raw()
             now = time.monotonic()
             if self._dropped and now - self._dropped_reported >= 1.0:
                 self._collect_dropped()
@@ -471,11 +453,12 @@ class AlignerService:
                 if not self._commands and (stopping or not self._batches):
                     if stopping:
                         return
-                    if not self._drop_reports:
-                        # nothing to do: sleep until a batch or a command notifies (or the
-                        # clock's next look: drops to collect, biases to save)
-                        self._cv.wait(_IDLE_WAIT_S)
+                    # nothing to do: poll the raw channel again soon (backing off to 1 ms);
+                    # a command notifies at once
+                    self._cv.wait(idle_wait)
+                    idle_wait = min(2.0 * idle_wait, _POLL_BUSY_S if time.monotonic() < busy_until else _POLL_MAX_S)
                     continue
+                idle_wait = _POLL_MIN_S
                 command = self._commands.popleft() if self._commands else None
             if command is not None:
                 try:
@@ -488,13 +471,12 @@ class AlignerService:
             # a run of batches without the loop's checks; a command waiting ends the run
             batches, commands, stop = self._batches, self._commands, self._stop
             outgoing: list[tuple[Any, bytes]] = []
+            if len(batches) >= 2:
+                busy_until = time.monotonic() + _BUSY_FOR_S
             for _ in range(_RUN_BATCHES):
-                if commands or stop.is_set():
+                if not batches or commands or stop.is_set():
                     break
-                try:
-                    batch = batches.popleft()
-                except IndexError:  # empty (the receiver may drop the oldest at any moment)
-                    break
+                batch = batches.popleft()
                 try:
                     self._handle_batch(str(batch.key_expr), batch.payload.to_bytes(), outgoing)
                 except Exception:
@@ -516,10 +498,9 @@ class AlignerService:
 
     def _collect_dropped(self) -> None:
         """Once a second: the drops counted since, per device, join the reports to be sent."""
-        with self._cv:  # the receiver counts into the dict
-            dropped, self._dropped = self._dropped, {}
-        for key, count in dropped.items():
+        for key, count in self._dropped.items():
             self._drop_reports[key] = self._drop_reports.get(key, 0) + count
+        self._dropped = {}
         self._dropped_reported = time.monotonic()
 
     def _report_dropped(self) -> None:
