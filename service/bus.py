@@ -4,8 +4,10 @@ Threads:
 - raw batches arrive in a zenoh FIFO channel that the worker itself drains: no Python
   callback thread per message, so the worker never waits for the GIL behind one (each
   ``put`` releases the GIL; a callback thread would take it every time). When there is no
-  work the worker polls the channel at 0.1-1 ms, and at 0.1-0.2 ms for 0.1 s after a run of
-  several batches (commands wake it at once).
+  work the worker polls the channel at 0.1-1 ms, at 0.1-0.2 ms for 0.1 s after a run of
+  several batches, and at up to 10 ms once no batch has come for 1 s (commands wake it at
+  once; the first batch after a second of silence may wait up to 10 ms). Idle, the aligner
+  takes 0.7 % of a core here instead of 3.5 % (a 20 ms poll: the same 0.7 %).
 - zenoh's callback threads only enqueue (info samples, state queries, calibration commands)
   or answer read-only calibration and status queries from snapshots; they never run numerics.
 - one worker thread owns every ``Device``: it drains commands (state queries among them)
@@ -49,6 +51,7 @@ from service.zenoh_config import make_config
 log = logging.getLogger("imu_aligner")
 _POLL_MIN_S, _POLL_MAX_S = 1e-4, 1e-3  # the idle worker's poll of the raw channel
 _POLL_BUSY_S, _BUSY_FOR_S = 2e-4, 0.1  # the poll's ceiling for 0.1 s after a run of several batches
+_POLL_QUIET_S, _QUIET_AFTER_S = 0.01, 1.0  # the poll once no batch has come for 1 s (idle CPU)
 _RUN_BATCHES = 32  # batches handled between two looks at the raw channel, the clock and the store
 _TX_DATA_BATCHES = 16  # zenoh's transmit queue for data, in 64 KB batches (embedded config; its maximum)
 _SIGNAL_POLL_S = 0.2  # how often the main thread looks for a signal while it waits
@@ -434,6 +437,7 @@ class AlignerService:
         # for a while: the next ones are expected within milliseconds, and a 1-ms poll would add
         # up to 1 ms to them; a trickle of single batches lets it back off (idle CPU)
         busy_until = 0.0
+        last_batch = 0.0  # when the last run of batches began
         while True:
             stopping = self._stop.is_set()
             if not stopping and self._raw_sub is not None:
@@ -456,7 +460,9 @@ class AlignerService:
                     # nothing to do: poll the raw channel again soon (backing off to 1 ms);
                     # a command notifies at once
                     self._cv.wait(idle_wait)
-                    idle_wait = min(2.0 * idle_wait, _POLL_BUSY_S if time.monotonic() < busy_until else _POLL_MAX_S)
+                    after = time.monotonic()
+                    ceiling = _POLL_BUSY_S if after < busy_until else _POLL_MAX_S if after - last_batch < _QUIET_AFTER_S else _POLL_QUIET_S
+                    idle_wait = min(2.0 * idle_wait, ceiling)
                     continue
                 idle_wait = _POLL_MIN_S
                 command = self._commands.popleft() if self._commands else None
@@ -471,8 +477,9 @@ class AlignerService:
             # a run of batches without the loop's checks; a command waiting ends the run
             batches, commands, stop = self._batches, self._commands, self._stop
             outgoing: list[tuple[Any, bytes]] = []
+            last_batch = now
             if len(batches) >= 2:
-                busy_until = time.monotonic() + _BUSY_FOR_S
+                busy_until = now + _BUSY_FOR_S
             for _ in range(_RUN_BATCHES):
                 if not batches or commands or stop.is_set():
                     break
