@@ -18,6 +18,9 @@ magnetometer corrected by the hard-iron offset Android itself started from (firs
 started from (first drift row of ``gyroscope.txt``), widened by the run-to-run repeatability:
 what the service does for a device whose bias it saved in an earlier run. The gyro stream it
 is fed stays the uncalibrated one; ``mekf`` (cold, zero bias) is the row beside it.
+After the table, for tyrex: the error after the fit's 10 s, per axis, as its mean (what the
+fitted rotation left in: one offset for every later sample, which no per-sample covariance can
+cover) apart from its spread, beside the published σ.
 """
 
 from __future__ import annotations
@@ -201,6 +204,14 @@ def score(trial: Trial, q_est_enu: np.ndarray, cov: np.ndarray | None = None) ->
         result["in2sigma"] = float(np.mean(np.abs(e_rpy[use]) <= 2.0 * sig[use])) * 100.0
         nees = np.einsum("ni,nij,nj->n", e_rpy[use], np.linalg.inv(c[use] + 1e-18 * np.eye(3)), e_rpy[use])
         result["nees"] = float(np.mean(nees))
+        if trial.fit_first_s is not None:
+            # after the fit's window: the error's mean (what the fitted rotation left in, the
+            # same for every later sample) apart from its spread, beside the published σ
+            later = use & ((trial.truth_t - trial.truth_t[0]) > trial.fit_first_s)
+            e_deg, s_deg = np.degrees(e_rpy[later]), np.degrees(sig[later])
+            result["after_mean"] = e_deg.mean(axis=0).tolist()
+            result["after_sd"] = e_deg.std(axis=0).tolist()
+            result["after_sigma"] = np.sqrt(np.mean(s_deg**2, axis=0)).tolist()
     return result
 
 
@@ -243,6 +254,12 @@ def main() -> None:
     if table.get("vqf"):
         ratios = [table["mekf"][t]["total"] / table["vqf"][t]["total"] for t in broad]
         print(f"mekf / vqf per BROAD trial: {' '.join(f'{r:.2f}' for r in ratios)} (max {max(ratios):.2f})")
+    fitted = [(name, trial.name, table[name][trial.name]) for trial in trials for name in (*OURS, WARM) if "after_mean" in table[name].get(trial.name, {})]
+    if fitted:
+        print("after the 10 s the phone-to-marker rotation is fitted on (roll / pitch / yaw, °): the error's mean, its spread (sd), the published σ (rms)")
+    for name, trial_name, r in fitted:
+        fmt = lambda v, f: " / ".join(f"{x:{f}}" for x in v)  # noqa: E731
+        print(f"  {trial_name:16s} {name:10s} mean {fmt(r['after_mean'], '+6.2f')}   sd {fmt(r['after_sd'], '5.2f')}   σ {fmt(r['after_sigma'], '5.2f')}")
     if not args.no_service:
         from benchmarks.service_replay import compare_service_offline
 
