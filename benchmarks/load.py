@@ -4,21 +4,25 @@
     python benchmarks/load.py --devices 100 --batch 1 --rate 200 --duration 5
     python benchmarks/load.py --overload            # overload and recovery
 
-Three processes: the aligner (``imu-aligner serve``, or the pass-through), the load
-generator and the receiver (one process, two zenoh sessions, so that send and receive times
-share a clock), all on tcp/127.0.0.1. The generator publishes pre-encoded RawBatches paced in
-real time with congestion control BLOCK; the receiver subscribes to ``imu/*/attitude``.
+Processes: the aligner (``imu-aligner serve``, or the pass-through), the load generator and
+the receiver (one process, two zenoh sessions, so that send and receive times share a clock),
+and a bystander (below), all on tcp/127.0.0.1. The generator publishes pre-encoded RawBatches
+paced in real time with congestion control BLOCK; the receiver subscribes to
+``imu/*/attitude``.
 
-Reported per run: offered and sustained samples/s in, attitude rows/s out, loss (by ``seq``: share and count of batches never answered),
-latency put → AttitudeBatch receipt (p50, p99, max; over the run after its first ``--warmup``
-seconds, whose own worst latency is the ``warm max`` column: every device starts in the same
-5 ms and is new to both sessions, a transient of a few tens of milliseconds that a building's
-phones, coming and going at random, never produce together), the server's CPU seconds per 1,000
-samples (from /proc), its resident memory and the growth per device, and the longest pause a
-bystander saw (a fourth process that only sleeps 5 ms at a time: this VM pauses whole for tens
-of milliseconds now and then, idle or not, and a run such a pause falls in is not a figure of
-the software). The same load is run against a pass-through (a process that only decodes each RawBatch and re-puts it) so that
-each figure has the bus's own ceiling beside it, measured in the same run.
+Reported per run: offered and sustained samples/s in, attitude rows/s out, loss (by ``seq``:
+share and count of batches never answered), latency put → AttitudeBatch receipt (p50, p99,
+max) over the run after its first ``--warmup`` seconds, the server's CPU seconds per 1,000
+samples (from /proc), its resident memory and the growth per device, and two columns that say
+what the percentiles leave out:
+- ``warm max``: the worst latency of the warm-up. Every device starts in the same 5 ms and is
+  new to both sessions: a transient of tens (100 devices) to hundreds (1,000) of milliseconds
+  that a building's phones, coming and going at random, never produce together.
+- ``pause ms``: the longest pause a bystander saw (a process that only sleeps 5 ms at a time).
+  This VM pauses whole for tens of milliseconds now and then, idle or not; a run such a pause
+  falls in is not a figure of the software.
+The same load is run against a pass-through (a process that only decodes each RawBatch and
+re-puts it) so that each figure has the bus's own ceiling beside it, measured in the same run.
 """
 
 from __future__ import annotations
