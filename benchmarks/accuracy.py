@@ -257,8 +257,8 @@ def main() -> None:
     fitted = [(name, trial.name, table[name][trial.name]) for trial in trials for name in (*OURS, WARM) if "after_mean" in table[name].get(trial.name, {})]
     if fitted:
         print("after the 10 s the phone-to-marker rotation is fitted on (roll / pitch / yaw, °): the error's mean, its spread (sd), the published σ (rms)")
+    fmt = lambda v, f: " / ".join(f"{x:{f}}" for x in v)  # noqa: E731
     for name, trial_name, r in fitted:
-        fmt = lambda v, f: " / ".join(f"{x:{f}}" for x in v)  # noqa: E731
         print(f"  {trial_name:16s} {name:10s} mean {fmt(r['after_mean'], '+6.2f')}   sd {fmt(r['after_sd'], '5.2f')}   σ {fmt(r['after_sigma'], '5.2f')}")
     if not args.no_service:
         from benchmarks.service_replay import compare_service_offline

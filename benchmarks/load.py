@@ -93,9 +93,9 @@ def passthrough_main(endpoint: str) -> None:
 
 # the bystander: sleeps 5 ms at a time until its stdin closes, then prints its longest extra
 # wake-up delay in ms (at 1 ms it added about 0.3 ms to the aligner's p99 here). Under this
-# benchmark's own load the scheduler delays it by up to ~8 ms
-# (2 cores, more runnable threads); an idle C loop here saw single pauses of 29 and 88 ms in
-# 120 s with nothing else running: the host's, counted only coarsely in /proc/stat's steal
+# benchmark's own load the scheduler delays it by up to ~8 ms (2 cores, more runnable threads);
+# an idle C loop here saw single pauses of 29 and 88 ms in 120 s with nothing else running:
+# the host's, counted only coarsely in /proc/stat's steal
 _BYSTANDER = """
 import sys, threading, time
 done = threading.Event()
@@ -365,7 +365,7 @@ def main() -> None:
     parser.add_argument("--rate", type=float, default=200.0, help="per-device sample rate, Hz (default 200)")
     parser.add_argument("--duration", type=float, default=5.0, help="seconds of load per run (default 5)")
     parser.add_argument("--filter", default="mekf", choices=["paper", "mekf"], help="the aligner's default estimator (default mekf, the service's default)")
-    parser.add_argument("--warmup", type=float, default=0.5, help="seconds at the start of each run left out of the latency percentiles; their worst latency is the last column (default 0.5)")
+    parser.add_argument("--warmup", type=float, default=0.5, help="seconds at the start of each run left out of the latency percentiles; their worst latency is the warm max column (default 0.5)")
     parser.add_argument("--overload", action="store_true", help="run the overload/recovery scenario instead of the sweep")
     args = parser.parse_args()
     if args.passthrough:
@@ -390,7 +390,7 @@ def overload(args: argparse.Namespace, extra: list[str]) -> None:
     """Offer more than the aligner can take with a small queue; then report drops and recovery."""
     print("overload: 1000 devices × 200 Hz × batch 1 for 3 s with --queue-batches 2000 (drop oldest, whole batches)")
     print(HEADER)
-    r = run_load("aligner", 1000, 1, 200.0, 3.0, [*extra, "--queue-batches", "2000"], calm=(10, 3.0))
+    r = run_load("aligner", 1000, 1, 200.0, 3.0, [*extra, "--queue-batches", "2000"], calm=(10, 3.0), warmup_s=args.warmup)
     print(_row(r), flush=True)
     print("then 10 devices × 200 Hz × batch 1 (under capacity) for 3 s:")
     print(f"  backlog gone (the first tick whose batches all came back within 10 ms) {r.caught_up_s:.2f} s after the overload ended")

@@ -12,10 +12,12 @@ device, no history): the aligner saves them all in one transaction every
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sqlite3
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -67,41 +69,48 @@ class CalibrationStore:
                 self._db.close()
                 self._db = None  # type: ignore[assignment]
 
-    def store(self, device: str, cal: MagCalibration | None, source: str) -> tuple[StoredCalibration | None, int]:
-        """Store a new revision (``cal`` None: a reset); returns (stored, revision)."""
-        now = time.time()
+    @contextlib.contextmanager
+    def _transaction(self) -> Iterator[sqlite3.Cursor]:
+        """One write transaction under the lock: committed (``synchronous=FULL``) when the
+        block ends, rolled back if it raises."""
         with self._lock:
             cur = self._db.cursor()
             cur.execute("BEGIN IMMEDIATE")
             try:
-                row = cur.execute("SELECT COALESCE(MAX(revision), 0) FROM calibrations WHERE device = ?", (device,)).fetchone()
-                revision = int(row[0]) + 1
-                if cal is None:
-                    cur.execute(
-                        "INSERT INTO calibrations (device, revision, source, updated_unix_s) VALUES (?, ?, ?, ?)",
-                        (device, revision, source, now),
-                    )
-                else:
-                    cur.execute(
-                        "INSERT INTO calibrations VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                        (
-                            device,
-                            revision,
-                            cal.model,
-                            json.dumps(cal.hard_iron_uT.tolist()),
-                            json.dumps(cal.soft_iron.tolist()),
-                            cal.field_uT,
-                            cal.residual_uT,
-                            cal.coverage,
-                            cal.samples,
-                            source,
-                            now,
-                        ),
-                    )
+                yield cur
                 cur.execute("COMMIT")
             except BaseException:
                 cur.execute("ROLLBACK")
                 raise
+
+    def store(self, device: str, cal: MagCalibration | None, source: str) -> tuple[StoredCalibration | None, int]:
+        """Store a new revision (``cal`` None: a reset); returns (stored, revision)."""
+        now = time.time()
+        with self._transaction() as cur:
+            row = cur.execute("SELECT COALESCE(MAX(revision), 0) FROM calibrations WHERE device = ?", (device,)).fetchone()
+            revision = int(row[0]) + 1
+            if cal is None:
+                cur.execute(
+                    "INSERT INTO calibrations (device, revision, source, updated_unix_s) VALUES (?, ?, ?, ?)",
+                    (device, revision, source, now),
+                )
+            else:
+                cur.execute(
+                    "INSERT INTO calibrations VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    (
+                        device,
+                        revision,
+                        cal.model,
+                        json.dumps(cal.hard_iron_uT.tolist()),
+                        json.dumps(cal.soft_iron.tolist()),
+                        cal.field_uT,
+                        cal.residual_uT,
+                        cal.coverage,
+                        cal.samples,
+                        source,
+                        now,
+                    ),
+                )
         stored = None if cal is None else StoredCalibration(cal, revision, now, source)
         return stored, revision
 
@@ -133,18 +142,11 @@ class CalibrationStore:
         if not rows:
             return
         now = time.time()
-        with self._lock:
-            cur = self._db.cursor()
-            cur.execute("BEGIN IMMEDIATE")
-            try:
-                cur.executemany(
-                    "INSERT OR REPLACE INTO gyro_biases VALUES (?, ?, ?, ?)",
-                    [(device, json.dumps(bias), json.dumps(sigma), now) for device, bias, sigma in rows],
-                )
-                cur.execute("COMMIT")
-            except BaseException:
-                cur.execute("ROLLBACK")
-                raise
+        with self._transaction() as cur:
+            cur.executemany(
+                "INSERT OR REPLACE INTO gyro_biases VALUES (?, ?, ?, ?)",
+                [(device, json.dumps(bias), json.dumps(sigma), now) for device, bias, sigma in rows],
+            )
 
     def load_biases(self) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
         """device → (bias FRD rad/s, 1-σ rad/s, saved at unix s)."""
