@@ -15,7 +15,7 @@ M = TypeVar("M", bound=BaseModel)
 
 # pydantic's own error types that mean "wrong shape of a container"
 _SHAPE_TYPES = {"too_short", "too_long", "list_type", "tuple_type"}
-_OUR_CODES = {"bad_shape", "non_finite", "non_monotonic_time", "too_large", "bad_request"}
+_OUR_CODES = {"bad_shape", "non_finite", "out_of_range", "non_monotonic_time", "too_large", "bad_request"}
 
 
 def _default(obj: Any) -> Any:

@@ -2,7 +2,8 @@
 
 Arrays are held as numpy float64 arrays: the validators below check shape and finiteness
 with numpy, so a 4096-sample batch is validated at numpy speed, and every failure carries
-a protocol code (``bad_shape``, ``non_finite``, ``too_large``, ``non_monotonic_time``) and
+a protocol code (``bad_shape``, ``non_finite``, ``out_of_range``, ``too_large``,
+``non_monotonic_time``) and
 says which field, which index and what shape was expected.
 """
 
@@ -18,6 +19,12 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from pydantic_core import PydanticCustomError
 
 MAX_SAMPLES = 4096
+# The largest magnitude a sample may have, per sensor (units as on the wire): far beyond any
+# sensor made (high-g accelerometers: ±4,000 m/s²; gyros: ±70 rad/s; magnetometers: ±5,000 µT),
+# so only a broken sensor or a corrupted payload reaches them. A number past them is no
+# measurement, and would overflow the filters' arithmetic (a gyro rate of 1e124 rad/s squared is
+# infinite): the batch is rejected ``out_of_range`` as any other bad input.
+SAMPLE_LIMITS = {"acc": (1e5, "m/s²"), "gyr": (1e4, "rad/s"), "mag": (1e5, "µT")}
 DEVICE_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 FrameName = Literal["FRD", "FLU", "RFU"]
 StatusName = Literal["initializing", "aligning", "aligned", "degraded"]
@@ -28,14 +35,15 @@ def _err(code: str, message: str) -> PydanticCustomError:
     return PydanticCustomError(code, message)
 
 
-def as_float_array(value: Any, field: str, trailing: tuple[int, ...], allow_nil_rows: bool = False) -> FloatArray:
+def as_float_array(value: Any, field: str, trailing: tuple[int, ...], allow_nil_rows: bool = False, limit: tuple[float, str] | None = None) -> FloatArray:
     """Convert a decoded msgpack list to float64 of shape (N, *trailing).
 
-    With ``allow_nil_rows`` a row may be nil (None); it becomes a NaN row.
+    With ``allow_nil_rows`` a row may be nil (None); it becomes a NaN row. ``limit``: the
+    largest magnitude allowed and its unit (``SAMPLE_LIMITS``).
 
     Raises:
         PydanticCustomError: with type ``bad_request`` (not numbers), ``bad_shape``,
-            ``too_large`` or ``non_finite``.
+            ``too_large``, ``non_finite`` or ``out_of_range``.
     """
     if isinstance(value, np.ndarray):
         arr = value.astype(np.float64, copy=False)
@@ -64,6 +72,11 @@ def as_float_array(value: Any, field: str, trailing: tuple[int, ...], allow_nil_
     if not finite.all():
         bad = np.argwhere(~finite)[0]
         raise _err("non_finite", f"{field}[{', '.join(map(str, bad.tolist()))}] is not finite")
+    if limit is not None:
+        beyond = np.abs(arr) > limit[0]  # NaN (a nil row) compares False
+        if beyond.any():
+            bad = np.argwhere(beyond)[0]
+            raise _err("out_of_range", f"{field}[{', '.join(map(str, bad.tolist()))}] = {float(arr[tuple(bad)]):.6g} {limit[1]} is beyond any sensor's range (at most {limit[0]:g} {limit[1]})")
     return arr
 
 
@@ -92,14 +105,14 @@ class RawBatch(Message):
     @field_validator("acc", "gyr", mode="before")
     @classmethod
     def _vec(cls, value: Any, info: Any) -> FloatArray:
-        return as_float_array(value, info.field_name, (3,))
+        return as_float_array(value, info.field_name, (3,), limit=SAMPLE_LIMITS[info.field_name])
 
     @field_validator("mag", mode="before")
     @classmethod
     def _mag(cls, value: Any) -> FloatArray | None:
         if value is None:
             return None
-        return as_float_array(value, "mag", (3,), allow_nil_rows=True)
+        return as_float_array(value, "mag", (3,), allow_nil_rows=True, limit=SAMPLE_LIMITS["mag"])
 
     @model_validator(mode="after")
     def _consistent(self) -> RawBatch:
@@ -285,7 +298,7 @@ class CalibrationCommand(Message):
     def _mag(cls, value: Any) -> FloatArray | None:
         if value is None:
             return None
-        return as_float_array(value, "mag", (3,))
+        return as_float_array(value, "mag", (3,), limit=SAMPLE_LIMITS["mag"])
 
     @model_validator(mode="after")
     def _needs(self) -> CalibrationCommand:

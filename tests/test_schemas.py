@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -16,6 +20,8 @@ from service.core.device import decode_batch, raw_arrays
 from service.core.wire_kernel import FALLBACK as WIRE_FALLBACK
 from service.core.wire_kernel import OK as WIRE_OK
 from service.core.wire_kernel import decode_raw
+
+ROOT = Path(__file__).resolve().parents[1]
 
 GOOD: dict[str, Any] = {
     "v": 1,
@@ -63,6 +69,10 @@ REJECTIONS: list[tuple[dict[str, Any], str, str]] = [
     ({"t": []}, "bad_shape", "at least one sample"),
     ({"t": [0.001 * i for i in range(4097)]}, "too_large", "at most 4096"),
     ({"acc": "lots"}, "bad_request", "expected an array"),
+    # finite, but no sensor's (it would overflow the filters: 1e124 rad/s squared is infinite)
+    ({"gyr": [[0.0, 0.0, 0.0], [-1.6e124, 0.0, 0.0]]}, "out_of_range", "gyr[1, 0] = -1.6e+124 rad/s"),
+    ({"acc": [[0.0, 0.0, 9.8], [0.0, 100001.0, 9.8]]}, "out_of_range", "at most 100000 m/s²"),
+    ({"mag": [None, [20.0, 5.0, 1e300]]}, "out_of_range", "mag[1, 2]"),
 ]
 
 
@@ -93,6 +103,7 @@ def test_every_rejection_maps_to_its_code_and_says_what_was_wrong(change: dict[s
         {"seq": True},
         {"seq": 2**40},
         {"gyr": [[0.0, 0.0, 0.0], None]},
+        {"gyr": [[1e4, -1e4, 0.0], [0.0, 0.0, 0.0]], "acc": [[1e5, 0.0, -1e5], [0.0, 0.0, 9.8]], "mag": [None, [1e5, -1e5, 0.0]]},  # the limits themselves
         *[change for change, _, _ in REJECTIONS],
     ],
 )
@@ -259,3 +270,85 @@ def test_outgoing_models_accept_what_the_service_sends() -> None:
         {"v": 1, "instance": "a", "version": "0", "uptime_s": 1.0, "devices": 1, "samples_in": 2, "batches_in": 1, "batches_rejected": 0, "batches_dropped": 0, "samples_per_s": 2.0}
     )
     assert len(att["t"]) == 2 and len(att["cov"][0]) == 9
+
+
+def test_compiled_decoder_agrees_with_the_model_on_damaged_payloads() -> None:
+    """Truncated and byte-damaged RawBatches: whatever the compiled decoder accepts, the model
+    accepts with the same values; whatever it declines, ``decode_batch`` (which then asks the
+    model) accepts or rejects exactly as the model does."""
+    from tests.mutants import PAYLOADS, mutants
+
+    rng = np.random.default_rng(11)
+    accepted = rejected = 0
+    for payload in PAYLOADS:
+        for m in mutants(payload, rng, 1500):
+            try:
+                model: RawBatch | None = decode(RawBatch, m)
+            except ProtocolError:
+                model = None
+            if decode_raw(np.frombuffer(m, dtype=np.uint8))[0] == WIRE_OK:
+                accepted += 1
+                assert model is not None, m.hex()
+                seq, frame, t, acc, gyr, mag = decode_batch(m)
+                assert (seq, frame) == (model.seq, model.frame), m.hex()
+                assert np.array_equal(t, model.t) and np.array_equal(acc, model.acc) and np.array_equal(gyr, model.gyr), m.hex()
+                assert (mag is None) == (model.mag is None), m.hex()
+                if mag is not None and model.mag is not None:
+                    assert np.array_equal(mag, model.mag, equal_nan=True), m.hex()
+                continue
+            try:
+                decode_batch(m)
+                assert model is not None, m.hex()
+            except ProtocolError:
+                assert model is None, m.hex()
+                rejected += 1
+    # both verdicts occur often (damage inside a number leaves a valid batch)
+    assert accepted > 300 and rejected > 1000, (accepted, rejected)
+
+
+def test_compiled_decoder_stays_inside_the_payload(tmp_path: Path) -> None:
+    """The compiled decoder never indexes outside the payload, whatever the damage: every
+    mutant decoded in a subprocess compiled with NUMBA_BOUNDSCHECK=1 (an out-of-range index
+    raises there; compiled normally it would read whatever memory follows)."""
+    env = {**os.environ, "NUMBA_BOUNDSCHECK": "1", "NUMBA_CACHE_DIR": str(tmp_path)}
+    run = subprocess.run([sys.executable, "-m", "tests.mutants", "5"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    total, accepted = map(int, run.stdout.split())
+    assert total > 9000 and accepted > 500, run.stdout
+
+
+@pytest.mark.parametrize("filter_name", ["paper", "mekf"])
+def test_hot_path_takes_a_damaged_batch_whole_or_not_at_all(filter_name: str) -> None:
+    """A device's next batch, damaged: the hot path either gives exactly the full path's bytes
+    (the damage left a valid batch) or declines and changes nothing; the full path then
+    accepts it as the model does or rejects it with the device untouched."""
+    from clients.publish import raw_batches, simulated_phone
+    from clients.simulation import simulate
+    from service.core.device import Device, DeviceDefaults
+    from tests.mutants import mutants
+
+    rng = np.random.default_rng(3)
+    rec = simulate(simulated_phone(2, 100.0), 12.0, "wave", seed=9)
+    hot, full = Device("dev-1", DeviceDefaults(filter=filter_name)), Device("dev-1", DeviceDefaults(filter=filter_name))
+    taken = declined = 0
+    for i, msg in enumerate(raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 2)):
+        payload = encode(msg)
+        if i >= 5:
+            damaged = next(mutants(payload, rng, 1, truncations=False))
+            before = encode(hot.state())
+            done = hot.wire_from_payload(damaged)
+            if done is not None:
+                taken += 1
+                assert done == (full.process_to_wire(*decode_batch(damaged)), len(decode(RawBatch, damaged).t))
+                assert hot.state() == full.state()
+                continue
+            declined += 1
+            assert encode(hot.state()) == before
+        done = hot.wire_from_payload(payload)
+        try:
+            wire = full.process_to_wire(*decode_batch(payload))
+        except ProtocolError as err:  # a damaged time taken above moved the device's clock on
+            assert done is None and err.code == "out_of_order"
+            continue
+        assert done is not None and done[0] == wire and hot.state() == full.state()
+    assert taken > 20 and declined > 100, (taken, declined)

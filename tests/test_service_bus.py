@@ -133,6 +133,7 @@ BAD_BATCHES: list[tuple[str, bytes]] = [
     ("bad_shape", msgpack.packb({"v": 1, "seq": 1, "t": [1.0, 1.1], "acc": [[0, 0, 9.8]], "gyr": [[0, 0, 0], [0, 0, 0]]})),
     ("bad_shape", msgpack.packb({"v": 1, "seq": 1, "t": [1.0], "acc": [[0, 0]], "gyr": [[0, 0, 0]]})),
     ("non_finite", msgpack.packb({"v": 1, "seq": 1, "t": [1.0], "acc": [[0, 0, float("nan")]], "gyr": [[0, 0, 0]]})),
+    ("out_of_range", msgpack.packb({"v": 1, "seq": 1, "t": [6.0], "acc": [[0, 0, 9.8]], "gyr": [[-1.6e124, 0, 0]]})),  # a known device: the hot path sees it first
     ("non_monotonic_time", msgpack.packb({"v": 1, "seq": 1, "t": [1.0, 0.9], "acc": [[0, 0, 9.8]] * 2, "gyr": [[0, 0, 0]] * 2})),
     ("too_large", msgpack.packb({"v": 1, "seq": 1, "t": [0.001 * i for i in range(5000)], "acc": [[0, 0, 9.8]] * 5000, "gyr": [[0, 0, 0]] * 5000})),
 ]

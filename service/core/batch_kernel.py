@@ -25,6 +25,8 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from schemas.messages import SAMPLE_LIMITS
+
 FloatArray = NDArray[np.float64]
 # what an estimator's ``run_wire`` returns: (code, seq, status, count of AttitudeBatch array
 # bytes written, first t, last t, samples); see ``mekf_kernel.run_wire``
@@ -33,6 +35,7 @@ WireResult = tuple[int, int, int, int, float, float, int]
 ROW_Q, ROW_RPY, ROW_COV, ROW_BIAS, ROW_BSIG = 0, 4, 7, 16, 19
 ROW_INIT, ROW_RESTART, ROW_ACCD, ROW_MAGU, ROW_OK, ROW_GUARD = 22, 23, 24, 25, 26, 27
 N_ROW = 28
+_ACC_LIMIT, _GYR_LIMIT, _MAG_LIMIT = (SAMPLE_LIMITS[k][0] for k in ("acc", "gyr", "mag"))  # constants to numba
 # summary of a batch (float64[N_SUMMARY]); indices are -1 when there is none
 # SUM_BIAS_IN, SUM_BSIG_IN (3 each): the last row's gyro bias and its 1-σ in the input frame
 SUM_FIRST_OK, SUM_LAST_OK, SUM_LAST_RESTART, SUM_ANY_ACCD, SUM_ANY_MAGU, SUM_BIAS_IN, SUM_BSIG_IN = 0, 1, 2, 3, 4, 5, 8
@@ -148,8 +151,9 @@ def as_samples(a: FloatArray) -> FloatArray:
 
 @njit(cache=True)
 def check_batch(t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, mag: np.ndarray) -> bool:
-    """True when every number is finite (a magnetometer row may be all NaN: no sample) and the
-    times increase strictly. False: the caller's full validation says what is wrong."""
+    """True when every number is finite (a magnetometer row may be all NaN: no sample) and
+    within ``schemas.messages.SAMPLE_LIMITS``, and the times increase strictly. False: the
+    caller's full validation says what is wrong."""
     n = t.shape[0]
     for k in range(n):
         if not math.isfinite(t[k]):
@@ -158,11 +162,11 @@ def check_batch(t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, mag: np.ndarray
             return False
         nan_m = 0
         for i in range(3):
-            if not (math.isfinite(acc[k, i]) and math.isfinite(gyr[k, i])):
+            if not (abs(acc[k, i]) <= _ACC_LIMIT and abs(gyr[k, i]) <= _GYR_LIMIT):  # False for NaN too
                 return False
             if math.isnan(mag[k, i]):
                 nan_m += 1
-            elif not math.isfinite(mag[k, i]):
+            elif not abs(mag[k, i]) <= _MAG_LIMIT:
                 return False
         if nan_m != 0 and nan_m != 3:
             return False
