@@ -29,7 +29,7 @@ import argparse
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -225,6 +225,8 @@ def main() -> None:
     names = [*OURS, WARM, *PEERS, "android"]
     table: dict[str, dict[str, dict[str, float]]] = {n: {} for n in names}
     speed: dict[str, list[float]] = {n: [] for n in names}
+    for name in OURS:  # compile (or load) the kernels first: the cost per sample is the run's alone
+        run_ours(name, replace(trials[0].log, **{k: getattr(trials[0].log, k)[:50] for k in ("t_s", "acc_m_s2", "gyr_rad_s", "mag_uT")}))
     for trial in trials:
         for name in OURS:
             q, cov, us = run_ours(name, trial.log)

@@ -73,6 +73,27 @@ def test_yaw_innovation_wraps_at_180_deg() -> None:
     assert np.all(out.rpy_rad[:, 2] > -math.pi) and np.all(out.rpy_rad[:, 2] <= math.pi)
 
 
+def test_roll_wraps_through_180_deg_like_yaw() -> None:
+    """A phone rolled over and over about its level forward axis (Euler roll rate = gyro x
+    exactly, the paper's design at its best): roll stays in (-180°, 180°] and within 1° of the
+    truth through every turn. Unwrapped, the state would run past 180° while the accelerometer
+    measures near -180°, and a 360° innovation would drag it back through every angle."""
+    from service.core.rotations import euler_to_quat
+
+    rate = math.radians(60.0)
+
+    def rolling(t: np.ndarray) -> np.ndarray:
+        roll = rate * np.clip(t - 5.0, 0.0, None)  # still for 5 s (drift and heading), then 60 °/s
+        return euler_to_quat(roll, np.zeros_like(t), np.full_like(t, math.radians(40.0)))
+
+    rec = simulate(S5, 35.0, seed=15, attitude=rolling)
+    out = _run(rec)
+    assert rate * 30.0 > 4.5 * math.pi  # more than two full turns
+    assert np.all(out.rpy_rad[:, 0] > -math.pi) and np.all(out.rpy_rad[:, 0] <= math.pi)
+    err = np.degrees(wrap_angle(out.rpy_rad[:, 0] - rec.truth_rpy_rad[:, 0]))
+    assert np.max(np.abs(err[int(6 * S5.rate_hz) :])) < 1.0
+
+
 def test_gyro_drift_is_estimated_from_the_first_stationary_samples() -> None:
     """After the init window the drift estimate matches the true bias (FRD) within its 3-σ."""
     rec = simulate(S5, 2.0, "static", seed=15)

@@ -10,7 +10,7 @@ so the 6-state filter is *exactly* three independent 2-state filters (angle_i, d
     P⁻ = A P Aᵀ + Q                          Q = diag(σ_g² dt², q_b dt)
     z = accelerometer tilt / magnetometer yaw (eq. 16),  H = [1, 0] (eq. 17)
     K = P⁻Hᵀ (H P⁻ Hᵀ + R)⁻¹
-    x = x⁻ + K (z - H x⁻)                    (yaw innovation wrapped to (-π, π])
+    x = x⁻ + K (z - H x⁻)                    (roll and yaw innovations wrapped to (-π, π])
     P = (I - KH) P⁻ (I - KH)ᵀ + K R Kᵀ       (Joseph form)
 
 and we run the recursion that way: the same numbers as the 6×6 matrices, without the zeros.

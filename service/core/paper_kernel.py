@@ -69,7 +69,7 @@ def _update_drift(st: np.ndarray, i: int, z: float, r: float) -> None:
     k0, k1 = p01 / sk, p11 / sk
     st[ANGLE + i] += k0 * innov
     st[DRIFT + i] += k1 * innov
-    if i == 2:
+    if i != 1:  # roll and yaw: circular
         st[ANGLE + i] = _wrap(st[ANGLE + i])
     # P = (I-KH) P⁻ (I-KH)ᵀ + K R Kᵀ, I-KH = [[1, -k0], [0, 1-k1]]
     b = 1.0 - k1
@@ -156,9 +156,10 @@ def run_batch(
                 st[P00 + i] = st[P00 + i] - 2.0 * dt * st[P01 + i] + dt2 * st[P11 + i] + q_ang * dt2
                 st[P01 + i] = st[P01 + i] - dt * st[P11 + i]
                 st[P11 + i] = st[P11 + i] + q_b * dt
+            st[ANGLE + 0] = _wrap(st[ANGLE + 0])  # roll and yaw are circular (atan2 measures them in (-π, π])
             st[ANGLE + 2] = _wrap(st[ANGLE + 2])
             if meas[k, C_DIST] == 0.0:
-                _update_angle(st, 0, meas[k, C_ROLL], meas[k, C_VROLL], False)
+                _update_angle(st, 0, meas[k, C_ROLL], meas[k, C_VROLL], True)
                 _update_angle(st, 1, meas[k, C_PITCH], meas[k, C_VPITCH], False)
         if meas[k, C_USE_MAG] != 0.0 and st[TILT_INIT] > 0:
             if st[YAW_INIT] == 0:
