@@ -16,7 +16,7 @@ ERROR_CODES = (
     "insufficient_data",
     "poor_fit",
     "overloaded",  # project addition: a batch dropped by the overload policy (docs/PROTOCOL_NOTES.md)
-    "out_of_range",  # project addition: a finite sample beyond any sensor's range (schemas.messages.SAMPLE_LIMITS)
+    "out_of_range",  # project addition: a finite sample beyond any sensor's range (schemas.limits.SAMPLE_LIMITS)
 )
 
 

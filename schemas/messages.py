@@ -18,13 +18,9 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
+from schemas.limits import SAMPLE_LIMITS
+
 MAX_SAMPLES = 4096
-# The largest magnitude a sample may have, per sensor (units as on the wire): far beyond any
-# sensor made (high-g accelerometers: ±4,000 m/s²; gyros: ±70 rad/s; magnetometers: ±5,000 µT),
-# so only a broken sensor or a corrupted payload reaches them. A number past them is no
-# measurement, and would overflow the filters' arithmetic (a gyro rate of 1e124 rad/s squared is
-# infinite): the batch is rejected ``out_of_range`` as any other bad input.
-SAMPLE_LIMITS = {"acc": (1e5, "m/s²"), "gyr": (1e4, "rad/s"), "mag": (1e5, "µT")}
 DEVICE_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 FrameName = Literal["FRD", "FLU", "RFU"]
 StatusName = Literal["initializing", "aligning", "aligned", "degraded"]
@@ -178,15 +174,16 @@ class DeviceInfo(Message):
 
     model: str = ""
     frame: FrameName = "RFU"
-    rate_hz: Annotated[float, Field(gt=0)] | None = None
-    acc_noise_m_s2: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
-    gyr_noise_rad_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
-    mag_noise_uT: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    rate_hz: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    # a noise hint beyond the sensor's range is no sensor's (and 1e300 squared overflows the filters)
+    acc_noise_m_s2: Annotated[float, Field(gt=0, le=SAMPLE_LIMITS["acc"][0], allow_inf_nan=False)] | None = None
+    gyr_noise_rad_s: Annotated[float, Field(gt=0, le=SAMPLE_LIMITS["gyr"][0], allow_inf_nan=False)] | None = None
+    mag_noise_uT: Annotated[float, Field(gt=0, le=SAMPLE_LIMITS["mag"][0], allow_inf_nan=False)] | None = None
     filter: str | None = None
     auto_calibration: bool | None = None
     lat_deg: Annotated[float, Field(ge=-90, le=90)] | None = None
     lon_deg: Annotated[float, Field(ge=-180, le=180)] | None = None
-    alt_m: float | None = None
+    alt_m: Annotated[float, Field(allow_inf_nan=False)] | None = None
 
 
 class AttitudeBatch(Message):

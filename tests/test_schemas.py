@@ -236,6 +236,17 @@ def test_missing_key_and_undecodable_payloads() -> None:
         assert err2.value.code == "decode_error"
 
 
+@pytest.mark.parametrize("hint", [{"acc_noise_m_s2": 1e300}, {"gyr_noise_rad_s": 2e4}, {"mag_noise_uT": 0.0}, {"rate_hz": float("inf")}, {"alt_m": float("nan")}])
+def test_device_info_refuses_hints_no_sensor_has(hint: dict[str, float]) -> None:
+    """Noise hints beyond the sensor's range (they overflowed the filters: every attitude NaN),
+    non-positive ones and non-finite rates or altitudes are bad_request naming the field; the
+    limits themselves are accepted."""
+    with pytest.raises(ProtocolError) as err:
+        decode(DeviceInfo, msgpack.packb({"v": 1, "model": "x", **hint}))
+    assert err.value.code == "bad_request" and next(iter(hint)) in err.value.message
+    DeviceInfo.model_validate({"v": 1, "acc_noise_m_s2": 1e5, "gyr_noise_rad_s": 1e4, "mag_noise_uT": 1e5, "alt_m": -400.0})
+
+
 def test_calibration_command_validation() -> None:
     """set needs model, hard_iron_uT and field_uT; a hard_iron model with a soft-iron matrix is refused."""
     ok = decode(CalibrationCommand, msgpack.packb({"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": [1, 2, 3], "field_uT": 48.0}))

@@ -25,7 +25,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from schemas.messages import SAMPLE_LIMITS
+from schemas.limits import SAMPLE_LIMITS
 
 FloatArray = NDArray[np.float64]
 # what an estimator's ``run_wire`` returns: (code, seq, status, count of AttitudeBatch array
@@ -152,7 +152,7 @@ def as_samples(a: FloatArray) -> FloatArray:
 @njit(cache=True)
 def check_batch(t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, mag: np.ndarray) -> bool:
     """True when every number is finite (a magnetometer row may be all NaN: no sample) and
-    within ``schemas.messages.SAMPLE_LIMITS``, and the times increase strictly. False: the
+    within ``schemas.limits.SAMPLE_LIMITS``, and the times increase strictly. False: the
     caller's full validation says what is wrong."""
     n = t.shape[0]
     for k in range(n):

@@ -17,13 +17,13 @@ import hashlib
 import os
 from pathlib import Path
 
-KERNEL_SOURCES = ("batch_kernel.py", "wire_kernel.py", "mekf_kernel.py", "paper_kernel.py", "../../schemas/messages.py")
+KERNEL_SOURCES = ("batch_kernel.py", "wire_kernel.py", "mekf_kernel.py", "paper_kernel.py", "../../schemas/limits.py")
 _STAMP = "kernels.sha256"
 
 
 def sources_hash(core: Path) -> str:
-    """SHA-256 over the kernel sources (``SAMPLE_LIMITS`` in ``schemas/messages.py`` is compiled
-    in as a constant) and numba's version."""
+    """SHA-256 over the kernel sources (``schemas/limits.py`` is compiled in as constants) and
+    numba's version."""
     import numba
 
     h = hashlib.sha256(numba.__version__.encode())
