@@ -8,4 +8,5 @@ input, and a noise hint past them is refused. The compiled checks take these as 
 (``batch_kernel.check_batch``); ``service.core.kernel_cache`` recompiles when they change.
 """
 
-SAMPLE_LIMITS = {"acc": (1e5, "m/s²"), "gyr": (1e4, "rad/s"), "mag": (1e5, "µT")}
+_RANGE = "any sensor's range"
+SAMPLE_LIMITS = {"acc": (1e5, "m/s²", _RANGE), "gyr": (1e4, "rad/s", _RANGE), "mag": (1e5, "µT", _RANGE)}

@@ -31,11 +31,11 @@ def _err(code: str, message: str) -> PydanticCustomError:
     return PydanticCustomError(code, message)
 
 
-def as_float_array(value: Any, field: str, trailing: tuple[int, ...], allow_nil_rows: bool = False, limit: tuple[float, str] | None = None) -> FloatArray:
+def as_float_array(value: Any, field: str, trailing: tuple[int, ...], allow_nil_rows: bool = False, limit: tuple[float, str, str] | None = None) -> FloatArray:
     """Convert a decoded msgpack list to float64 of shape (N, *trailing).
 
     With ``allow_nil_rows`` a row may be nil (None); it becomes a NaN row. ``limit``: the
-    largest magnitude allowed and its unit (``SAMPLE_LIMITS``).
+    largest magnitude allowed, its unit and what bounds it (``SAMPLE_LIMITS``).
 
     Raises:
         PydanticCustomError: with type ``bad_request`` (not numbers), ``bad_shape``,
@@ -72,7 +72,8 @@ def as_float_array(value: Any, field: str, trailing: tuple[int, ...], allow_nil_
         beyond = np.abs(arr) > limit[0]  # NaN (a nil row) compares False
         if beyond.any():
             bad = np.argwhere(beyond)[0]
-            raise _err("out_of_range", f"{field}[{', '.join(map(str, bad.tolist()))}] = {float(arr[tuple(bad)]):.6g} {limit[1]} is beyond any sensor's range (at most {limit[0]:g} {limit[1]})")
+            unit = f" {limit[1]}" if limit[1] else ""
+            raise _err("out_of_range", f"{field}[{', '.join(map(str, bad.tolist()))}] = {float(arr[tuple(bad)]):.6g}{unit} is beyond {limit[2]} (at most {limit[0]:g}{unit})")
     return arr
 
 
@@ -255,6 +256,8 @@ class CalibrationRecord(Message):
     history: list[dict[str, Any]] | None = None
 
 
+# a soft-iron matrix scales the field by gains near 1 (fits here: 0.5-2); beyond this it is no correction
+SOFT_IRON_LIMIT = 1e3
 CalibrationAction = Literal["start", "finish", "cancel", "reset", "set", "fit", "rollback"]
 
 
@@ -265,7 +268,7 @@ class CalibrationCommand(Message):
     model: Literal["hard_iron", "ellipsoid"] | None = None
     hard_iron_uT: FloatArray | None = None
     soft_iron: FloatArray | None = None
-    field_uT: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    field_uT: Annotated[float, Field(gt=0, le=SAMPLE_LIMITS["mag"][0], allow_inf_nan=False)] | None = None
     mag: FloatArray | None = None
     store: bool = True
     fit: Literal["hard_iron", "diagonal", "ellipsoid"] | None = None
@@ -278,14 +281,14 @@ class CalibrationCommand(Message):
             return None
         if not isinstance(value, (list, tuple)) or len(value) != 3:
             raise _err("bad_shape", f"hard_iron_uT: expected float[3], got {value!r:.60}")
-        return as_float_array([value], "hard_iron_uT", (3,))[0]
+        return as_float_array([value], "hard_iron_uT", (3,), limit=SAMPLE_LIMITS["mag"])[0]
 
     @field_validator("soft_iron", mode="before")
     @classmethod
     def _matrix(cls, value: Any) -> FloatArray | None:
         if value is None:
             return None
-        matrix = as_float_array(value, "soft_iron", (3,))
+        matrix = as_float_array(value, "soft_iron", (3,), limit=(SOFT_IRON_LIMIT, "", "any soft-iron gain"))
         if matrix.shape != (3, 3):
             raise _err("bad_shape", f"soft_iron: expected float[3][3], got shape {matrix.shape}")
         return matrix
@@ -307,8 +310,11 @@ class CalibrationCommand(Message):
                 self.soft_iron = np.eye(3)
             if self.model == "hard_iron" and not np.allclose(self.soft_iron, np.eye(3)):
                 raise _err("bad_request", "set: model hard_iron needs soft_iron = identity; use model ellipsoid")
-            if abs(np.linalg.det(self.soft_iron)) < 1e-6:
+            det = float(np.linalg.det(self.soft_iron))
+            if abs(det) < 1e-6:
                 raise _err("bad_request", "soft_iron: matrix is singular")
+            if det < 0:
+                raise _err("bad_request", f"soft_iron: determinant {det:.3g} < 0: a mirror, which no soft iron is (a frame is DeviceInfo's business)")
         if self.action == "fit" and self.mag is None:
             raise _err("bad_request", "fit: missing mag (float[N][3], µT)")
         if self.action == "rollback" and self.revision is None:

@@ -258,6 +258,11 @@ def test_calibration_command_validation() -> None:
         ({"v": 1, "action": "explode"}, "bad_request"),
         ({"v": 1, "action": "fit"}, "bad_request"),
         ({"v": 1, "action": "fit", "mag": [[1, 2, float("nan")]]}, "non_finite"),
+        # no sensor reads such offsets, no soft iron has such gains, and a mirror is no soft iron
+        ({"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": [1e10, 0, 0], "field_uT": 48.0}, "out_of_range"),
+        ({"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": [1, 2, 3], "field_uT": 1e300}, "bad_request"),
+        ({"v": 1, "action": "set", "model": "ellipsoid", "hard_iron_uT": [1, 2, 3], "field_uT": 48.0, "soft_iron": [[1, 1e6, 0], [0, 1, 0], [0, 0, 1]]}, "out_of_range"),
+        ({"v": 1, "action": "set", "model": "ellipsoid", "hard_iron_uT": [1, 2, 3], "field_uT": 48.0, "soft_iron": [[-1, 0, 0], [0, 1, 0], [0, 0, 1]]}, "bad_request"),
     ]
     for payload, code in bad:
         with pytest.raises(ProtocolError) as err:
