@@ -146,6 +146,12 @@ class AlignerService:
         self._bias_saved_at: dict[str, int] = {}  # device → its batch count when its bias was last saved
         self._bias_due = time.monotonic() + settings.gyro_bias_save_s
         self._bias_writer: threading.Thread | None = None
+        # forgetting silent devices (``forget_after_s``): what a device's next batch needs back
+        # (its calibration and revision, its DeviceInfo), and each device's activity as last seen
+        self._dormant: dict[str, tuple[StoredCalibration | None, int, DeviceInfo | None]] = {}
+        self._activity: dict[str, tuple[int, float]] = {}  # device → (batches + rejected, since when)
+        self._forget_every = min(max(settings.forget_after_s / 4.0, 0.25), 60.0)
+        self._forget_due = time.monotonic() + self._forget_every
         p = settings.imu_prefix
         self.key_raw = f"{p}/*/raw"
         self.key_info = f"{p}/*/info"
@@ -180,6 +186,9 @@ class AlignerService:
             if known is not None:
                 rows.append((name, known[0].tolist(), known[1].tolist()))
                 self._bias_saved_at[name] = dev.batches
+        self._write_biases_off_worker(rows, wait)
+
+    def _write_biases_off_worker(self, rows: list[tuple[str, list[float], list[float]]], wait: bool) -> None:
         if self._bias_writer is not None:
             self._bias_writer.join()  # one save at a time (they take milliseconds, once a minute)
             self._bias_writer = None
@@ -450,6 +459,9 @@ class AlignerService:
             if now >= self._bias_due:
                 self._bias_due = now + self.settings.gyro_bias_save_s
                 self._save_biases(wait=False)
+            if self.settings.forget_after_s > 0 and now >= self._forget_due:
+                self._forget_due = now + self._forget_every
+                self._forget_silent(now)
             if self._calib_dirty and not self._batches:
                 for name in list(self._calib_dirty):
                     self._refresh_calib(name)
@@ -533,9 +545,59 @@ class AlignerService:
             remembered = self._stored_biases.pop(name, None)
             if remembered is not None:
                 dev.set_remembered_bias(*remembered)
+            dormant = self._dormant.pop(name, None)
+            if dormant is not None:  # back after being forgotten: its settings and calibration
+                stored, revision, info = dormant
+                if info is not None:
+                    dev.apply_info(info)
+                dev.set_calibration(stored, revision)
             if log_new:
-                log.info("new device %s", name)
+                log.info("%s device %s", "returning" if dormant is not None else "new", name)
         return dev
+
+    def _forget_silent(self, now: float) -> None:
+        """Forget the devices that sent nothing for ``forget_after_s``: a service that runs for
+        months while phones come and go would otherwise keep every phone it ever saw (its filter,
+        its publisher and zenoh's state for its keys, ≈20 KB each). What the device's next batch
+        needs is kept (its calibration and revision, its DeviceInfo: frame, noise hints and
+        estimator) and its gyro bias is saved; its attitude, which any gap longer than
+        ``max_gap_s`` restarts anyway, and its counters go. A device being calibrated stays."""
+        limit = self.settings.forget_after_s
+        forgotten, rows = [], []
+        for name, dev in list(self.devices.items()):
+            count = dev.batches + dev.rejected
+            seen = self._activity.get(name)
+            if seen is None or seen[0] != count:
+                self._activity[name] = (count, now)
+                continue
+            if now - seen[1] < limit or dev.collect is not None:
+                continue
+            del self.devices[name]
+            self._activity.pop(name, None)
+            pub = self._publishers.pop(name, None)
+            if pub is not None:
+                try:
+                    pub.undeclare()
+                except zenoh.ZError:
+                    pass
+            self._routes.pop(f"{self.settings.imu_prefix}/{name}/raw", None)
+            known = dev.remember_bias()
+            if known is not None:
+                self._stored_biases[name] = known
+                if dev.batches != self._bias_saved_at.get(name, 0):
+                    rows.append((name, known[0].tolist(), known[1].tolist()))
+            if dev.calibration is not None or dev.revision > 0 or dev.info is not None:
+                self._dormant[name] = (dev.calibration, dev.revision, dev.info)
+            if dev.revision == 0:
+                self._snap_calib.pop(name, None)  # a record with nothing in it: answered as for any unknown name
+            self._snap_calib_t.pop(name, None)
+            self._calib_dirty.discard(name)
+            self._bias_saved_at.pop(name, None)
+            self._diag_limit.tokens.pop(name, None)
+            forgotten.append(name)
+        if forgotten:
+            self._write_biases_off_worker(rows, wait=False)
+            log.info("forgot %d devices silent for %.0f s (kept: %d calibrations or DeviceInfos); %d devices remain", len(forgotten), limit, len(self._dormant), len(self.devices))
 
     def _diagnose(self, device: str | None, err: ProtocolError, seq: int | None = None) -> None:
         if device is None or not valid_device(device):

@@ -42,7 +42,7 @@ def _fix_client(args: argparse.Namespace) -> None:
 def _settings_from_args(args: argparse.Namespace) -> ServiceSettings:
     settings = ServiceSettings.from_file(args.settings) if args.settings else ServiceSettings()
     data = settings.model_dump()
-    for name in ("mode", "listen", "connect", "zenoh_config", "store", "instance", "imu_prefix", "aligner_prefix", "queue_batches", "gyro_bias_save_s"):
+    for name in ("mode", "listen", "connect", "zenoh_config", "store", "instance", "imu_prefix", "aligner_prefix", "queue_batches", "gyro_bias_save_s", "forget_after_s"):
         value = getattr(args, name)
         if value is not None:
             data[name] = value
@@ -213,6 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--aligner-prefix", default=None, help="service key prefix (default aligner)")
     p.add_argument("--queue-batches", type=int, default=None, help="bounded batch queue size (default 10000)")
     p.add_argument("--gyro-bias-save-s", type=float, default=None, help="how often each device's well-known gyro bias is saved to the store, s (default 60; also on stop)")
+    p.add_argument("--forget-after-s", type=float, default=None, help="forget a device silent this long, keeping its calibration, DeviceInfo and gyro bias, s (default 3600; 0: never)")
     p.add_argument("--acc-noise-m-s2", dest="acc_noise_m_s2", type=float, default=None, help="default accelerometer noise, 1-σ per sample, m/s²")
     p.add_argument("--gyr-noise-rad-s", dest="gyr_noise_rad_s", type=float, default=None, help="default gyroscope noise, 1-σ per sample, rad/s")
     p.add_argument("--mag-noise-uT", dest="mag_noise_uT", type=float, default=None, help="default magnetometer noise, 1-σ per sample, µT")

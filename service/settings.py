@@ -92,6 +92,7 @@ class ServiceSettings(BaseModel):
     queue_batches: int = Field(10000, ge=1)
     diagnostics_per_s: float = Field(20.0, gt=0)
     gyro_bias_save_s: float = Field(60.0, gt=0)  # how often the well-known gyro biases are saved
+    forget_after_s: float = Field(3600.0, ge=0)  # a device silent this long is forgotten (AlignerService._forget_silent); 0: never
     filter: FilterSettings = Field(default_factory=FilterSettings)
     calibration: CalibrationSettings = Field(default_factory=CalibrationSettings)
 

@@ -364,3 +364,43 @@ print("stopped", flush=True)
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=30)
     assert proc.returncode == 0, proc.stderr
     assert "stopped" in proc.stdout
+
+
+def test_a_silent_device_is_forgotten_and_comes_back_with_its_settings(tmp_path: Path) -> None:
+    """``--forget-after-s 1``: devices silent for a second leave the service (status ``devices``,
+    state unknown_device), but the next batch of one finds its DeviceInfo (the ``paper``
+    estimator it asked for) and its calibration (revision and offset) again, without sending
+    either anew; its counters begin again."""
+    svc = ServiceProcess(tmp_path, extra=["--forget-after-s", "1"]).start()
+    session = zenoh.open(client_config(svc.endpoint))
+    try:
+        _ready(session)
+        att = Collector(session, "imu/*/attitude")
+        rec = simulate(simulated_phone(0, 100.0), 2.0, "wave", seed=4)
+        session.put("imu/roamer/info", encode({**device_info(simulated_phone(0, 100.0)), "filter": "paper"}), encoding=ENC)
+        ok, body = _command(session, "roamer", {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": [1.0, 2.0, 3.0], "field_uT": 48.0})
+        assert ok and body["revision"] == 1
+        msgs = list(raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10))
+        for msg in msgs[:10]:
+            session.put("imu/roamer/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
+        session.put("imu/passerby/raw", encode(msgs[0]), encoding=ENC, congestion_control=BLOCK)
+        wait_for(lambda: att.rows("imu/roamer/attitude") == 100 and att.rows("imu/passerby/attitude") == 10, 10, what="both devices' rows")
+        assert att.messages["imu/roamer/attitude"][-1]["filter"] == "paper"
+        wait_for(lambda: get_replies(session, "aligner/test/status")[0][2]["devices"] == 0, 10, what="both devices forgotten")
+        assert "forgot" in svc.output()
+        ((_, ok, err),) = get_replies(session, "imu/passerby/state")
+        assert not ok and err["error"] == "unknown_device"
+        ((_, ok, cal),) = get_replies(session, "imu/roamer/calibration")
+        assert ok and cal["revision"] == 1 and cal["hard_iron_uT"] == [1.0, 2.0, 3.0]
+        for msg in msgs[10:]:
+            session.put("imu/roamer/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
+        wait_for(lambda: att.rows("imu/roamer/attitude") == 200, 10, what="the returning device's rows")
+        back = att.messages["imu/roamer/attitude"][10:]
+        assert all(m["filter"] == "paper" and m["flags"]["mag_calibrated"] for m in back)
+        ((_, ok, state),) = get_replies(session, "imu/roamer/state")
+        assert ok and state["batches"] == 10 and state["filter"] == "paper"
+        assert "Traceback" not in svc.output()
+        att.close()
+    finally:
+        session.close()
+        svc.stop()
