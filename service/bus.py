@@ -31,6 +31,7 @@ import logging
 import sys
 import threading
 import time
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -110,6 +111,12 @@ class _RateLimiter:
         return False
 
 
+def shard_of(device: str, shards: int) -> int:
+    """The shard that owns ``device`` among ``shards``: CRC-32 of its name, so every instance,
+    on any machine and in any run, computes the same owner."""
+    return zlib.crc32(device.encode()) % shards
+
+
 class AlignerService:
     """The aligner: start, run until stopped, stop (twice is fine)."""
 
@@ -152,6 +159,10 @@ class AlignerService:
         self._activity: dict[str, tuple[int, float]] = {}  # device → (batches + rejected, since when)
         self._forget_every = min(max(settings.forget_after_s / 4.0, 0.25), 60.0)
         self._forget_due = time.monotonic() + self._forget_every
+        # sharding (``shard``): this instance serves the devices whose shard_of is its index;
+        # raw keys already judged, so the judgement costs one dict lookup per batch
+        self._shard, self._shards = settings.shard
+        self._mine: dict[str, bool] = {}
         p = settings.imu_prefix
         self.key_raw = f"{p}/*/raw"
         self.key_info = f"{p}/*/info"
@@ -163,12 +174,16 @@ class AlignerService:
     # ----- lifecycle -----------------------------------------------------------------
     def _load_store(self) -> None:
         for name, (stored, revision) in self.store.load_latest().items():
+            if not self._owns(name):  # a store shared with the other shards' instances
+                continue
             dev = self._device(name, log_new=False)
             dev.set_calibration(stored, revision)
             self._snap_calib[name] = dev.record()
         # a remembered bias does not make a device known (no state, no calibration record): it
         # waits for the device's first message
         for name, (bias, sigma, _saved) in self.store.load_biases().items():
+            if not self._owns(name):
+                continue
             if name in self.devices:
                 self.devices[name].set_remembered_bias(bias, sigma)
             else:
@@ -329,6 +344,7 @@ class AlignerService:
         full the oldest queued batch goes, whole; counted here, reported by the worker once a
         second per device (never one message per drop: that would feed the overload)."""
         sub, batches, cap = self._raw_sub, self._batches, self.settings.queue_batches
+        sharded, mine = self._shards > 1, self._mine
         n = 0
         while n < self._channel_batches:
             try:
@@ -337,6 +353,17 @@ class AlignerService:
                 break
             if sample is None:
                 break
+            if sharded:
+                key = str(sample.key_expr)
+                ours = mine.get(key)
+                if ours is None:
+                    ours = self._owns(self._device_of(key))
+                    if len(mine) >= 100_000:
+                        mine.clear()  # keys of long-gone devices; judged again when they come back
+                    mine[key] = ours
+                if not ours:
+                    n += 1
+                    continue  # another instance's device
             if len(batches) >= cap:
                 key = str(batches.popleft().key_expr)
                 self.counters["batches_dropped"] += 1
@@ -349,6 +376,10 @@ class AlignerService:
             self._commands.append(("info", (str(sample.key_expr), sample.payload.to_bytes())))
             self._cv.notify()
 
+    def _owns(self, name: str) -> bool:
+        """Whether this instance serves the device (always, unsharded)."""
+        return self._shards == 1 or shard_of(name, self._shards) == self._shard
+
     def _device_of(self, key: str) -> str:
         parts = key.split("/")
         prefix_len = len(self.settings.imu_prefix.split("/"))
@@ -357,6 +388,11 @@ class AlignerService:
     def _matching(self, query_key: zenoh.KeyExpr, suffix: str, names: list[str]) -> list[str]:
         p = self.settings.imu_prefix
         return [n for n in names if query_key.intersects(zenoh.KeyExpr(f"{p}/{n}/{suffix}"))]
+
+    def _others(self, key: str) -> bool:
+        """A query on one device's key that another shard's instance answers: this one stays
+        silent (a reply from each would give the querier two answers, one of them wrong)."""
+        return self._shards > 1 and self._is_literal(key) and not self._owns(self._device_of(key))
 
     @staticmethod
     def _is_literal(key: str) -> bool:
@@ -374,6 +410,8 @@ class AlignerService:
 
     def _answer_state(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
+        if self._others(key):
+            return
         reported = set(self._reported_names())
         names = self._matching(query.key_expr, "state", sorted(reported | set(self._snap_calib)))
         if self._is_literal(key) and not names:
@@ -386,6 +424,8 @@ class AlignerService:
 
     def _on_calib_query(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
+        if self._others(key):
+            return
         payload = query.payload
         if payload is not None and len(payload.to_bytes()) > 0:
             if not self._is_literal(key):
@@ -433,6 +473,8 @@ class AlignerService:
             "samples_per_s": sum(recent) / span,
             "queue_batches": len(self._batches),
         }
+        if self._shards > 1:
+            status["shard"] = [self._shard, self._shards]
         params = query.parameters
         if params.get("devices") in ("true", "1", ""):
             # plain counters, read without the worker: each is whole, a batch may be between them
@@ -689,6 +731,8 @@ class AlignerService:
         if kind == "info":
             key, payload = arg
             name = self._device_of(key)
+            if not self._owns(name):
+                return  # another shard's device (an invalid name too: one instance reports it)
             try:
                 if not valid_device(name):
                     raise ProtocolError("bad_request", f"device name {name!r} must match [A-Za-z0-9_.-]{{1,64}}")

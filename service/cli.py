@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
+from pydantic import ValidationError
 
 from schemas.codec import decode_map, encode
 from service.settings import DEFAULT_LISTEN, ServiceSettings
@@ -39,10 +40,19 @@ def _fix_client(args: argparse.Namespace) -> None:
 
 
 # ----- serve ---------------------------------------------------------------------------
+def _shard(text: str) -> tuple[int, int]:
+    """``K/N`` → (K, N)."""
+    try:
+        k, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected K/N (for example 0/2), got {text!r}") from None
+    return k, n
+
+
 def _settings_from_args(args: argparse.Namespace) -> ServiceSettings:
     settings = ServiceSettings.from_file(args.settings) if args.settings else ServiceSettings()
     data = settings.model_dump()
-    for name in ("mode", "listen", "connect", "zenoh_config", "store", "instance", "imu_prefix", "aligner_prefix", "queue_batches", "gyro_bias_save_s", "forget_after_s"):
+    for name in ("mode", "listen", "connect", "zenoh_config", "store", "instance", "imu_prefix", "aligner_prefix", "queue_batches", "gyro_bias_save_s", "forget_after_s", "shard"):
         value = getattr(args, name)
         if value is not None:
             data[name] = value
@@ -61,7 +71,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
     """Run the aligner until SIGINT/SIGTERM."""
     from service.bus import AlignerService
 
-    settings = _settings_from_args(args)
+    try:
+        settings = _settings_from_args(args)
+    except (ValidationError, OSError, ValueError) as err:  # a bad file or value: say which, no traceback
+        print(f"imu-aligner serve: invalid settings: {err}", file=sys.stderr)
+        return 2
     service = AlignerService(settings)
     signal.signal(signal.SIGTERM, lambda *_: service.request_stop())
     signal.signal(signal.SIGINT, lambda *_: service.request_stop())
@@ -213,6 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--aligner-prefix", default=None, help="service key prefix (default aligner)")
     p.add_argument("--queue-batches", type=int, default=None, help="bounded batch queue size (default 10000)")
     p.add_argument("--gyro-bias-save-s", type=float, default=None, help="how often each device's well-known gyro bias is saved to the store, s (default 60; also on stop)")
+    p.add_argument("--shard", type=_shard, default=None, metavar="K/N", help="serve only shard K of N (devices by CRC-32 of their name); run one instance per K, all with the same N")
     p.add_argument("--forget-after-s", type=float, default=None, help="forget a device silent this long, keeping its calibration, DeviceInfo and gyro bias, s (default 3600; 0: never)")
     p.add_argument("--acc-noise-m-s2", dest="acc_noise_m_s2", type=float, default=None, help="default accelerometer noise, 1-σ per sample, m/s²")
     p.add_argument("--gyr-noise-rad-s", dest="gyr_noise_rad_s", type=float, default=None, help="default gyroscope noise, 1-σ per sample, rad/s")

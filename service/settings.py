@@ -11,7 +11,7 @@ import tomllib
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from service.core.device import AlignmentThresholds, CalibrationGates, DeviceDefaults
 from service.core.mekf import MekfParams
@@ -92,9 +92,20 @@ class ServiceSettings(BaseModel):
     queue_batches: int = Field(10000, ge=1)
     diagnostics_per_s: float = Field(20.0, gt=0)
     gyro_bias_save_s: float = Field(60.0, gt=0)  # how often the well-known gyro biases are saved
+    # (index, count): this instance serves the devices whose CRC-32 of the name modulo count is
+    # index (``bus.shard_of``); every instance on the bus gets the same count and its own index
+    shard: tuple[int, int] = (0, 1)
     forget_after_s: float = Field(3600.0, ge=0)  # a device silent this long is forgotten (AlignerService._forget_silent); 0: never
     filter: FilterSettings = Field(default_factory=FilterSettings)
     calibration: CalibrationSettings = Field(default_factory=CalibrationSettings)
+
+    @field_validator("shard")
+    @classmethod
+    def _shard(cls, value: tuple[int, int]) -> tuple[int, int]:
+        index, count = value
+        if count < 1 or not 0 <= index < count:
+            raise ValueError(f"shard {index}/{count}: needs count ≥ 1 and 0 ≤ index < count")
+        return value
 
     @classmethod
     def from_file(cls, path: str | Path) -> ServiceSettings:

@@ -31,6 +31,14 @@ def test_every_subcommand_has_help(sub: str) -> None:
     assert "--connect" in res.stdout
 
 
+@pytest.mark.parametrize(("args", "words"), [(["--shard", "2/2"], "shard 2/2"), (["--shard", "1"], "expected K/N"), (["--settings", "/nonexistent/settings.toml"], "No such file")])
+def test_serve_refuses_bad_settings_in_one_line(args: list[str], words: str, tmp_path: Path) -> None:
+    """A bad option value or settings file ends ``serve`` at once with exit status 2 and a
+    message naming it, never a traceback."""
+    res = run_cli("serve", "--store", str(tmp_path / "c.sqlite3"), *args, timeout=30)
+    assert res.returncode == 2 and words in res.stderr and "Traceback" not in res.stderr
+
+
 def test_simulate_watch_query_calibrate_through_the_cli(service: ServiceProcess) -> None:
     """simulate streams, watch prints degrees with 1-σ, query prints JSON replies, calibrate sends commands."""
     ep = service.endpoint

@@ -404,3 +404,56 @@ def test_a_silent_device_is_forgotten_and_comes_back_with_its_settings(tmp_path:
     finally:
         session.close()
         svc.stop()
+
+
+def test_two_shards_serve_each_device_exactly_once(tmp_path: Path) -> None:
+    """Two instances on one bus, ``--shard 0/2`` and ``--shard 1/2`` (the second a router
+    connected to the first) sharing one store file: every device's batches are answered by one
+    of them, once; state and calibration queries get one reply per device; each instance
+    reports its share; the calibrations each stored are both in the file."""
+    from service.bus import shard_of
+    from service.store import CalibrationStore
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    shared = tmp_path / "shared.sqlite3"
+    a = ServiceProcess(tmp_path / "a", store=shared, extra=["--shard", "0/2"]).start()
+    b = ServiceProcess(tmp_path / "b", store=shared, extra=["--shard", "1/2", "--instance", "test-b", "--connect", a.endpoint]).start()
+    session = zenoh.open(client_config(a.endpoint))
+    try:
+        _ready(session)
+        wait_for(lambda: get_replies(session, "aligner/test-b/status", timeout_s=1.0), 10, what="the second shard's status")
+        names = [f"phone{i}" for i in range(8)]
+        owners = {n: shard_of(n, 2) for n in names}
+        assert set(owners.values()) == {0, 1}  # both shards have devices
+        att = Collector(session, "imu/*/attitude")
+        rec = simulate(simulated_phone(1, 100.0), 1.0, "wave", seed=6)
+        for name in names:
+            _stream(session, name, rec)
+        for name in names:
+            wait_for(lambda k=f"imu/{name}/attitude": att.rows(k) >= 100, 15, what=f"{name}'s rows")  # type: ignore[misc]
+        time.sleep(0.5)  # a second answer would have come by now
+        assert all(att.rows(f"imu/{n}/attitude") == 100 for n in names)
+        states = get_replies(session, "imu/*/state")
+        assert sorted(k for k, ok, _ in states if ok) == sorted(f"imu/{n}/state" for n in names)
+        for instance, index in (("test", 0), ("test-b", 1)):
+            ((_, _, status),) = get_replies(session, f"aligner/{instance}/status")
+            assert status["shard"] == [index, 2] and status["devices"] == sum(v == index for v in owners.values())
+        targets = [next(n for n in names if owners[n] == k) for k in (0, 1)]
+        for target in targets:
+            ok, body = _command(session, target, {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": [1.0, 2.0, 3.0], "field_uT": 48.0})
+            assert ok and body["revision"] == 1
+            ((_, ok, cal),) = get_replies(session, f"imu/{target}/calibration")
+            assert ok and cal["revision"] == 1
+        stranger = next(f"nobody{i}" for i in range(100) if shard_of(f"nobody{i}", 2) == 0)
+        ((_, ok, err),) = get_replies(session, f"imu/{stranger}/state")
+        assert not ok and err["error"] == "unknown_device"
+        assert "Traceback" not in a.output() + b.output()
+        att.close()
+    finally:
+        session.close()
+        b.stop()
+        a.stop()
+    store = CalibrationStore(shared)
+    assert sorted(store.load_latest()) == sorted(targets)
+    store.close()
