@@ -66,3 +66,60 @@ def test_aligner_behind_a_router_in_client_mode(tmp_path: Path) -> None:
             sensor.close()
         svc.stop()
         router.close()
+
+
+def test_aligner_behind_a_router_carries_on_after_the_router_restarts(tmp_path: Path) -> None:
+    """The router goes away for 2 s and comes back on the same port: the aligner (a client, as
+    in deploy/zenoh-client.json5) reconnects by itself and answers the same device's next
+    batches, its status query too; nothing is restarted by hand."""
+    import time
+
+    import msgpack
+
+    from tests.conftest import ServiceProcess, client_config, free_port, get_replies, wait_for
+
+    port = free_port()
+
+    def router() -> zenoh.Session:
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", '"router"')
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+        cfg.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        return zenoh.open(cfg)
+
+    hub = router()
+    svc = ServiceProcess(tmp_path, extra=["--zenoh-config", str(ROOT / "deploy" / "zenoh-client.json5"), "--connect", f"tcp/127.0.0.1:{port}"])
+    svc.endpoint = f"tcp/127.0.0.1:{port}"
+    svc.extra_listen = False
+    sensors: list[zenoh.Session] = []
+    seq = [0]
+    got: list[bytes] = []
+
+    def put() -> bool:
+        """One more batch of the device (False: for ``wait_for``'s ``or``)."""
+        t = float(seq[0])
+        sensors[0].put("imu/roaming/raw", msgpack.packb({"v": 1, "seq": seq[0], "t": [t, t + 0.01], "acc": [[0.0, 0.0, 9.81]] * 2, "gyr": [[0.0, 0.0, 0.0]] * 2}))
+        seq[0] += 1
+        return False
+
+    try:
+        svc.start()
+        sensors.append(zenoh.open(client_config(f"tcp/127.0.0.1:{port}")))
+        sensor = sensors[0]
+        wait_for(lambda: get_replies(sensor, "aligner/test/status", timeout_s=1.0), 20, what="the aligner reachable through the router")
+        sensor.declare_subscriber("imu/roaming/attitude", lambda s: got.append(s.payload.to_bytes()))
+        wait_for(lambda: put() or got, 20, interval_s=0.5, what="attitude through the router")
+        hub.close()
+        time.sleep(2.0)
+        hub = router()
+        before = len(got)
+        wait_for(lambda: put() or len(got) > before, 60, interval_s=0.5, what="attitude after the router came back")
+        assert msgpack.unpackb(got[-1])["device"] == "roaming"
+        ((_, ok, status),) = get_replies(sensor, "aligner/test/status")
+        assert ok and status["batches_rejected"] == 0
+        assert "Traceback" not in svc.output()
+    finally:
+        for sensor in sensors:
+            sensor.close()
+        svc.stop()
+        hub.close()
