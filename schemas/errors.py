@@ -16,6 +16,7 @@ ERROR_CODES = (
     "insufficient_data",
     "poor_fit",
     "overloaded",  # project addition: a batch dropped by the overload policy (docs/PROTOCOL_NOTES.md)
+    "store_error",  # project addition: the calibration store could not be written; nothing changed
     "out_of_range",  # project addition: a finite sample beyond any sensor's range (schemas.limits.SAMPLE_LIMITS)
 )
 

@@ -28,6 +28,7 @@ import collections
 import gc
 import json
 import logging
+import sqlite3
 import sys
 import threading
 import time
@@ -747,6 +748,9 @@ class AlignerService:
                 query.reply(key, encode(rec), encoding=_ENC)
             except ProtocolError as err:
                 self._reply_err(query, err)
+            except sqlite3.Error as err:  # locked by another process past busy_timeout, disk full, read-only
+                log.error("calibration command on %s: the store could not be written: %s", key, err)
+                self._reply_err(query, ProtocolError("store_error", f"the calibration store could not be written ({err}); nothing was changed"))
             finally:
                 query.drop()
         elif kind == "state":

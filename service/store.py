@@ -49,6 +49,9 @@ CREATE TABLE IF NOT EXISTS gyro_biases (
 """
 
 
+BUSY_TIMEOUT_MS = 2000
+
+
 class CalibrationStore:
     """SQLite calibration store. Thread-safe; writes are serialised by a lock."""
 
@@ -59,7 +62,9 @@ class CalibrationStore:
         self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None)
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
-        self._db.execute("PRAGMA busy_timeout=5000")
+        # a write waits this long for another process's lock (a second shard on the same file
+        # holds it for milliseconds); the worker waits with it, so it is kept short
+        self._db.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
         self._db.executescript(SCHEMA)
 
     def close(self) -> None:

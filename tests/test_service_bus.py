@@ -457,3 +457,35 @@ def test_two_shards_serve_each_device_exactly_once(tmp_path: Path) -> None:
     store = CalibrationStore(shared)
     assert sorted(store.load_latest()) == sorted(targets)
     store.close()
+
+
+def test_a_store_that_cannot_be_written_gets_an_error_reply_and_changes_nothing(tmp_path: Path) -> None:
+    """Another process holds the store's write lock past the busy timeout: the calibration
+    command is answered store_error (not left to time out), the device keeps no calibration,
+    its stream goes on; once the lock is gone the same command stores revision 1."""
+    import sqlite3
+
+    svc = ServiceProcess(tmp_path).start()
+    session = zenoh.open(client_config(svc.endpoint))
+    other = sqlite3.connect(str(svc.store), isolation_level=None)
+    try:
+        _ready(session)
+        att = Collector(session, "imu/*/attitude")
+        cmd = {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": [1.0, 2.0, 3.0], "field_uT": 48.0}
+        other.execute("BEGIN EXCLUSIVE")
+        ok, body = _command(session, "locked", cmd)
+        assert not ok and body["error"] == "store_error" and "locked" in body["message"]
+        other.execute("ROLLBACK")
+        ((_, ok, cal),) = get_replies(session, "imu/locked/calibration")
+        assert ok and cal["revision"] == 0 and cal["status"] == "none"
+        rec = simulate(simulated_phone(0, 100.0), 1.0, "static", seed=8)
+        _stream(session, "locked", rec)
+        wait_for(lambda: att.rows("imu/locked/attitude") == 100, 10, what="the device's rows")
+        ok, body = _command(session, "locked", cmd)
+        assert ok and body["revision"] == 1
+        assert "store could not be written" in svc.output() and "Traceback" not in svc.output()
+        att.close()
+    finally:
+        other.close()
+        session.close()
+        svc.stop()
