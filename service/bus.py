@@ -16,10 +16,13 @@ Threads:
 - a short-lived writer thread saves the well-known gyro biases the worker collected, every
   ``gyro_bias_save_s`` (one transaction; at stop the worker's last ones are saved in place).
 
-Overload policy: the batch queue holds at most ``queue_batches`` batches; when full, the
-oldest queued batch is dropped whole (never half a batch), counted in ``batches_dropped``
-and reported to its device as an ``overloaded`` diagnostic, a few devices per pass of the
-worker's loop (a thousand at once would stall the batches after them).
+Overload policy: the batch queue (``fair_queue.FairQueue``: arrival order, one lane per
+device) holds at most ``queue_batches`` batches; when full, the oldest batch is dropped whole
+(never half a batch), unless its device holds less than its fair share of the queue: then the
+oldest of a device above its share goes, so a device that floods loses its own batches and a
+calm one nothing. Drops are counted in ``batches_dropped`` and
+reported to the device as an ``overloaded`` diagnostic, a few devices per pass of the worker's
+loop (a thousand at once would stall the batches after them).
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ from service import __version__
 from service.core.batch_kernel import check_batch
 from service.core.calibration import MagCalibration
 from service.core.device import FILTERS, WIRE_BUFFER_BYTES, Device, StoredCalibration, calibration_record, decode_batch, fit_and_gate
+from service.fair_queue import FairQueue
 from service.settings import ServiceSettings
 from service.store import CalibrationStore
 from service.zenoh_config import make_config
@@ -128,7 +132,7 @@ class AlignerService:
         self.store = CalibrationStore(settings.store)
         self._own_session = session is None
         self._session = session
-        self._batches: collections.deque[zenoh.Sample] = collections.deque()  # the worker's own
+        self._batches = FairQueue(settings.queue_batches)  # the worker's own: raw samples by raw key
         self._raw_sub: Any = None
         self._channel_batches = 0
         self._commands: collections.deque[tuple[str, Any]] = collections.deque()
@@ -342,9 +346,10 @@ class AlignerService:
     # ----- zenoh callbacks: enqueue only ---------------------------------------------
     def _pull_raw(self) -> None:
         """Move what the raw channel holds into the worker's queue. Overload: when the queue is
-        full the oldest queued batch goes, whole; counted here, reported by the worker once a
-        second per device (never one message per drop: that would feed the overload)."""
-        sub, batches, cap = self._raw_sub, self._batches, self.settings.queue_batches
+        full the oldest batch goes, whole (a calm device's spared while a flooder pays:
+        ``FairQueue``); counted here, reported by the worker once a second per device (never
+        one message per drop: that would feed the overload)."""
+        sub, push = self._raw_sub, self._batches.push
         sharded, mine = self._shards > 1, self._mine
         n = 0
         while n < self._channel_batches:
@@ -354,8 +359,8 @@ class AlignerService:
                 break
             if sample is None:
                 break
+            key = str(sample.key_expr)
             if sharded:
-                key = str(sample.key_expr)
                 ours = mine.get(key)
                 if ours is None:
                     ours = self._owns(self._device_of(key))
@@ -365,11 +370,10 @@ class AlignerService:
                 if not ours:
                     n += 1
                     continue  # another instance's device
-            if len(batches) >= cap:
-                key = str(batches.popleft().key_expr)
+            dropped = push(key, sample)
+            if dropped is not None:
                 self.counters["batches_dropped"] += 1
-                self._dropped[key] = self._dropped.get(key, 0) + 1
-            batches.append(sample)
+                self._dropped[dropped] = self._dropped.get(dropped, 0) + 1
             n += 1
 
     def _on_info(self, sample: zenoh.Sample) -> None:
@@ -538,9 +542,9 @@ class AlignerService:
             for _ in range(_RUN_BATCHES):
                 if not batches or commands or stop.is_set():
                     break
-                batch = batches.popleft()
+                key, batch = batches.pop()
                 try:
-                    self._handle_batch(str(batch.key_expr), batch.payload.to_bytes(), outgoing)
+                    self._handle_batch(key, batch.payload.to_bytes(), outgoing)
                 except Exception:
                     log.exception("internal error while handling a batch")
                 if len(outgoing) >= _PUT_GROUP:
@@ -606,6 +610,7 @@ class AlignerService:
         estimator) and its gyro bias is saved; its attitude, which any gap longer than
         ``max_gap_s`` restarts anyway, and its counters go. A device being calibrated stays."""
         limit = self.settings.forget_after_s
+        self._batches.discard_idle()  # the queue's lanes of devices with nothing queued
         forgotten, rows = [], []
         for name, dev in list(self.devices.items()):
             count = dev.batches + dev.rejected

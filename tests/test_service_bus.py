@@ -338,6 +338,54 @@ def test_overload_drops_oldest_whole_batches_counts_them_and_recovers(tmp_path: 
         svc.stop()
 
 
+def test_a_flooding_device_loses_its_own_batches_not_a_calm_ones(tmp_path: Path) -> None:
+    """One device floods a 200-batch queue from its own session for as long as another sends
+    100 batches at 100 Hz: every batch of the calm device is answered; the flooder's oldest
+    batches are the ones dropped, reported to it as ``overloaded``. (With one FIFO shared by
+    every device, the calm device lost 61 of its 100 batches here.)"""
+    svc = ServiceProcess(tmp_path, extra=["--queue-batches", "200"]).start()
+    session = zenoh.open(client_config(svc.endpoint))
+    flooder = zenoh.open(client_config(svc.endpoint))
+    done = threading.Event()
+
+    def one(seq: int, t: float) -> bytes:
+        return bytes(msgpack.packb({"v": 1, "seq": seq, "t": [t], "acc": [[0.0, 0.0, 9.81]], "gyr": [[0.0, 0.0, 0.0]]}))
+
+    def flood() -> None:
+        pub = flooder.declare_publisher("imu/flood/raw", congestion_control=BLOCK)
+        i = 0
+        while not done.is_set():
+            pub.put(one(i, i * 1e-4))
+            i += 1
+
+    try:
+        _ready(session)
+        att = Collector(session, "imu/*/attitude")
+        diags = Collector(session, "imu/*/diagnostics")
+        th = threading.Thread(target=flood)
+        th.start()
+        time.sleep(0.3)
+        calm = session.declare_publisher("imu/calm/raw", congestion_control=BLOCK)
+        for i in range(100):
+            calm.put(one(i, i * 0.01))
+            time.sleep(0.01)
+        done.set()
+        th.join()
+        wait_for(lambda: att.rows("imu/calm/attitude") == 100, 20, what="every calm batch answered")
+        wait_for(lambda: get_replies(session, "aligner/test/status")[0][2]["queue_batches"] == 0, 30, what="the backlog gone")
+        ((_, _, status),) = get_replies(session, "aligner/test/status")
+        assert status["batches_dropped"] > 100  # it really was overloaded
+        wait_for(lambda: any(d["error"] == "overloaded" for d in diags.messages.get("imu/flood/diagnostics", [])), 10, what="the flooder told")
+        assert "imu/calm/diagnostics" not in diags.messages
+        att.close()
+        diags.close()
+    finally:
+        done.set()
+        flooder.close()
+        session.close()
+        svc.stop()
+
+
 def test_sigterm_landing_on_another_thread_still_stops_the_aligner(tmp_path: Path) -> None:
     """The kernel may hand SIGTERM to any of zenoh's threads, and Python runs the handler in the
     main thread only when it next runs Python code: ``AlignerService.wait`` must wake up by

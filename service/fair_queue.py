@@ -1,0 +1,131 @@
+"""The worker's batch queue: served in arrival order, bounded, and fair in what it drops.
+
+One FIFO whose overflow drops the oldest batch, whoever sent it, lets one device that floods
+the bus starve the others: a calm device's batch reaches the head and is dropped as often as
+a flooder's (measured: a device at 100 batches/s lost 61 of its 100 batches while another
+flooded a 200-batch queue; ``tests/test_service_bus.py``,
+``test_a_flooding_device_loses_its_own_batches_not_a_calm_ones``). Here:
+
+- batches are served in arrival order, as from one FIFO (the same latency), and each device's
+  batches wait in a lane of their own, in order (its filter needs them so);
+- at ``cap`` queued batches the oldest batch goes, whole, unless its device holds less than
+  its fair share of the queue (``cap`` over the devices with batches queued): then the oldest
+  batch of a device above its share goes instead, the arriving batch's own device's if it is
+  above, else the last one seen above (and only when none is, the oldest after all). So a
+  flooder loses its own batches and a calm device none; devices that overload together lose
+  their oldest, exactly as from one FIFO.
+
+The arrival order is a deque of lanes, one entry per batch queued; an entry whose batch went
+to a drop is skipped, or serves its lane's next batch early (still in the lane's order). Every
+push and pop is O(1). A lane outlives its last batch (made once per device, not per batch);
+``discard_idle`` frees the empty ones. Not thread-safe: the worker alone pushes and pops.
+"""
+
+from __future__ import annotations
+
+import collections
+from typing import Any
+
+
+class _Lane:
+    __slots__ = ("items", "key")
+
+    def __init__(self, key: str) -> None:
+        self.key = key
+        self.items: collections.deque[Any] = collections.deque()
+
+
+class FairQueue:
+    """Arrival-order service, per-device lanes, at most ``cap`` items (module docstring)."""
+
+    __slots__ = ("_busy", "_heavy", "_lanes", "_n", "_order", "cap")
+
+    def __init__(self, cap: int) -> None:
+        if cap < 1:
+            raise ValueError("a queue needs room for one batch")
+        self.cap = cap
+        self._lanes: dict[str, _Lane] = {}
+        self._order: collections.deque[_Lane] = collections.deque()  # one entry per batch pushed
+        self._busy = 0  # lanes with items
+        self._heavy: _Lane | None = None  # the last lane seen above its share while full
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __bool__(self) -> bool:
+        return self._n > 0
+
+    def push(self, key: str, item: Any) -> str | None:
+        """Queue ``item`` in ``key``'s lane; returns the key whose oldest item was dropped to
+        make room, if one was."""
+        lane = self._lanes.get(key)
+        if lane is None:
+            lane = self._lanes[key] = _Lane(key)
+        dropped = None
+        if self._n >= self.cap:
+            order = self._order
+            head = order[0]
+            while not head.items:  # entries whose batches went to drops
+                order.popleft()
+                head = order[0]
+            busy, cap = self._busy, self.cap
+            if len(head.items) * busy >= cap:  # the oldest's device holds its share: it goes
+                victim = head
+                order.popleft()
+            elif len(lane.items) * busy >= cap:  # spare the calm device at the head; the arriving one pays
+                victim = self._heavy = lane
+            else:  # both calm: the last device seen above its share pays, if it still is
+                heavy = self._heavy
+                if heavy is not None and len(heavy.items) * busy >= cap:
+                    victim = heavy
+                else:
+                    victim = head
+                    order.popleft()
+            victim.items.popleft()
+            self._n -= 1
+            if not victim.items:
+                self._busy -= 1
+            dropped = victim.key
+        if not lane.items:
+            self._busy += 1
+        lane.items.append(item)
+        self._n += 1
+        self._order.append(lane)
+        return dropped
+
+    def pop(self) -> tuple[str, Any]:
+        """(key, item): the oldest item of the lane at the head of the arrival order.
+        IndexError when empty."""
+        if not self._n:
+            raise IndexError("pop from an empty FairQueue")
+        order = self._order
+        lane = order.popleft()
+        while not lane.items:  # entries whose batches went to drops
+            lane = order.popleft()
+        items = lane.items
+        item = items.popleft()
+        self._n -= 1
+        if not items:
+            self._busy -= 1
+        return lane.key, item
+
+    def clear(self) -> None:
+        self._lanes.clear()
+        self._order.clear()
+        self._busy = 0
+        self._heavy = None
+        self._n = 0
+
+    def discard_idle(self) -> int:
+        """Free the lanes of devices with nothing queued (the service calls it now and then);
+        returns how many went."""
+        if not self._n:
+            self._order.clear()  # only entries of dropped batches can be left
+        waiting = {id(lane) for lane in self._order}
+        idle = [key for key, lane in self._lanes.items() if not lane.items and id(lane) not in waiting]
+        for key in idle:
+            del self._lanes[key]
+        if self._heavy is not None and not self._heavy.items:
+            self._heavy = None
+        return len(idle)

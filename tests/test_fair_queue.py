@@ -1,0 +1,73 @@
+"""The worker's batch queue: arrival order, per-device order, and who loses a batch when full."""
+
+from __future__ import annotations
+
+import pytest
+
+from service.fair_queue import FairQueue
+
+
+def _drain(q: FairQueue) -> list[tuple[str, int]]:
+    out = []
+    while q:
+        out.append(q.pop())
+    return out
+
+
+def test_batches_come_out_in_arrival_order() -> None:
+    """Below the cap the queue is a FIFO: batches leave in the order they came, each device's in
+    its own order."""
+    q = FairQueue(100)
+    arrivals = [("a", 1), ("a", 2), ("b", 1), ("c", 1), ("a", 3), ("b", 2)]
+    for key, i in arrivals:
+        assert q.push(key, i) is None
+    assert len(q) == 6 and _drain(q) == arrivals
+    with pytest.raises(IndexError):
+        q.pop()
+
+
+def test_when_full_the_flooding_device_loses_its_own_oldest() -> None:
+    """A calm device's batch at the head of a full queue is spared while a flooder's batches
+    arrive: each arrival pushes out the flooder's own oldest."""
+    q = FairQueue(5)
+    q.push("calm", 0)
+    for i in range(4):
+        q.push("flood", i)
+    dropped = [q.push("flood", i) for i in range(4, 10)]
+    assert dropped == ["flood"] * 6 and len(q) == 5
+    assert _drain(q) == [("calm", 0), ("flood", 6), ("flood", 7), ("flood", 8), ("flood", 9)]
+
+
+def test_devices_overloading_together_lose_their_oldest_as_from_one_fifo() -> None:
+    """Ten devices at their fair share of a full queue: the oldest batch goes each time, so the
+    queue keeps the newest thirty, whoever sent them."""
+    q = FairQueue(30)
+    for i in range(3):
+        for d in range(10):
+            q.push(f"dev{d}", i)
+    dropped = [q.push(f"dev{d}", 3) for d in range(10)]
+    assert dropped == [f"dev{d}" for d in range(10)] and len(q) == 30
+    assert _drain(q) == [(f"dev{d}", i) for i in (1, 2, 3) for d in range(10)]
+
+
+def test_a_spared_head_leaves_the_flooder_in_order() -> None:
+    """Drops from the middle (the flooder's oldest, not the head) keep every device's batches in
+    their order, and the count right; a calm batch that arrives below its share when nobody is
+    above it goes the FIFO way (the oldest)."""
+    q = FairQueue(4)
+    q.push("calm", 0)
+    q.push("flood", 0)
+    q.push("flood", 1)
+    q.push("flood", 2)
+    assert q.push("flood", 3) == "flood"  # flood 0 goes, its entry stays behind calm's
+    assert q.push("flood", 4) == "flood"  # flood 1
+    assert _drain(q) == [("calm", 0), ("flood", 2), ("flood", 3), ("flood", 4)]
+    q = FairQueue(2)
+    q.push("x", 0)
+    q.push("y", 0)
+    assert q.push("z", 0) == "x"  # nobody above its share: the oldest goes
+    assert _drain(q) == [("y", 0), ("z", 0)]
+    assert q.discard_idle() == 3
+    assert FairQueue(1).push("k", 0) is None
+    with pytest.raises(ValueError):
+        FairQueue(0)
