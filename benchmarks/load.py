@@ -388,7 +388,7 @@ def main() -> None:
 
 def overload(args: argparse.Namespace, extra: list[str]) -> None:
     """Offer more than the aligner can take with a small queue; then report drops and recovery."""
-    print("overload: 1000 devices × 200 Hz × batch 1 for 3 s with --queue-batches 2000 (drop oldest, whole batches)")
+    print("overload: 1000 devices × 200 Hz × batch 1 for 3 s with --queue-batches 2000 (whole batches dropped, the oldest first; a device below its share of the queue spared)")
     print(HEADER)
     r = run_load("aligner", 1000, 1, 200.0, 3.0, [*extra, "--queue-batches", "2000"], calm=(10, 3.0), warmup_s=args.warmup)
     print(_row(r), flush=True)
