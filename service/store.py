@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import sqlite3
 import threading
 import time
@@ -24,6 +25,8 @@ import numpy as np
 
 from service.core.calibration import MagCalibration
 from service.core.device import StoredCalibration
+
+log = logging.getLogger("imu_aligner")
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS calibrations (
@@ -127,7 +130,7 @@ class CalibrationStore:
                    JOIN (SELECT device, MAX(revision) AS r FROM calibrations GROUP BY device) m
                    ON c.device = m.device AND c.revision = m.r"""
             ).fetchall()
-        return {row[0]: (_row_to_stored(row), int(row[1])) for row in rows}
+        return {row[0]: (_row_to_stored(row), int(row[1])) for row in rows}  # a row that cannot be read: no calibration
 
     def revision(self, device: str, revision: int) -> StoredCalibration | None:
         """One stored revision (None: a reset, or no such revision)."""
@@ -157,17 +160,43 @@ class CalibrationStore:
         """device → (bias FRD rad/s, 1-σ rad/s, saved at unix s)."""
         with self._lock:
             rows = self._db.execute("SELECT device, bias_frd_rad_s, sigma_frd_rad_s, updated_unix_s FROM gyro_biases").fetchall()
-        return {d: (np.array(json.loads(b), dtype=np.float64), np.array(json.loads(s), dtype=np.float64), float(u)) for d, b, s, u in rows}
+        out = {}
+        for d, b, s, u in rows:
+            try:
+                bias, sigma = np.array(json.loads(b), dtype=np.float64), np.array(json.loads(s), dtype=np.float64)
+                if bias.shape != (3,) or sigma.shape != (3,) or not (np.all(np.isfinite(bias)) and np.all(np.isfinite(sigma))):
+                    raise ValueError("not two finite float[3]")
+            except (ValueError, TypeError) as err:  # a damaged row costs that device its remembered bias, nothing else
+                log.error("store %s: the gyro bias of %s cannot be read (%s); it starts without one", self.path, d, err)
+                continue
+            out[d] = (bias, sigma, float(u))
+        return out
 
 
 def _row_to_stored(row: tuple) -> StoredCalibration | None:  # type: ignore[type-arg]
+    """A stored revision, or None for a reset, and for a row that cannot be read (written by
+    something else, or damaged): logged, and the device runs uncalibrated rather than the aligner
+    not starting at all."""
+    try:
+        return _parse_row(row)
+    except (ValueError, TypeError, KeyError) as err:
+        log.error("store: revision %s of %s's calibration cannot be read (%s); it is treated as no calibration", row[1], row[0], err)
+        return None
+
+
+def _parse_row(row: tuple) -> StoredCalibration | None:  # type: ignore[type-arg]
     _device, revision, model, hard, soft, field_uT, residual, cov, samples, source, updated = row
     if model is None:
         return None
+    if model not in ("hard_iron", "ellipsoid"):
+        raise ValueError(f"model {model!r}")
+    hard_iron, soft_iron = np.array(json.loads(hard), dtype=np.float64), np.array(json.loads(soft), dtype=np.float64)
+    if hard_iron.shape != (3,) or soft_iron.shape != (3, 3) or not (np.all(np.isfinite(hard_iron)) and np.all(np.isfinite(soft_iron)) and np.isfinite(float(field_uT))):
+        raise ValueError("not a finite float[3] offset, float[3][3] matrix and field")
     cal = MagCalibration(
         model=model,
-        hard_iron_uT=np.array(json.loads(hard), dtype=np.float64),
-        soft_iron=np.array(json.loads(soft), dtype=np.float64),
+        hard_iron_uT=hard_iron,
+        soft_iron=soft_iron,
         field_uT=float(field_uT),
         residual_uT=float(residual or 0.0),
         coverage=float(cov or 0.0),

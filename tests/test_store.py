@@ -57,3 +57,46 @@ def test_remembered_gyro_biases_are_replaced_per_device_and_survive_reopening(tm
     assert np.allclose(biases["b"][0], [0.0, 0.0, 0.07])
     assert again.load_latest()["a"][1] == 1
     again.close()
+
+
+def test_a_damaged_row_costs_its_device_only_and_the_aligner_still_starts(tmp_path: Path) -> None:
+    """A calibration row and a gyro-bias row damaged outside the aligner (not JSON, a wrong
+    shape): the store reads every other row, the damaged device runs uncalibrated (its revision
+    kept, so the next one is 2), and ``imu-aligner serve`` starts on the file and says which row."""
+    from tests.conftest import ServiceProcess, client_config, get_replies, wait_for
+
+    path = tmp_path / "c.sqlite3"
+    store = CalibrationStore(path)
+    store.store("good", _cal(1.0), "command")
+    store.store("bad", _cal(2.0), "command")
+    store.save_biases([("good", [0.01, 0.0, 0.0], [0.001] * 3), ("bad", [0.02, 0.0, 0.0], [0.001] * 3)])
+    store.close()
+    db = sqlite3.connect(path)
+    db.execute("UPDATE calibrations SET hard_iron_uT = 'garbage' WHERE device = 'bad'")
+    db.execute("UPDATE gyro_biases SET bias_frd_rad_s = '[1, 2]' WHERE device = 'bad'")
+    db.commit()
+    db.close()
+    again = CalibrationStore(path)
+    latest = again.load_latest()
+    assert latest["bad"] == (None, 1) and latest["good"][0] is not None
+    assert set(again.load_biases()) == {"good"}
+    assert again.store("bad", _cal(3.0), "set")[1] == 2
+    again.close()
+    db = sqlite3.connect(path)
+    db.execute("UPDATE calibrations SET soft_iron = '[[1, 0], [0, 1]]' WHERE device = 'bad' AND revision = 2")
+    db.commit()
+    db.close()
+    import zenoh
+
+    svc = ServiceProcess(tmp_path, store=path).start()
+    session = zenoh.open(client_config(svc.endpoint))
+    try:
+        wait_for(lambda: get_replies(session, "aligner/test/status", timeout_s=1.0), 10, what="the aligner up on the damaged store")
+        ((_, ok, good),) = get_replies(session, "imu/good/calibration")
+        assert ok and good["status"] == "calibrated" and good["hard_iron_uT"] == [1.0, 2.0, 3.0]
+        ((_, ok, bad),) = get_replies(session, "imu/bad/calibration")
+        assert ok and bad["status"] == "none" and bad["revision"] == 2
+        assert "revision 2 of bad's calibration cannot be read" in svc.output() and "the gyro bias of bad cannot be read" in svc.output()
+    finally:
+        session.close()
+        svc.stop()
