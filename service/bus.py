@@ -349,10 +349,11 @@ class AlignerService:
         full the oldest batch goes, whole (a calm device's spared while a flooder pays:
         ``FairQueue``); counted here, reported by the worker once a second per device (never
         one message per drop: that would feed the overload)."""
-        sub, push = self._raw_sub, self._batches.push
+        sub, push, dropped_by = self._raw_sub, self._batches.push, self._dropped
         sharded, mine = self._shards > 1, self._mine
-        n = 0
-        while n < self._channel_batches:
+        n = drops = 0
+        limit = self._channel_batches
+        while n < limit:
             try:
                 sample = sub.try_recv()
             except zenoh.ZError:  # undeclared by stop()
@@ -372,9 +373,11 @@ class AlignerService:
                     continue  # another instance's device
             dropped = push(key, sample)
             if dropped is not None:
-                self.counters["batches_dropped"] += 1
-                self._dropped[dropped] = self._dropped.get(dropped, 0) + 1
+                drops += 1
+                dropped_by[dropped] = dropped_by.get(dropped, 0) + 1
             n += 1
+        if drops:
+            self.counters["batches_dropped"] += drops
 
     def _on_info(self, sample: zenoh.Sample) -> None:
         with self._cv:
