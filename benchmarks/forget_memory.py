@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 import msgpack  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks.load import _config, _free_port, _settled_rss_kb  # noqa: E402
+from benchmarks.load import _free_port, _settled_rss_kb, open_client, wait_status  # noqa: E402
 
 
 def run(forget_after_s: float, waves: int, devices: int) -> list[tuple[int, int, int, float]]:
@@ -38,17 +38,8 @@ def run(forget_after_s: float, waves: int, devices: int) -> list[tuple[int, int,
     proc = subprocess.Popen(cmd, cwd=ROOT)
     rows = []
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                session = zenoh.open(_config("client", endpoint, listen=False))
-                break
-            except zenoh.ZError:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.2)
-        while not list(session.get("aligner/mem/status", timeout=1.0)):
-            time.sleep(0.1)
+        session = open_client(endpoint, 60.0)
+        wait_status(session, "mem")
         got: set[str] = set()
         sub = session.declare_subscriber("imu/*/attitude", lambda s: got.add(str(s.key_expr)))
         t = 0.01 * np.arange(1, 11)

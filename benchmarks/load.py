@@ -66,6 +66,27 @@ def _config(mode: str, endpoint: str, listen: bool) -> Any:
     return cfg
 
 
+def open_client(endpoint: str, within_s: float) -> Any:
+    """A client session to a server subprocess that may still be starting (retried for
+    ``within_s``)."""
+    import zenoh
+
+    deadline = time.monotonic() + within_s
+    while True:
+        try:
+            return zenoh.open(_config("client", endpoint, listen=False))
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
+def wait_status(session: Any, instance: str) -> None:
+    """Until the aligner ``instance`` answers its status query (its queryables are up)."""
+    while not list(session.get(f"aligner/{instance}/status", timeout=1.0)):
+        time.sleep(0.1)
+
+
 def passthrough_main(endpoint: str) -> None:
     """The bus's ceiling: decode every RawBatch (msgpack) and re-put it as the device's attitude."""
     import zenoh
@@ -217,19 +238,10 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
     calm_devices, calm_s = calm if calm is not None else (0, 0.0)
     calm_payloads, calm_n = _payloads(calm_devices, batch, rate_hz, duration_s + calm_s) if calm_devices else ([], per_device)
     calm_n -= per_device
-    deadline = time.monotonic() + 30
-    while True:
-        try:
-            pub_s = zenoh.open(_config("client", endpoint, listen=False))
-            break
-        except zenoh.ZError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.2)
+    pub_s = open_client(endpoint, 30.0)
     sub_s = zenoh.open(_config("client", endpoint, listen=False))
     if server == "aligner":
-        while not list(sub_s.get("aligner/load/status", timeout=1.0)):
-            time.sleep(0.1)
+        wait_status(sub_s, "load")
     rss_empty = _settled_rss_kb(proc.pid)
     sent_at = np.zeros((devices, per_device))
     recv_at = np.zeros((devices, per_device))

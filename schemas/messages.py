@@ -3,8 +3,7 @@
 Arrays are held as numpy float64 arrays: the validators below check shape and finiteness
 with numpy, so a 4096-sample batch is validated at numpy speed, and every failure carries
 a protocol code (``bad_shape``, ``non_finite``, ``out_of_range``, ``too_large``,
-``non_monotonic_time``) and
-says which field, which index and what shape was expected.
+``non_monotonic_time``) and says which field, which index and what shape was expected.
 """
 
 from __future__ import annotations

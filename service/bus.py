@@ -198,15 +198,16 @@ class AlignerService:
         """Save the gyro bias of every device that streamed since its last save and whose bias
         is known well (``Device.remember_bias``), in one transaction; off the worker thread
         unless ``wait`` (at stop). A crash loses at most ``gyro_bias_save_s`` of them."""
-        rows = []
-        for name, dev in self.devices.items():
-            if dev.batches == self._bias_saved_at.get(name, 0):
-                continue
-            known = dev.remember_bias()
-            if known is not None:
-                rows.append((name, known[0].tolist(), known[1].tolist()))
-                self._bias_saved_at[name] = dev.batches
+        rows = [row for name, dev in self.devices.items() if (row := self._bias_row(name, dev, dev.remember_bias())) is not None]
         self._write_biases_off_worker(rows, wait)
+
+    def _bias_row(self, name: str, dev: Device, known: tuple[np.ndarray, np.ndarray] | None) -> tuple[str, list[float], list[float]] | None:
+        """The store row of a device's remembered bias, when it has one and streamed since its
+        last save (then counted as saved)."""
+        if known is None or dev.batches == self._bias_saved_at.get(name, 0):
+            return None
+        self._bias_saved_at[name] = dev.batches
+        return name, known[0].tolist(), known[1].tolist()
 
     def _write_biases_off_worker(self, rows: list[tuple[str, list[float], list[float]]], wait: bool) -> None:
         if self._bias_writer is not None:
@@ -635,8 +636,9 @@ class AlignerService:
             known = dev.remember_bias()
             if known is not None:
                 self._stored_biases[name] = known
-                if dev.batches != self._bias_saved_at.get(name, 0):
-                    rows.append((name, known[0].tolist(), known[1].tolist()))
+            row = self._bias_row(name, dev, known)
+            if row is not None:
+                rows.append(row)
             if dev.calibration is not None or dev.revision > 0 or dev.info is not None:
                 self._dormant[name] = (dev.calibration, dev.revision, dev.info)
             if dev.revision == 0:
