@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 import msgpack  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks.load import _free_port, _settled_rss_kb, open_client, wait_status  # noqa: E402
+from benchmarks.load import _free_port, _settled_rss_kb, compile_kernels, open_client, wait_status  # noqa: E402
 
 
 def run(forget_after_s: float, waves: int, devices: int) -> list[tuple[int, int, int, float]]:
@@ -70,6 +70,7 @@ def main() -> None:
     parser.add_argument("--devices", type=int, default=1000, help="new devices per wave")
     parser.add_argument("--forget-after-s", type=float, default=2.0)
     args = parser.parse_args()
+    compile_kernels()
     results = {f"forget after {args.forget_after_s:g} s": run(args.forget_after_s, args.waves, args.devices), "never forget": run(0.0, args.waves, args.devices)}
     print(f"{args.devices} new devices per wave, one batch each, then silent; RSS after the wave has been silent for twice the forgetting time")
     print(f"{'aligner':22s} {'wave':>4s} {'ever seen':>9s} {'held':>6s} {'RSS MB':>8s} {'KB per device ever seen':>24s}")

@@ -87,6 +87,21 @@ def wait_status(session: Any, instance: str) -> None:
         time.sleep(0.1)
 
 
+def compile_kernels() -> None:
+    """Compile (the first run on a machine, or after a kernel changed) or load the aligner's
+    numba kernels in this process, before any aligner starts: they land in numba's on-disk
+    cache, which every aligner the benchmark starts then loads in under a second. Without it
+    the first run measures a compilation (about 35 s on 2 cores, the batches waiting in the
+    aligner's queue) instead of the aligner."""
+    from service.bus import _warm_up_kernels
+
+    t0 = time.monotonic()
+    _warm_up_kernels()
+    took = time.monotonic() - t0
+    if took > 2.0:
+        print(f"(compiled the aligner's kernels first: {took:.0f} s; later runs load them from numba's cache)", file=sys.stderr, flush=True)
+
+
 def passthrough_main(endpoint: str) -> None:
     """The bus's ceiling: decode every RawBatch (msgpack) and re-put it as the device's attitude."""
     import zenoh
@@ -384,6 +399,7 @@ def main() -> None:
         passthrough_main(args.passthrough)
         return
     mp.set_start_method("spawn")
+    compile_kernels()
     extra = ["--default-filter", args.filter]
     if args.overload:
         overload(args, extra)
