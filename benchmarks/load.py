@@ -81,9 +81,13 @@ def open_client(endpoint: str, within_s: float) -> Any:
             time.sleep(0.2)
 
 
-def wait_status(session: Any, instance: str) -> None:
-    """Until the aligner ``instance`` answers its status query (its queryables are up)."""
+def wait_status(session: Any, instance: str, within_s: float | None = None) -> None:
+    """Until the aligner ``instance`` answers its status query (its queryables are up);
+    ``RuntimeError`` if it has not within ``within_s`` (None: wait as long as it takes)."""
+    deadline = None if within_s is None else time.monotonic() + within_s
     while not list(session.get(f"aligner/{instance}/status", timeout=1.0)):
+        if deadline is not None and time.monotonic() > deadline:
+            raise RuntimeError(f"the aligner {instance!r} did not answer its status query within {within_s:.0f} s")
         time.sleep(0.1)
 
 

@@ -9,8 +9,6 @@ collected until the last ``seq`` arrives.
 
 from __future__ import annotations
 
-import json
-import socket
 import subprocess
 import sys
 import tempfile
@@ -25,14 +23,9 @@ import zenoh
 
 ROOT = Path(__file__).resolve().parents[1]
 
+from benchmarks.load import _free_port, open_client, wait_status  # noqa: E402
 from clients.publish import publish_log  # noqa: E402
 from schemas.codec import decode_map, encode  # noqa: E402
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def replay_through_service(trials: list[Any], filter_name: str = "mekf", batch: int = 10) -> dict[str, np.ndarray]:
@@ -43,23 +36,9 @@ def replay_through_service(trials: list[Any], filter_name: str = "mekf", batch: 
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "service.cli", "--log-level", "WARNING", "serve", "--listen", endpoint, "--store", f"{tmp}/c.sqlite3", "--instance", "bench", "--default-filter", filter_name]
         proc = subprocess.Popen(cmd, cwd=ROOT)
-        cfg = zenoh.Config()
-        cfg.insert_json5("mode", '"client"')
-        cfg.insert_json5("scouting/multicast/enabled", "false")
-        cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
         try:
-            deadline = time.monotonic() + 30
-            session = None
-            while session is None:
-                try:
-                    session = zenoh.open(cfg)
-                except zenoh.ZError:
-                    if time.monotonic() > deadline:
-                        raise
-                    time.sleep(0.2)
-            while not list(session.get("aligner/bench/status", timeout=1.0)):
-                if time.monotonic() > deadline:
-                    raise RuntimeError("the aligner did not answer")
+            session = open_client(endpoint, 30.0)
+            wait_status(session, "bench", 30.0)
             for trial in trials:
                 device = trial.name.replace(" ", "_")
                 rows: dict[int, np.ndarray] = {}
