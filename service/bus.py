@@ -61,6 +61,7 @@ _POLL_QUIET_S, _QUIET_AFTER_S = 0.01, 1.0  # the poll once no batch has come for
 _RUN_BATCHES = 32  # batches handled between two looks at the raw channel, the clock and the store
 _TX_DATA_BATCHES = 16  # zenoh's transmit queue for data, in 64 KB batches (embedded config; its maximum)
 _SIGNAL_POLL_S = 0.2  # how often the main thread looks for a signal while it waits
+_HANDOVER_S = 0.2  # an auto pool member's clean stop: how long it answers after leaving the pool
 _DIAG_PER_PASS = 8  # drop diagnostics sent per pass of the worker's loop
 _PUT_GROUP = 8  # AttitudeBatches published together (at most this many batches of delay)
 _ENC = zenoh.Encoding(ENCODING)
@@ -122,6 +123,14 @@ def shard_of(device: str, shards: int) -> int:
     return zlib.crc32(device.encode()) % shards
 
 
+def pool_owner(device: str, members: tuple[str, ...]) -> str:
+    """The member of an ``auto`` pool that owns ``device``: rendezvous (highest random weight)
+    hashing, the CRC-32 of member and device name. Every member computes the same owner from
+    the same members; when one leaves only its devices move (spread over the others), and when
+    it comes back it gets the same ones back."""
+    return max(members, key=lambda m: (zlib.crc32(f"{m}/{device}".encode()), m))
+
+
 class AlignerService:
     """The aligner: start, run until stopped, stop (twice is fine)."""
 
@@ -137,7 +146,8 @@ class AlignerService:
         self._channel_batches = 0
         self._commands: collections.deque[tuple[str, Any]] = collections.deque()
         self._cv = threading.Condition()
-        self._stop = threading.Event()
+        self._stop = threading.Event()  # the worker's: set by stop()
+        self._stop_requested = threading.Event()  # wait()'s: set by request_stop() (a signal)
         self._stopped = False
         self._worker: threading.Thread | None = None
         self._decl: list[Any] = []
@@ -166,8 +176,18 @@ class AlignerService:
         self._forget_due = time.monotonic() + self._forget_every
         # sharding (``shard``): this instance serves the devices whose shard_of is its index;
         # raw keys already judged, so the judgement costs one dict lookup per batch
-        self._shard, self._shards = settings.shard
+        # ``auto`` (``_pool``): the live members' instance names instead, and every device's
+        # DeviceInfo kept, since the owner may change (``_infos_seen``)
+        self._pool: tuple[str, ...] | None = None
+        if settings.shard == "auto":
+            self._shard, self._shards = 0, 1
+            self._pool = (settings.instance,)
+        else:
+            self._shard, self._shards = settings.shard
+        self._sharded = self._shards > 1 or self._pool is not None
         self._mine: dict[str, bool] = {}
+        self._infos_seen: dict[str, DeviceInfo] = {}
+        self._pool_token: Any = None
         p = settings.imu_prefix
         self.key_raw = f"{p}/*/raw"
         self.key_info = f"{p}/*/info"
@@ -178,6 +198,8 @@ class AlignerService:
 
     # ----- lifecycle -----------------------------------------------------------------
     def _load_store(self) -> None:
+        if self._pool is not None:
+            return  # an auto pool reads each device's calibration and bias when it takes it (``_device``)
         for name, (stored, revision) in self.store.load_latest().items():
             if not self._owns(name):  # a store shared with the other shards' instances
                 continue
@@ -248,6 +270,8 @@ class AlignerService:
         # the channel must not fill while the worker is inside one batch: a full channel would
         # push back on the publishers instead of letting the queue drop its oldest batches
         self._channel_batches = 2 * self.settings.queue_batches + 256
+        if self._pool is not None:
+            self._join_pool(sess)
         self._raw_sub = sess.declare_subscriber(self.key_raw, zenoh.handlers.FifoChannel(self._channel_batches))
         self._decl.append(self._raw_sub)
         self._decl.append(sess.declare_subscriber(self.key_info, self._on_info))
@@ -267,6 +291,52 @@ class AlignerService:
             s.store,
             len(self.devices),
         )
+
+    def _join_pool(self, sess: zenoh.Session) -> None:
+        """Declare this instance's pool token, learn the members already there (before the
+        first batch, so that it takes only its own devices from the start) and follow the
+        members coming and going."""
+        s = self.settings
+        pool_key = f"{s.aligner_prefix}/*/pool"
+        self._pool_token = sess.liveliness().declare_token(f"{s.aligner_prefix}/{s.instance}/pool")
+        self._decl.append(self._pool_token)
+        members = {s.instance}
+        for reply in sess.liveliness().get(pool_key, timeout=1.0):
+            if reply.ok is not None:
+                members.add(self._member_of(str(reply.ok.key_expr)))
+        self._pool = tuple(sorted(members))
+        self._decl.append(sess.liveliness().declare_subscriber(pool_key, self._on_pool))
+        log.info("auto pool: %d members (%s)", len(self._pool), ", ".join(self._pool))
+
+    def _member_of(self, token_key: str) -> str:
+        return token_key[len(self.settings.aligner_prefix) + 1 : -len("/pool")]
+
+    def _on_pool(self, sample: zenoh.Sample) -> None:
+        with self._cv:
+            self._commands.append(("pool", (self._member_of(str(sample.key_expr)), sample.kind == zenoh.SampleKind.PUT)))
+            self._cv.notify()
+
+    def _pool_changed(self, member: str, alive: bool) -> None:
+        """A member came or went: the devices this instance no longer owns are released (their
+        bias saved, everything else dropped: the new owner reads the calibration from the
+        store); the ones it gains are taken when their next batch comes."""
+        current = set(self._pool or ())
+        members = current | {member} if alive else current - {member}
+        members.add(self.settings.instance)  # our own token's coming and going is no news
+        if tuple(sorted(members)) == self._pool:
+            return
+        self._pool = tuple(sorted(members))
+        self._mine.clear()
+        released = [name for name in list(self.devices) if not self._owns(name)]
+        rows = [row for name in released if (row := self._drop_device(name)) is not None]
+        for name in released:
+            self._snap_calib.pop(name, None)
+        for name in [n for n in self._dormant if not self._owns(n)]:
+            del self._dormant[name]
+        for name in [n for n in self._stored_biases if not self._owns(n)]:
+            del self._stored_biases[name]
+        self._write_biases_off_worker(rows, wait=False)
+        log.info("auto pool: %s %s; %d members (%s); released %d devices, %d remain", member, "joined" if alive else "left", len(self._pool), ", ".join(self._pool), len(released), len(self.devices))
 
     @staticmethod
     def _warm_up() -> None:
@@ -298,6 +368,16 @@ class AlignerService:
         if self._stopped:
             return
         self._stopped = True
+        if self._pool_token is not None and len(self._pool or ()) > 1 and self._worker is not None:
+            # a clean stop hands over: leave the pool and keep answering while the others
+            # learn of it, so that no batch falls between (some may be answered twice
+            # meanwhile, with the same seq)
+            try:
+                self._pool_token.undeclare()
+                self._decl.remove(self._pool_token)
+            except zenoh.ZError as err:
+                log.warning("leaving the pool: %s", err)
+            time.sleep(_HANDOVER_S)
         for d in reversed(self._decl):
             try:
                 d.undeclare()
@@ -337,12 +417,12 @@ class AlignerService:
         In short waits: Python runs a signal handler in the main thread only, when it next runs
         Python code, and the kernel may deliver SIGTERM to any of zenoh's threads; an untimed
         wait would then never wake (seen once here: an aligner that ignored SIGTERM)."""
-        while not self._stop.wait(_SIGNAL_POLL_S):
+        while not self._stop_requested.wait(_SIGNAL_POLL_S):
             pass
 
     def request_stop(self) -> None:
-        """Ask ``wait`` to return (safe from a signal handler)."""
-        self._stop.set()
+        """Ask ``wait`` to return (safe from a signal handler); the worker goes on until ``stop``."""
+        self._stop_requested.set()
 
     # ----- zenoh callbacks: enqueue only ---------------------------------------------
     def _pull_raw(self) -> None:
@@ -351,7 +431,7 @@ class AlignerService:
         ``FairQueue``); counted here, reported by the worker once a second per device (never
         one message per drop: that would feed the overload)."""
         sub, push, dropped_by = self._raw_sub, self._batches.push, self._dropped
-        sharded, mine = self._shards > 1, self._mine
+        sharded, mine = self._sharded, self._mine
         n = drops = 0
         limit = self._channel_batches
         while n < limit:
@@ -365,10 +445,7 @@ class AlignerService:
             if sharded:
                 ours = mine.get(key)
                 if ours is None:
-                    ours = self._owns(self._device_of(key))
-                    if len(mine) >= 100_000:
-                        mine.clear()  # keys of long-gone devices; judged again when they come back
-                    mine[key] = ours
+                    ours = self._owns_key(key)
                 if not ours:
                     n += 1
                     continue  # another instance's device
@@ -387,7 +464,20 @@ class AlignerService:
 
     def _owns(self, name: str) -> bool:
         """Whether this instance serves the device (always, unsharded)."""
+        pool = self._pool  # read once: the worker replaces it whole
+        if pool is not None:
+            return len(pool) == 1 or pool_owner(name, pool) == self.settings.instance
         return self._shards == 1 or shard_of(name, self._shards) == self._shard
+
+    def _owns_key(self, key: str) -> bool:
+        """``_owns`` for a raw key, judged once per key (until the pool changes)."""
+        ours = self._mine.get(key)
+        if ours is None:
+            ours = self._owns(self._device_of(key))
+            if len(self._mine) >= 100_000:
+                self._mine.clear()  # keys of long-gone devices; judged again when they come back
+            self._mine[key] = ours
+        return ours
 
     def _device_of(self, key: str) -> str:
         parts = key.split("/")
@@ -401,7 +491,7 @@ class AlignerService:
     def _others(self, key: str) -> bool:
         """A query on one device's key that another shard's instance answers: this one stays
         silent (a reply from each would give the querier two answers, one of them wrong)."""
-        return self._shards > 1 and self._is_literal(key) and not self._owns(self._device_of(key))
+        return self._sharded and self._is_literal(key) and not self._owns(self._device_of(key))
 
     @staticmethod
     def _is_literal(key: str) -> bool:
@@ -452,7 +542,9 @@ class AlignerService:
                 self._reply_err(query, ProtocolError("bad_request", f"device name {device!r} must match [A-Za-z0-9_.-]{{1,64}}"))
                 return
             if device not in names:
-                rec = calibration_record(device, None, 0, None)
+                # (an auto pool member reads a device it owns but has not seen from the store)
+                latest = self.store.latest(device) if self._pool is not None else None
+                rec = calibration_record(device, *(latest or (None, 0)), None)
                 query.reply(key, encode(rec), encoding=_ENC)
                 return
         history = query.parameters.get("history") in ("true", "1", "")
@@ -482,7 +574,11 @@ class AlignerService:
             "samples_per_s": sum(recent) / span,
             "queue_batches": len(self._batches),
         }
-        if self._shards > 1:
+        pool = self._pool
+        if pool is not None:
+            status["shard"] = [pool.index(self.settings.instance), len(pool)]
+            status["pool"] = list(pool)
+        elif self._shards > 1:
             status["shard"] = [self._shard, self._shards]
         params = query.parameters
         if params.get("devices") in ("true", "1", ""):
@@ -539,6 +635,7 @@ class AlignerService:
                 continue
             # a run of batches without the loop's checks; a command waiting ends the run
             batches, commands, stop = self._batches, self._commands, self._stop
+            pool_mode = self._pool is not None
             outgoing: list[tuple[Any, bytes]] = []
             last_batch = now
             if len(batches) >= 2:
@@ -547,6 +644,8 @@ class AlignerService:
                 if not batches or commands or stop.is_set():
                     break
                 key, batch = batches.pop()
+                if pool_mode and not self._owns_key(key):
+                    continue  # queued before the pool changed: its new owner has it
                 try:
                     self._handle_batch(key, batch.payload.to_bytes(), outgoing)
                 except Exception:
@@ -602,9 +701,53 @@ class AlignerService:
                 if info is not None:
                     dev.apply_info(info)
                 dev.set_calibration(stored, revision)
+            elif self._pool is not None:  # new to this member of a pool: what the store and the bus know
+                self._take_over(name, dev)
             if log_new:
                 log.info("%s device %s", "returning" if dormant is not None else "new", name)
         return dev
+
+    def _take_over(self, name: str, dev: Device) -> None:
+        """A pool member's first sight of a device (new, or another member's until the pool
+        changed): its latest calibration and remembered bias from the (shared) store, its last
+        DeviceInfo from the bus. A store that cannot be read costs the calibration, logged."""
+        info = self._infos_seen.get(name)
+        if info is not None:
+            dev.apply_info(info)
+        try:
+            latest = self.store.latest(name)
+            bias = self.store.bias(name)
+        except sqlite3.Error as err:
+            log.error("taking over %s: the store could not be read (%s); it starts without a calibration", name, err)
+            return
+        if latest is not None:
+            dev.set_calibration(*latest)
+            self._snap_calib[name] = dev.record()
+        if bias is not None:
+            dev.set_remembered_bias(bias[0], bias[1])
+
+    def _drop_device(self, name: str) -> tuple[str, list[float], list[float]] | None:
+        """Remove a device from memory with what the service holds for it (its publisher,
+        route, counters, snapshot time); its gyro bias is kept for its return (``_stored_biases``)
+        and returned as the store row it owes, if any."""
+        dev = self.devices.pop(name)
+        self._activity.pop(name, None)
+        pub = self._publishers.pop(name, None)
+        if pub is not None:
+            try:
+                pub.undeclare()
+            except zenoh.ZError:
+                pass
+        self._routes.pop(f"{self.settings.imu_prefix}/{name}/raw", None)
+        known = dev.remember_bias()
+        if known is not None:
+            self._stored_biases[name] = known
+        row = self._bias_row(name, dev, known)
+        self._snap_calib_t.pop(name, None)
+        self._calib_dirty.discard(name)
+        self._bias_saved_at.pop(name, None)
+        self._diag_limit.tokens.pop(name, None)
+        return row
 
     def _forget_silent(self, now: float) -> None:
         """Forget the devices that sent nothing for ``forget_after_s``: a service that runs for
@@ -624,29 +767,13 @@ class AlignerService:
                 continue
             if now - seen[1] < limit or dev.collect is not None:
                 continue
-            del self.devices[name]
-            self._activity.pop(name, None)
-            pub = self._publishers.pop(name, None)
-            if pub is not None:
-                try:
-                    pub.undeclare()
-                except zenoh.ZError:
-                    pass
-            self._routes.pop(f"{self.settings.imu_prefix}/{name}/raw", None)
-            known = dev.remember_bias()
-            if known is not None:
-                self._stored_biases[name] = known
-            row = self._bias_row(name, dev, known)
+            row = self._drop_device(name)
             if row is not None:
                 rows.append(row)
             if dev.calibration is not None or dev.revision > 0 or dev.info is not None:
                 self._dormant[name] = (dev.calibration, dev.revision, dev.info)
             if dev.revision == 0:
                 self._snap_calib.pop(name, None)  # a record with nothing in it: answered as for any unknown name
-            self._snap_calib_t.pop(name, None)
-            self._calib_dirty.discard(name)
-            self._bias_saved_at.pop(name, None)
-            self._diag_limit.tokens.pop(name, None)
             forgotten.append(name)
         if forgotten:
             self._write_biases_off_worker(rows, wait=False)
@@ -742,15 +869,25 @@ class AlignerService:
         if kind == "info":
             key, payload = arg
             name = self._device_of(key)
-            if not self._owns(name):
+            if not self._owns(name) and self._pool is None:
                 return  # another shard's device (an invalid name too: one instance reports it)
             try:
                 if not valid_device(name):
                     raise ProtocolError("bad_request", f"device name {name!r} must match [A-Za-z0-9_.-]{{1,64}}")
                 info = decode(DeviceInfo, payload)
+                if self._pool is not None:
+                    # the device's owner may change: every member keeps every DeviceInfo
+                    if len(self._infos_seen) >= 100_000 and name not in self._infos_seen:
+                        self._infos_seen.clear()
+                    self._infos_seen[name] = info
+                    if not self._owns(name):
+                        return
                 self._device(name).apply_info(info)
             except ProtocolError as err:
-                self._diagnose(name, err)
+                if self._owns(name):
+                    self._diagnose(name, err)
+        elif kind == "pool":
+            self._pool_changed(*arg)
         elif kind == "calib":
             key, query, payload = arg
             try:

@@ -40,8 +40,10 @@ def _fix_client(args: argparse.Namespace) -> None:
 
 
 # ----- serve ---------------------------------------------------------------------------
-def _shard(text: str) -> tuple[int, int]:
-    """``K/N`` → (K, N)."""
+def _shard(text: str) -> tuple[int, int] | str:
+    """``K/N`` → (K, N); ``auto`` stays."""
+    if text == "auto":
+        return text
     try:
         k, n = (int(x) for x in text.split("/"))
     except ValueError:
@@ -227,7 +229,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--aligner-prefix", default=None, help="service key prefix (default aligner)")
     p.add_argument("--queue-batches", type=int, default=None, help="bounded batch queue size (default 10000)")
     p.add_argument("--gyro-bias-save-s", type=float, default=None, help="how often each device's well-known gyro bias is saved to the store, s (default 60; also on stop)")
-    p.add_argument("--shard", type=_shard, default=None, metavar="K/N", help="serve only shard K of N (devices by CRC-32 of their name); run one instance per K, all with the same N")
+    p.add_argument(
+        "--shard",
+        type=_shard,
+        default=None,
+        metavar="K/N|auto",
+        help=(
+            "serve only shard K of N (devices by CRC-32 of their name; run one instance per K, all with the same N), or 'auto': share "
+            "the devices with every instance started with 'auto' on the bus, taking over a stopped or failed one's (give them one shared --store)"
+        ),
+    )
     p.add_argument("--forget-after-s", type=float, default=None, help="forget a device silent this long, keeping its calibration, DeviceInfo and gyro bias, s (default 3600; 0: never)")
     p.add_argument("--acc-noise-m-s2", dest="acc_noise_m_s2", type=float, default=None, help="default accelerometer noise, 1-σ per sample, m/s²")
     p.add_argument("--gyr-noise-rad-s", dest="gyr_noise_rad_s", type=float, default=None, help="default gyroscope noise, 1-σ per sample, rad/s")

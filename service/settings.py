@@ -93,15 +93,20 @@ class ServiceSettings(BaseModel):
     diagnostics_per_s: float = Field(20.0, gt=0)
     gyro_bias_save_s: float = Field(60.0, gt=0)  # how often the well-known gyro biases are saved
     # (index, count): this instance serves the devices whose CRC-32 of the name modulo count is
-    # index (``bus.shard_of``); every instance on the bus gets the same count and its own index
-    shard: tuple[int, int] = (0, 1)
+    # index (``bus.shard_of``); every instance on the bus gets the same count and its own index.
+    # "auto": a pool of every instance started with "auto" (liveliness ``{aligner_prefix}/*/pool``)
+    # shares the devices by rendezvous hashing (``bus.pool_owner``); when one stops or fails,
+    # the others take its devices over, and when it comes back it gets them back
+    shard: tuple[int, int] | Literal["auto"] = (0, 1)
     forget_after_s: float = Field(3600.0, ge=0)  # a device silent this long is forgotten (AlignerService._forget_silent); 0: never
     filter: FilterSettings = Field(default_factory=FilterSettings)
     calibration: CalibrationSettings = Field(default_factory=CalibrationSettings)
 
     @field_validator("shard")
     @classmethod
-    def _shard(cls, value: tuple[int, int]) -> tuple[int, int]:
+    def _shard(cls, value: tuple[int, int] | Literal["auto"]) -> tuple[int, int] | Literal["auto"]:
+        if value == "auto":
+            return value
         index, count = value
         if count < 1 or not 0 <= index < count:
             raise ValueError(f"shard {index}/{count}: needs count ≥ 1 and 0 ≤ index < count")

@@ -132,6 +132,12 @@ class CalibrationStore:
             ).fetchall()
         return {row[0]: (_row_to_stored(row), int(row[1])) for row in rows}  # a row that cannot be read: no calibration
 
+    def latest(self, device: str) -> tuple[StoredCalibration | None, int] | None:
+        """The latest revision of one device (as ``load_latest``), None when it has none."""
+        with self._lock:
+            row = self._db.execute("SELECT * FROM calibrations WHERE device = ? ORDER BY revision DESC LIMIT 1", (device,)).fetchone()
+        return None if row is None else (_row_to_stored(row), int(row[1]))
+
     def revision(self, device: str, revision: int) -> StoredCalibration | None:
         """One stored revision (None: a reset, or no such revision)."""
         with self._lock:
@@ -160,17 +166,24 @@ class CalibrationStore:
         """device → (bias FRD rad/s, 1-σ rad/s, saved at unix s)."""
         with self._lock:
             rows = self._db.execute("SELECT device, bias_frd_rad_s, sigma_frd_rad_s, updated_unix_s FROM gyro_biases").fetchall()
-        out = {}
-        for d, b, s, u in rows:
-            try:
-                bias, sigma = np.array(json.loads(b), dtype=np.float64), np.array(json.loads(s), dtype=np.float64)
-                if bias.shape != (3,) or sigma.shape != (3,) or not (np.all(np.isfinite(bias)) and np.all(np.isfinite(sigma))):
-                    raise ValueError("not two finite float[3]")
-            except (ValueError, TypeError) as err:  # a damaged row costs that device its remembered bias, nothing else
-                log.error("store %s: the gyro bias of %s cannot be read (%s); it starts without one", self.path, d, err)
-                continue
-            out[d] = (bias, sigma, float(u))
-        return out
+        return {row[0]: parsed for row in rows if (parsed := self._bias_of_row(row)) is not None}
+
+    def bias(self, device: str) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """One device's remembered gyro bias (as ``load_biases``), None when it has none."""
+        with self._lock:
+            row = self._db.execute("SELECT device, bias_frd_rad_s, sigma_frd_rad_s, updated_unix_s FROM gyro_biases WHERE device = ?", (device,)).fetchone()
+        return None if row is None else self._bias_of_row(row)
+
+    def _bias_of_row(self, row: tuple) -> tuple[np.ndarray, np.ndarray, float] | None:  # type: ignore[type-arg]
+        d, b, s, u = row
+        try:
+            bias, sigma = np.array(json.loads(b), dtype=np.float64), np.array(json.loads(s), dtype=np.float64)
+            if bias.shape != (3,) or sigma.shape != (3,) or not (np.all(np.isfinite(bias)) and np.all(np.isfinite(sigma))):
+                raise ValueError("not two finite float[3]")
+        except (ValueError, TypeError) as err:  # a damaged row costs that device its remembered bias, nothing else
+            log.error("store %s: the gyro bias of %s cannot be read (%s); it starts without one", self.path, d, err)
+            return None
+        return bias, sigma, float(u)
 
 
 def _row_to_stored(row: tuple) -> StoredCalibration | None:  # type: ignore[type-arg]

@@ -507,6 +507,92 @@ def test_two_shards_serve_each_device_exactly_once(tmp_path: Path) -> None:
     store.close()
 
 
+def test_an_auto_pool_takes_over_a_failed_members_devices_and_gives_them_back(tmp_path: Path) -> None:
+    """Two ``--shard auto`` instances (the second a router connected to the first) and one
+    store file: every device is answered once, by its rendezvous owner. The second is killed
+    (SIGKILL): the first takes its devices over, with the calibration stored through the second
+    and the DeviceInfo sent before the kill (estimator ``paper``), and answers their queries.
+    The second comes back: it gets its devices back, and still every batch is answered once;
+    stopped cleanly in the middle of a stream, it hands them over without losing a batch."""
+    from service.bus import pool_owner
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    shared = tmp_path / "shared.sqlite3"
+    a = ServiceProcess(tmp_path / "a", store=shared, extra=["--shard", "auto"]).start()
+    b_extra = ["--shard", "auto", "--instance", "test-b", "--connect", a.endpoint]
+    b = ServiceProcess(tmp_path / "b", store=shared, extra=b_extra).start()
+    session = zenoh.open(client_config(a.endpoint))
+    both = ["test", "test-b"]
+
+    def pool_of(instance: str) -> list[str] | None:
+        replies = get_replies(session, f"aligner/{instance}/status", timeout_s=1.0)
+        return replies[0][2].get("pool") if replies else None
+
+    try:
+        _ready(session)
+        wait_for(lambda: pool_of("test") == both and pool_of("test-b") == both, 10, what="a pool of two")
+        names = [f"phone{i}" for i in range(8)]
+        owners = {n: pool_owner(n, tuple(both)) for n in names}
+        assert set(owners.values()) == set(both)  # both members have devices
+        target = next(n for n in names if owners[n] == "test-b")
+        session.put(f"imu/{target}/info", encode({**device_info(simulated_phone(0, 100.0)), "filter": "paper"}), encoding=ENC)
+        ok, body = _command(session, target, {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": [1.0, 2.0, 3.0], "field_uT": 48.0})
+        assert ok and body["revision"] == 1
+        rec = simulate(simulated_phone(1, 100.0), 3.0, "wave", seed=7)
+        batches = list(raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10, 0))
+        att = Collector(session, "imu/*/attitude")
+
+        def send(part: int) -> None:  # one second of every device: batches part*10 .. part*10+9
+            for name in names:
+                for msg in batches[10 * part : 10 * part + 10]:
+                    session.put(f"imu/{name}/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
+
+        def settled(rows: int) -> None:
+            for name in names:
+                wait_for(lambda k=f"imu/{name}/attitude": att.rows(k) >= rows, 15, what=f"{name}'s {rows} rows")  # type: ignore[misc]
+            time.sleep(0.5)  # a second answer would have come by now
+            assert {n: att.rows(f"imu/{n}/attitude") for n in names} == dict.fromkeys(names, rows)
+
+        send(0)
+        settled(100)
+        assert all(m["filter"] == "paper" and m["flags"]["mag_calibrated"] for m in att.messages[f"imu/{target}/attitude"])
+        b.kill9()
+        b.stop()  # (closes its log)
+        wait_for(lambda: pool_of("test") == ["test"], 20, what="the pool without the killed member")
+        send(1)
+        settled(200)
+        taken = att.messages[f"imu/{target}/attitude"][10:]
+        assert all(m["filter"] == "paper" and m["flags"]["mag_calibrated"] for m in taken)  # its DeviceInfo and calibration
+        states = get_replies(session, "imu/*/state")
+        assert sorted(k for k, ok, _ in states if ok) == sorted(f"imu/{n}/state" for n in names)
+        ((_, ok, cal),) = get_replies(session, f"imu/{target}/calibration")
+        assert ok and cal["revision"] == 1 and cal["hard_iron_uT"] == [1.0, 2.0, 3.0]
+        b = ServiceProcess(tmp_path / "b", store=shared, extra=b_extra).start()
+        wait_for(lambda: pool_of("test") == both and pool_of("test-b") == both, 10, what="the pool of two again")
+        send(2)
+        settled(300)
+        ((_, _, status),) = get_replies(session, "aligner/test-b/status")
+        assert status["shard"] == [1, 2] and status["devices"] == sum(v == "test-b" for v in owners.values())
+        # a clean stop (SIGTERM) in the middle of a paced stream hands over without a gap
+        stopper = threading.Timer(0.3, b.stop)
+        stopper.start()
+        t_end = float(batches[29]["t"][-1])
+        for seq in range(30, 1030):  # a round of one-sample batches every millisecond or so
+            msg = encode({"v": 1, "seq": seq, "t": [t_end + (seq - 29) * 0.001], "acc": [[0.0, 0.0, 9.81]], "gyr": [[0.0, 0.0, 0.0]], "mag": [None]})
+            for name in names:
+                session.put(f"imu/{name}/raw", msg, encoding=ENC, congestion_control=BLOCK)
+            time.sleep(0.001)
+        stopper.join()
+        wait_for(lambda: all({m["seq"] for m in att.messages[f"imu/{n}/attitude"]} == set(range(1030)) for n in names), 15, what="every batch of the handover answered")
+        assert "Traceback" not in a.output() + b.output()
+        att.close()
+    finally:
+        session.close()
+        b.stop()
+        a.stop()
+
+
 def test_a_store_that_cannot_be_written_gets_an_error_reply_and_changes_nothing(tmp_path: Path) -> None:
     """Another process holds the store's write lock past the busy timeout: the calibration
     command is answered store_error (not left to time out), the device keeps no calibration,
