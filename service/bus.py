@@ -62,6 +62,13 @@ _RUN_BATCHES = 32  # batches handled between two looks at the raw channel, the c
 _TX_DATA_BATCHES = 16  # zenoh's transmit queue for data, in 64 KB batches (embedded config; its maximum)
 _SIGNAL_POLL_S = 0.2  # how often the main thread looks for a signal while it waits
 _HANDOVER_S = 0.2  # an auto pool member's clean stop: how long it answers after leaving the pool
+_POOL_NAME_WAIT_S = 12.0  # how long a new pool member waits for an old one of its name to go
+
+
+class ServiceStartError(RuntimeError):
+    """The aligner cannot start as configured (the message says why)."""
+
+
 _DIAG_PER_PASS = 8  # drop diagnostics sent per pass of the worker's loop
 _PUT_GROUP = 8  # AttitudeBatches published together (at most this many batches of delay)
 _ENC = zenoh.Encoding(ENCODING)
@@ -298,13 +305,20 @@ class AlignerService:
         members coming and going."""
         s = self.settings
         pool_key = f"{s.aligner_prefix}/*/pool"
+        # a member of our name already there would serve the same devices: it may be this
+        # instance's previous run, killed on a machine whose links have not closed yet, which
+        # the others notice within zenoh's lease (10 s by default); anything else is a mistake
+        deadline = time.monotonic() + _POOL_NAME_WAIT_S
+        while True:
+            members = {self._member_of(str(r.ok.key_expr)) for r in sess.liveliness().get(pool_key, timeout=1.0) if r.ok is not None}
+            if s.instance not in members:
+                break
+            if time.monotonic() > deadline:
+                raise ServiceStartError(f"another aligner named {s.instance!r} is in the auto pool on {s.aligner_prefix}/*/pool; give each instance its own --instance")
+            time.sleep(0.5)
         self._pool_token = sess.liveliness().declare_token(f"{s.aligner_prefix}/{s.instance}/pool")
         self._decl.append(self._pool_token)
-        members = {s.instance}
-        for reply in sess.liveliness().get(pool_key, timeout=1.0):
-            if reply.ok is not None:
-                members.add(self._member_of(str(reply.ok.key_expr)))
-        self._pool = tuple(sorted(members))
+        self._pool = tuple(sorted(members | {s.instance}))
         self._decl.append(sess.liveliness().declare_subscriber(pool_key, self._on_pool))
         log.info("auto pool: %d members (%s)", len(self._pool), ", ".join(self._pool))
 
@@ -364,7 +378,7 @@ class AlignerService:
         return "router"
 
     def stop(self) -> None:
-        """Undeclare, drain the worker, close the store and the session. Idempotent."""
+        """Drain the worker, undeclare, close the store and the session. Idempotent."""
         if self._stopped:
             return
         self._stopped = True
@@ -378,19 +392,21 @@ class AlignerService:
             except zenoh.ZError as err:
                 log.warning("leaving the pool: %s", err)
             time.sleep(_HANDOVER_S)
+        self._stop.set()
+        with self._cv:
+            self._cv.notify_all()
+        if self._worker is not None:
+            # the batch in hand finishes, with its publisher still declared; queued batches are
+            # not processed after stop (pending commands are). The worker is gone before the
+            # raw subscriber is undeclared: zenoh refuses (RuntimeError "Already mutably
+            # borrowed") an undeclare and a try_recv at the same time, in either thread
+            self._worker.join(timeout=10)
         for d in reversed(self._decl):
             try:
                 d.undeclare()
             except zenoh.ZError:  # already gone with a closed session
                 pass
         self._decl.clear()
-        self._stop.set()
-        with self._cv:
-            self._cv.notify_all()
-        if self._worker is not None:
-            # the batch in hand finishes, with its publisher still declared; queued batches are
-            # not processed after stop (pending commands are)
-            self._worker.join(timeout=10)
         abandoned = len(self._batches)
         self._batches.clear()
         for pub in self._publishers.values():

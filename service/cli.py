@@ -71,7 +71,7 @@ def _settings_from_args(args: argparse.Namespace) -> ServiceSettings:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     """Run the aligner until SIGINT/SIGTERM."""
-    from service.bus import AlignerService
+    from service.bus import AlignerService, ServiceStartError
 
     try:
         settings = _settings_from_args(args)
@@ -81,7 +81,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
     service = AlignerService(settings)
     signal.signal(signal.SIGTERM, lambda *_: service.request_stop())
     signal.signal(signal.SIGINT, lambda *_: service.request_stop())
-    service.start()
+    try:
+        service.start()
+    except ServiceStartError as err:
+        print(f"imu-aligner serve: {err}", file=sys.stderr)
+        service.stop()
+        return 2
     extra: list[threading.Thread] = []
     stop = threading.Event()
     watch_sub = None

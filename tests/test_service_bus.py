@@ -17,7 +17,7 @@ from clients.publish import device_info, raw_batches, simulated_phone
 from clients.simulation import simulate
 from schemas.codec import encode
 from schemas.messages import AttitudeBatch, CalibrationRecord, DeviceState, ErrorMessage, ServiceStatus
-from tests.conftest import Collector, ServiceProcess, client_config, free_port, get_replies, wait_for
+from tests.conftest import ROOT, Collector, ServiceProcess, client_config, free_port, get_replies, wait_for
 
 ENC = zenoh.Encoding("application/msgpack")
 BLOCK = zenoh.CongestionControl.BLOCK  # a plain put drops under load; the tests must not
@@ -590,6 +590,22 @@ def test_an_auto_pool_takes_over_a_failed_members_devices_and_gives_them_back(tm
     finally:
         session.close()
         b.stop()
+        a.stop()
+
+
+def test_a_second_auto_pool_member_of_the_same_name_is_refused(tmp_path: Path) -> None:
+    """Two members of one name would both serve the same devices: the second waits for the
+    first to leave (a killed predecessor whose links have not closed yet) and, when it stays,
+    exits with a one-line error and status 2."""
+    (tmp_path / "a").mkdir()
+    a = ServiceProcess(tmp_path / "a", extra=["--shard", "auto"]).start()
+    try:
+        listen = f"tcp/127.0.0.1:{free_port()}"
+        cmd = [sys.executable, "-m", "service.cli", "serve", "--listen", listen, "--connect", a.endpoint, "--store", str(tmp_path / "b.sqlite3"), "--instance", "test", "--shard", "auto"]
+        done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert done.returncode == 2
+        assert "another aligner named 'test' is in the auto pool" in done.stderr and "Traceback" not in done.stderr
+    finally:
         a.stop()
 
 
