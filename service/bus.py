@@ -201,12 +201,14 @@ class AlignerService:
         self.key_state = f"{p}/*/state"
         self.key_calib = f"{p}/*/calibration"
         self.key_status = f"{settings.aligner_prefix}/{settings.instance}/status"
-        self._load_store()
+        if self._pool is None:
+            self._load_store()
 
     # ----- lifecycle -----------------------------------------------------------------
     def _load_store(self) -> None:
-        if self._pool is not None:
-            return  # an auto pool reads each device's calibration and bias when it takes it (``_device``)
+        """The calibrations and remembered biases of the devices this instance owns (an auto
+        pool member: once it knows the members, ``_join_pool``; the devices it gains later are
+        read when they first stream, ``_take_over``)."""
         for name, (stored, revision) in self.store.load_latest().items():
             if not self._owns(name):  # a store shared with the other shards' instances
                 continue
@@ -319,6 +321,7 @@ class AlignerService:
         self._pool_token = sess.liveliness().declare_token(f"{s.aligner_prefix}/{s.instance}/pool")
         self._decl.append(self._pool_token)
         self._pool = tuple(sorted(members | {s.instance}))
+        self._load_store()
         self._decl.append(sess.liveliness().declare_subscriber(pool_key, self._on_pool))
         log.info("auto pool: %d members (%s)", len(self._pool), ", ".join(self._pool))
 

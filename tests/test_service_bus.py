@@ -570,6 +570,9 @@ def test_an_auto_pool_takes_over_a_failed_members_devices_and_gives_them_back(tm
         assert ok and cal["revision"] == 1 and cal["hard_iron_uT"] == [1.0, 2.0, 3.0]
         b = ServiceProcess(tmp_path / "b", store=shared, extra=b_extra).start()
         wait_for(lambda: pool_of("test") == both and pool_of("test-b") == both, 10, what="the pool of two again")
+        # the returning member loaded its devices' calibrations at start; the other let them go
+        cals = [body for key, ok, body in get_replies(session, "imu/*/calibration") if ok and key == f"imu/{target}/calibration"]
+        assert [c["revision"] for c in cals] == [1]
         send(2)
         settled(300)
         ((_, _, status),) = get_replies(session, "aligner/test-b/status")
