@@ -322,7 +322,9 @@ class AlignerService:
         self._decl.append(self._pool_token)
         self._pool = tuple(sorted(members | {s.instance}))
         self._load_store()
-        self._decl.append(sess.liveliness().declare_subscriber(pool_key, self._on_pool))
+        # history: a member that came between the get above and this subscriber is not missed
+        # (the tokens already known arrive again and change nothing)
+        self._decl.append(sess.liveliness().declare_subscriber(pool_key, self._on_pool, history=True))
         log.info("auto pool: %d members (%s)", len(self._pool), ", ".join(self._pool))
 
     def _member_of(self, token_key: str) -> str:
