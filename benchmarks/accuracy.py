@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from clients.recordings import SensorLog, android_gyro_bias_rad_s, android_mag_bias_uT, load_broad, load_tyrex  # noqa: E402
-from service.core.device import make_filter  # noqa: E402
+from service.core.device import DeviceDefaults, make_filter  # noqa: E402
 from service.core.mekf import Mekf  # noqa: E402
 from service.core.rotations import (  # noqa: E402
     FRD_FROM_FRAME,
@@ -99,13 +99,14 @@ def load_trials(data: Path, quick: bool) -> list[Trial]:
     return trials
 
 
-def run_ours(name: str, log: SensorLog, start_bias_rad_s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+def run_ours(name: str, log: SensorLog, start_bias_rad_s: np.ndarray | None = None, defaults: DeviceDefaults | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """Our estimator over the whole log: (q sensor → ENU (N, 4), rpy covariance (N, 3, 3), µs/sample).
     ``start_bias_rad_s`` (sensor axes): a remembered gyro bias the ``mekf`` start begins from
     (``Mekf.start_from_bias``, widened by the run-to-run repeatability), as the service does
-    for a device whose bias it saved in an earlier run."""
+    for a device whose bias it saved in an earlier run. ``defaults``: other settings than the
+    service's defaults (``benchmarks/consistency.py --set``)."""
     m = FRD_FROM_FRAME[log.frame]
-    est = make_filter(name)
+    est = make_filter(name, defaults)
     if start_bias_rad_s is not None:
         assert isinstance(est, Mekf)
         est.start_from_bias(m @ start_bias_rad_s, np.zeros(3))
@@ -174,16 +175,39 @@ def average_quat(qs: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
-def score(trial: Trial, q_est_enu: np.ndarray, cov: np.ndarray | None = None) -> dict[str, float]:
-    """BROAD's metric (+ consistency when ``cov`` is given), at the truth times."""
+def at_truth(trial: Trial, q_est_enu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The estimate at the truth times (nearest sample; for tyrex with the phone-to-marker
+    rotation fitted on the first seconds removed) and the sample index of each truth time."""
     idx = np.clip(np.searchsorted(trial.log.t_s, trial.truth_t), 0, len(trial.log.t_s) - 1)
     q = q_est_enu[idx]
-    truth = trial.truth_q
     if trial.fit_first_s is not None:
+        truth = trial.truth_q
         first = (trial.truth_t - trial.truth_t[0]) <= trial.fit_first_s
         body = quat_multiply(quat_conjugate(q[first]), truth[first])  # q ⊗ c = truth on the first 10 s
         body = body * np.where(body[:, :1] < 0, -1.0, 1.0)
         q = quat_multiply(q, average_quat(body)[None])
+    return q, idx
+
+
+def rpy_errors(trial: Trial, q: np.ndarray, cov_at_truth: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(roll/pitch/yaw error of body FRD in NED, rad (N, 3); the published 1-σ (N, 3); the
+    samples scored for consistency: in the motion mask, finite, and away from pitch ±90°,
+    where the Euler covariance is singular) for ``q`` from ``at_truth``."""
+    truth = trial.truth_q
+    frd_from_sensor = matrix_to_quat(FRD_FROM_FRAME[trial.log.frame])
+    ned = lambda qe: quat_multiply(quat_multiply(quat_conjugate(ENU_FROM_NED)[None], qe), quat_conjugate(frd_from_sensor)[None])  # noqa: E731
+    e_rpy = np.asarray(wrap_angle(quat_to_euler(ned(q)) - quat_to_euler(ned(truth))))
+    c = cov_at_truth
+    far = np.abs(quat_to_euler(ned(truth))[:, 1]) < math.radians(75.0)
+    use = trial.mask & np.all(np.isfinite(quat_multiply(q, quat_conjugate(truth))), axis=1) & far & np.all(np.isfinite(c.reshape(len(c), -1)), axis=1)
+    sig = np.sqrt(np.maximum(np.stack([c[:, 0, 0], c[:, 1, 1], c[:, 2, 2]], axis=1), 1e-30))
+    return e_rpy, sig, use
+
+
+def score(trial: Trial, q_est_enu: np.ndarray, cov: np.ndarray | None = None) -> dict[str, float]:
+    """BROAD's metric (+ consistency when ``cov`` is given), at the truth times."""
+    q, idx = at_truth(trial, q_est_enu)
+    truth = trial.truth_q
     err = quat_multiply(q, quat_conjugate(truth))
     ok = trial.mask & np.all(np.isfinite(err), axis=1)
     w, z = np.abs(err[:, 0]), err[:, 3]
@@ -194,13 +218,8 @@ def score(trial: Trial, q_est_enu: np.ndarray, cov: np.ndarray | None = None) ->
     result = {"total": rms(total), "heading": rms(heading), "incl": rms(incl)}
     if cov is not None:
         # true and estimated roll/pitch/yaw of body FRD in NED
-        frd_from_sensor = matrix_to_quat(FRD_FROM_FRAME[trial.log.frame])
-        ned = lambda qe: quat_multiply(quat_multiply(quat_conjugate(ENU_FROM_NED)[None], qe), quat_conjugate(frd_from_sensor)[None])  # noqa: E731
-        e_rpy = np.asarray(wrap_angle(quat_to_euler(ned(q)) - quat_to_euler(ned(truth))))
         c = cov[idx]
-        far = np.abs(quat_to_euler(ned(truth))[:, 1]) < math.radians(75.0)  # Euler covariance is singular at ±90° pitch
-        use = ok & far & np.all(np.isfinite(c.reshape(len(c), -1)), axis=1)
-        sig = np.sqrt(np.maximum(np.stack([c[:, 0, 0], c[:, 1, 1], c[:, 2, 2]], axis=1), 1e-30))
+        e_rpy, sig, use = rpy_errors(trial, q, c)
         result["in2sigma"] = float(np.mean(np.abs(e_rpy[use]) <= 2.0 * sig[use])) * 100.0
         nees = np.einsum("ni,nij,nj->n", e_rpy[use], np.linalg.inv(c[use] + 1e-18 * np.eye(3)), e_rpy[use])
         result["nees"] = float(np.mean(nees))
