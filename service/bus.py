@@ -321,6 +321,11 @@ class AlignerService:
         self._pool_token = sess.liveliness().declare_token(f"{s.aligner_prefix}/{s.instance}/pool")
         self._decl.append(self._pool_token)
         self._pool = tuple(sorted(members | {s.instance}))
+        # an instance on the bus outside the pool (unsharded or --shard K/N) answers devices
+        # the pool answers too: say so (the operator's choice, not refused)
+        outside = sorted({str(r.ok.key_expr)[len(s.aligner_prefix) + 1 :] for r in sess.liveliness().get(f"{s.aligner_prefix}/*", timeout=1.0) if r.ok is not None} - set(self._pool))
+        if outside:
+            log.warning("aligners on the bus outside the auto pool: %s; they and the pool may answer the same devices twice (start every instance with --shard auto)", ", ".join(outside))
         self._load_store()
         # history: a member that came between the get above and this subscriber is not missed
         # (the tokens already known arrive again and change nothing)

@@ -612,6 +612,25 @@ def test_a_second_auto_pool_member_of_the_same_name_is_refused(tmp_path: Path) -
         a.stop()
 
 
+def test_an_auto_pool_member_warns_of_an_aligner_outside_the_pool(tmp_path: Path) -> None:
+    """An unsharded aligner on the bus answers the pool's devices too: a member joining says so
+    in its log, naming it and not the pool's other member."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    (tmp_path / "c").mkdir()
+    a = ServiceProcess(tmp_path / "a").start()  # unsharded, instance "test"
+    b = ServiceProcess(tmp_path / "b", extra=["--shard", "auto", "--instance", "pool-b", "--connect", a.endpoint]).start()
+    c = ServiceProcess(tmp_path / "c", extra=["--shard", "auto", "--instance", "pool-c", "--connect", a.endpoint]).start()
+    try:
+        wait_for(lambda: "auto pool: 1 members" in b.output() and "auto pool: 2 members" in c.output(), 10, what="the members' start")
+        assert "aligners on the bus outside the auto pool: test;" in b.output()
+        assert "aligners on the bus outside the auto pool: test;" in c.output()  # not pool-b
+    finally:
+        c.stop()
+        b.stop()
+        a.stop()
+
+
 def test_a_store_that_cannot_be_written_gets_an_error_reply_and_changes_nothing(tmp_path: Path) -> None:
     """Another process holds the store's write lock past the busy timeout: the calibration
     command is answered store_error (not left to time out), the device keeps no calibration,
