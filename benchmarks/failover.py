@@ -32,15 +32,12 @@ import msgpack
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.load import _free_port, compile_kernels, open_client, wait_status  # noqa: E402
+from benchmarks.load import _free_port, compile_kernels, open_client, serve_cmd, wait_status  # noqa: E402
 from service.bus import pool_owner  # noqa: E402
 
 
 def _serve(endpoint: str, store: Path, instance: str, connect: str | None) -> subprocess.Popen[bytes]:
-    cmd = [sys.executable, "-m", "service.cli", "--log-level", "WARNING", "serve", "--listen", endpoint, "--store", str(store), "--instance", instance, "--shard", "auto"]
-    if connect:
-        cmd += ["--connect", connect]
-    return subprocess.Popen(cmd, cwd=ROOT)
+    return subprocess.Popen(serve_cmd(endpoint, store, instance, "--shard", "auto", *(["--connect", connect] if connect else [])), cwd=ROOT)
 
 
 def run(how: signal.Signals, devices: int, rate_hz: float, batch: int) -> tuple[int, int, int, float, float, float]:

@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 import msgpack  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks.load import _free_port, _settled_rss_kb, compile_kernels, open_client, wait_status  # noqa: E402
+from benchmarks.load import _free_port, _settled_rss_kb, compile_kernels, open_client, serve_cmd, wait_status  # noqa: E402
 
 
 def run(forget_after_s: float, waves: int, devices: int) -> list[tuple[int, int, int, float]]:
@@ -34,8 +34,7 @@ def run(forget_after_s: float, waves: int, devices: int) -> list[tuple[int, int,
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     tmp = tempfile.mkdtemp()
-    cmd = [sys.executable, "-m", "service.cli", "--log-level", "WARNING", "serve", "--listen", endpoint, "--store", f"{tmp}/c.sqlite3", "--instance", "mem", "--forget-after-s", str(forget_after_s)]
-    proc = subprocess.Popen(cmd, cwd=ROOT)
+    proc = subprocess.Popen(serve_cmd(endpoint, f"{tmp}/c.sqlite3", "mem", "--forget-after-s", str(forget_after_s)), cwd=ROOT)
     rows = []
     try:
         session = open_client(endpoint, 60.0)

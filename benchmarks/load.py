@@ -66,6 +66,12 @@ def _config(mode: str, endpoint: str, listen: bool) -> Any:
     return cfg
 
 
+def serve_cmd(endpoint: str, store: str | Path, instance: str, *extra: str) -> list[str]:
+    """The command line of an aligner for a benchmark: ``imu-aligner serve`` listening on
+    ``endpoint`` with its own store and instance name, warnings only, ``extra`` appended."""
+    return [sys.executable, "-m", "service.cli", "--log-level", "WARNING", "serve", "--listen", endpoint, "--store", str(store), "--instance", instance, *extra]
+
+
 def open_client(endpoint: str, within_s: float) -> Any:
     """A client session to a server subprocess that may still be starting (retried for
     ``within_s``)."""
@@ -238,8 +244,7 @@ def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: 
     endpoint = f"tcp/127.0.0.1:{port}"
     tmp = tempfile.mkdtemp()
     if server == "aligner":
-        cmd = [sys.executable, "-m", "service.cli", "--log-level", "WARNING", "serve", "--listen", endpoint, "--store", f"{tmp}/c.sqlite3", "--instance", "load", *(extra or [])]
-        proc = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.PIPE)
+        proc = subprocess.Popen(serve_cmd(endpoint, f"{tmp}/c.sqlite3", "load", *(extra or [])), cwd=ROOT, stdin=subprocess.PIPE)
     else:
         proc = subprocess.Popen([sys.executable, __file__, "--passthrough", endpoint], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
     try:

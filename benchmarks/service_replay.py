@@ -10,7 +10,6 @@ collected until the last ``seq`` arrives.
 from __future__ import annotations
 
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -23,7 +22,7 @@ import zenoh
 
 ROOT = Path(__file__).resolve().parents[1]
 
-from benchmarks.load import _free_port, open_client, wait_status  # noqa: E402
+from benchmarks.load import _free_port, open_client, serve_cmd, wait_status  # noqa: E402
 from clients.publish import publish_log  # noqa: E402
 from schemas.codec import decode_map, encode  # noqa: E402
 
@@ -34,8 +33,7 @@ def replay_through_service(trials: list[Any], filter_name: str = "mekf", batch: 
     endpoint = f"tcp/127.0.0.1:{port}"
     out: dict[str, np.ndarray] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "service.cli", "--log-level", "WARNING", "serve", "--listen", endpoint, "--store", f"{tmp}/c.sqlite3", "--instance", "bench", "--default-filter", filter_name]
-        proc = subprocess.Popen(cmd, cwd=ROOT)
+        proc = subprocess.Popen(serve_cmd(endpoint, f"{tmp}/c.sqlite3", "bench", "--default-filter", filter_name), cwd=ROOT)
         try:
             session = open_client(endpoint, 30.0)
             wait_status(session, "bench", 30.0)

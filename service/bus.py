@@ -206,10 +206,17 @@ class AlignerService:
 
     # ----- lifecycle -----------------------------------------------------------------
     def _load_store(self) -> None:
-        """The calibrations and remembered biases of the devices this instance owns (an auto
-        pool member: once it knows the members, ``_join_pool``; the devices it gains later are
-        read when they first stream, ``_take_over``)."""
-        for name, (stored, revision) in self.store.load_latest().items():
+        """The calibrations and remembered biases of the devices this instance owns. An auto
+        pool member (once it knows the members, ``_join_pool``) keeps only their calibration
+        records, for the queries: it reads each device's calibration and bias when it takes the
+        device (``_take_over``), as for the devices it gains later."""
+        latest = self.store.load_latest()
+        if self._pool is not None:
+            for name, (stored, revision) in latest.items():
+                if self._owns(name):
+                    self._snap_calib[name] = calibration_record(name, stored, revision, None)
+            return
+        for name, (stored, revision) in latest.items():
             if not self._owns(name):  # a store shared with the other shards' instances
                 continue
             dev = self._device(name, log_new=False)
@@ -353,8 +360,8 @@ class AlignerService:
         self._mine.clear()
         released = [name for name in list(self.devices) if not self._owns(name)]
         rows = [row for name in released if (row := self._drop_device(name)) is not None]
-        for name in released:
-            self._snap_calib.pop(name, None)
+        for name in [n for n in self._snap_calib if not self._owns(n)]:
+            del self._snap_calib[name]
         for name in [n for n in self._dormant if not self._owns(n)]:
             del self._dormant[name]
         for name in [n for n in self._stored_biases if not self._owns(n)]:

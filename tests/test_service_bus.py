@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -454,6 +457,34 @@ def test_a_silent_device_is_forgotten_and_comes_back_with_its_settings(tmp_path:
         svc.stop()
 
 
+@dataclass
+class _Pair:
+    a: ServiceProcess
+    b: ServiceProcess  # a test that restarts the second puts the new one here
+    session: zenoh.Session  # a client of the first
+    store: Path  # the file both use
+
+
+@contextlib.contextmanager
+def _two_aligners(tmp_path: Path, a_extra: list[str], b_extra: list[str]) -> Iterator[_Pair]:
+    """Two aligners on one bus sharing one store file, the second a router connected to the
+    first, and a client session on the first; closed and stopped at the end."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    shared = tmp_path / "shared.sqlite3"
+    a = ServiceProcess(tmp_path / "a", store=shared, extra=a_extra).start()
+    pair = None
+    try:
+        b = ServiceProcess(tmp_path / "b", store=shared, extra=[*b_extra, "--connect", a.endpoint]).start()
+        pair = _Pair(a, b, zenoh.open(client_config(a.endpoint)), shared)
+        yield pair
+    finally:
+        if pair is not None:
+            pair.session.close()
+            pair.b.stop()
+        a.stop()
+
+
 def test_two_shards_serve_each_device_exactly_once(tmp_path: Path) -> None:
     """Two instances on one bus, ``--shard 0/2`` and ``--shard 1/2`` (the second a router
     connected to the first) sharing one store file: every device's batches are answered by one
@@ -462,13 +493,8 @@ def test_two_shards_serve_each_device_exactly_once(tmp_path: Path) -> None:
     from service.bus import shard_of
     from service.store import CalibrationStore
 
-    (tmp_path / "a").mkdir()
-    (tmp_path / "b").mkdir()
-    shared = tmp_path / "shared.sqlite3"
-    a = ServiceProcess(tmp_path / "a", store=shared, extra=["--shard", "0/2"]).start()
-    b = ServiceProcess(tmp_path / "b", store=shared, extra=["--shard", "1/2", "--instance", "test-b", "--connect", a.endpoint]).start()
-    session = zenoh.open(client_config(a.endpoint))
-    try:
+    with _two_aligners(tmp_path, ["--shard", "0/2"], ["--shard", "1/2", "--instance", "test-b"]) as pair:
+        a, b, session, shared = pair.a, pair.b, pair.session, pair.store
         _ready(session)
         wait_for(lambda: get_replies(session, "aligner/test-b/status", timeout_s=1.0), 10, what="the second shard's status")
         names = [f"phone{i}" for i in range(8)]
@@ -498,10 +524,6 @@ def test_two_shards_serve_each_device_exactly_once(tmp_path: Path) -> None:
         assert not ok and err["error"] == "unknown_device"
         assert "Traceback" not in a.output() + b.output()
         att.close()
-    finally:
-        session.close()
-        b.stop()
-        a.stop()
     store = CalibrationStore(shared)
     assert sorted(store.load_latest()) == sorted(targets)
     store.close()
@@ -516,20 +538,14 @@ def test_an_auto_pool_takes_over_a_failed_members_devices_and_gives_them_back(tm
     stopped cleanly in the middle of a stream, it hands them over without losing a batch."""
     from service.bus import pool_owner
 
-    (tmp_path / "a").mkdir()
-    (tmp_path / "b").mkdir()
-    shared = tmp_path / "shared.sqlite3"
-    a = ServiceProcess(tmp_path / "a", store=shared, extra=["--shard", "auto"]).start()
-    b_extra = ["--shard", "auto", "--instance", "test-b", "--connect", a.endpoint]
-    b = ServiceProcess(tmp_path / "b", store=shared, extra=b_extra).start()
-    session = zenoh.open(client_config(a.endpoint))
     both = ["test", "test-b"]
+    with _two_aligners(tmp_path, ["--shard", "auto"], ["--shard", "auto", "--instance", "test-b"]) as pair:
+        a, b, session, shared = pair.a, pair.b, pair.session, pair.store
 
-    def pool_of(instance: str) -> list[str] | None:
-        replies = get_replies(session, f"aligner/{instance}/status", timeout_s=1.0)
-        return replies[0][2].get("pool") if replies else None
+        def pool_of(instance: str) -> list[str] | None:
+            replies = get_replies(session, f"aligner/{instance}/status", timeout_s=1.0)
+            return replies[0][2].get("pool") if replies else None
 
-    try:
         _ready(session)
         wait_for(lambda: pool_of("test") == both and pool_of("test-b") == both, 10, what="a pool of two")
         names = [f"phone{i}" for i in range(8)]
@@ -568,7 +584,7 @@ def test_an_auto_pool_takes_over_a_failed_members_devices_and_gives_them_back(tm
         assert sorted(k for k, ok, _ in states if ok) == sorted(f"imu/{n}/state" for n in names)
         ((_, ok, cal),) = get_replies(session, f"imu/{target}/calibration")
         assert ok and cal["revision"] == 1 and cal["hard_iron_uT"] == [1.0, 2.0, 3.0]
-        b = ServiceProcess(tmp_path / "b", store=shared, extra=b_extra).start()
+        b = pair.b = ServiceProcess(tmp_path / "b", store=shared, extra=b.extra).start()
         wait_for(lambda: pool_of("test") == both and pool_of("test-b") == both, 10, what="the pool of two again")
         # the returning member loaded its devices' calibrations at start; the other let them go
         cals = [body for key, ok, body in get_replies(session, "imu/*/calibration") if ok and key == f"imu/{target}/calibration"]
@@ -590,10 +606,6 @@ def test_an_auto_pool_takes_over_a_failed_members_devices_and_gives_them_back(tm
         wait_for(lambda: all({m["seq"] for m in att.messages[f"imu/{n}/attitude"]} == set(range(1030)) for n in names), 15, what="every batch of the handover answered")
         assert "Traceback" not in a.output() + b.output()
         att.close()
-    finally:
-        session.close()
-        b.stop()
-        a.stop()
 
 
 def test_a_second_auto_pool_member_of_the_same_name_is_refused(tmp_path: Path) -> None:
