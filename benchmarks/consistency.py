@@ -14,7 +14,10 @@ unchanged by the budget's settings (``budget_*``), which only shape the publishe
 (the raw field rotated by the motion-capture attitude): its median over each 20 s, and its
 spread over the motion phases. A constant is the local declination; what moves with the motion
 is heading error the magnetometer brings into any filter that trusts it, which a consistent
-yaw σ has to cover.
+yaw σ has to cover. For tyrex (whose truth is the marker's, so the phone → marker rotation comes
+from the filter started from Android's bias, fitted on 20 s to the end) it prints the field's
+heading per second over the first 12 s and its mean over the scoring fit's first 10 s against
+later: what a cold start has to learn the gyro bias from (docs/CONSISTENCY.md).
 """
 
 from __future__ import annotations
@@ -29,7 +32,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.accuracy import ENU_FROM_NED, Trial, at_truth, load_trials, rpy_errors, run_ours  # noqa: E402
+from benchmarks.accuracy import ENU_FROM_NED, TYREX, Trial, at_truth, average_quat, held_mag, load_trials, rpy_errors, run_ours  # noqa: E402
+from clients.recordings import android_gyro_bias_rad_s  # noqa: E402
 from service.core.device import DeviceDefaults  # noqa: E402
 from service.core.mekf import MekfParams  # noqa: E402
 from service.core.rotations import FRD_FROM_FRAME, matrix_to_quat, quat_conjugate, quat_multiply, quat_to_matrix  # noqa: E402
@@ -59,25 +63,48 @@ def consistency_row(trial: Trial, defaults: DeviceDefaults) -> str:
     return f"{trial.name:24s} {100.0 * inside.mean():5.1f}   {per_axis}   {err}   {sigma}"
 
 
-def field_row(trial: Trial) -> str:
-    """The field's heading in the true NED frame: median per 20 s, spread over the motion."""
+def field_heading_deg(trial: Trial, truth_q_enu_sensor: np.ndarray, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(heading of the measured field in the true NED frame, °; seconds from the start; which
+    truth samples had a field) for truth ``truth_q_enu_sensor`` (sensor → ENU) at ``t_s``."""
     m = FRD_FROM_FRAME[trial.log.frame]
-    mag = trial.log.mag_uT @ m.T
-    q_ned_frd = quat_multiply(quat_multiply(quat_conjugate(ENU_FROM_NED)[None], trial.truth_q), quat_conjugate(matrix_to_quat(m))[None])
+    k = np.clip(np.searchsorted(trial.log.t_s, t_s), 0, len(trial.log.t_s) - 1)
+    mag = held_mag(trial.log.mag_uT)[k] @ m.T
+    q_ned_frd = quat_multiply(quat_multiply(quat_conjugate(ENU_FROM_NED)[None], truth_q_enu_sensor), quat_conjugate(matrix_to_quat(m))[None])
     ok = np.all(np.isfinite(q_ned_frd), axis=1) & np.all(np.isfinite(mag), axis=1)
     mn = np.einsum("nij,nj->ni", quat_to_matrix(q_ned_frd[ok]), mag[ok])
-    heading = np.degrees(np.arctan2(mn[:, 1], mn[:, 0]))
-    t = trial.log.t_s[ok] - trial.log.t_s[0]
+    return np.degrees(np.arctan2(mn[:, 1], mn[:, 0])), t_s[ok] - trial.log.t_s[0], ok
+
+
+def field_row(trial: Trial) -> str:
+    """The field's heading in the true NED frame: median per 20 s, spread over the motion."""
+    heading, t, ok = field_heading_deg(trial, trial.truth_q, trial.truth_t)
     medians = [f"{np.median(heading[(t >= a) & (t < a + 20)]):+5.1f}" for a in range(0, int(t[-1]) - 5, 20) if np.any((t >= a) & (t < a + 20))]
     moving = trial.mask[ok]
     return f"{trial.name:24s} {' '.join(medians)}   sd in motion {heading[moving].std():4.2f}°"
+
+
+def tyrex_field_rows(trial: Trial, start_bias_rad_s: np.ndarray) -> list[str]:
+    """The same for tyrex, whose truth is the marker's: the phone → marker rotation is taken
+    from the filter started from Android's bias, fitted on 20 s to the end (after its start,
+    whose heading is what is in question), so the later mean is near zero by construction and
+    the first seconds show how the field's heading moved against the later reference."""
+    q, _, _ = run_ours("mekf", trial.log, start_bias_rad_s)
+    k = np.clip(np.searchsorted(trial.log.t_s, trial.truth_t), 0, len(trial.log.t_s) - 1)
+    later = (trial.truth_t - trial.truth_t[0]) > 20.0
+    body = quat_multiply(quat_conjugate(q[k][later]), trial.truth_q[later])
+    c = average_quat(body * np.where(body[:, :1] < 0, -1.0, 1.0))
+    heading, t, _ = field_heading_deg(trial, quat_multiply(trial.truth_q, quat_conjugate(c)[None]), trial.truth_t)
+    per_s = " ".join(f"{np.median(heading[(t >= a) & (t < a + 1)]):+5.1f}" for a in range(12))
+    fit_s = trial.fit_first_s or 0.0
+    first, after = np.mean(heading[t < fit_s]), np.mean(heading[t >= fit_s])
+    return [f"{trial.name:24s} median per second over the first 12 s: {per_s}", f"{'':24s} mean over the first {fit_s:.0f} s {first:+5.2f}, after {after:+5.2f}, sd {heading.std():4.2f}°"]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="a MekfParams setting for this run (repeatable)")
-    parser.add_argument("--field", action="store_true", help="also the field's heading in the true NED frame per BROAD trial")
+    parser.add_argument("--field", action="store_true", help="also the field's heading in the true NED frame per trial")
     args = parser.parse_args()
     defaults = DeviceDefaults(mekf_params=parse_sets(args.set))
     trials = load_trials(args.data, quick=False)
@@ -91,6 +118,8 @@ def main() -> None:
         for trial in trials:
             if trial.fit_first_s is None:
                 print(field_row(trial), flush=True)
+            else:
+                print("\n".join(tyrex_field_rows(trial, android_gyro_bias_rad_s(args.data / TYREX)[0])), flush=True)
 
 
 if __name__ == "__main__":
