@@ -1,4 +1,4 @@
-"""``imu-aligner``: serve, simulate, replay, watch, query, calibrate."""
+"""``imu-aligner``: serve, simulate, replay, watch, wait, query, calibrate."""
 
 from __future__ import annotations
 
@@ -179,6 +179,80 @@ def cmd_watch(args: argparse.Namespace) -> int:
     return 0 if count[0] > 0 or not args.count else 1
 
 
+def _aligned_line(att: dict[str, Any], state: dict[str, Any] | None) -> str:
+    """One line for people when a device is first seen ``aligned``: time to align and the
+    attitude with its 1-σ, degrees."""
+    r, p, y = (math.degrees(v) for v in att["rpy"][-1])
+    c = att["cov"][-1]
+    sr, sp, sy = (math.degrees(math.sqrt(max(c[i], 0.0))) for i in (0, 4, 8))
+    took = state.get("time_to_align_s") if state else None
+    took_text = f"in {took:.2f} s of its data" if isinstance(took, int | float) else "(time to align not known)"
+    yaw_note = "" if att.get("flags", {}).get("mag_calibrated") else "; magnetometer not calibrated, so yaw is not part of aligned"
+    return f"{att['device']} aligned {took_text} at t={att['t'][-1]:.3f} s: roll {r:.2f}° ±{sr:.3f}°, pitch {p:.2f}° ±{sp:.3f}°, yaw {y:.2f}° ±{sy:.3f}° ({att['filter']}{yaw_note})"
+
+
+def cmd_wait(args: argparse.Namespace) -> int:
+    """Wait until every named device streams ``aligned`` attitude (what INS software waits for).
+
+    Exit 0 once each has published an AttitudeBatch with ``status == "aligned"`` after this
+    command started (a device that is not streaming is not aligned, whatever its last state
+    said); 1 at the timeout, naming each device still waiting and the status it last had;
+    2 for a name that is not a device name."""
+    from schemas.errors import ProtocolError
+    from schemas.messages import valid_device
+
+    bad = [d for d in args.devices if not valid_device(d)]
+    if bad:
+        print(f"imu-aligner wait: not device names (literal [A-Za-z0-9_.-]{{1,64}}, no wildcards): {', '.join(bad)}", file=sys.stderr)
+        return 2
+    _fix_client(args)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    lock = threading.Lock()
+    last_status: dict[str, str] = {}
+    newly_aligned: list[dict[str, Any]] = []
+    waiting = set(args.devices)
+
+    def on_sample(sample: zenoh.Sample) -> None:  # zenoh's thread: record, nothing more
+        try:
+            att = decode_map(sample.payload.to_bytes())
+            name, status = str(att["device"]), str(att["status"])
+        except (ProtocolError, KeyError, TypeError):  # a message we cannot read is not alignment
+            return
+        with lock:
+            last_status[name] = status
+            if status == "aligned" and name in waiting:
+                waiting.discard(name)
+                newly_aligned.append(att)
+
+    deadline = time.monotonic() + args.timeout if args.timeout > 0 else math.inf
+    with _client_session(args) as session:
+        subs = [session.declare_subscriber(f"{args.prefix}/{d}/attitude", on_sample) for d in args.devices]
+        try:
+            while not stop.is_set():
+                with lock:
+                    fresh, newly_aligned[:] = list(newly_aligned), []
+                    done = not waiting
+                for att in fresh:
+                    state = None
+                    for reply in session.get(f"{args.prefix}/{att['device']}/state", timeout=2.0):
+                        if reply.ok is not None:
+                            state = decode_map(reply.ok.payload.to_bytes())
+                    print(_aligned_line(att, state), flush=True)
+                if done or time.monotonic() >= deadline:
+                    break
+                stop.wait(min(0.1, max(deadline - time.monotonic(), 0.0)))
+        finally:
+            for sub_ in subs:
+                sub_.undeclare()
+    with lock:
+        still = sorted(waiting)
+    for name in still:
+        print(f"{name} not aligned after {args.timeout:g} s: {'last status ' + last_status[name] if name in last_status else 'no attitude heard'}", file=sys.stderr)
+    return 0 if not still else 1
+
+
 def _print_replies(replies: Any) -> int:
     status = 0
     got = 0
@@ -286,6 +360,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--count", type=int, default=0, help="exit after this many messages (default: never)")
     p.add_argument("--timeout", type=float, default=0, help="exit after this many seconds (default: never)")
     p.set_defaults(func=cmd_watch)
+
+    p = sub.add_parser(
+        "wait",
+        help="wait until devices are aligned",
+        description="Wait until every DEVICE streams aligned attitude (exit 0, one line each with its time to align and attitude), or exit 1 at --timeout naming those still waiting.",
+    )
+    _add_client_options(p)
+    p.add_argument("devices", nargs="+", metavar="DEVICE", help="device names (literal)")
+    p.add_argument("--timeout", type=float, default=60.0, help="give up after this many seconds, exit 1 (default 60; 0: never)")
+    p.set_defaults(func=cmd_wait)
 
     p = sub.add_parser("query", help="query state, calibration or status", description="Query and print the replies as JSON lines.")
     _add_client_options(p)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import msgpack
@@ -23,7 +24,7 @@ def run_cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[st
     return subprocess.run([*CLI, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, check=False)
 
 
-@pytest.mark.parametrize("sub", ["serve", "simulate", "replay", "watch", "query", "calibrate"])
+@pytest.mark.parametrize("sub", ["serve", "simulate", "replay", "watch", "wait", "query", "calibrate"])
 def test_every_subcommand_has_help(sub: str) -> None:
     """``imu-aligner SUB --help`` exits 0 and documents its options."""
     res = run_cli(sub, "--help")
@@ -68,6 +69,33 @@ def test_simulate_watch_query_calibrate_through_the_cli(service: ServiceProcess)
             watch.kill()
     rows = [x for x in out.splitlines() if x.startswith("sim1")]
     assert len(rows) == 3 and "roll" in rows[0] and "°" in rows[0] and "±" in rows[0]
+
+
+def test_wait_returns_once_every_device_streams_aligned(service: ServiceProcess) -> None:
+    """``imu-aligner wait`` (what INS software runs before navigating): exit 0 with one line per
+    device once both stream ``aligned`` (a still phone: within a second of its data); exit 1
+    at its timeout naming a device never heard; exit 2 for a wildcard."""
+    ep = service.endpoint
+    with subprocess.Popen([*CLI, "wait", "sim0", "sim1", "--timeout", "90", "--connect", ep], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as waiter:
+        try:
+            time.sleep(1.0)  # its subscribers are declared before the phones stream
+            assert waiter.poll() is None  # nothing streams yet: still waiting
+            sim = run_cli("simulate", "--connect", ep, "--devices", "2", "--rate", "100", "--duration", "3", "--script", "static")
+            assert sim.returncode == 0, sim.stderr
+            out, err = waiter.communicate(timeout=90)
+        finally:
+            waiter.kill()
+    assert waiter.returncode == 0, err
+    lines = sorted(out.splitlines())
+    assert [x.split()[0] for x in lines] == ["sim0", "sim1"], out
+    for line in lines:
+        took = float(line.split(" aligned in ")[1].split(" s ")[0])
+        assert 0.0 < took < 1.0, line
+        assert "roll" in line and "±" in line and "°" in line and "(mekf; magnetometer not calibrated" in line
+    res = run_cli("wait", "sim0", "nobody", "--timeout", "2", "--connect", ep)
+    assert res.returncode == 1 and "nobody not aligned after 2 s: no attitude heard" in res.stderr and "sim0 not aligned" in res.stderr
+    res = run_cli("wait", "sim*", "--connect", ep)
+    assert res.returncode == 2 and "no wildcards" in res.stderr and "Traceback" not in res.stderr
 
 
 @needs_data
