@@ -12,7 +12,8 @@ unchanged by the budget's settings (``budget_*``), which only shape the publishe
 
 ``--field`` adds, per BROAD trial, the heading of the measured field in the *true* NED frame
 (the raw field rotated by the motion-capture attitude): its median over each 20 s, and its
-spread over the motion phases. A constant is the local declination; what moves with the motion
+spread over the motion phases, as measured and moved back to its time stamp by the
+magnetometer delay ``mekf`` learned on the trial. A constant is the local declination; what moves with the motion
 is heading error the magnetometer brings into any filter that trusts it, which a consistent
 yaw σ has to cover. For tyrex (whose truth is the marker's, so the phone → marker rotation comes
 from the filter started from Android's bias, fitted on 20 s to the end) it prints the field's
@@ -35,7 +36,7 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.accuracy import ENU_FROM_NED, TYREX, Trial, at_truth, average_quat, held_mag, load_trials, rpy_errors, run_ours  # noqa: E402
 from clients.recordings import android_gyro_bias_rad_s  # noqa: E402
 from service.core.device import DeviceDefaults  # noqa: E402
-from service.core.mekf import MekfParams  # noqa: E402
+from service.core.mekf import Mekf, MekfParams  # noqa: E402
 from service.core.rotations import FRD_FROM_FRAME, matrix_to_quat, quat_conjugate, quat_multiply, quat_to_matrix  # noqa: E402
 
 
@@ -63,12 +64,22 @@ def consistency_row(trial: Trial, defaults: DeviceDefaults) -> str:
     return f"{trial.name:24s} {100.0 * inside.mean():5.1f}   {per_axis}   {err}   {sigma}"
 
 
-def field_heading_deg(trial: Trial, truth_q_enu_sensor: np.ndarray, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def learned_mag_delay_s(trial: Trial) -> float:
+    """The magnetometer delay ``mekf`` has learned by the end of the recording, s."""
+    m = FRD_FROM_FRAME[trial.log.frame]
+    est = Mekf()
+    est.process(trial.log.t_s, trial.log.acc_m_s2 @ m.T, trial.log.gyr_rad_s @ m.T, trial.log.mag_uT @ m.T)
+    return est.mag_delay_s
+
+
+def field_heading_deg(trial: Trial, truth_q_enu_sensor: np.ndarray, t_s: np.ndarray, delay_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(heading of the measured field in the true NED frame, °; seconds from the start; which
-    truth samples had a field) for truth ``truth_q_enu_sensor`` (sensor → ENU) at ``t_s``."""
+    truth samples had a field) for truth ``truth_q_enu_sensor`` (sensor → ENU) at ``t_s``;
+    ``delay_s``: the field moved back to its time stamp first, ``m - Δ ω × m``."""
     m = FRD_FROM_FRAME[trial.log.frame]
     k = np.clip(np.searchsorted(trial.log.t_s, t_s), 0, len(trial.log.t_s) - 1)
-    mag = held_mag(trial.log.mag_uT)[k] @ m.T
+    raw = trial.log.mag_uT - delay_s * np.cross(trial.log.gyr_rad_s, trial.log.mag_uT)
+    mag = held_mag(raw)[k] @ m.T
     q_ned_frd = quat_multiply(quat_multiply(quat_conjugate(ENU_FROM_NED)[None], truth_q_enu_sensor), quat_conjugate(matrix_to_quat(m))[None])
     ok = np.all(np.isfinite(q_ned_frd), axis=1) & np.all(np.isfinite(mag), axis=1)
     mn = np.einsum("nij,nj->ni", quat_to_matrix(q_ned_frd[ok]), mag[ok])
@@ -80,7 +91,9 @@ def field_row(trial: Trial) -> str:
     heading, t, ok = field_heading_deg(trial, trial.truth_q, trial.truth_t)
     medians = [f"{np.median(heading[(t >= a) & (t < a + 20)]):+5.1f}" for a in range(0, int(t[-1]) - 5, 20) if np.any((t >= a) & (t < a + 20))]
     moving = trial.mask[ok]
-    return f"{trial.name:24s} {' '.join(medians)}   sd in motion {heading[moving].std():4.2f}°"
+    delay = learned_mag_delay_s(trial)
+    moved, _, ok_d = field_heading_deg(trial, trial.truth_q, trial.truth_t, delay)
+    return f"{trial.name:24s} {' '.join(medians)}   sd in motion {heading[moving].std():5.2f}°, {moved[trial.mask[ok_d]].std():5.2f}° moved back by the learned {delay * 1e3:4.1f} ms"
 
 
 def tyrex_field_rows(trial: Trial, start_bias_rad_s: np.ndarray) -> list[str]:

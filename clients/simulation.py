@@ -6,7 +6,8 @@ trajectory ``q_ned_from_body(t)``; the sensors are derived from it exactly:
 - gyro sample k = rotation vector of ``q(t_{k-1})* ⊗ q(t_k)`` / dt (the mean body rate over
   the step the filter integrates), plus bias and white noise;
 - accelerometer = specific force ``C_b^n' (0, 0, -g)``, plus white noise;
-- magnetometer = ``C_b^n' m_ned`` plus the hard-iron offset and white noise, at its own rate.
+- magnetometer = ``C_b^n' m_ned`` plus the hard-iron offset and white noise, at its own rate,
+  with the attitude of ``mag_delay_s`` before its time stamp (a part's low-pass and read-out).
 
 All vectors are produced in FRD and then expressed in the device frame (RFU by default,
 like a phone).
@@ -49,6 +50,7 @@ class SimulatedPhone:
         hard_iron_uT: hard-iron offset in the device frame, µT, (3,).
         soft_iron: distortion applied before the offset: raw = S⁻¹·true + V (identity: none).
         field_ned_uT: Earth field in NED, µT (default 50 µT, inclination 68°, as in Poland).
+        mag_delay_s: how late the magnetometer reads the field behind its time stamp, s.
         frame: device frame of the output.
     """
 
@@ -61,6 +63,7 @@ class SimulatedPhone:
     hard_iron_uT: FloatArray = field(default_factory=lambda: np.array([32.0, -18.5, 41.0]))
     soft_iron_distortion: FloatArray = field(default_factory=lambda: np.eye(3))
     field_ned_uT: FloatArray = field(default_factory=lambda: 50.0 * np.array([math.cos(math.radians(68.0)), 0.0, math.sin(math.radians(68.0))]))
+    mag_delay_s: float = 0.0
     frame: str = "RFU"
 
 
@@ -153,7 +156,8 @@ def simulate(
 
     body_from_ned = np.transpose(quat_to_matrix(q), (0, 2, 1))
     f_frd = body_from_ned @ np.array([0.0, 0.0, -GRAVITY_M_S2])
-    m_frd = body_from_ned @ phone.field_ned_uT
+    mag_body_from_ned = body_from_ned if phone.mag_delay_s == 0.0 else np.transpose(quat_to_matrix(att(t - phone.mag_delay_s)), (0, 2, 1))
+    m_frd = mag_body_from_ned @ phone.field_ned_uT
 
     acc = from_frd(f_frd, phone.frame) + rng.normal(0.0, phone.acc_noise_m_s2, (n, 3))
     gyr = from_frd(rate_frd, phone.frame) + phone.gyro_bias_rad_s + rng.normal(0.0, phone.gyr_noise_rad_s, (n, 3))

@@ -83,6 +83,35 @@ def test_a_disturbed_field_never_tilts_roll_and_pitch() -> None:
     assert np.all(runs["bad"][1] <= runs["none"][1] + 0.05)
 
 
+@pytest.mark.parametrize("delay_s", [0.0, 0.04])
+def test_a_late_magnetometer_is_learned_and_compensated(delay_s: float) -> None:
+    """A magnetometer that reads the field 40 ms behind its time stamp (a part's low-pass and
+    read-out; the BROAD sensor's is 10-15 ms): the filter learns the delay from its heading
+    innovations while the phone waves, to within 5 ms, and its attitude error falls well below
+    the same filter's with the delay held at zero. A magnetometer on time is learned as on time
+    and costs nothing."""
+    phone = SimulatedPhone(mag_delay_s=delay_s)
+    rec = simulate(phone, 60.0, "wave", seed=2)
+    mag = to_frd(rec.mag_uT - phone.hard_iron_uT, rec.frame)
+    later = rec.t_s > 20.0
+    rms, learned = {}, {}
+    for label, sigma_s in (("held at 0", 0.0), ("learned", MekfParams().mag_delay_sigma_s)):
+        params = _hinted(phone)
+        params.mag_delay_sigma_s = sigma_s
+        f = Mekf(params)
+        out = f.process(rec.t_s, to_frd(rec.acc_m_s2, rec.frame), to_frd(rec.gyr_rad_s, rec.frame), mag)
+        assert out.q is not None
+        err = np.degrees(quat_angle(quat_multiply(out.q, quat_conjugate(rec.truth_q))))
+        rms[label] = float(np.sqrt(np.mean(err[later] ** 2)))
+        learned[label] = f.mag_delay_s
+    assert learned["held at 0"] == 0.0
+    assert abs(learned["learned"] - delay_s) < 0.005, learned
+    if delay_s > 0:
+        assert rms["learned"] < 0.6 * rms["held at 0"], rms  # 0.09° against 0.21° when written
+    else:
+        assert rms["learned"] < rms["held at 0"] + 0.02, rms
+
+
 def test_a_remembered_gyro_bias_shortens_the_heading_transient() -> None:
     """A hand-held phone whose raw gyro reads 4 °/s of bias about z (as the Nexus 5 of the tyrex
     recording does): a cold start turns the heading by it until the magnetometer has taught the
@@ -147,12 +176,12 @@ BROAD = DATA / "broad"
 # must not fall more than 3 points; the NEES must stay within 0.7-1.5 × (a covariance blown up
 # to pass the 2σ share fails the lower bound, an overconfident one the upper).
 REACHED = {
-    "01_undisturbed_slow_rotation_A": (1.99, 94.3, 3.98),
-    "06_undisturbed_fast_rotation_A": (3.86, 97.9, 3.35),
+    "01_undisturbed_slow_rotation_A": (2.09, 94.0, 4.09),
+    "06_undisturbed_fast_rotation_A": (3.56, 98.2, 3.12),
     "10_undisturbed_slow_translation_A": (0.65, 99.8, 0.56),
-    "21_undisturbed_fast_combined": (4.64, 94.6, 4.12),
-    "24_disturbed_tapping_A": (1.30, 99.8, 0.91),
-    "32_disturbed_attached_magnet_1cm": (1.92, 99.7, 1.07),
+    "21_undisturbed_fast_combined": (2.65, 98.8, 2.35),
+    "24_disturbed_tapping_A": (1.21, 99.8, 0.86),
+    "32_disturbed_attached_magnet_1cm": (1.96, 99.7, 1.10),
 }
 
 
@@ -179,7 +208,7 @@ TYREX = DATA / "tyrex" / "Thibaud_Nexus5_NoDist_Texting"
 def test_tyrex_texting_regression_cold_and_from_a_remembered_bias() -> None:
     """The tyrex texting trial scored as benchmarks/accuracy.py does (raw gyro, one phone → marker
     rotation fitted on the first 10 s): the total RMSE stays below 1.1 × what we reached, from a
-    cold start (10.23° when written) and from the gyro bias Android started from (5.85°, below
+    cold start (9.75° when written) and from the gyro bias Android started from (5.45°, below
     Android's own fusion at 6.77°)."""
     from benchmarks.accuracy import load_trials, run_ours, score
     from clients.recordings import android_gyro_bias_rad_s
@@ -187,8 +216,8 @@ def test_tyrex_texting_regression_cold_and_from_a_remembered_bias() -> None:
     (t,) = [x for x in load_trials(Path(DATA), quick=True) if x.name == "tyrex_texting"]
     cold = score(t, *run_ours("mekf", t.log)[:2])
     warm = score(t, *run_ours("mekf", t.log, android_gyro_bias_rad_s(TYREX)[0])[:2])
-    assert cold["total"] < 1.1 * 10.23, cold
-    assert warm["total"] < 1.1 * 5.85 and warm["total"] < 6.77, warm
+    assert cold["total"] < 1.1 * 9.75, cold
+    assert warm["total"] < 1.1 * 5.45 and warm["total"] < 6.77, warm
 
 
 @pytest.mark.skipif(not BROAD.exists(), reason="../shared/data is not beside the project")

@@ -32,6 +32,14 @@ Noise by evidence, not by fixed thresholds alone:
   converges at once and a tapped one is de-weighted at once.
 - The magnetometer's heading error after calibration is also slowly varying (residual
   calibration, local fields); it enters the same way (``mag_heading_sys_rad``, ``mag_tau_s``).
+- The magnetometer's delay: a magnetometer reads the field late behind its time stamp (its
+  own low-pass and read-out), so while the body turns at ``ω`` its field is rotated by ``ωΔ``
+  against the attitude at the stamp. The field is moved back, ``m ← m - Δ ω × m``, with ``Δ``
+  learned from the heading innovations: high-passed, their regression on what ``Δ`` changes
+  of the heading gives ``Δ`` (``mekf_kernel._mag_delay``). The BROAD sensor's field matches
+  the motion capture best 10-15 ms before its stamp (its accelerometer at the stamp); the
+  filter learns 10-13 ms on every undisturbed trial, and the mean total RMSE falls from 2.40°
+  to 2.02° (trial 21: 4.64° → 2.65°). The tyrex phone's learns 27-50 ms.
 - Magnetic disturbance: field strength and dip angle are compared with a reference (the
   calibrated strength, or learned from the first undisturbed samples); beyond the limits the
   magnetometer is not used (``mag_disturbed``), and the yaw covariance grows by the gyro model
@@ -95,6 +103,9 @@ class MekfParams(SensorParams):
         the gyro's scale error (fraction) and the horizon over which it adds coherently (s),
         the angle random walk per radian turned (rad/√rad), the magnetometer's slowly varying
         heading error (rad).
+        mag_delay_s, mag_delay_sigma_s: the magnetometer's delay behind the gyro before any
+            evidence, and its prior 1-σ; learned from the heading innovations (0 σ: held at
+            ``mag_delay_s``), s.
         bias_known_rad_s: a bias estimate whose 1-σ is below this on every axis is worth
             remembering for the device's next start (``known_bias``), rad/s.
         bias_repeatability_rad_s: how far a MEMS gyro's bias moves between one run and the next
@@ -120,6 +131,8 @@ class MekfParams(SensorParams):
     budget_scale_horizon_s: float = 0.25
     budget_rotation_walk: float = 0.003
     budget_mag_heading_rad: float = math.radians(0.8)
+    mag_delay_s: float = 0.0
+    mag_delay_sigma_s: float = 0.03
     bias_known_rad_s: float = math.radians(0.25)
     bias_repeatability_rad_s: float = math.radians(0.5)
 
@@ -178,9 +191,16 @@ class Mekf(BatchEstimator):
             fresh.p[3:, 3:] = s.p[3:, 3:]
             fresh.pb[3:, 3:] = s.pb[3:, 3:]
             fresh.sc[kernel.KEEP_BIAS] = 1.0
-        for i in (kernel.MAG_REF_NORM, kernel.MAG_REF_DIP, kernel.MAG_REF_N):
-            fresh.sc[i] = s.sc[i]
+        for i in (kernel.MAG_REF_NORM, kernel.MAG_REF_DIP, kernel.MAG_REF_N, kernel.MAG_DELAY, kernel.MAG_SGG, kernel.MAG_SGY):
+            fresh.sc[i] = s.sc[i]  # the field's reference and the magnetometer's delay are the device's
         self.state = fresh
+
+    @property
+    def mag_delay_s(self) -> float:
+        """The magnetometer's delay behind the gyro the filter works with (learned, or
+        ``mag_delay_s`` until it has evidence), s."""
+        d = float(self.state.sc[kernel.MAG_DELAY])
+        return self.params.mag_delay_s if math.isnan(d) else d
 
     def known_bias(self) -> tuple[FloatArray, FloatArray] | None:
         """(bias, 1-σ), rad/s, FRD, when the estimate is good enough to start the device's next

@@ -30,7 +30,13 @@ GRAVITY_M_S2 = 9.80665
 INITIALISED, YAW_KNOWN, KEEP_BIAS, LAST_T, ACC_VAR, REST_SINCE, AT_REST, MAG_DISTURBED = range(8)
 MAG_REF_NORM, MAG_REF_DIP, MAG_REF_N, MAG_CAND_NORM, MAG_CAND_DIP, MAG_CAND_SINCE, MAG_LAST_T, FIXED_REF = range(8, 16)
 WARM, STILL_SINCE = 16, 17  # started from a remembered bias, not yet checked; still since
-N_SCALARS = 18
+# the magnetometer's delay behind the gyro (s) and its estimator (``_mag``): high-passed
+# heading innovation and its sensitivity to the delay, and their running sums
+MAG_DELAY, MAG_HP_Y, MAG_HP_G, MAG_SGG, MAG_SGY = 18, 19, 20, 21, 22
+N_SCALARS = 23
+MAG_DELAY_HP_S = 1.0  # the high-pass that keeps slowly varying field errors out of the delay's estimate, s
+MAG_DELAY_MEMORY_S = 120.0  # the estimate's memory (a sensor's delay is a property of the part), s
+MAG_DELAY_MAX_S = 0.1  # the delay estimated stays within 0 … this, s
 
 PARAMS = (
     "acc_noise_m_s2",
@@ -57,6 +63,8 @@ PARAMS = (
     "budget_scale_horizon_s",
     "budget_rotation_walk",
     "budget_mag_heading_rad",
+    "mag_delay_s",
+    "mag_delay_sigma_s",
 )
 (
     P_ACC,
@@ -83,13 +91,15 @@ PARAMS = (
     P_BHOR,
     P_BWALK,
     P_BMAG,
+    P_MAGDELAY,
+    P_MAGDELAYSIG,
 ) = range(len(PARAMS))
 
 
 def new_scalars() -> np.ndarray:
     """A fresh scalar block: nothing initialised, no times, no references."""
     sc = np.zeros(N_SCALARS)
-    for i in (LAST_T, REST_SINCE, MAG_CAND_SINCE, MAG_LAST_T, STILL_SINCE):
+    for i in (LAST_T, REST_SINCE, MAG_CAND_SINCE, MAG_LAST_T, STILL_SINCE, MAG_DELAY, MAG_HP_Y):
         sc[i] = math.nan
     return sc
 
@@ -398,10 +408,12 @@ def _initialise(
 def _reset(sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np.ndarray, pb: np.ndarray, keep_drift: bool) -> None:
     keep = keep_drift and sc[INITIALISED] > 0
     refs = sc[MAG_REF_NORM], sc[MAG_REF_DIP], sc[MAG_REF_N], sc[FIXED_REF]
+    delay = sc[MAG_DELAY], sc[MAG_SGG], sc[MAG_SGY]  # the sensor's, whatever the attitude did
     for i in range(len(sc)):
         sc[i] = 0.0
-    sc[LAST_T] = sc[REST_SINCE] = sc[MAG_CAND_SINCE] = sc[MAG_LAST_T] = sc[STILL_SINCE] = math.nan
+    sc[LAST_T] = sc[REST_SINCE] = sc[MAG_CAND_SINCE] = sc[MAG_LAST_T] = sc[STILL_SINCE] = sc[MAG_HP_Y] = math.nan
     sc[MAG_REF_NORM], sc[MAG_REF_DIP], sc[MAG_REF_N], sc[FIXED_REF] = refs
+    sc[MAG_DELAY], sc[MAG_SGG], sc[MAG_SGY] = delay
     q[:] = 0.0
     q[0] = 1.0
     for cv in (p, pb):
@@ -416,12 +428,85 @@ def _reset(sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np.ndarray, pb: n
 
 
 @njit(cache=True)
+def _mag_delay(par: np.ndarray, sc: np.ndarray, y0: float, g: float, dt_mag: float, var_y: float) -> float:
+    """The magnetometer's delay behind the gyro, s, learned from the heading innovations.
+
+    A field sampled ``Δ`` late reads the heading ``ψ(t - Δ)``: its innovation ``y(0)``
+    (uncompensated) is ``y(Δ) - Δ g`` with ``g = ∂y/∂Δ`` (the heading rate the rotation gives
+    the field) and ``y(Δ)`` the noise and the field's own errors. Both high-passed over
+    ``MAG_DELAY_HP_S`` (the field's slowly varying errors, which a steady one-way turn would
+    otherwise mistake for delay, drop out), a weighted least-squares fit of ``y(0)`` on ``-g``
+    with a Gaussian prior (``mag_delay_s`` ± ``mag_delay_sigma_s``) and a memory of
+    ``MAG_DELAY_MEMORY_S``; each innovation weighs ``1 / var_y``, its variance from the sensor
+    noise, the field's short-term error and the filter's own heading uncertainty, so the
+    start (a heading still settling) teaches nothing. ``mag_delay_sigma_s`` 0: the delay stays
+    ``mag_delay_s``."""
+    if math.isnan(sc[MAG_DELAY]):
+        sc[MAG_DELAY] = par[P_MAGDELAY]
+    if par[P_MAGDELAYSIG] <= 0.0:
+        return par[P_MAGDELAY]
+    if math.isnan(sc[MAG_HP_Y]):
+        sc[MAG_HP_Y], sc[MAG_HP_G] = y0, g
+        return sc[MAG_DELAY]
+    a = min(dt_mag / MAG_DELAY_HP_S, 1.0)
+    sc[MAG_HP_Y] += a * (y0 - sc[MAG_HP_Y])
+    sc[MAG_HP_G] += a * (g - sc[MAG_HP_G])
+    hy, hg = y0 - sc[MAG_HP_Y], g - sc[MAG_HP_G]
+    keep = math.exp(-dt_mag / MAG_DELAY_MEMORY_S)
+    sc[MAG_SGG] = keep * sc[MAG_SGG] + hg * hg / var_y
+    sc[MAG_SGY] = keep * sc[MAG_SGY] + hg * hy / var_y
+    prior = 1.0 / par[P_MAGDELAYSIG] ** 2
+    est = (par[P_MAGDELAY] * prior - sc[MAG_SGY]) / (sc[MAG_SGG] + prior)
+    sc[MAG_DELAY] = min(max(est, 0.0), MAG_DELAY_MAX_S)
+    return sc[MAG_DELAY]
+
+
+@njit(cache=True)
 def _mag(
-    par: np.ndarray, sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np.ndarray, t: float, m: np.ndarray, c: np.ndarray, hm: np.ndarray, wk: np.ndarray, dth: np.ndarray, pb: np.ndarray
+    par: np.ndarray,
+    sc: np.ndarray,
+    q: np.ndarray,
+    bias: np.ndarray,
+    p: np.ndarray,
+    t: float,
+    m_raw: np.ndarray,
+    w_raw: np.ndarray,
+    c: np.ndarray,
+    hm: np.ndarray,
+    wk: np.ndarray,
+    dth: np.ndarray,
+    pb: np.ndarray,
 ) -> bool:
-    """Heading from the field, yaw only; returns whether the field was used. ``c`` (3×3),
-    ``hm`` (3×6) and ``wk``, ``dth`` (as ``_update``) are scratch space."""
+    """Heading from the field, yaw only; returns whether the field was used. ``m_raw`` is the
+    field as sampled, ``w_raw`` the gyro at the same time stamp. ``c`` (3×3), ``hm`` (3×6)
+    and ``wk``, ``dth`` (as ``_update``) are scratch space.
+
+    A magnetometer reads the field late behind the gyro (its own low-pass and read-out): by
+    ``Δ`` a body turning at ``ω`` saw it rotated by ``ωΔ``, so the field at the time stamp is
+    ``exp(-[ω]× Δ) m ≈ m - Δ ω × m``. With ``Δ`` learned (``_mag_delay``); on the BROAD
+    recordings the field matches the motion-capture attitude best 10-15 ms earlier than its
+    stamp, while the accelerometer matches it at its stamp."""
     _dcm_into(q, c)
+    w0, w1, w2 = w_raw[0] - bias[0], w_raw[1] - bias[1], w_raw[2] - bias[2]
+    # field at the stamp, undelayed (n) and what Δ changes of it per second (dn = -C (ω × m))
+    wm0, wm1, wm2 = w1 * m_raw[2] - w2 * m_raw[1], w2 * m_raw[0] - w0 * m_raw[2], w0 * m_raw[1] - w1 * m_raw[0]
+    n0 = c[0, 0] * m_raw[0] + c[0, 1] * m_raw[1] + c[0, 2] * m_raw[2]
+    n1 = c[1, 0] * m_raw[0] + c[1, 1] * m_raw[1] + c[1, 2] * m_raw[2]
+    dn0 = -(c[0, 0] * wm0 + c[0, 1] * wm1 + c[0, 2] * wm2)
+    dn1 = -(c[1, 0] * wm0 + c[1, 1] * wm1 + c[1, 2] * wm2)
+    h2_0 = n0 * n0 + n1 * n1
+    dt_mag = 0.02 if math.isnan(sc[MAG_LAST_T]) else t - sc[MAG_LAST_T]
+    delay = sc[MAG_DELAY] if not math.isnan(sc[MAG_DELAY]) else par[P_MAGDELAY]
+    if sc[YAW_KNOWN] > 0 and h2_0 > 1e-12 and sc[MAG_DISTURBED] == 0:
+        # y(0) = -atan2(n1, n0) and g = ∂y/∂Δ = (n1 dn0 - n0 dn1) / h²; the variance of y(0):
+        # the sensor noise, the field's short-term heading error and H P Hᵀ (H as below)
+        n2 = c[2, 0] * m_raw[0] + c[2, 1] * m_raw[1] + c[2, 2] * m_raw[2]
+        hx, hy_, hz = -n0 * n2 / h2_0, -n1 * n2 / h2_0, 1.0
+        hph = hx * (hx * p[0, 0] + 2.0 * hy_ * p[0, 1] + 2.0 * hz * p[0, 2]) + hy_ * (hy_ * p[1, 1] + 2.0 * hz * p[1, 2]) + hz * hz * p[2, 2]
+        var_y = par[P_MAG] ** 2 / h2_0 + par[P_MAGSYS] ** 2 + max(hph, 0.0)
+        delay = _mag_delay(par, sc, -math.atan2(n1, n0), (n1 * dn0 - n0 * dn1) / h2_0, max(dt_mag, 1e-3), var_y)
+    m = hm[2, 2:5]  # scratch: the field at the stamp
+    m[0], m[1], m[2] = m_raw[0] - delay * wm0, m_raw[1] - delay * wm1, m_raw[2] - delay * wm2
     mn0 = c[0, 0] * m[0] + c[0, 1] * m[1] + c[0, 2] * m[2]
     mn1 = c[1, 0] * m[0] + c[1, 1] * m[1] + c[1, 2] * m[2]
     mn2 = c[2, 0] * m[0] + c[2, 1] * m[1] + c[2, 2] * m[2]
@@ -429,7 +514,6 @@ def _mag(
     norm = math.sqrt(mn[0] * mn[0] + mn[1] * mn[1] + mn[2] * mn[2])
     horiz = math.hypot(mn[0], mn[1])
     dip = math.atan2(mn[2], horiz)
-    dt_mag = 0.02 if math.isnan(sc[MAG_LAST_T]) else t - sc[MAG_LAST_T]
     sc[MAG_LAST_T] = t
     if sc[MAG_REF_N] == 0 and sc[FIXED_REF] > 0:
         sc[MAG_REF_NORM], sc[MAG_REF_DIP], sc[MAG_REF_N] = sc[FIXED_REF], dip, 1.0
@@ -628,7 +712,7 @@ def run_batch(
                     r3[i] = par[P_GYR] ** 2
                 _update(q, bias, p, h_rest, vec, r3, False, wk, dth, pb, r3)  # the gyro reads its bias
             if has_mag[k]:
-                flags[k, 3] = _mag(par, sc, q, bias, p, tk, mag[k], c, hm, wk, dth, pb)
+                flags[k, 3] = _mag(par, sc, q, bias, p, tk, mag[k], w_raw, c, hm, wk, dth, pb)
         _euler_j_into(q, jm)
         for i in range(3):  # cov = J Pθθ Jᵀ
             for j in range(3):
