@@ -176,12 +176,12 @@ BROAD = DATA / "broad"
 # must not fall more than 3 points; the NEES must stay within 0.7-1.5 × (a covariance blown up
 # to pass the 2σ share fails the lower bound, an overconfident one the upper).
 REACHED = {
-    "01_undisturbed_slow_rotation_A": (2.09, 94.0, 4.09),
-    "06_undisturbed_fast_rotation_A": (3.56, 98.2, 3.12),
-    "10_undisturbed_slow_translation_A": (0.65, 99.8, 0.56),
-    "21_undisturbed_fast_combined": (2.65, 98.8, 2.35),
-    "24_disturbed_tapping_A": (1.21, 99.8, 0.86),
-    "32_disturbed_attached_magnet_1cm": (1.96, 99.7, 1.10),
+    "01_undisturbed_slow_rotation_A": (1.47, 97.1, 3.29),
+    "06_undisturbed_fast_rotation_A": (3.67, 96.0, 4.06),
+    "10_undisturbed_slow_translation_A": (0.79, 99.8, 0.81),
+    "21_undisturbed_fast_combined": (2.38, 96.6, 2.81),
+    "24_disturbed_tapping_A": (1.26, 99.5, 1.10),
+    "32_disturbed_attached_magnet_1cm": (1.83, 99.7, 1.27),
 }
 
 
@@ -208,7 +208,7 @@ TYREX = DATA / "tyrex" / "Thibaud_Nexus5_NoDist_Texting"
 def test_tyrex_texting_regression_cold_and_from_a_remembered_bias() -> None:
     """The tyrex texting trial scored as benchmarks/accuracy.py does (raw gyro, one phone → marker
     rotation fitted on the first 10 s): the total RMSE stays below 1.1 × what we reached, from a
-    cold start (9.75° when written) and from the gyro bias Android started from (5.45°, below
+    cold start (9.70° when written) and from the gyro bias Android started from (5.42°, below
     Android's own fusion at 6.77°)."""
     from benchmarks.accuracy import load_trials, run_ours, score
     from clients.recordings import android_gyro_bias_rad_s
@@ -216,8 +216,8 @@ def test_tyrex_texting_regression_cold_and_from_a_remembered_bias() -> None:
     (t,) = [x for x in load_trials(Path(DATA), quick=True) if x.name == "tyrex_texting"]
     cold = score(t, *run_ours("mekf", t.log)[:2])
     warm = score(t, *run_ours("mekf", t.log, android_gyro_bias_rad_s(TYREX)[0])[:2])
-    assert cold["total"] < 1.1 * 9.75, cold
-    assert warm["total"] < 1.1 * 5.45 and warm["total"] < 6.77, warm
+    assert cold["total"] < 1.1 * 9.70, cold
+    assert warm["total"] < 1.1 * 5.42 and warm["total"] < 6.77, warm
 
 
 @pytest.mark.skipif(not BROAD.exists(), reason="../shared/data is not beside the project")

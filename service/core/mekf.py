@@ -39,7 +39,9 @@ Noise by evidence, not by fixed thresholds alone:
   of the heading gives ``Δ`` (``mekf_kernel._mag_delay``). The BROAD sensor's field matches
   the motion capture best 10-15 ms before its stamp (its accelerometer at the stamp); the
   filter learns 10-13 ms on every undisturbed trial, and the mean total RMSE falls from 2.40°
-  to 2.02° (trial 21: 4.64° → 2.65°). The tyrex phone's learns 27-50 ms.
+  to 2.02° (trial 21: 4.64° → 2.65°). The tyrex phone's learns 27-50 ms. With the field on
+  time, the filter does better trusting it more in fast motion: ``gyr_scale_error`` went from
+  2 % to 3 % (BROAD mean 2.02° → 1.90°; 1.5 %: 2.17°, 2.5 %: 1.94°, 4 %: 1.92°, 5 %: 1.99°).
 - Magnetic disturbance: field strength and dip angle are compared with a reference (the
   calibrated strength, or learned from the first undisturbed samples); beyond the limits the
   magnetometer is not used (``mag_disturbed``), and the yaw covariance grows by the gyro model
@@ -59,7 +61,7 @@ The published covariance is the error budget ``Pb``, not the design covariance `
   g-sensitivity grow with rotation, not time) and the magnetometer's slowly varying heading
   error ``budget_mag_heading_rad``. ``Pb`` is the covariance of the estimate as computed,
   under that sensor model; it is what ``cov``, ``gyro_bias_sigma`` and the alignment state use.
-  On the BROAD trials 94-100 % of the errors lie within its 2σ and the NEES is 0.6-4.1
+  On the BROAD trials 96-100 % of the errors lie within its 2σ and the NEES is 0.8-4.1
   (ideal 3); the design ``P`` had 52-98 %.
 """
 
@@ -113,7 +115,7 @@ class MekfParams(SensorParams):
             remembered bias when a start begins from it (``start_from_bias``), rad/s.
     """
 
-    gyr_scale_error: float = 0.02
+    gyr_scale_error: float = 0.03
     bias_prior_rad_s: float = math.radians(5.0)
     bias_random_walk_rad_s2: float = 2e-5
     acc_lp_tau_s: float = 1.0
