@@ -112,6 +112,23 @@ def test_a_late_magnetometer_is_learned_and_compensated(delay_s: float) -> None:
         assert rms["learned"] < rms["held at 0"] + 0.02, rms
 
 
+def test_a_device_learns_its_magnetometer_delay_and_relearns_it_after_a_new_calibration() -> None:
+    """Through ``Device`` (as the service runs it): a calibrated phone whose magnetometer is 40 ms
+    late has its delay learned from the stream; a new calibration changes the field the filter
+    sees, so the delay is learned afresh from it."""
+    phone = SimulatedPhone(mag_delay_s=0.04)
+    rec = simulate(phone, 40.0, "wave", seed=5)
+    dev = Device("late", DeviceDefaults(filter="mekf"))
+    dev.set_calibration(StoredCalibration(MagCalibration("hard_iron", phone.hard_iron_uT.copy(), np.eye(3), 50.0), 1, 0.0), 1)
+    for i in range(0, len(rec.t_s), 100):
+        sl = slice(i, i + 100)
+        dev.process(RawBatch(v=1, seq=i // 100, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], mag=rec.mag_uT[sl], frame=rec.frame))
+    assert isinstance(dev.filter, Mekf)
+    assert abs(dev.filter.mag_delay_s - 0.04) < 0.005, dev.filter.mag_delay_s
+    dev.set_calibration(StoredCalibration(MagCalibration("hard_iron", phone.hard_iron_uT + 1.0, np.eye(3), 50.0), 2, 0.0), 2)
+    assert dev.filter.mag_delay_s == MekfParams().mag_delay_s
+
+
 def test_a_remembered_gyro_bias_shortens_the_heading_transient() -> None:
     """A hand-held phone whose raw gyro reads 4 °/s of bias about z (as the Nexus 5 of the tyrex
     recording does): a cold start turns the heading by it until the magnetometer has taught the

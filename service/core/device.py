@@ -465,6 +465,8 @@ class Device:
         self.revision = revision
         self.auto_live_residual, self.auto_misfit_since, self.auto_flushed = None, None, False
         self._apply_reference()
+        if isinstance(self.filter, Mekf):
+            self.filter.forget_mag_delay()
 
     def _apply_reference(self) -> None:
         cal = self.calibration.calibration if self.calibration else None

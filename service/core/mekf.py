@@ -204,6 +204,13 @@ class Mekf(BatchEstimator):
         d = float(self.state.sc[kernel.MAG_DELAY])
         return self.params.mag_delay_s if math.isnan(d) else d
 
+    def forget_mag_delay(self) -> None:
+        """Learn the magnetometer's delay afresh (the field the device reports changed: a new
+        calibration makes what was learned through the old one meaningless)."""
+        sc = self.state.sc
+        sc[kernel.MAG_DELAY] = sc[kernel.MAG_HP_Y] = math.nan
+        sc[kernel.MAG_SGG] = sc[kernel.MAG_SGY] = 0.0
+
     def known_bias(self) -> tuple[FloatArray, FloatArray] | None:
         """(bias, 1-σ), rad/s, FRD, when the estimate is good enough to start the device's next
         run from (every axis' σ of the published budget below ``bias_known_rad_s``)."""
