@@ -67,6 +67,30 @@ def test_static_alignment_under_1_s_with_honest_covariance() -> None:
     assert np.allclose(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > 0)
 
 
+@pytest.mark.parametrize("estimator", ["mekf", "paper"])
+def test_without_a_calibration_the_published_yaw_is_not_known(estimator: str) -> None:
+    """RawBatch mag is uncalibrated (PROTOCOL.md): until the device has a calibration, the heading
+    carries its unknown hard-iron offset (here 32/-18/41 µT against a 19 µT horizontal field),
+    so the published yaw σ says "not known" (> 100°) while roll and pitch align as usual
+    (``aligned`` leaves yaw out); with a calibration the same phone's yaw σ is below 2°."""
+    rec = simulate(S5, 4.0, "static", seed=22)
+    sigma_yaw = {}
+    for label in ("none", "calibrated"):
+        dev = Device("d", DeviceDefaults())
+        dev.apply_info(DeviceInfo(v=1, frame="RFU", acc_noise_m_s2=S5.acc_noise_m_s2, gyr_noise_rad_s=S5.gyr_noise_rad_s, mag_noise_uT=S5.mag_noise_uT, filter=estimator))
+        if label == "calibrated":
+            dev.set_calibration(StoredCalibration(MagCalibration("hard_iron", S5.hard_iron_uT.copy(), np.eye(3), 50.0), 1, 0.0), 1)
+        for i, start in enumerate(range(0, len(rec.t_s), 10)):
+            sl = slice(start, start + 10)
+            att = dev.process(RawBatch(v=1, seq=i, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], mag=rec.mag_uT[sl], frame=rec.frame))
+        assert dev.state()["status"] == "aligned", label
+        cov = np.array(att["cov"][-1]).reshape(3, 3)
+        assert np.all(np.linalg.eigvalsh(cov) > 0)
+        assert att["flags"]["mag_calibrated"] == (label == "calibrated")
+        sigma_yaw[label] = math.degrees(math.sqrt(cov[2, 2]))
+    assert sigma_yaw["none"] > 100.0 and sigma_yaw["calibrated"] < 2.0, sigma_yaw
+
+
 def test_a_disturbed_field_never_tilts_roll_and_pitch() -> None:
     """A strong field disturbance (a magnet): roll and pitch stay as accurate as without any magnetometer."""
     rec = simulate(S5, 30.0, "wave", seed=23)

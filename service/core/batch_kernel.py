@@ -43,6 +43,7 @@ N_SUMMARY = 11
 # thresholds (float64[N_THR]), radians and rad/s
 THR_RP, THR_YAW, THR_BIAS, THR_GUARD = range(4)
 N_THR = 4
+YAW_UNKNOWN_VAR_RAD2 = math.pi**2 / 3.0  # variance of an angle uniform over ±π
 # ``run_device`` arguments for input that is already FRD and calibrated (the offline ``process``)
 IDENTITY_FRAME = np.eye(3)
 NO_CALIBRATION = np.vstack([np.zeros(3), np.eye(3)])
@@ -228,6 +229,13 @@ def finish_rows(rows: np.ndarray, thr: np.ndarray, use_yaw: bool, guard_on: bool
     summary[SUM_ANY_MAGU] = 0.0
     for k in range(rows.shape[0]):
         r = rows[k]
+        if not use_yaw:
+            # no calibration: the field carries the device's unknown hard-iron offset (RawBatch
+            # mag is uncalibrated by the protocol), often larger than the Earth's horizontal
+            # field, so the heading it gives is not known; the published yaw variance says so
+            # (an independent heading error uniform over ±180°; the estimators' own covariance
+            # assumes a calibrated field)
+            r[ROW_COV + 8] += YAW_UNKNOWN_VAR_RAD2
         ok = math.sqrt(max(r[ROW_COV], 0.0)) < thr[THR_RP] and math.sqrt(max(r[ROW_COV + 4], 0.0)) < thr[THR_RP]
         if use_yaw:
             ok = ok and math.sqrt(max(r[ROW_COV + 8], 0.0)) < thr[THR_YAW]
