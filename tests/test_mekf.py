@@ -3,6 +3,7 @@ regression thresholds on the BROAD recordings (motion-capture truth)."""
 
 from __future__ import annotations
 
+import copy
 import math
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from schemas.messages import DeviceInfo, RawBatch
 from service.core.calibration import MagCalibration
 from service.core.device import Device, DeviceDefaults, StoredCalibration
 from service.core.mekf import Mekf, MekfParams
-from service.core.rotations import euler_to_quat, quat_angle, quat_conjugate, quat_multiply, to_frd
+from service.core.rotations import euler_to_quat, quat_angle, quat_conjugate, quat_multiply, quat_to_matrix, to_frd
 from tests.conftest import DATA
 
 S5 = SimulatedPhone()
@@ -151,6 +152,55 @@ def test_a_device_learns_its_magnetometer_delay_and_relearns_it_after_a_new_cali
     assert abs(dev.filter.mag_delay_s - 0.04) < 0.005, dev.filter.mag_delay_s
     dev.set_calibration(StoredCalibration(MagCalibration("hard_iron", phone.hard_iron_uT + 1.0, np.eye(3), 50.0), 2, 0.0), 2)
     assert dev.filter.mag_delay_s == MekfParams().mag_delay_s
+
+
+def test_a_magnetometer_update_itself_never_moves_roll_and_pitch() -> None:
+    """One sample processed twice from the same state (a waving phone, mid-motion): with a field
+    whose heading is 40° wrong (strength and dip right, so it is used) and with no field. The
+    yaw differs; roll and pitch come out identical (the update's gain on them is zero, and a
+    correction about the NED down axis leaves them unchanged)."""
+    rec = simulate(S5, 12.0, "wave", seed=3)
+    acc, gyr = to_frd(rec.acc_m_s2, rec.frame), to_frd(rec.gyr_rad_s, rec.frame)
+    mag = to_frd(rec.mag_uT - S5.hard_iron_uT, rec.frame)
+    f = Mekf(_hinted(S5))
+    k = int(np.flatnonzero(np.isfinite(mag[:, 0]) & (rec.t_s > 10.0))[0])
+    f.process(rec.t_s[:k], acc[:k], gyr[:k], mag[:k])
+    c = quat_to_matrix(rec.truth_q[k])  # ned_from_body
+    a = math.radians(40.0)
+    rz = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    wrong = (c.T @ rz @ c @ mag[k])[None]
+    outs = {}
+    for label, m in (("wrong field", wrong), ("no field", np.full((1, 3), np.nan))):
+        g = copy.deepcopy(f)
+        outs[label] = g.process(rec.t_s[k : k + 1], acc[k : k + 1], gyr[k : k + 1], m)
+    assert bool(outs["wrong field"].mag_used[0]) and not bool(outs["no field"].mag_used[0])
+    rpy_wrong, rpy_none = outs["wrong field"].rpy_rad[0], outs["no field"].rpy_rad[0]
+    assert abs(rpy_wrong[2] - rpy_none[2]) > math.radians(0.01)  # the field did correct the yaw
+    assert np.allclose(rpy_wrong[:2], rpy_none[:2], rtol=0.0, atol=1e-12), np.degrees(rpy_wrong[:2] - rpy_none[:2])
+
+
+def test_an_undetected_heading_error_tilts_roll_and_pitch_by_little() -> None:
+    """A field whose heading turns 30° over 20 s with its strength and dip unchanged (nothing to
+    detect) while the phone waves: the magnetometer update has no gain on roll and pitch, but
+    the gyro bias it teaches tilts them a little once the phone turns. Bounded here: tilt RMS
+    0.35 / 0.26° against 0.13 / 0.15° with no magnetometer when written. (The accelerometer
+    holds the tilt in this motion: with the update's tilt gain unfrozen the bound holds too.)"""
+    rec = simulate(S5, 60.0, "wave", seed=23)
+    mag = to_frd(rec.mag_uT - S5.hard_iron_uT, rec.frame)
+    c = quat_to_matrix(rec.truth_q)  # ned_from_body
+    turn = np.radians(30.0) * np.clip((rec.t_s - 10.0) / 20.0, 0.0, 1.0)
+    rz = np.zeros((len(turn), 3, 3))
+    rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1], rz[:, 2, 2] = np.cos(turn), -np.sin(turn), np.sin(turn), np.cos(turn), 1.0
+    turned = np.einsum("nji,njk,nkl,nl->ni", c, rz, c, mag)  # body ← NED, turned about down, NED ← body
+    later = rec.t_s > 5.0
+    rms = {}
+    for label, m in (("none", None), ("turned", turned)):
+        out = Mekf(_hinted(S5)).process(rec.t_s, to_frd(rec.acc_m_s2, rec.frame), to_frd(rec.gyr_rad_s, rec.frame), m)
+        err = np.degrees(np.abs(out.rpy_rad[later, :2] - rec.truth_rpy_rad[later, :2]))
+        rms[label] = np.sqrt(np.mean(err**2, axis=0))
+        if label == "turned":
+            assert not out.mag_disturbed and err.max() < 1.2, err.max(axis=0)
+    assert np.all(rms["turned"] < 0.5) and np.all(rms["none"] < 0.2), rms
 
 
 def test_a_remembered_gyro_bias_shortens_the_heading_transient() -> None:

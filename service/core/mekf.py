@@ -15,7 +15,8 @@ and ``δb``. With ``C = C(q)``:
     accelerometer  a = LP_τ(C f) in NED (updated every sample, rotated with every correction),
                  z = a / |a|,  h = e = (0, 0, -1),  H = [[e]×, 0]
     magnetometer   heading of C m in NED: z = -atan2(m_n,E, m_n,N) is δθ_z: H = [0 0 1 | 0 0 0]
-                 (yaw only: a disturbed field can never tilt roll and pitch)
+                 (yaw only: no gain on roll and pitch; an undetected field error still
+                 reaches them a little through the bias, once the device turns)
     at rest      z = ω (the raw gyro): H = [0, I]   (tightens the bias)
     update       K = P Hᵀ (H P Hᵀ + R)⁻¹, x = K y, P = (I-KH) P (I-KH)ᵀ + K R Kᵀ (Joseph)
     reset        q ← exp(δθ) ⊗ q, b ← b + δb
