@@ -175,17 +175,25 @@ def average_quat(qs: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
+def truth_index(trial: Trial) -> np.ndarray:
+    """The sample index of each truth time (the nearest sample at or after it)."""
+    return np.clip(np.searchsorted(trial.log.t_s, trial.truth_t), 0, len(trial.log.t_s) - 1)
+
+
+def fit_body_rotation(q_at_truth: np.ndarray, truth_q: np.ndarray, window: np.ndarray) -> np.ndarray:
+    """The constant body-side rotation ``c`` with ``q ⊗ c ≈ truth`` over the ``window`` samples."""
+    body = quat_multiply(quat_conjugate(q_at_truth[window]), truth_q[window])
+    return average_quat(body * np.where(body[:, :1] < 0, -1.0, 1.0))
+
+
 def at_truth(trial: Trial, q_est_enu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The estimate at the truth times (nearest sample; for tyrex with the phone-to-marker
     rotation fitted on the first seconds removed) and the sample index of each truth time."""
-    idx = np.clip(np.searchsorted(trial.log.t_s, trial.truth_t), 0, len(trial.log.t_s) - 1)
+    idx = truth_index(trial)
     q = q_est_enu[idx]
     if trial.fit_first_s is not None:
-        truth = trial.truth_q
         first = (trial.truth_t - trial.truth_t[0]) <= trial.fit_first_s
-        body = quat_multiply(quat_conjugate(q[first]), truth[first])  # q ⊗ c = truth on the first 10 s
-        body = body * np.where(body[:, :1] < 0, -1.0, 1.0)
-        q = quat_multiply(q, average_quat(body)[None])
+        q = quat_multiply(q, fit_body_rotation(q, trial.truth_q, first)[None])
     return q, idx
 
 

@@ -33,7 +33,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.accuracy import ENU_FROM_NED, TYREX, Trial, at_truth, average_quat, held_mag, load_trials, rpy_errors, run_ours  # noqa: E402
+from benchmarks.accuracy import ENU_FROM_NED, TYREX, Trial, at_truth, fit_body_rotation, held_mag, load_trials, rpy_errors, run_ours, truth_index  # noqa: E402
 from clients.recordings import android_gyro_bias_rad_s  # noqa: E402
 from service.core.device import DeviceDefaults  # noqa: E402
 from service.core.mekf import Mekf, MekfParams  # noqa: E402
@@ -72,27 +72,27 @@ def learned_mag_delay_s(trial: Trial) -> float:
     return est.mag_delay_s
 
 
-def field_heading_deg(trial: Trial, truth_q_enu_sensor: np.ndarray, t_s: np.ndarray, delay_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def field_heading_deg(trial: Trial, truth_q_enu_sensor: np.ndarray, delay_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(heading of the measured field in the true NED frame, °; seconds from the start; which
-    truth samples had a field) for truth ``truth_q_enu_sensor`` (sensor → ENU) at ``t_s``;
-    ``delay_s``: the field moved back to its time stamp first, ``m - Δ ω × m``."""
+    truth samples had a field) for truth ``truth_q_enu_sensor`` (sensor → ENU) at the truth
+    times; ``delay_s``: the field moved back to its time stamp first, ``m - Δ ω × m``."""
     m = FRD_FROM_FRAME[trial.log.frame]
-    k = np.clip(np.searchsorted(trial.log.t_s, t_s), 0, len(trial.log.t_s) - 1)
+    k = truth_index(trial)
     raw = trial.log.mag_uT - delay_s * np.cross(trial.log.gyr_rad_s, trial.log.mag_uT)
     mag = held_mag(raw)[k] @ m.T
     q_ned_frd = quat_multiply(quat_multiply(quat_conjugate(ENU_FROM_NED)[None], truth_q_enu_sensor), quat_conjugate(matrix_to_quat(m))[None])
     ok = np.all(np.isfinite(q_ned_frd), axis=1) & np.all(np.isfinite(mag), axis=1)
     mn = np.einsum("nij,nj->ni", quat_to_matrix(q_ned_frd[ok]), mag[ok])
-    return np.degrees(np.arctan2(mn[:, 1], mn[:, 0])), t_s[ok] - trial.log.t_s[0], ok
+    return np.degrees(np.arctan2(mn[:, 1], mn[:, 0])), trial.truth_t[ok] - trial.log.t_s[0], ok
 
 
 def field_row(trial: Trial) -> str:
     """The field's heading in the true NED frame: median per 20 s, spread over the motion."""
-    heading, t, ok = field_heading_deg(trial, trial.truth_q, trial.truth_t)
+    heading, t, ok = field_heading_deg(trial, trial.truth_q)
     medians = [f"{np.median(heading[(t >= a) & (t < a + 20)]):+5.1f}" for a in range(0, int(t[-1]) - 5, 20) if np.any((t >= a) & (t < a + 20))]
     moving = trial.mask[ok]
     delay = learned_mag_delay_s(trial)
-    moved, _, ok_d = field_heading_deg(trial, trial.truth_q, trial.truth_t, delay)
+    moved, _, ok_d = field_heading_deg(trial, trial.truth_q, delay)
     return f"{trial.name:24s} {' '.join(medians)}   sd in motion {heading[moving].std():5.2f}°, {moved[trial.mask[ok_d]].std():5.2f}° moved back by the learned {delay * 1e3:4.1f} ms"
 
 
@@ -102,11 +102,9 @@ def tyrex_field_rows(trial: Trial, start_bias_rad_s: np.ndarray) -> list[str]:
     whose heading is what is in question), so the later mean is near zero by construction and
     the first seconds show how the field's heading moved against the later reference."""
     q, _, _ = run_ours("mekf", trial.log, start_bias_rad_s)
-    k = np.clip(np.searchsorted(trial.log.t_s, trial.truth_t), 0, len(trial.log.t_s) - 1)
     later = (trial.truth_t - trial.truth_t[0]) > 20.0
-    body = quat_multiply(quat_conjugate(q[k][later]), trial.truth_q[later])
-    c = average_quat(body * np.where(body[:, :1] < 0, -1.0, 1.0))
-    heading, t, _ = field_heading_deg(trial, quat_multiply(trial.truth_q, quat_conjugate(c)[None]), trial.truth_t)
+    c = fit_body_rotation(q[truth_index(trial)], trial.truth_q, later)
+    heading, t, _ = field_heading_deg(trial, quat_multiply(trial.truth_q, quat_conjugate(c)[None]))
     per_s = " ".join(f"{np.median(heading[(t >= a) & (t < a + 1)]):+5.1f}" for a in range(12))
     fit_s = trial.fit_first_s or 0.0
     first, after = np.mean(heading[t < fit_s]), np.mean(heading[t >= fit_s])

@@ -152,10 +152,16 @@ def run_simulated_fleet(
             p.undeclare()
 
 
-def format_attitude_row(att: dict[str, Any]) -> str:
-    """One line for people: roll, pitch, yaw in degrees with 1-σ, status and flags."""
+def last_attitude_deg(att: dict[str, Any]) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """An AttitudeBatch's last row for people: (roll, pitch, yaw) and their 1-σ, degrees."""
     r, p, y = (math.degrees(v) for v in att["rpy"][-1])
     c = att["cov"][-1]
     sr, sp, sy = (math.degrees(math.sqrt(max(c[i], 0.0))) for i in (0, 4, 8))
+    return (r, p, y), (sr, sp, sy)
+
+
+def format_attitude_row(att: dict[str, Any]) -> str:
+    """One line for people: roll, pitch, yaw in degrees with 1-σ, status and flags."""
+    (r, p, y), (sr, sp, sy) = last_attitude_deg(att)
     flags = ",".join(k for k, v in att["flags"].items() if v) or "-"
     return f"{att['device']:<16} t={att['t'][-1]:9.3f} s  roll {r:8.3f}° ±{sr:.3f}°  pitch {p:8.3f}° ±{sp:.3f}°  yaw {y:8.3f}° ±{sy:.3f}°  {att['status']:<12} [{flags}]"

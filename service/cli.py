@@ -39,6 +39,14 @@ def _fix_client(args: argparse.Namespace) -> None:
         args.connect = [DEFAULT_LISTEN]
 
 
+def _stop_on_signals() -> threading.Event:
+    """An event that SIGTERM and SIGINT set (a client command's way to end cleanly)."""
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    return stop
+
+
 # ----- serve ---------------------------------------------------------------------------
 def _shard(text: str) -> tuple[int, int] | str:
     """``K/N`` → (K, N); ``auto`` stays."""
@@ -125,9 +133,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from clients.publish import run_simulated_fleet
 
     _fix_client(args)
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = _stop_on_signals()
     with _client_session(args) as session:
         time.sleep(0.3)  # let the session learn its subscribers before the first put
         run_simulated_fleet(session, args.prefix, args.devices, args.rate, args.batch, args.script, args.duration, stop, args.name_prefix, args.step_at)
@@ -158,9 +164,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
     from clients.publish import format_attitude_row
 
     _fix_client(args)
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = _stop_on_signals()
     count = [0]
 
     def on_sample(sample: zenoh.Sample) -> None:
@@ -182,9 +186,9 @@ def cmd_watch(args: argparse.Namespace) -> int:
 def _aligned_line(att: dict[str, Any], state: dict[str, Any] | None) -> str:
     """One line for people when a device is first seen ``aligned``: time to align and the
     attitude with its 1-σ, degrees."""
-    r, p, y = (math.degrees(v) for v in att["rpy"][-1])
-    c = att["cov"][-1]
-    sr, sp, sy = (math.degrees(math.sqrt(max(c[i], 0.0))) for i in (0, 4, 8))
+    from clients.publish import last_attitude_deg
+
+    (r, p, y), (sr, sp, sy) = last_attitude_deg(att)
     took = state.get("time_to_align_s") if state else None
     took_text = f"in {took:.2f} s of its data" if isinstance(took, int | float) else "(time to align not known)"
     yaw_note = "" if att.get("flags", {}).get("mag_calibrated") else "; magnetometer not calibrated, so yaw is not part of aligned"
@@ -206,9 +210,7 @@ def cmd_wait(args: argparse.Namespace) -> int:
         print(f"imu-aligner wait: not device names (literal [A-Za-z0-9_.-]{{1,64}}, no wildcards): {', '.join(bad)}", file=sys.stderr)
         return 2
     _fix_client(args)
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = _stop_on_signals()
     lock = threading.Lock()
     last_status: dict[str, str] = {}
     newly_aligned: list[dict[str, Any]] = []

@@ -154,6 +154,15 @@ def test_a_device_learns_its_magnetometer_delay_and_relearns_it_after_a_new_cali
     assert dev.filter.mag_delay_s == MekfParams().mag_delay_s
 
 
+def _field_turned(truth_q: np.ndarray, mag_frd: np.ndarray, angle_rad: np.ndarray) -> np.ndarray:
+    """The body-frame field with its heading turned by ``angle_rad`` about the NED down axis at
+    the true attitude ``truth_q`` (ned_from_body): strength and dip unchanged, nothing to detect."""
+    c = quat_to_matrix(truth_q)
+    zeros = np.zeros_like(angle_rad)
+    rz = quat_to_matrix(euler_to_quat(zeros, zeros, angle_rad))
+    return np.einsum("nji,njk,nkl,nl->ni", c, rz, c, mag_frd)  # body ← NED, turned about down, NED ← body
+
+
 def test_a_magnetometer_update_itself_never_moves_roll_and_pitch() -> None:
     """One sample processed twice from the same state (a waving phone, mid-motion): with a field
     whose heading is 40° wrong (strength and dip right, so it is used) and with no field. The
@@ -165,10 +174,7 @@ def test_a_magnetometer_update_itself_never_moves_roll_and_pitch() -> None:
     f = Mekf(_hinted(S5))
     k = int(np.flatnonzero(np.isfinite(mag[:, 0]) & (rec.t_s > 10.0))[0])
     f.process(rec.t_s[:k], acc[:k], gyr[:k], mag[:k])
-    c = quat_to_matrix(rec.truth_q[k])  # ned_from_body
-    a = math.radians(40.0)
-    rz = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
-    wrong = (c.T @ rz @ c @ mag[k])[None]
+    wrong = _field_turned(rec.truth_q[k : k + 1], mag[k : k + 1], np.radians([40.0]))
     outs = {}
     for label, m in (("wrong field", wrong), ("no field", np.full((1, 3), np.nan))):
         g = copy.deepcopy(f)
@@ -187,11 +193,7 @@ def test_an_undetected_heading_error_tilts_roll_and_pitch_by_little() -> None:
     holds the tilt in this motion: with the update's tilt gain unfrozen the bound holds too.)"""
     rec = simulate(S5, 60.0, "wave", seed=23)
     mag = to_frd(rec.mag_uT - S5.hard_iron_uT, rec.frame)
-    c = quat_to_matrix(rec.truth_q)  # ned_from_body
-    turn = np.radians(30.0) * np.clip((rec.t_s - 10.0) / 20.0, 0.0, 1.0)
-    rz = np.zeros((len(turn), 3, 3))
-    rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1], rz[:, 2, 2] = np.cos(turn), -np.sin(turn), np.sin(turn), np.cos(turn), 1.0
-    turned = np.einsum("nji,njk,nkl,nl->ni", c, rz, c, mag)  # body ← NED, turned about down, NED ← body
+    turned = _field_turned(rec.truth_q, mag, np.radians(30.0) * np.clip((rec.t_s - 10.0) / 20.0, 0.0, 1.0))
     later = rec.t_s > 5.0
     rms = {}
     for label, m in (("none", None), ("turned", turned)):

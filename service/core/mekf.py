@@ -194,8 +194,8 @@ class Mekf(BatchEstimator):
             fresh.p[3:, 3:] = s.p[3:, 3:]
             fresh.pb[3:, 3:] = s.pb[3:, 3:]
             fresh.sc[kernel.KEEP_BIAS] = 1.0
-        for i in (kernel.MAG_REF_NORM, kernel.MAG_REF_DIP, kernel.MAG_REF_N, kernel.MAG_DELAY, kernel.MAG_SGG, kernel.MAG_SGY):
-            fresh.sc[i] = s.sc[i]  # the field's reference and the magnetometer's delay are the device's
+        for i in kernel.KEPT_ON_RESET:
+            fresh.sc[i] = s.sc[i]
         self.state = fresh
 
     @property

@@ -34,6 +34,9 @@ WARM, STILL_SINCE = 16, 17  # started from a remembered bias, not yet checked; s
 # heading innovation and its sensitivity to the delay, and their running sums
 MAG_DELAY, MAG_HP_Y, MAG_HP_G, MAG_SGG, MAG_SGY = 18, 19, 20, 21, 22
 N_SCALARS = 23
+# the device's, not the attitude's: kept through a restart (``_reset``, ``Mekf.reset``)
+KEPT_ON_RESET = (MAG_REF_NORM, MAG_REF_DIP, MAG_REF_N, FIXED_REF, MAG_DELAY, MAG_SGG, MAG_SGY)
+_KEPT_MASK = np.array([i in KEPT_ON_RESET for i in range(N_SCALARS)])
 MAG_DELAY_HP_S = 1.0  # the high-pass that keeps slowly varying field errors out of the delay's estimate, s
 MAG_DELAY_MEMORY_S = 120.0  # the estimate's memory (a sensor's delay is a property of the part), s
 MAG_DELAY_MAX_S = 0.1  # the delay estimated stays within 0 … this, s
@@ -407,13 +410,10 @@ def _initialise(
 @njit(cache=True)
 def _reset(sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np.ndarray, pb: np.ndarray, keep_drift: bool) -> None:
     keep = keep_drift and sc[INITIALISED] > 0
-    refs = sc[MAG_REF_NORM], sc[MAG_REF_DIP], sc[MAG_REF_N], sc[FIXED_REF]
-    delay = sc[MAG_DELAY], sc[MAG_SGG], sc[MAG_SGY]  # the sensor's, whatever the attitude did
     for i in range(len(sc)):
-        sc[i] = 0.0
+        if not _KEPT_MASK[i]:
+            sc[i] = 0.0
     sc[LAST_T] = sc[REST_SINCE] = sc[MAG_CAND_SINCE] = sc[MAG_LAST_T] = sc[STILL_SINCE] = sc[MAG_HP_Y] = math.nan
-    sc[MAG_REF_NORM], sc[MAG_REF_DIP], sc[MAG_REF_N], sc[FIXED_REF] = refs
-    sc[MAG_DELAY], sc[MAG_SGG], sc[MAG_SGY] = delay
     q[:] = 0.0
     q[0] = 1.0
     for cv in (p, pb):
@@ -441,10 +441,8 @@ def _mag_delay(par: np.ndarray, sc: np.ndarray, y0: float, g: float, dt_mag: flo
     noise, the field's short-term error and the filter's own heading uncertainty, so the
     start (a heading still settling) teaches nothing. ``mag_delay_sigma_s`` 0: the delay stays
     ``mag_delay_s``."""
-    if math.isnan(sc[MAG_DELAY]):
-        sc[MAG_DELAY] = par[P_MAGDELAY]
     if par[P_MAGDELAYSIG] <= 0.0:
-        return par[P_MAGDELAY]
+        return sc[MAG_DELAY]
     if math.isnan(sc[MAG_HP_Y]):
         sc[MAG_HP_Y], sc[MAG_HP_G] = y0, g
         return sc[MAG_DELAY]
@@ -488,29 +486,27 @@ def _mag(
     stamp, while the accelerometer matches it at its stamp."""
     _dcm_into(q, c)
     w0, w1, w2 = w_raw[0] - bias[0], w_raw[1] - bias[1], w_raw[2] - bias[2]
-    # field at the stamp, undelayed (n) and what Δ changes of it per second (dn = -C (ω × m))
+    # the field as sampled in NED (n) and what Δ changes of it per second (dn = -C (ω × m))
     wm0, wm1, wm2 = w1 * m_raw[2] - w2 * m_raw[1], w2 * m_raw[0] - w0 * m_raw[2], w0 * m_raw[1] - w1 * m_raw[0]
     n0 = c[0, 0] * m_raw[0] + c[0, 1] * m_raw[1] + c[0, 2] * m_raw[2]
     n1 = c[1, 0] * m_raw[0] + c[1, 1] * m_raw[1] + c[1, 2] * m_raw[2]
+    n2 = c[2, 0] * m_raw[0] + c[2, 1] * m_raw[1] + c[2, 2] * m_raw[2]
     dn0 = -(c[0, 0] * wm0 + c[0, 1] * wm1 + c[0, 2] * wm2)
     dn1 = -(c[1, 0] * wm0 + c[1, 1] * wm1 + c[1, 2] * wm2)
+    dn2 = -(c[2, 0] * wm0 + c[2, 1] * wm1 + c[2, 2] * wm2)
     h2_0 = n0 * n0 + n1 * n1
     dt_mag = 0.02 if math.isnan(sc[MAG_LAST_T]) else t - sc[MAG_LAST_T]
-    delay = sc[MAG_DELAY] if not math.isnan(sc[MAG_DELAY]) else par[P_MAGDELAY]
+    if math.isnan(sc[MAG_DELAY]):
+        sc[MAG_DELAY] = par[P_MAGDELAY]
+    delay = sc[MAG_DELAY]
     if sc[YAW_KNOWN] > 0 and h2_0 > 1e-12 and sc[MAG_DISTURBED] == 0:
         # y(0) = -atan2(n1, n0) and g = ∂y/∂Δ = (n1 dn0 - n0 dn1) / h²; the variance of y(0):
         # the sensor noise, the field's short-term heading error and H P Hᵀ (H as below)
-        n2 = c[2, 0] * m_raw[0] + c[2, 1] * m_raw[1] + c[2, 2] * m_raw[2]
         hx, hy_, hz = -n0 * n2 / h2_0, -n1 * n2 / h2_0, 1.0
         hph = hx * (hx * p[0, 0] + 2.0 * hy_ * p[0, 1] + 2.0 * hz * p[0, 2]) + hy_ * (hy_ * p[1, 1] + 2.0 * hz * p[1, 2]) + hz * hz * p[2, 2]
         var_y = par[P_MAG] ** 2 / h2_0 + par[P_MAGSYS] ** 2 + max(hph, 0.0)
         delay = _mag_delay(par, sc, -math.atan2(n1, n0), (n1 * dn0 - n0 * dn1) / h2_0, max(dt_mag, 1e-3), var_y)
-    m = hm[2, 2:5]  # scratch: the field at the stamp
-    m[0], m[1], m[2] = m_raw[0] - delay * wm0, m_raw[1] - delay * wm1, m_raw[2] - delay * wm2
-    mn0 = c[0, 0] * m[0] + c[0, 1] * m[1] + c[0, 2] * m[2]
-    mn1 = c[1, 0] * m[0] + c[1, 1] * m[1] + c[1, 2] * m[2]
-    mn2 = c[2, 0] * m[0] + c[2, 1] * m[1] + c[2, 2] * m[2]
-    mn = (mn0, mn1, mn2)
+    mn = (n0 + delay * dn0, n1 + delay * dn1, n2 + delay * dn2)  # C (m - Δ ω × m): the field at the stamp
     norm = math.sqrt(mn[0] * mn[0] + mn[1] * mn[1] + mn[2] * mn[2])
     horiz = math.hypot(mn[0], mn[1])
     dip = math.atan2(mn[2], horiz)
