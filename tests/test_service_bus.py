@@ -78,6 +78,30 @@ def _command(session: zenoh.Session, device: str, payload: dict[str, Any]) -> tu
     return ok, body
 
 
+def test_a_device_that_changes_its_estimator_is_told_the_new_one_in_every_batch(service: ServiceProcess, client: zenoh.Session) -> None:
+    """A DeviceInfo that moves a streaming device from ``paper`` to ``mekf``: every AttitudeBatch
+    after it names ``mekf``, also once the status and flags are again those of a ``paper``
+    batch (the encoder's cached bytes for that combination once said ``paper``)."""
+    _ready(client)
+    att = Collector(client, "imu/switcher/attitude")
+    rec = simulate(simulated_phone(0, 100.0), 4.0, "static", seed=2)
+    msgs = list(raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10))
+    client.put("imu/switcher/info", encode({**device_info(simulated_phone(0, 100.0)), "filter": "paper"}), encoding=ENC)
+    for msg in msgs[:20]:
+        client.put("imu/switcher/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
+    wait_for(lambda: att.rows("imu/switcher/attitude") == 200, 10, what="20 paper batches")
+    client.put("imu/switcher/info", encode({**device_info(simulated_phone(0, 100.0)), "filter": "mekf"}), encoding=ENC)
+    wait_for(lambda: get_replies(client, "imu/switcher/state")[0][2].get("filter") == "mekf", 10, what="the switch to mekf")
+    for msg in msgs[20:]:
+        client.put("imu/switcher/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
+    wait_for(lambda: att.rows("imu/switcher/attitude") == 10 * len(msgs), 10, what="every batch")
+    before, after = att.messages["imu/switcher/attitude"][:20], att.messages["imu/switcher/attitude"][20:]
+    assert all(m["filter"] == "paper" for m in before) and all(m["filter"] == "mekf" for m in after)
+    seen = {(m["status"], tuple(sorted(m["flags"].items()))) for m in before}
+    assert any((m["status"], tuple(sorted(m["flags"].items()))) in seen for m in after)  # the case that once failed
+    att.close()
+
+
 def test_calibration_on_a_rotating_device_survives_kill_9(tmp_path: Path) -> None:
     """start → tumbling stream → finish stores an offset within 1 µT of the truth; a kill -9 and restart keep it;
     imu/*/calibration answers for every device the aligner knows."""

@@ -6,6 +6,7 @@ publishes what it returns.
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 from dataclasses import dataclass, field, replace
@@ -65,6 +66,13 @@ def _thread_buffer() -> NDArray[np.uint8]:
     return buf
 
 
+# the kernels' calibration rows (hard iron, then soft iron) for a device without one, shared by
+# all of them (the kernels only read it)
+_NO_CALIBRATION = np.vstack([np.zeros(3), np.eye(3)])
+# the AttitudeBatch's last three entries (status, flags, filter) as bytes, per combination: at
+# most 4 statuses × 32 flag sets × the estimators (a dict's item is set atomically, so the
+# threads that encode may share it)
+_WIRE_TAILS: dict[tuple[str, tuple[bool, ...], str], bytes] = {}
 _FLAG_NAMES = ("mag_calibrated", "mag_used", "at_rest", "accel_disturbed", "mag_disturbed")
 
 FloatArray = NDArray[np.float64]
@@ -138,6 +146,13 @@ class DeviceDefaults:
     gates: CalibrationGates = field(default_factory=CalibrationGates)
     frame: str = "RFU"
     filter: str = "paper"
+
+    @functools.cached_property
+    def thresholds_rad(self) -> FloatArray:
+        """The alignment thresholds as the kernels take them (rad, rad/s), one array shared by
+        every device (read once: the defaults do not change while the service runs)."""
+        thr = self.thresholds
+        return np.radians([thr.roll_pitch_sigma_deg, thr.yaw_sigma_deg, thr.gyro_bias_sigma_deg_s, thr.pitch_guard_deg])
 
 
 @dataclass
@@ -362,7 +377,7 @@ class Device:
 
     # slots: a thousand devices without a thousand attribute dicts (1.6 KB each)
     __slots__ = (
-        "_align", "_cal", "_flag_bits", "_last_row", "_summary", "_thr", "_wire_head", "_wire_tails",
+        "_align", "_cal", "_flag_bits", "_last_row", "_summary", "_thr", "_wire_head",
         "auto", "auto_buffer", "auto_centre", "auto_flushed", "auto_last_t", "auto_live_residual", "auto_misfit_since", "auto_new",
         "batches", "calibration", "collect", "collect_n", "defaults", "filter", "filter_name", "first_t",
         "frame", "gaps", "info", "last_seq", "last_t", "name", "pending_auto", "rejected",
@@ -399,10 +414,8 @@ class Device:
         # the last gyro bias known well for this device (FRD, rad/s: bias, 1-σ), from this run or
         # the store: every start of a ``mekf`` filter begins from it (``Mekf.start_from_bias``)
         self.remembered_bias: tuple[FloatArray, FloatArray] | None = None
-        thr = defaults.thresholds
-        self._thr = np.radians([thr.roll_pitch_sigma_deg, thr.yaw_sigma_deg, thr.gyro_bias_sigma_deg_s, thr.pitch_guard_deg])
+        self._thr = defaults.thresholds_rad
         self._wire_head: bytes | None = None
-        self._wire_tails: dict[tuple[str, tuple[bool, ...]], bytes] = {}
         self._apply_reference()
         self._restart_alignment()
 
@@ -471,7 +484,7 @@ class Device:
     def _apply_reference(self) -> None:
         cal = self.calibration.calibration if self.calibration else None
         # the calibration as the kernels take it: the hard-iron row, then the soft-iron rows
-        self._cal = np.vstack([cal.hard_iron_uT, cal.soft_iron]) if cal else np.vstack([np.zeros(3), np.eye(3)])
+        self._cal = np.vstack([cal.hard_iron_uT, cal.soft_iron]) if cal else _NO_CALIBRATION
         # the calibrated field strength is the reference of the disturbance detector
         field_uT = self.calibration.calibration.field_uT if self.calibration else None
         if isinstance(self.filter, Mekf):
@@ -573,11 +586,12 @@ class Device:
     def _wire(self, seq: int, out: NDArray[np.uint8], size: int) -> bytes:
         if self._wire_head is None:
             self._wire_head = b"\x8c" + msgpack.packb("v") + msgpack.packb(1) + msgpack.packb("device") + msgpack.packb(self.name) + msgpack.packb("seq")
-        # status, flags and filter take few values: their bytes are made once per combination
-        key = (self.status, self._flag_bits)
-        tail = self._wire_tails.get(key)
+        # status, flags and filter take few values: their bytes are made once per combination, for
+        # every device (the filter is in the key: a device may change it through DeviceInfo)
+        key = (self.status, self._flag_bits, self.filter_name)
+        tail = _WIRE_TAILS.get(key)
         if tail is None:
-            tail = self._wire_tails[key] = msgpack.packb({"status": self.status, "flags": self.flags, "filter": self.filter_name})[1:]
+            tail = _WIRE_TAILS[key] = msgpack.packb({"status": self.status, "flags": self.flags, "filter": self.filter_name})[1:]
         return b"".join((self._wire_head, msgpack.packb(seq), out[:size].tobytes(), tail))
 
     def _run_batch(self, seq: int, frame: str | None, t: FloatArray, acc: FloatArray, gyr: FloatArray, mag: FloatArray | None) -> tuple[FloatArray, NDArray[np.uint8], int]:
