@@ -17,8 +17,10 @@ flooded a 200-batch queue; ``tests/test_service_bus.py``,
 
 The arrival order is a deque of lanes, one entry per batch queued; an entry whose batch went
 to a drop is skipped, or serves its lane's next batch early (still in the lane's order). Every
-push and pop is O(1). A lane outlives its last batch (made once per device, not per batch);
-``discard_idle`` frees the empty ones. Not thread-safe: the worker alone pushes and pops.
+push and pop is O(1) (amortised). A lane outlives its last batch (made once per device, not per
+batch); ``discard_idle`` frees the empty ones. A lane is a list read from a head index, not a
+deque: an empty deque keeps a 64-slot block (≈ 0.6 KB per device, a thousand devices' lanes
+0.6 MB); an emptied list keeps nothing. Not thread-safe: the worker alone pushes and pops.
 """
 
 from __future__ import annotations
@@ -26,13 +28,36 @@ from __future__ import annotations
 import collections
 from typing import Any
 
+_COMPACT_AT = 32  # a lane's popped slots dropped once they are this many and half its list
+
 
 class _Lane:
-    __slots__ = ("items", "key")
+    """One device's queued items, oldest first: ``items[head:]``."""
+
+    __slots__ = ("head", "items", "key")
 
     def __init__(self, key: str) -> None:
         self.key = key
-        self.items: collections.deque[Any] = collections.deque()
+        self.items: list[Any] = []
+        self.head = 0
+
+    def __len__(self) -> int:
+        return len(self.items) - self.head
+
+    def popleft(self) -> Any:
+        items, head = self.items, self.head
+        item = items[head]
+        head += 1
+        if head == len(items):  # emptied: the list lets its storage go
+            items.clear()
+            head = 0
+        elif head >= _COMPACT_AT and 2 * head >= len(items):  # a lane that never empties stays bounded
+            del items[:head]
+            head = 0
+        else:
+            items[head - 1] = None  # the batch's bytes go now, not when the lane empties
+        self.head = head
+        return item
 
 
 class FairQueue:
@@ -66,28 +91,28 @@ class FairQueue:
         if self._n >= self.cap:
             order = self._order
             head = order[0]
-            while not head.items:  # entries whose batches went to drops
+            while not len(head):  # entries whose batches went to drops
                 order.popleft()
                 head = order[0]
             busy, cap = self._busy, self.cap
-            if len(head.items) * busy >= cap:  # the oldest's device holds its share: it goes
+            if len(head) * busy >= cap:  # the oldest's device holds its share: it goes
                 victim = head
                 order.popleft()
-            elif len(lane.items) * busy >= cap:  # spare the calm device at the head; the arriving one pays
+            elif len(lane) * busy >= cap:  # spare the calm device at the head; the arriving one pays
                 victim = self._heavy = lane
             else:  # both calm: the last device seen above its share pays, if it still is
                 heavy = self._heavy
-                if heavy is not None and len(heavy.items) * busy >= cap:
+                if heavy is not None and len(heavy) * busy >= cap:
                     victim = heavy
                 else:
                     victim = head
                     order.popleft()
-            victim.items.popleft()
+            victim.popleft()
             self._n -= 1
-            if not victim.items:
+            if not len(victim):
                 self._busy -= 1
             dropped = victim.key
-        if not lane.items:
+        if not len(lane):
             self._busy += 1
         lane.items.append(item)
         self._n += 1
@@ -101,12 +126,11 @@ class FairQueue:
             raise IndexError("pop from an empty FairQueue")
         order = self._order
         lane = order.popleft()
-        while not lane.items:  # entries whose batches went to drops
+        while not len(lane):  # entries whose batches went to drops
             lane = order.popleft()
-        items = lane.items
-        item = items.popleft()
+        item = lane.popleft()
         self._n -= 1
-        if not items:
+        if not len(lane):
             self._busy -= 1
         return lane.key, item
 
@@ -123,9 +147,9 @@ class FairQueue:
         if not self._n:
             self._order.clear()  # only entries of dropped batches can be left
         waiting = {id(lane) for lane in self._order}
-        idle = [key for key, lane in self._lanes.items() if not lane.items and id(lane) not in waiting]
+        idle = [key for key, lane in self._lanes.items() if not len(lane) and id(lane) not in waiting]
         for key in idle:
             del self._lanes[key]
-        if self._heavy is not None and not self._heavy.items:
+        if self._heavy is not None and not len(self._heavy):
             self._heavy = None
         return len(idle)

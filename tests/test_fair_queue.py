@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import collections
+
+import numpy as np
 import pytest
 
 from service.fair_queue import FairQueue
@@ -71,3 +74,24 @@ def test_a_spared_head_leaves_the_flooder_in_order() -> None:
     assert FairQueue(1).push("k", 0) is None
     with pytest.raises(ValueError):
         FairQueue(0)
+
+
+def test_a_lane_that_never_empties_keeps_its_order_and_stays_bounded() -> None:
+    """A device whose lane always holds a batch or more (served a few behind) for thousands of
+    rounds: its batches come out in order, and the lane's storage does not grow with the rounds."""
+    q = FairQueue(1000)
+    rng = np.random.default_rng(4)
+    expected: collections.deque[int] = collections.deque()
+    for i in range(3):
+        q.push("busy", i)
+        expected.append(i)
+    for i in range(3, 20000):
+        q.push("busy", i)
+        expected.append(i)
+        while len(expected) > 1 and rng.random() < 0.5:
+            assert q.pop() == ("busy", expected.popleft())
+        if len(expected) > 6:
+            assert q.pop() == ("busy", expected.popleft())
+    lane = q._lanes["busy"]
+    assert len(q) == len(lane) == len(expected) >= 1
+    assert len(lane.items) <= 2 * 32 + 8  # popped slots are dropped (fair_queue._COMPACT_AT)
