@@ -163,6 +163,31 @@ def _field_turned(truth_q: np.ndarray, mag_frd: np.ndarray, angle_rad: np.ndarra
     return np.einsum("nji,njk,nkl,nl->ni", c, rz, c, mag_frd)  # body ← NED, turned about down, NED ← body
 
 
+@pytest.mark.parametrize("field_drift_deg_s", [0.0, 0.33])
+def test_a_steady_one_way_turn_teaches_no_delay(field_drift_deg_s: float) -> None:
+    """A phone turning one way at 29 °/s for a minute, its magnetometer on time, the field's
+    heading either true or drifting by 0.33 °/s (strength and dip unchanged: undetected). The
+    heading innovations then carry a steady offset while ``∂y/∂Δ`` is steady too; the delay's
+    fit sees both high-passed, so it learns no delay (< 5 ms; 0.0-0.7 ms when written). Without
+    the high-pass it learned 25-34 ms on the true field (tilt-and-heading error 1.0-1.3° against
+    0.25-0.30°) and 39-48 ms on the drifting one."""
+
+    def attitude(t: np.ndarray) -> np.ndarray:
+        return euler_to_quat(0.2 + 0.15 * np.sin(1.3 * t), 0.1 + 0.1 * np.sin(0.9 * t + 1.0), 0.5 * t)
+
+    rec = simulate(S5, 60.0, seed=1, attitude=attitude)
+    mag = to_frd(rec.mag_uT - S5.hard_iron_uT, rec.frame)
+    has = np.isfinite(mag[:, 0])
+    mag[has] = _field_turned(rec.truth_q[has], mag[has], np.radians(field_drift_deg_s) * rec.t_s[has])
+    f = Mekf(_hinted(S5))
+    out = f.process(rec.t_s, to_frd(rec.acc_m_s2, rec.frame), to_frd(rec.gyr_rad_s, rec.frame), mag)
+    assert f.mag_delay_s < 0.005, f.mag_delay_s
+    if field_drift_deg_s == 0.0:
+        assert out.q is not None
+        err = np.degrees(quat_angle(quat_multiply(out.q, quat_conjugate(rec.truth_q))))
+        assert np.sqrt(np.mean(err[rec.t_s > 20.0] ** 2)) < 0.5
+
+
 def test_a_magnetometer_update_itself_never_moves_roll_and_pitch() -> None:
     """One sample processed twice from the same state (a waving phone, mid-motion): with a field
     whose heading is 40° wrong (strength and dip right, so it is used) and with no field. The
