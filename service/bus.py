@@ -28,6 +28,8 @@ loop (a thousand at once would stall the batches after them).
 from __future__ import annotations
 
 import collections
+import ctypes
+import ctypes.util
 import gc
 import json
 import logging
@@ -72,6 +74,22 @@ class ServiceStartError(RuntimeError):
 _DIAG_PER_PASS = 8  # drop diagnostics sent per pass of the worker's loop
 _PUT_GROUP = 8  # AttitudeBatches published together (at most this many batches of delay)
 _ENC = zenoh.Encoding(ENCODING)
+_LIBC_NAME = ctypes.util.find_library("c") if sys.platform.startswith("linux") else None
+_LIBC = ctypes.CDLL(_LIBC_NAME) if _LIBC_NAME else None
+if _LIBC is not None and not hasattr(_LIBC, "malloc_trim"):  # not glibc
+    _LIBC = None
+_TRIM_AFTER_BATCHES = 500  # a backlog this long (or the whole queue), once drained, gives its memory back
+
+
+def _trim_heap() -> None:
+    """Give the C heap's free pages back to the system (glibc ``malloc_trim``; elsewhere nothing).
+
+    Measured with ``benchmarks/load.py --devices 1000 --batch 10``: the memory per device beyond
+    the empty service was 13.8-22.3 KB over 11 runs without it (median 17.6; the start's backlog,
+    when every device is new at once, left its high-water mark resident), 12.4-16.5 KB over 8
+    runs with it. Latency and CPU per sample did not change."""
+    if _LIBC is not None:
+        _LIBC.malloc_trim(0)
 
 
 def _kernels_cached() -> bool:
@@ -181,6 +199,12 @@ class AlignerService:
         self._activity: dict[str, tuple[int, float]] = {}  # device → (batches + rejected, since when)
         self._forget_every = min(max(settings.forget_after_s / 4.0, 0.25), 60.0)
         self._forget_due = time.monotonic() + self._forget_every
+        # a backlog's buffers (zenoh's and the queued payloads) stay in the C heap once freed and
+        # the process keeps them resident: once a long backlog has drained, they go back to the
+        # system, at most once a second (``_trim_heap``, 0.5-1 ms at 1,000 devices)
+        self._trim_after = min(_TRIM_AFTER_BATCHES, settings.queue_batches)
+        self._backlog_peak = 0  # the most batches queued since the heap was last trimmed
+        self._trimmed_at = 0.0
         # sharding (``shard``): this instance serves the devices whose shard_of is its index;
         # raw keys already judged, so the judgement costs one dict lookup per batch
         # ``auto`` (``_pool``): the live members' instance names instead, and every device's
@@ -489,6 +513,8 @@ class AlignerService:
             n += 1
         if drops:
             self.counters["batches_dropped"] += drops
+        if len(self._batches) > self._backlog_peak:
+            self._backlog_peak = len(self._batches)
 
     def _on_info(self, sample: zenoh.Sample) -> None:
         with self._cv:
@@ -642,6 +668,9 @@ class AlignerService:
             if self.settings.forget_after_s > 0 and now >= self._forget_due:
                 self._forget_due = now + self._forget_every
                 self._forget_silent(now)
+            if self._backlog_peak >= self._trim_after and not self._batches and now - self._trimmed_at >= 1.0:
+                self._backlog_peak, self._trimmed_at = 0, now
+                _trim_heap()
             if self._calib_dirty and not self._batches:
                 for name in list(self._calib_dirty):
                     self._refresh_calib(name)
