@@ -32,31 +32,29 @@ _COMPACT_AT = 32  # a lane's popped slots dropped once they are this many and ha
 
 
 class _Lane:
-    """One device's queued items, oldest first: ``items[head:]``."""
+    """One device's queued items, oldest first: ``items[head:]``, ``n`` of them."""
 
-    __slots__ = ("head", "items", "key")
+    __slots__ = ("head", "items", "key", "n")
 
     def __init__(self, key: str) -> None:
         self.key = key
         self.items: list[Any] = []
         self.head = 0
-
-    def __len__(self) -> int:
-        return len(self.items) - self.head
+        self.n = 0
 
     def popleft(self) -> Any:
         items, head = self.items, self.head
         item = items[head]
-        head += 1
-        if head == len(items):  # emptied: the list lets its storage go
+        self.n -= 1
+        if not self.n:  # emptied: the list lets its storage go
             items.clear()
-            head = 0
+            self.head = 0
         elif head >= _COMPACT_AT and 2 * head >= len(items):  # a lane that never empties stays bounded
-            del items[:head]
-            head = 0
+            del items[: head + 1]
+            self.head = 0
         else:
-            items[head - 1] = None  # the batch's bytes go now, not when the lane empties
-        self.head = head
+            items[head] = None  # the batch's bytes go now, not when the lane empties
+            self.head = head + 1
         return item
 
 
@@ -91,30 +89,31 @@ class FairQueue:
         if self._n >= self.cap:
             order = self._order
             head = order[0]
-            while not len(head):  # entries whose batches went to drops
+            while not head.n:  # entries whose batches went to drops
                 order.popleft()
                 head = order[0]
             busy, cap = self._busy, self.cap
-            if len(head) * busy >= cap:  # the oldest's device holds its share: it goes
+            if head.n * busy >= cap:  # the oldest's device holds its share: it goes
                 victim = head
                 order.popleft()
-            elif len(lane) * busy >= cap:  # spare the calm device at the head; the arriving one pays
+            elif lane.n * busy >= cap:  # spare the calm device at the head; the arriving one pays
                 victim = self._heavy = lane
             else:  # both calm: the last device seen above its share pays, if it still is
                 heavy = self._heavy
-                if heavy is not None and len(heavy) * busy >= cap:
+                if heavy is not None and heavy.n * busy >= cap:
                     victim = heavy
                 else:
                     victim = head
                     order.popleft()
             victim.popleft()
             self._n -= 1
-            if not len(victim):
+            if not victim.n:
                 self._busy -= 1
             dropped = victim.key
-        if not len(lane):
+        if not lane.n:
             self._busy += 1
         lane.items.append(item)
+        lane.n += 1
         self._n += 1
         self._order.append(lane)
         return dropped
@@ -126,11 +125,11 @@ class FairQueue:
             raise IndexError("pop from an empty FairQueue")
         order = self._order
         lane = order.popleft()
-        while not len(lane):  # entries whose batches went to drops
+        while not lane.n:  # entries whose batches went to drops
             lane = order.popleft()
         item = lane.popleft()
         self._n -= 1
-        if not len(lane):
+        if not lane.n:
             self._busy -= 1
         return lane.key, item
 
@@ -147,9 +146,9 @@ class FairQueue:
         if not self._n:
             self._order.clear()  # only entries of dropped batches can be left
         waiting = {id(lane) for lane in self._order}
-        idle = [key for key, lane in self._lanes.items() if not len(lane) and id(lane) not in waiting]
+        idle = [key for key, lane in self._lanes.items() if not lane.n and id(lane) not in waiting]
         for key in idle:
             del self._lanes[key]
-        if self._heavy is not None and not len(self._heavy):
+        if self._heavy is not None and not self._heavy.n:
             self._heavy = None
         return len(idle)

@@ -93,5 +93,5 @@ def test_a_lane_that_never_empties_keeps_its_order_and_stays_bounded() -> None:
         if len(expected) > 6:
             assert q.pop() == ("busy", expected.popleft())
     lane = q._lanes["busy"]
-    assert len(q) == len(lane) == len(expected) >= 1
+    assert len(q) == lane.n == len(expected) >= 1
     assert len(lane.items) <= 2 * 32 + 8  # popped slots are dropped (fair_queue._COMPACT_AT)
