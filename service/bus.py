@@ -814,7 +814,7 @@ class AlignerService:
     def _forget_silent(self, now: float) -> None:
         """Forget the devices that sent nothing for ``forget_after_s``: a service that runs for
         months while phones come and go would otherwise keep every phone it ever saw (its filter,
-        its publisher and zenoh's state for its keys, ≈20 KB each). What the device's next batch
+        its publisher and zenoh's state for its keys: ≈7 KB each once silent, ``benchmarks/forget_memory.py``). What the device's next batch
         needs is kept (its calibration and revision, its DeviceInfo: frame, noise hints and
         estimator) and its gyro bias is saved; its attitude, which any gap longer than
         ``max_gap_s`` restarts anyway, and its counters go. A device being calibrated stays."""
