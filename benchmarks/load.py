@@ -116,7 +116,11 @@ def passthrough_main(endpoint: str) -> None:
     """The bus's ceiling: decode every RawBatch (msgpack) and re-put it as the device's attitude."""
     import zenoh
 
-    session = zenoh.open(_config("router", endpoint, listen=True))
+    from service.zenoh_config import apply_embedded_defaults
+
+    cfg = _config("router", endpoint, listen=True)
+    apply_embedded_defaults(cfg)  # the aligner's own zenoh settings, so that the ceiling is its bus's
+    session = zenoh.open(cfg)
     pubs: dict[str, Any] = {}
 
     def on_raw(sample: zenoh.Sample) -> None:

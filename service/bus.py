@@ -54,14 +54,13 @@ from service.core.device import FILTERS, WIRE_BUFFER_BYTES, Device, StoredCalibr
 from service.fair_queue import FairQueue
 from service.settings import ServiceSettings
 from service.store import CalibrationStore
-from service.zenoh_config import make_config
+from service.zenoh_config import apply_embedded_defaults, make_config
 
 log = logging.getLogger("imu_aligner")
 _POLL_MIN_S, _POLL_MAX_S = 1e-4, 1e-3  # the idle worker's poll of the raw channel
 _POLL_BUSY_S, _BUSY_FOR_S = 2e-4, 0.1  # the poll's ceiling for 0.1 s after a run of several batches
 _POLL_QUIET_S, _QUIET_AFTER_S = 0.01, 1.0  # the poll once no batch has come for 1 s (idle CPU)
 _RUN_BATCHES = 32  # batches handled between two looks at the raw channel, the clock and the store
-_TX_DATA_BATCHES = 16  # zenoh's transmit queue for data, in 64 KB batches (embedded config; its maximum)
 _SIGNAL_POLL_S = 0.2  # how often the main thread looks for a signal while it waits
 _HANDOVER_S = 0.2  # an auto pool member's clean stop: how long it answers after leaving the pool
 _POOL_NAME_WAIT_S = 12.0  # how long a new pool member waits for an old one of its name to go
@@ -297,10 +296,7 @@ class AlignerService:
             mode = s.mode if s.mode is not None else (None if s.zenoh_config is not None else "router")
             cfg = make_config(mode=mode, listen=s.listen if s.listen else None, connect=s.connect if s.connect else None, config_file=s.zenoh_config)
             if s.zenoh_config is None:
-                # the embedded default: room for a burst of AttitudeBatches (1,000 devices'
-                # batches of 10 are 1.6 MB) before congestion control DROP drops any; zenoh's
-                # default is 2 batches of 64 KB per priority
-                cfg.insert_json5("transport/link/tx/queue/size/data", json.dumps(_TX_DATA_BATCHES))
+                apply_embedded_defaults(cfg)  # a bigger transmit queue, shared memory off
             self._session = zenoh.open(cfg)
         sess = self._session
         # compile (first run on a machine) or load (later) the mekf kernel off the hot path

@@ -31,3 +31,25 @@ def make_config(
     if connect is not None:
         cfg.insert_json5("connect/endpoints", json.dumps(connect))
     return cfg
+
+
+# zenoh's transmit queue for data, in 64 KB batches: room for a burst of AttitudeBatches (1,000
+# devices' batches of 10 are 1.6 MB) before congestion control DROP drops any; zenoh's maximum
+# (its default is 2 per priority)
+TX_DATA_BATCHES = 16
+
+
+def apply_embedded_defaults(cfg: zenoh.Config) -> None:
+    """What the aligner's embedded default sets beyond zenoh's defaults (also written out in
+    ``deploy/zenoh-embedded.json5``):
+
+    - the transmit queue for data: ``TX_DATA_BATCHES`` batches of 64 KB;
+    - shared memory off. zenoh 1.x puts every message above 3 KB into a 16 MB shared-memory pool
+      when both ends are on one host. The first such message cost an aligner 20-45 MB of
+      resident memory, as much as 2,000 devices (``benchmarks/load.py``: at 1,000 devices ×
+      batches of 50, 56 KB per device with it, 14-17 KB without it; latency and CPU the same
+      within the runs' spread). Phones are never on the aligner's host, and an 8 KB
+      AttitudeBatch copied over loopback costs microseconds.
+    """
+    cfg.insert_json5("transport/link/tx/queue/size/data", json.dumps(TX_DATA_BATCHES))
+    cfg.insert_json5("transport/shared_memory/enabled", "false")

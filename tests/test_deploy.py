@@ -8,15 +8,30 @@ from pathlib import Path
 import zenoh
 
 from service.settings import ServiceSettings
+from service.zenoh_config import TX_DATA_BATCHES, apply_embedded_defaults, make_config
 from tests.conftest import ROOT
 
 
 def test_zenoh_configs_load_with_their_modes() -> None:
-    """Both json5 files parse in zenoh itself, with scouting off and the documented mode."""
+    """Both json5 files parse in zenoh itself, with scouting off, the documented mode and the
+    embedded default's transport settings."""
     for name, mode in (("zenoh-embedded.json5", "router"), ("zenoh-client.json5", "client")):
         cfg = zenoh.Config.from_file(str(ROOT / "deploy" / name))
         assert json.loads(cfg.get_json("mode")) == mode
         assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+        # as the embedded default (service.zenoh_config.apply_embedded_defaults)
+        assert json.loads(cfg.get_json("transport/link/tx/queue/size/data")) == TX_DATA_BATCHES
+        assert json.loads(cfg.get_json("transport/shared_memory/enabled")) is False
+
+
+def test_the_embedded_default_is_its_file() -> None:
+    """``imu-aligner serve`` without a config file sets what deploy/zenoh-embedded.json5 writes out:
+    the same transport section (transmit queue, shared memory off)."""
+    cfg = make_config(mode="router")
+    apply_embedded_defaults(cfg)
+    written = zenoh.Config.from_file(str(ROOT / "deploy" / "zenoh-embedded.json5"))
+    assert json.loads(cfg.get_json("transport")) == json.loads(written.get_json("transport"))
+    assert json.loads(zenoh.Config().get_json("transport/shared_memory/enabled")) is True  # zenoh's own default differs
 
 
 def test_example_settings_are_the_defaults() -> None:
