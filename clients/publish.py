@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import math
-import threading
 import time
 from collections.abc import Iterator
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import zenoh
@@ -17,6 +16,15 @@ from schemas.codec import ENCODING, encode
 
 FloatArray = NDArray[np.float64]
 _ENC = zenoh.Encoding(ENCODING)
+
+
+class StopRequest(Protocol):
+    """What ends a stream: a ``threading.Event``, or the CLI's ``service.stop.StopFlag`` (which a
+    signal handler may set)."""
+
+    def is_set(self) -> bool: ...
+
+    def wait(self, timeout: float | None = None) -> bool: ...
 
 
 def raw_batches(
@@ -55,7 +63,7 @@ def publish_log(
     speed: float | None = 1.0,
     seq0: int = 0,
     frame: str | None = None,
-    stop: threading.Event | None = None,
+    stop: StopRequest | None = None,
 ) -> int:
     """Put a whole log on ``key``; ``speed`` None: as fast as possible. Returns batches sent."""
     pub = session.declare_publisher(key, encoding=_ENC, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -110,7 +118,7 @@ def run_simulated_fleet(
     batch_size: int,
     script: str,
     duration_s: float | None,
-    stop: threading.Event,
+    stop: StopRequest,
     name_prefix: str = "sim",
     step_time_s: float = 10.0,
 ) -> None:

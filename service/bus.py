@@ -53,6 +53,7 @@ from service.core.calibration import MagCalibration
 from service.core.device import FILTERS, WIRE_BUFFER_BYTES, Device, StoredCalibration, calibration_record, decode_batch, fit_and_gate
 from service.fair_queue import FairQueue
 from service.settings import ServiceSettings
+from service.stop import StopFlag
 from service.store import CalibrationStore
 from service.zenoh_config import apply_embedded_defaults, make_config
 
@@ -171,7 +172,7 @@ class AlignerService:
         self._commands: collections.deque[tuple[str, Any]] = collections.deque()
         self._cv = threading.Condition()
         self._stop = threading.Event()  # the worker's: set by stop()
-        self._stop_requested = threading.Event()  # wait()'s: set by request_stop() (a signal)
+        self._stop_requested = StopFlag()  # wait()'s: set by request_stop() (a signal handler: no lock)
         self._stopped = False
         self._worker: threading.Thread | None = None
         self._decl: list[Any] = []
@@ -474,7 +475,8 @@ class AlignerService:
             pass
 
     def request_stop(self) -> None:
-        """Ask ``wait`` to return (safe from a signal handler); the worker goes on until ``stop``."""
+        """Ask ``wait`` to return (safe from a signal handler: it takes no lock, ``StopFlag``); the
+        worker goes on until ``stop``."""
         self._stop_requested.set()
 
     # ----- zenoh callbacks: enqueue only ---------------------------------------------

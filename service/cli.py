@@ -18,6 +18,7 @@ from pydantic import ValidationError
 
 from schemas.codec import decode_map, encode
 from service.settings import DEFAULT_LISTEN, ServiceSettings
+from service.stop import StopFlag
 from service.zenoh_config import make_config
 
 log = logging.getLogger("imu_aligner")
@@ -39,9 +40,10 @@ def _fix_client(args: argparse.Namespace) -> None:
         args.connect = [DEFAULT_LISTEN]
 
 
-def _stop_on_signals() -> threading.Event:
-    """An event that SIGTERM and SIGINT set (a client command's way to end cleanly)."""
-    stop = threading.Event()
+def _stop_on_signals() -> StopFlag:
+    """A flag that SIGTERM and SIGINT set (a client command's way to end cleanly); not a
+    ``threading.Event``, whose ``set`` a handler must not call (``StopFlag``)."""
+    stop = StopFlag()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     return stop

@@ -441,6 +441,46 @@ print("stopped", flush=True)
     assert "stopped" in proc.stdout
 
 
+def test_a_signal_during_the_handling_of_another_never_deadlocks(tmp_path: Path) -> None:
+    """Python runs a signal handler between two bytecodes of the main thread, also while that
+    thread holds a lock. Here a second signal is raised at every line that the stop request and
+    the wait run (``sys.settrace``, up to 200), for the aligner's ``request_stop`` / ``wait`` and
+    for the client commands' flag: both must return. A ``threading.Event`` deadlocked here (its
+    ``set``, called by the nested handler, waits for the lock the outer ``set`` holds), as
+    ``timeout 150 imu-aligner serve`` did on a forwarded SIGINT."""
+    script = f"""
+import signal, sys
+sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
+from service.bus import AlignerService
+from service.cli import _stop_on_signals
+from service.settings import ServiceSettings
+raised = [0]
+def tracer(frame, event, arg):
+    if event == "line" and raised[0] < 200 and frame.f_code.co_filename.endswith(("threading.py", "stop.py", "bus.py")):
+        raised[0] += 1
+        signal.raise_signal(signal.SIGTERM)
+    return tracer
+svc = AlignerService(ServiceSettings(listen=["tcp/127.0.0.1:{free_port()}"], store={str(tmp_path / "c.sqlite3")!r}, instance="nest"))
+signal.signal(signal.SIGTERM, lambda *_: svc.request_stop())
+sys.settrace(tracer)
+signal.raise_signal(signal.SIGTERM)
+svc.wait()
+sys.settrace(None)
+print("aligner stopped after", raised[0], flush=True)
+stop = _stop_on_signals()
+raised[0] = 0
+sys.settrace(tracer)
+signal.raise_signal(signal.SIGTERM)
+assert stop.wait(5.0)
+sys.settrace(None)
+print("client stopped after", raised[0], flush=True)
+"""
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 0, proc.stderr
+    counts = [int(line.rsplit(" ", 1)[1]) for line in proc.stdout.splitlines() if " stopped after " in line]
+    assert len(counts) == 2 and min(counts) >= 2, proc.stdout  # signals did land inside the stop handling
+
+
 def test_a_silent_device_is_forgotten_and_comes_back_with_its_settings(tmp_path: Path) -> None:
     """``--forget-after-s 1``: devices silent for a second leave the service (status ``devices``,
     state unknown_device), but the next batch of one finds its DeviceInfo (the ``paper``
