@@ -33,6 +33,7 @@ import ctypes.util
 import gc
 import json
 import logging
+import re
 import sqlite3
 import sys
 import threading
@@ -69,6 +70,11 @@ _POOL_NAME_WAIT_S = 12.0  # how long a new pool member waits for an old one of i
 
 class ServiceStartError(RuntimeError):
     """The aligner cannot start as configured (the message says why)."""
+
+
+def _zenoh_reason(err: Exception) -> str:
+    """A zenoh error for people: without the Rust source locations it carries."""
+    return re.sub(r" at \S+\.rs:\d+\.?", "", str(err)).strip()
 
 
 _DIAG_PER_PASS = 8  # drop diagnostics sent per pass of the worker's loop
@@ -298,7 +304,11 @@ class AlignerService:
             cfg = make_config(mode=mode, listen=s.listen if s.listen else None, connect=s.connect if s.connect else None, config_file=s.zenoh_config)
             if s.zenoh_config is None:
                 apply_embedded_defaults(cfg)  # a bigger transmit queue, shared memory off
-            self._session = zenoh.open(cfg)
+            try:
+                self._session = zenoh.open(cfg)
+            except zenoh.ZError as err:  # a port in use, an endpoint that does not parse, ...
+                where = f"listen {s.listen or 'as the config file says'}, connect {s.connect or 'none'}"
+                raise ServiceStartError(f"cannot open the zenoh session ({where}): {_zenoh_reason(err)}") from None
         sess = self._session
         # compile (first run on a machine) or load (later) the mekf kernel off the hot path
         if not _kernels_cached():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import socket
 import subprocess
 import sys
 import time
@@ -30,6 +31,21 @@ def test_every_subcommand_has_help(sub: str) -> None:
     res = run_cli(sub, "--help")
     assert res.returncode == 0 and "usage: imu-aligner " + sub in res.stdout
     assert "--connect" in res.stdout
+
+
+def test_serve_on_a_port_in_use_says_so_in_one_line(tmp_path: Path) -> None:
+    """A second aligner told to listen where another process already does ends at once with
+    exit status 2 and zenoh's reason, without a traceback or the Rust source locations."""
+    blocker = socket.socket()
+    blocker.bind(("127.0.0.1", 0))
+    blocker.listen()
+    port = blocker.getsockname()[1]
+    try:
+        res = run_cli("serve", "--listen", f"tcp/127.0.0.1:{port}", "--store", str(tmp_path / "c.sqlite3"), timeout=30)
+    finally:
+        blocker.close()
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+    assert "cannot open the zenoh session" in res.stderr and "Address already in use" in res.stderr and ".rs:" not in res.stderr
 
 
 @pytest.mark.parametrize(("args", "words"), [(["--shard", "2/2"], "shard 2/2"), (["--shard", "1"], "expected K/N"), (["--settings", "/nonexistent/settings.toml"], "No such file")])
