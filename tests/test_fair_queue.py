@@ -7,7 +7,7 @@ import collections
 import numpy as np
 import pytest
 
-from service.fair_queue import FairQueue
+from service.fair_queue import _COMPACT_AT, FairQueue
 
 
 def _drain(q: FairQueue) -> list[tuple[str, int]]:
@@ -94,4 +94,4 @@ def test_a_lane_that_never_empties_keeps_its_order_and_stays_bounded() -> None:
             assert q.pop() == ("busy", expected.popleft())
     lane = q._lanes["busy"]
     assert len(q) == lane.n == len(expected) >= 1
-    assert len(lane.items) <= 2 * 32 + 8  # popped slots are dropped (fair_queue._COMPACT_AT)
+    assert len(lane.items) <= 2 * _COMPACT_AT + 8  # popped slots are dropped

@@ -23,6 +23,7 @@ from service.core.batch_kernel import (
     ALIGN_AT,
     N_ROW,
     N_SUMMARY,
+    NO_CALIBRATION,
     ROW_COV,
     ROW_Q,
     ROW_RPY,
@@ -66,9 +67,6 @@ def _thread_buffer() -> NDArray[np.uint8]:
     return buf
 
 
-# the kernels' calibration rows (hard iron, then soft iron) for a device without one, shared by
-# all of them (the kernels only read it)
-_NO_CALIBRATION = np.vstack([np.zeros(3), np.eye(3)])
 # the AttitudeBatch's last three entries (status, flags, filter) as bytes, per combination: at
 # most 4 statuses × 32 flag sets × the estimators (a dict's item is set atomically, so the
 # threads that encode may share it)
@@ -484,7 +482,8 @@ class Device:
     def _apply_reference(self) -> None:
         cal = self.calibration.calibration if self.calibration else None
         # the calibration as the kernels take it: the hard-iron row, then the soft-iron rows
-        self._cal = np.vstack([cal.hard_iron_uT, cal.soft_iron]) if cal else _NO_CALIBRATION
+        # (without one: batch_kernel's identity rows, shared by every such device; the kernels only read them)
+        self._cal = np.vstack([cal.hard_iron_uT, cal.soft_iron]) if cal else NO_CALIBRATION
         # the calibrated field strength is the reference of the disturbance detector
         field_uT = self.calibration.calibration.field_uT if self.calibration else None
         if isinstance(self.filter, Mekf):
