@@ -94,6 +94,8 @@ def load_xio(path: Path) -> SensorLog:
         reader = csv.reader(f)
         next(reader)
         data = np.array([[float(x) for x in row[:10]] for row in reader if row], dtype=np.float64)
+    if data.ndim != 2 or data.shape[1] < 10:
+        raise ValueError(f"{path}: expected x-io rows of 10 columns (time, gyroscope, accelerometer, magnetometer), got shape {data.shape}")
     mag = data[:, 7:10].copy()
     repeat = np.concatenate([[False], np.all(np.diff(mag, axis=0) == 0.0, axis=1)])
     mag[repeat] = np.nan

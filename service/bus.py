@@ -33,7 +33,6 @@ import ctypes.util
 import gc
 import json
 import logging
-import re
 import sqlite3
 import sys
 import threading
@@ -56,7 +55,7 @@ from service.fair_queue import FairQueue
 from service.settings import ServiceSettings
 from service.stop import StopFlag
 from service.store import CalibrationStore
-from service.zenoh_config import apply_embedded_defaults, make_config
+from service.zenoh_config import SessionOpenError, open_session
 
 log = logging.getLogger("imu_aligner")
 _POLL_MIN_S, _POLL_MAX_S = 1e-4, 1e-3  # the idle worker's poll of the raw channel
@@ -70,11 +69,6 @@ _POOL_NAME_WAIT_S = 12.0  # how long a new pool member waits for an old one of i
 
 class ServiceStartError(RuntimeError):
     """The aligner cannot start as configured (the message says why)."""
-
-
-def _zenoh_reason(err: Exception) -> str:
-    """A zenoh error for people: without the Rust source locations it carries."""
-    return re.sub(r" at \S+\.rs:\d+\.?", "", str(err)).strip()
 
 
 _DIAG_PER_PASS = 8  # drop diagnostics sent per pass of the worker's loop
@@ -301,14 +295,12 @@ class AlignerService:
         s = self.settings
         if self._session is None:
             mode = s.mode if s.mode is not None else (None if s.zenoh_config is not None else "router")
-            cfg = make_config(mode=mode, listen=s.listen if s.listen else None, connect=s.connect if s.connect else None, config_file=s.zenoh_config)
-            if s.zenoh_config is None:
-                apply_embedded_defaults(cfg)  # a bigger transmit queue, shared memory off
-            try:
-                self._session = zenoh.open(cfg)
-            except zenoh.ZError as err:  # a port in use, an endpoint that does not parse, ...
-                where = f"listen {s.listen or 'as the config file says'}, connect {s.connect or 'none'}"
-                raise ServiceStartError(f"cannot open the zenoh session ({where}): {_zenoh_reason(err)}") from None
+            try:  # a port in use, an endpoint that does not parse, ...: one line, no traceback
+                self._session = open_session(
+                    mode=mode, listen=s.listen if s.listen else None, connect=s.connect if s.connect else None, config_file=s.zenoh_config, embedded_defaults=s.zenoh_config is None
+                )
+            except SessionOpenError as err:
+                raise ServiceStartError(str(err)) from None
         sess = self._session
         # compile (first run on a machine) or load (later) the mekf kernel off the hot path
         if not _kernels_cached():

@@ -10,6 +10,7 @@ import signal
 import sys
 import threading
 import time
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -19,13 +20,15 @@ from pydantic import ValidationError
 from schemas.codec import decode_map, encode
 from service.settings import DEFAULT_LISTEN, ServiceSettings
 from service.stop import StopFlag
-from service.zenoh_config import make_config
+from service.zenoh_config import SessionOpenError, open_session
 
 log = logging.getLogger("imu_aligner")
 
 
 def _client_session(args: argparse.Namespace) -> zenoh.Session:
-    return zenoh.open(make_config(mode=args.mode, connect=args.connect, config_file=args.zenoh_config))
+    """The client command's session (``SessionOpenError``, which ``main`` prints in one line,
+    when there is no router to connect to or an endpoint does not parse)."""
+    return open_session(mode=args.mode, connect=args.connect, config_file=args.zenoh_config)
 
 
 def _add_client_options(p: argparse.ArgumentParser) -> None:
@@ -148,7 +151,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from clients.recordings import load_recording
 
     _fix_client(args)
-    rec = load_recording(args.path)
+    try:
+        rec = load_recording(args.path)
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as err:  # missing, unknown or broken: one line, exit 2
+        reason = str(err) if str(args.path) in str(err) else f"{args.path}: {err}"
+        print(f"imu-aligner replay: cannot read {reason}", file=sys.stderr)
+        return 2
     device = args.device or "".join(c if c.isalnum() or c in "_.-" else "_" for c in rec.name)[:64]
     speed = None if args.as_fast_as_possible else args.speed
     with _client_session(args) as session:
@@ -397,7 +405,11 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``imu-aligner`` console script."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO), format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except SessionOpenError as err:  # no router, an endpoint that does not parse: one line, exit 2
+        print(f"imu-aligner {args.command}: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import zenoh
@@ -31,6 +32,52 @@ def make_config(
     if connect is not None:
         cfg.insert_json5("connect/endpoints", json.dumps(connect))
     return cfg
+
+
+class SessionOpenError(RuntimeError):
+    """A zenoh session could not be opened as asked (the message names the endpoints and
+    zenoh's reason): a port in use, an endpoint that does not parse, no router to connect to."""
+
+
+def zenoh_reason(err: Exception) -> str:
+    """A zenoh error for people: the message alone, without the Rust source locations and the
+    json5 parser's wrapping that zenoh adds to it."""
+    text = str(err)
+    inner = re.search(r'msg: "(.*?)", location', text)
+    if inner:
+        text = inner.group(1)
+    return re.sub(r" at \S+\.rs:\d+\.?", "", text).strip()
+
+
+def open_session(
+    mode: str | None = None,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    config_file: str | Path | None = None,
+    embedded_defaults: bool = False,
+) -> zenoh.Session:
+    """``zenoh.open`` of ``make_config(...)`` (with ``apply_embedded_defaults`` when asked).
+
+    Raises:
+        SessionOpenError: the config or the session failed; one line, no zenoh internals.
+    """
+    try:
+        cfg = make_config(mode=mode, listen=listen, connect=connect, config_file=config_file)
+        if embedded_defaults:
+            apply_embedded_defaults(cfg)
+        return zenoh.open(cfg)
+    except zenoh.ZError as err:
+        where = ", ".join(
+            part
+            for part in (
+                f"config file {config_file}" if config_file is not None else "",
+                f"mode {mode}" if mode is not None else "",
+                f"listen {listen}" if listen else "",
+                f"connect {connect}" if connect else "",
+            )
+            if part
+        )
+        raise SessionOpenError(f"cannot open the zenoh session ({where or 'zenoh defaults'}): {zenoh_reason(err)}") from None
 
 
 # zenoh's transmit queue for data, in 64 KB batches: room for a burst of AttitudeBatches (1,000

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from clients.recordings import android_mag_bias_uT, load_recording
-from tests.conftest import DATA, ROOT, ServiceProcess, get_replies, wait_for
+from tests.conftest import DATA, ROOT, ServiceProcess, free_port, get_replies, wait_for
 
 CLI = [sys.executable, "-m", "service.cli"]
 TYREX_CALIB = DATA / "tyrex" / "calib_mag_Nexus5_d1"
@@ -46,6 +46,49 @@ def test_serve_on_a_port_in_use_says_so_in_one_line(tmp_path: Path) -> None:
         blocker.close()
     assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
     assert "cannot open the zenoh session" in res.stderr and "Address already in use" in res.stderr and ".rs:" not in res.stderr
+
+
+def test_serve_on_an_endpoint_that_does_not_parse_says_so_in_one_line(tmp_path: Path) -> None:
+    """zenoh's own json5 wrapping of a malformed endpoint is left out of the one line."""
+    res = run_cli("serve", "--listen", "not-an-endpoint", "--store", str(tmp_path / "c.sqlite3"), timeout=30)
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+    assert "cannot open the zenoh session (mode router, listen ['not-an-endpoint']): Endpoints must be of the form" in res.stderr
+    assert "Json5Err" not in res.stderr and ".rs:" not in res.stderr
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["query", "state", "--timeout", "1"],
+        ["watch"],
+        ["wait", "dev1", "--timeout", "1"],
+        ["calibrate", "dev1", "start"],
+        ["simulate", "--devices", "1", "--duration", "1"],
+        ["replay", str(ROOT / "tests" / "data" / "missing.npz")],
+    ],
+)
+def test_a_client_command_without_a_router_says_so_in_one_line(args: list[str]) -> None:
+    """A client command pointed at a port nobody listens on (or at a recording that is not
+    there) ends with exit status 2 and one line naming the endpoint (or the file) and the
+    reason: it was a traceback from ``zenoh.open``."""
+    port = free_port()  # nobody listens there
+    res = run_cli(*args, "--connect", f"tcp/127.0.0.1:{port}", timeout=30)
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"imu-aligner {args[0]}: "), res.stderr
+    if args[0] == "replay":
+        assert "cannot read" in lines[0] and "missing.npz" in lines[0] and "No such file" in lines[0]
+    else:
+        assert f"cannot open the zenoh session (mode client, connect ['tcp/127.0.0.1:{port}']): Unable to connect" in lines[0]
+
+
+def test_replay_of_a_malformed_csv_says_so_in_one_line(tmp_path: Path) -> None:
+    """A csv that is not x-io's layout is refused before any session opens."""
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time,gx\n1,2\n", encoding="utf-8")
+    res = run_cli("replay", str(bad), "--connect", "tcp/127.0.0.1:9", timeout=30)
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+    assert "expected x-io rows of 10 columns" in res.stderr and res.stderr.count(str(bad)) == 1
 
 
 @pytest.mark.parametrize(("args", "words"), [(["--shard", "2/2"], "shard 2/2"), (["--shard", "1"], "expected K/N"), (["--settings", "/nonexistent/settings.toml"], "No such file")])
