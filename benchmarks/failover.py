@@ -9,9 +9,11 @@ first aligner), paced in real time. After 3 s the second aligner is stopped: onc
 links closed by the operating system). For the devices the stopped member owned, it prints the
 batches never answered and those answered twice (by ``seq``), and the longest time between two
 AttitudeBatches of one device (the takeover gap; the batch period is B/R s), and how long after
-the stop all of them are ``aligned`` again (the new owner starts their filters afresh; the
-devices here lie still). A clean stop leaves the pool first and answers for 0.2 s more
-(``bus._HANDOVER_S``). A machine that vanishes without its
+the stop all of them are ``aligned`` again (0: none ever said anything else; the devices here
+lie still). A clean stop says which devices it hands over, leaves the pool, answers for 0.2 s
+more (``bus._HANDOVER_S``) and writes their states to the store; the new owner holds their
+batches until then and goes on from those states. A killed member's devices start afresh on
+the new owner (``initializing`` → ``aligned``). A machine that vanishes without its
 links closing is noticed only after zenoh's lease (10 s by default) instead.
 """
 
@@ -92,8 +94,8 @@ def run(how: signal.Signals, devices: int, rate_hz: float, batch: int) -> tuple[
                     time.sleep(pause)
             time.sleep(1.0)
             sub.undeclare()
-            # a device taken over restarts its filter: aligned again at its first aligned row
-            # after its last other one (the static stream aligns at once)
+            # a device that restarted its filter (taken over from a killed member): aligned again
+            # at its first aligned row after its last other one (the static stream aligns at once)
             realigned = 0.0
             for name in theirs:
                 last_other = unaligned.get(name, 0.0)

@@ -41,6 +41,7 @@ import zlib
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 import zenoh
 
@@ -64,7 +65,24 @@ _POLL_QUIET_S, _QUIET_AFTER_S = 0.01, 1.0  # the poll once no batch has come for
 _RUN_BATCHES = 32  # batches handled between two looks at the raw channel, the clock and the store
 _SIGNAL_POLL_S = 0.2  # how often the main thread looks for a signal while it waits
 _HANDOVER_S = 0.2  # an auto pool member's clean stop: how long it answers after leaving the pool
+_HANDOVER_WAIT_S = 2.0  # how long a member holds a device's batches for the state its previous owner is writing
+_JOIN_HOLD_S = 1.5  # a member that joins a pool holds the devices it gains this long for their states
+_HELD_MAX_BATCHES = 1000  # a held device's batches beyond this: it starts afresh instead (memory stays bounded)
+_HELD_POLL_S = 0.01  # how often the worker looks for the states of held devices
 _POOL_NAME_WAIT_S = 12.0  # how long a new pool member waits for an old one of its name to go
+
+
+class _Held:
+    """A device in transit to this pool member: its batches since it came, held until its
+    previous owner's state (``Device.handover_state``) is in the store or the wait is over."""
+
+    __slots__ = ("batches", "since", "source", "state", "until")
+
+    def __init__(self, since: float, row: tuple[str, bytes | None] | None, until: float) -> None:
+        self.since = since
+        self.source, self.state = row if row is not None else ("", None)
+        self.until = until  # then it starts afresh, state or not
+        self.batches: list[tuple[str, bytes]] = []
 
 
 class ServiceStartError(RuntimeError):
@@ -219,6 +237,11 @@ class AlignerService:
         self._mine: dict[str, bool] = {}
         self._infos_seen: dict[str, DeviceInfo] = {}
         self._pool_token: Any = None
+        # handovers (``--shard auto``): a device that moves from one member to another carries
+        # its whole streaming state through the store (``_take_held``); meanwhile its batches wait
+        self._held: dict[str, _Held] = {}
+        self._held_due = 0.0
+        self._join_hold_until = 0.0  # set when joining a pool that has members: they will hand devices over
         p = settings.imu_prefix
         self.key_raw = f"{p}/*/raw"
         self.key_info = f"{p}/*/info"
@@ -309,10 +332,12 @@ class AlignerService:
         # the channel must not fill while the worker is inside one batch: a full channel would
         # push back on the publishers instead of letting the queue drop its oldest batches
         self._channel_batches = 2 * self.settings.queue_batches + 256
-        if self._pool is not None:
-            self._join_pool(sess)
+        # subscribed before a pool member declares its token: the batches of the devices the
+        # others release when they see it come are all here (the worker sorts them out later)
         self._raw_sub = sess.declare_subscriber(self.key_raw, zenoh.handlers.FifoChannel(self._channel_batches))
         self._decl.append(self._raw_sub)
+        if self._pool is not None:
+            self._join_pool(sess)
         self._decl.append(sess.declare_subscriber(self.key_info, self._on_info))
         self._decl.append(sess.declare_queryable(self.key_state, self._on_state_query))
         self._decl.append(sess.declare_queryable(self.key_calib, self._on_calib_query))
@@ -348,6 +373,8 @@ class AlignerService:
             if time.monotonic() > deadline:
                 raise ServiceStartError(f"another aligner named {s.instance!r} is in the auto pool on {s.aligner_prefix}/*/pool; give each instance its own --instance")
             time.sleep(0.5)
+        if members:  # they hand this member its devices (``_pool_changed``) as they see it come
+            self._join_hold_until = time.monotonic() + _JOIN_HOLD_S
         self._pool_token = sess.liveliness().declare_token(f"{s.aligner_prefix}/{s.instance}/pool")
         self._decl.append(self._pool_token)
         self._pool = tuple(sorted(members | {s.instance}))
@@ -382,6 +409,10 @@ class AlignerService:
         self._pool = tuple(sorted(members))
         self._mine.clear()
         released = [name for name in list(self.devices) if not self._owns(name)]
+        if released and alive:  # to the member that came: their states, for it to go on from
+            self._save_handovers({name: self.devices[name] for name in released})
+        for name in [n for n in self._held if not self._owns(n)]:
+            del self._held[name]  # in transit to this member, now another's: its batches are the other's to answer
         rows = [row for name in released if (row := self._drop_device(name)) is not None]
         for name in [n for n in self._snap_calib if not self._owns(n)]:
             del self._snap_calib[name]
@@ -391,6 +422,89 @@ class AlignerService:
             del self._stored_biases[name]
         self._write_biases_off_worker(rows, wait=False)
         log.info("auto pool: %s %s; %d members (%s); released %d devices, %d remain", member, "joined" if alive else "left", len(self._pool), ", ".join(self._pool), len(released), len(self.devices))
+
+    def _save_handovers(self, devices: dict[str, Device | None]) -> None:
+        """The handover state of each device (``Device.handover_state``) into the store, for
+        the member that takes it; a device without one frees its new owner from waiting."""
+        states: dict[str, bytes | None] = {}
+        for name, dev in devices.items():
+            snap = dev.handover_state() if dev is not None else None
+            states[name] = None if snap is None else msgpack.packb(snap)
+        try:
+            self.store.save_handovers(self.settings.instance, states)
+        except sqlite3.Error as err:
+            log.warning("handing over %d devices: the store could not be written (%s); they start afresh on the others", len(states), err)
+            return
+        log.info("auto pool: handed %d devices over (%d with a state to go on from)", len(states), sum(b is not None for b in states.values()))
+
+    def _hold(self, name: str, key: str, payload: bytes) -> bool:
+        """A batch of a device new to this pool member: held (True) while its previous owner's
+        state may still come (``mark_handovers`` said so, or this member has just joined and the
+        others are releasing its devices); then ``_take_held`` goes on from the state."""
+        held = self._held.get(name)
+        if held is None:
+            try:
+                row = self.store.take_handover(name)
+            except sqlite3.Error as err:
+                log.error("taking over %s: the store could not be read (%s); it starts afresh", name, err)
+                return False
+            if row is None and time.monotonic() >= self._join_hold_until:
+                return False  # nobody hands it over: a new device, or its owner failed
+            now = time.monotonic()
+            # a state announced is waited for up to _HANDOVER_WAIT_S; otherwise until the join window ends
+            held = self._held[name] = _Held(now, row, now + _HANDOVER_WAIT_S if row is not None else self._join_hold_until)
+            self._held_due = 0.0
+        held.batches.append((key, payload))
+        if len(held.batches) >= _HELD_MAX_BATCHES:
+            held.until = 0.0  # started afresh at the next look
+            self._held_due = 0.0
+        return True
+
+    def _take_held(self) -> None:
+        """Held devices whose state has come, or whose wait is over: resumed (or started
+        afresh), and their held batches run in order, those their previous owner answered
+        skipped."""
+        now = time.monotonic()
+        self._held_due = now + _HELD_POLL_S
+        outgoing: list[tuple[Any, bytes]] = []
+        for name, held in list(self._held.items()):
+            if held.state is None:
+                try:
+                    row = self.store.take_handover(name)
+                except sqlite3.Error:
+                    row = None
+                if row is not None:
+                    held.source, held.state = row
+                    if row[1] is None:
+                        held.until = max(held.until, held.since + _HANDOVER_WAIT_S)
+                if held.state is None and now < held.until:
+                    continue
+            del self._held[name]
+            dev = self._device(name)
+            last_seq = None
+            if held.state is not None:
+                try:
+                    snap = msgpack.unpackb(held.state)
+                    why = dev.resume(snap) if isinstance(snap, dict) else "not a map"
+                except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as err:
+                    why = f"not MessagePack ({err})"
+                if why is None:
+                    last_seq = dev.last_seq
+                    log.info("device %s: goes on from %s's state at seq %s (%d batches held)", name, held.source, last_seq, len(held.batches))
+                else:
+                    log.warning("device %s: the state handed over by %s cannot be resumed (%s); it starts afresh", name, held.source, why)
+            else:
+                log.info("device %s: no state handed over; it starts afresh (%d batches held)", name, len(held.batches))
+            for key, payload in held.batches:
+                if last_seq is not None and (seq := _readable_seq(payload)) is not None and 0 < seq <= last_seq:
+                    continue  # answered by the previous owner
+                try:
+                    self._handle_batch(key, payload, outgoing)
+                except Exception:
+                    log.exception("internal error while handling a batch")
+                if len(outgoing) >= _PUT_GROUP:
+                    self._put_all(outgoing)
+        self._put_all(outgoing)
 
     @staticmethod
     def _warm_up() -> None:
@@ -422,10 +536,18 @@ class AlignerService:
         if self._stopped:
             return
         self._stopped = True
+        handing: list[str] = []
         if self._pool_token is not None and len(self._pool or ()) > 1 and self._worker is not None:
-            # a clean stop hands over: leave the pool and keep answering while the others
-            # learn of it, so that no batch falls between (some may be answered twice
-            # meanwhile, with the same seq)
+            # a clean stop hands over: say which devices' states are coming, leave the pool and
+            # keep answering while the others learn of it, so that no batch falls between; the
+            # states are written once the worker has stopped, and their new owners go on from
+            # them, holding the devices' batches meanwhile (``_take_held``)
+            handing = [name for name, dev in list(self.devices.items()) if dev.streamed]
+            try:
+                self.store.mark_handovers(self.settings.instance, handing)
+            except sqlite3.Error as err:
+                log.warning("handing over: the store could not be written (%s); the devices start afresh on the others", err)
+                handing = []
             try:
                 self._pool_token.undeclare()
                 self._decl.remove(self._pool_token)
@@ -456,6 +578,8 @@ class AlignerService:
                 pass
         if abandoned:
             log.info("stopping: %d queued batches not processed", abandoned)
+        if handing:
+            self._save_handovers({name: self.devices.get(name) for name in handing})
         try:
             self._save_biases(wait=True)
         except Exception:
@@ -671,6 +795,8 @@ class AlignerService:
             if self._backlog_peak >= self._trim_after and not self._batches and now - self._trimmed_at >= 1.0:
                 self._backlog_peak, self._trimmed_at = 0, now
                 _trim_heap()
+            if self._held and now >= self._held_due:
+                self._take_held()
             if self._calib_dirty and not self._batches:
                 for name in list(self._calib_dirty):
                     self._refresh_calib(name)
@@ -871,6 +997,8 @@ class AlignerService:
                 return
         # the full path: a new device, or a batch the hot path declined (it changed nothing)
         name = self._device_of(key)
+        if self._pool is not None and name not in self.devices and self._hold(name, key, payload):
+            return  # in transit from another member: ``_take_held`` runs it
         self.counters["batches_in"] += 1
         seq: int | None = None
         try:

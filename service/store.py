@@ -5,6 +5,9 @@ revision whose model is NULL (a tombstone), so revisions never repeat. Every wri
 transaction committed with ``synchronous=FULL`` before the caller replies, so a stored
 calibration survives ``kill -9`` and power loss alike.
 
+``handovers`` carries a device's whole streaming state from one ``--shard auto`` member to the
+next when it moves (one row per device in transit, deleted when taken; ``AlignerService``).
+
 The same file keeps each device's last well-known gyro bias (``gyro_biases``, one row per
 device, no history): the aligner saves them all in one transaction every
 ``gyro_bias_save_s`` and when it stops, and a device's filter starts from its row.
@@ -49,7 +52,15 @@ CREATE TABLE IF NOT EXISTS gyro_biases (
     sigma_frd_rad_s TEXT NOT NULL,  -- JSON float[3], its 1-σ when it was saved
     updated_unix_s REAL NOT NULL
 );
+CREATE TABLE IF NOT EXISTS handovers (
+    device TEXT PRIMARY KEY,
+    from_instance TEXT NOT NULL,
+    state BLOB,                 -- MessagePack of Device.handover_state; NULL: coming (the member is stopping)
+    updated_unix_s REAL NOT NULL
+);
 """
+
+HANDOVER_MAX_AGE_S = 30.0  # a handover row older than this is stale (its stream has moved on): ignored, deleted
 
 
 BUSY_TIMEOUT_MS = 2000
@@ -161,6 +172,36 @@ class CalibrationStore:
                 "INSERT OR REPLACE INTO gyro_biases VALUES (?, ?, ?, ?)",
                 [(device, json.dumps(bias), json.dumps(sigma), now) for device, bias, sigma in rows],
             )
+
+    def mark_handovers(self, instance: str, devices: list[str]) -> None:
+        """Say that ``instance`` is about to hand these devices over (rows without a state,
+        filled by ``save_handovers``): their new owner waits for the state instead of starting
+        afresh."""
+        now = time.time()
+        with self._transaction() as cur:
+            cur.executemany("INSERT OR REPLACE INTO handovers VALUES (?, ?, NULL, ?)", [(d, instance, now) for d in devices])
+
+    def save_handovers(self, instance: str, states: dict[str, bytes | None]) -> None:
+        """The handed-over state of each device (None: it has none worth taking, and the row
+        ``mark_handovers`` wrote for it goes), in one transaction."""
+        now = time.time()
+        with self._transaction() as cur:
+            cur.executemany("INSERT OR REPLACE INTO handovers VALUES (?, ?, ?, ?)", [(d, instance, b, now) for d, b in states.items() if b is not None])
+            cur.executemany("DELETE FROM handovers WHERE device = ? AND from_instance = ? AND state IS NULL", [(d, instance) for d, b in states.items() if b is None])
+
+    def take_handover(self, device: str) -> tuple[str, bytes | None] | None:
+        """(from instance, state) of a device in transit, None when there is none (or only a
+        stale row, which goes). A row with its state is deleted as it is read: taken once; a
+        row without one (``mark_handovers``: the state is coming) stays."""
+        with self._lock:  # a plain read first: most devices a member meets are in nobody's transit
+            row = self._db.execute("SELECT from_instance, state, updated_unix_s FROM handovers WHERE device = ?", (device,)).fetchone()
+        if row is None:
+            return None
+        stale = time.time() - float(row[2]) > HANDOVER_MAX_AGE_S
+        if row[1] is not None or stale:
+            with self._transaction() as cur:  # taken once (the row read above, not a newer one)
+                cur.execute("DELETE FROM handovers WHERE device = ? AND updated_unix_s = ?", (device, row[2]))
+        return None if stale else (str(row[0]), None if row[1] is None else bytes(row[1]))
 
     def load_biases(self) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
         """device → (bias FRD rad/s, 1-σ rad/s, saved at unix s)."""

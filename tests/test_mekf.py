@@ -371,3 +371,55 @@ def test_broad_32_magnet_is_flagged_and_handling_lowers_the_heading_error() -> N
     assert use.mean() > 0.2
     rms = {k: float(np.sqrt(np.mean(v[use] ** 2))) for k, v in heading.items()}
     assert rms["on"] < 0.7 * rms["off"], rms
+
+
+def _batches(dev: Device, rec: object, lo: int, hi: int, every: int = 10) -> list[dict[str, object]]:
+    out = []
+    for i in range(lo, hi, every):
+        sl = slice(i, min(i + every, hi))
+        out.append(dev.process_arrays(i // every, rec.frame, rec.t_s[sl], rec.acc_m_s2[sl], rec.gyr_rad_s[sl], rec.mag_uT[sl]))  # type: ignore[attr-defined]
+    return out
+
+
+@pytest.mark.parametrize("estimator", ["mekf", "paper"])
+def test_a_device_resumed_from_its_handover_state_goes_on_bit_for_bit(estimator: str) -> None:
+    """``Device.handover_state`` through MessagePack, ``resume`` in another ``Device``: every
+    later AttitudeBatch equals that of the device that never moved (also a calibration being
+    collected comes along). A snapshot made with another calibration revision, estimator or
+    layout is refused with its reason and leaves the device as it was."""
+    import msgpack
+
+    phone = SimulatedPhone()
+    rec = simulate(phone, 8.0, "wave", seed=4)
+    cal = StoredCalibration(MagCalibration("hard_iron", phone.hard_iron_uT.copy(), np.eye(3), 50.0), 1, 0.0)
+    defaults = DeviceDefaults(filter=estimator)
+
+    def device() -> Device:
+        dev = Device("d", defaults)
+        dev.apply_info(DeviceInfo(v=1, frame=rec.frame, gyr_noise_rad_s=0.004))
+        dev.set_calibration(cal, 1)
+        return dev
+
+    stay, moved = device(), device()
+    n, half = len(rec.t_s), 400
+    ref = _batches(stay, rec, 0, n)
+    _batches(moved, rec, 0, half)
+    moved.collect = [np.ones((3, 6))]
+    moved.collect_n = 3
+    snap = msgpack.unpackb(msgpack.packb(moved.handover_state()))
+    taker = Device("d", defaults)  # has heard no DeviceInfo: it comes with the state
+    taker.set_calibration(cal, 1)
+    assert taker.resume(snap) is None
+    assert taker.filter_name == estimator and taker.collect_n == 3
+    assert _batches(taker, rec, half, n) == ref[half // 10 :]
+    assert taker.samples == n and taker.batches == len(ref)
+
+    other = device()
+    other.set_calibration(StoredCalibration(cal.calibration, 2, 0.0), 2)
+    assert "revision" in str(other.resume(snap))
+    assert "filter" in str(device().resume({**snap, "filter": "paper" if estimator == "mekf" else "mekf"}))
+    broken = device()
+    assert "malformed" in str(broken.resume({**snap, "estimator": {**snap["estimator"], next(iter(snap["estimator"])): [1.0]}}))
+    assert "format" in str(broken.resume({**snap, "v": 99}))
+    assert not broken.streamed and broken.status == "initializing" and _batches(broken, rec, 0, n) == ref
+    assert Device("d", defaults).handover_state() is None  # nothing streamed: nothing to hand over

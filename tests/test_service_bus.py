@@ -672,6 +672,79 @@ def test_an_auto_pool_takes_over_a_failed_members_devices_and_gives_them_back(tm
         att.close()
 
 
+def test_a_device_moved_between_pool_members_goes_on_where_it_was(tmp_path: Path) -> None:
+    """A rolling restart of a two-member ``--shard auto`` pool in the middle of a paced
+    stream: the member that owns ``mover`` stops cleanly (SIGTERM), then comes back, so the
+    device moves there and back. It is never re-aligned: it stays ``aligned`` through the stop
+    and never says ``initializing`` again, every batch is answered exactly once, and each one's
+    attitude, covariance and bias equal those of ``twin`` (the same batches and calibration on
+    the member that stays), bit for bit. Before handovers the moved filter started afresh
+    (``initializing`` again, ``benchmarks/failover.py``: aligned again after 0.7 s)."""
+    from service.bus import pool_owner
+
+    both = ["test", "test-b"]
+    with _two_aligners(tmp_path, ["--shard", "auto"], ["--shard", "auto", "--instance", "test-b"]) as pair:
+        a, b, session, shared = pair.a, pair.b, pair.session, pair.store
+
+        def pool_of(instance: str) -> list[str] | None:
+            replies = get_replies(session, f"aligner/{instance}/status", timeout_s=1.0)
+            return replies[0][2].get("pool") if replies else None
+
+        _ready(session)
+        wait_for(lambda: pool_of("test") == both and pool_of("test-b") == both, 10, what="a pool of two")
+        names = [f"dev{i}" for i in range(40)]
+        mover = next(n for n in names if pool_owner(n, tuple(both)) == "test-b")
+        twin = next(n for n in names if pool_owner(n, tuple(both)) == "test")
+        phone = simulated_phone(3, 100.0)
+        for name in (mover, twin):
+            session.put(f"imu/{name}/info", encode({**device_info(phone), "filter": "mekf"}), encoding=ENC)
+            ok, body = _command(session, name, {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": phone.hard_iron_uT.tolist(), "field_uT": 50.0})
+            assert ok and body["revision"] == 1
+        rec = simulate(phone, 14.0, "yaw_step", seed=11)  # still, aligned after ≈1.3 s; a turn from 7.5 s
+        batches = [encode(m) for m in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 5, 0)]
+        att = Collector(session, "imu/*/attitude")
+        moves: list[float] = []
+
+        def restart_b() -> None:
+            pair.b.stop()
+            moves.append(time.monotonic())
+            pair.b = ServiceProcess(tmp_path / "b", store=shared, extra=b.extra).start()
+            moves.append(time.monotonic())
+
+        mover_at = {"start": time.monotonic()}
+        roller = threading.Timer(4.0, restart_b)  # stop at 4 s (the mover is aligned by then), back a few s later
+        roller.start()
+        for i, msg in enumerate(batches):  # 20 batches of 5 samples per second, in real time
+            for name in (mover, twin):
+                session.put(f"imu/{name}/raw", msg, encoding=ENC, congestion_control=BLOCK)
+            time.sleep(max(0.0, mover_at["start"] + (i + 1) * 0.05 - time.monotonic()))
+        roller.join()
+        assert len(moves) == 2 and moves[1] < time.monotonic() - 2.0, "the member came back well before the stream ended"
+        wait_for(lambda: pool_of("test-b") == both, 10, what="the member back in the pool")
+        key_m, key_t = f"imu/{mover}/attitude", f"imu/{twin}/attitude"
+        try:
+            wait_for(lambda: att.rows(key_m) >= 5 * len(batches) and att.rows(key_t) >= 5 * len(batches), 15, what="every batch answered")
+        except AssertionError:
+            pass  # which are missing is said below
+        time.sleep(0.5)  # a second answer would have come by now
+        got_m, got_t = att.messages[key_m], att.messages[key_t]
+        seqs = sorted(m["seq"] for m in got_m)
+        missing = sorted(set(range(len(batches))) - set(seqs))
+        assert seqs == list(range(len(batches))), f"missing {missing}, twice {sorted({q for q in seqs if seqs.count(q) > 1})}\n{a.output()[-3000:]}\n{pair.b.output()[-3000:]}"  # each once
+        by_seq = {m["seq"]: m for m in got_t}
+        first_aligned = next(m["seq"] for m in sorted(got_m, key=lambda m: m["seq"]) if m["status"] == "aligned")
+        assert first_aligned < 60  # within 3 s, before the first move (at 4 s, seq 80)
+        assert all(m["status"] == "aligned" for m in got_m if first_aligned <= m["seq"] < 140)  # through the stop
+        assert all(m["status"] != "initializing" for m in got_m if m["seq"] >= first_aligned)  # never restarted
+        for m in got_m:
+            twin_m = by_seq[m["seq"]]
+            assert (m["q"], m["cov"], m["gyro_bias"], m["status"], m["flags"]) == (twin_m["q"], twin_m["cov"], twin_m["gyro_bias"], twin_m["status"], twin_m["flags"]), m["seq"]
+        assert f"device {mover}: goes on from test-b's state" in a.output()  # the stop
+        assert f"device {mover}: goes on from test's state" in pair.b.output()  # the return
+        assert "Traceback" not in a.output() + pair.b.output()
+        att.close()
+
+
 def test_a_second_auto_pool_member_of_the_same_name_is_refused(tmp_path: Path) -> None:
     """Two members of one name would both serve the same devices: the second waits for the
     first to leave (a killed predecessor whose links have not closed yet) and, when it stays,

@@ -100,3 +100,28 @@ def test_a_damaged_row_costs_its_device_only_and_the_aligner_still_starts(tmp_pa
     finally:
         session.close()
         svc.stop()
+
+
+def test_a_handover_is_announced_filled_taken_once_and_goes_stale(tmp_path: Path) -> None:
+    """``handovers``: an announced row (no state yet) is seen but stays; its state, once saved,
+    is taken once; a device saved without a state frees its taker; a row past
+    ``HANDOVER_MAX_AGE_S`` is ignored and deleted; all of it through a second connection, as
+    two pool members see one file."""
+    from service.store import HANDOVER_MAX_AGE_S
+
+    path = tmp_path / "c.sqlite3"
+    giver, taker = CalibrationStore(path), CalibrationStore(path)
+    giver.mark_handovers("m1", ["a", "b", "c"])
+    assert taker.take_handover("a") == ("m1", None) and taker.take_handover("a") == ("m1", None)
+    assert taker.take_handover("nobody") is None
+    giver.save_handovers("m1", {"a": b"\x81\xa1v\x01", "b": None})
+    assert taker.take_handover("a") == ("m1", b"\x81\xa1v\x01")
+    assert taker.take_handover("a") is None  # taken once
+    assert taker.take_handover("b") is None  # nothing to wait for
+    with sqlite3.connect(path) as db:
+        db.execute("UPDATE handovers SET updated_unix_s = updated_unix_s - ? WHERE device = 'c'", (HANDOVER_MAX_AGE_S + 1.0,))
+    assert taker.take_handover("c") is None
+    with sqlite3.connect(path) as db:
+        assert db.execute("SELECT COUNT(*) FROM handovers").fetchone()[0] == 0
+    giver.close()
+    taker.close()

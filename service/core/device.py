@@ -10,6 +10,7 @@ import functools
 import math
 import threading
 from dataclasses import dataclass, field, replace
+from dataclasses import fields as dataclass_fields
 from typing import Any
 
 import msgpack
@@ -72,6 +73,7 @@ def _thread_buffer() -> NDArray[np.uint8]:
 # threads that encode may share it)
 _WIRE_TAILS: dict[tuple[str, tuple[bool, ...], str], bytes] = {}
 _FLAG_NAMES = ("mag_calibrated", "mag_used", "at_rest", "accel_disturbed", "mag_disturbed")
+_FLAG_AT_REST, _FLAG_MAG_DISTURBED = _FLAG_NAMES.index("at_rest"), _FLAG_NAMES.index("mag_disturbed")
 
 FloatArray = NDArray[np.float64]
 FILTERS = ("paper", "mekf")
@@ -370,6 +372,17 @@ def make_filter(name: str, defaults: DeviceDefaults | None = None, info: DeviceI
     return Mekf(params)
 
 
+HANDOVER_VERSION = 1  # the layout of ``Device.handover_state``; another layout is not resumed
+
+
+def _shaped(values: Any, shape: tuple[int, ...] | None) -> FloatArray:
+    """A float64 array of ``values`` (ValueError unless it has ``shape``, when given)."""
+    arr = np.array(values, dtype=np.float64)
+    if shape is not None and arr.shape != shape:
+        raise ValueError(f"shape {arr.shape}, expected {shape}")
+    return arr
+
+
 class Device:
     """Everything the aligner keeps for one device."""
 
@@ -632,6 +645,81 @@ class Device:
     def reject(self) -> None:
         """Count a rejected batch (it changes nothing else)."""
         self.rejected += 1
+
+    # ----- handing a device over to another pool member ---------------------------------
+    def handover_state(self) -> dict[str, Any] | None:
+        """What another aligner needs to go on exactly where this one stopped (``resume``):
+        the estimator's state, the alignment state, the stream's position and counters, and a
+        calibration being collected. Plain numbers and lists (MessagePack), no code. None for a
+        device that has not streamed since its last restart (a fresh start loses nothing)."""
+        if not self.streamed or self.first_t is None:
+            return None
+        state = self.filter.state
+        return {
+            "v": HANDOVER_VERSION,
+            "info": None if self.info is None else self.info.model_dump(exclude_none=True),
+            "filter": self.filter_name,
+            "frame": self.frame,
+            "revision": self.revision,
+            "estimator": {f.name: getattr(state, f.name).tolist() for f in dataclass_fields(state)},
+            "align": self._align.tolist(),
+            "summary": self._summary.tolist(),
+            "last_row": self._last_row.tolist(),
+            "status": self.status,
+            "flag_bits": list(self._flag_bits),
+            "first_t": self.first_t,
+            "last_t": self.last_t,
+            "last_seq": self.last_seq,
+            "counts": [self.samples, self.batches, self.rejected, self.gaps],
+            "collect": None if self.collect is None else np.concatenate(self.collect).tolist() if self.collect else [],
+        }
+
+    def resume(self, snap: dict[str, Any]) -> str | None:
+        """Go on from another aligner's ``handover_state``; returns None when resumed, else
+        why not (nothing changed then: the device starts afresh, as before handovers existed).
+
+        The device's DeviceInfo comes with it when this aligner has heard none (it joined the
+        bus after the device sent it). Refused unless the snapshot was made with what this
+        device has now: the same estimator, frame and calibration revision (an operator's new
+        calibration, or a DeviceInfo that changed the estimator, restarts the filter anyway)."""
+        try:
+            if snap.get("v") != HANDOVER_VERSION:
+                return f"format {snap.get('v')!r}, expected {HANDOVER_VERSION}"
+            if self.info is None and snap["info"] is not None:
+                self.apply_info(validate(DeviceInfo, snap["info"]))
+            for name, mine in (("filter", self.filter_name), ("frame", self.frame), ("revision", self.revision)):
+                if snap[name] != mine:
+                    return f"its {name} {snap[name]!r} is not this device's {mine!r}"
+            fresh = type(self.filter.state)()
+            arrays = {}
+            for f in dataclass_fields(fresh):
+                arrays[f.name] = _shaped(snap["estimator"][f.name], getattr(fresh, f.name).shape)
+            align, summary, last_row = _shaped(snap["align"], self._align.shape), _shaped(snap["summary"], self._summary.shape), _shaped(snap["last_row"], self._last_row.shape)
+            status, flag_bits = str(snap["status"]), tuple(bool(b) for b in snap["flag_bits"])
+            if status not in STATUS_NAMES or len(flag_bits) != len(self._flag_bits):
+                return "its status or flags are not this version's"
+            first_t, last_t, last_seq = float(snap["first_t"]), float(snap["last_t"]), int(snap["last_seq"])
+            counts = [int(c) for c in snap["counts"]]
+            collect = None if snap["collect"] is None else _shaped(snap["collect"], None)
+            if len(counts) != 4 or (collect is not None and collect.size and (collect.ndim != 2 or collect.shape[1] != 6)):
+                return "its counters or collected samples are malformed"
+        except (KeyError, TypeError, ValueError, ProtocolError) as err:
+            return f"malformed ({err})"
+        for name, value in arrays.items():
+            setattr(fresh, name, value)
+        self.filter.state = fresh
+        if isinstance(self.filter, PaperFilter):
+            self.filter.resume_flags(flag_bits[_FLAG_AT_REST], flag_bits[_FLAG_MAG_DISTURBED])
+        self._apply_reference()  # the field reference of this device's calibration
+        self._align, self._summary, self._last_row = align, summary, last_row
+        self.status, self._flag_bits = status, flag_bits
+        self.first_t, self.last_t, self.last_seq = first_t, last_t, last_seq
+        self.samples, self.batches, self.rejected, self.gaps = counts
+        self.streamed = True
+        if collect is not None:
+            self.collect = [collect.reshape(-1, 6)] if collect.size else []
+            self.collect_n = len(self.collect[0]) if self.collect else 0
+        return None
 
     # ----- calibration collection ----------------------------------------------------
     def _collect(self, mag_raw_uT: FloatArray, acc_m_s2: FloatArray) -> None:

@@ -170,6 +170,12 @@ class PaperFilter(BatchEstimator):
         if self._status[1] >= 0:  # a batch without magnetometer leaves the flag as it was
             self._mag_disturbed = bool(self._status[1])
 
+    def resume_flags(self, at_rest: bool, mag_disturbed: bool) -> None:
+        """The two flags another aligner's filter last reported (``Device.resume``): they are
+        kept outside ``state``, between batches."""
+        self._status[0] = 1.0 if at_rest else 0.0
+        self._mag_disturbed = mag_disturbed
+
     @property
     def at_rest(self) -> bool:
         return bool(self._status[0])
