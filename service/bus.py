@@ -8,7 +8,9 @@ Threads:
   several batches, and at up to 10 ms once no batch has come for 1 s (commands wake it at
   once; the first batch after a second of silence may wait up to 10 ms). Idle, the aligner
   takes 0.7 % of a core here instead of 3.5 % (a 20 ms poll: the same 0.7 %).
-- zenoh's callback threads only enqueue (info samples, state queries, calibration commands)
+- DeviceInfo samples wait in a channel of their own, drained by the worker right after the raw
+  one, so that a DeviceInfo sent before a batch is applied before it.
+- zenoh's callback threads only enqueue (state queries, calibration commands)
   or answer read-only calibration and status queries from snapshots; they never run numerics.
 - one worker thread owns every ``Device``: it drains commands (state queries among them)
   first, then runs of up to 32 batches: the core, the store, and the run's AttitudeBatches
@@ -68,6 +70,7 @@ _HANDOVER_S = 0.2  # an auto pool member's clean stop: how long it answers after
 _HANDOVER_WAIT_S = 2.0  # how long a member holds a device's batches for the state its previous owner is writing
 _JOIN_HOLD_S = 1.5  # a member that joins a pool holds the devices it gains this long for their states
 _HELD_MAX_BATCHES = 1000  # a held device's batches beyond this: it starts afresh instead (memory stays bounded)
+_INFO_CHANNEL = 4096  # DeviceInfo samples waiting for the worker
 _HELD_POLL_S = 0.01  # how often the worker looks for the states of held devices
 _POOL_NAME_WAIT_S = 12.0  # how long a new pool member waits for an old one of its name to go
 
@@ -237,6 +240,7 @@ class AlignerService:
         self._mine: dict[str, bool] = {}
         self._infos_seen: dict[str, DeviceInfo] = {}
         self._pool_token: Any = None
+        self._info_sub: Any = None
         # handovers (``--shard auto``): a device that moves from one member to another carries
         # its whole streaming state through the store (``_take_held``); meanwhile its batches wait
         self._held: dict[str, _Held] = {}
@@ -338,7 +342,11 @@ class AlignerService:
         self._decl.append(self._raw_sub)
         if self._pool is not None:
             self._join_pool(sess)
-        self._decl.append(sess.declare_subscriber(self.key_info, self._on_info))
+        # DeviceInfo in a channel too, drained by the worker right after the raw one: a DeviceInfo
+        # sent before a batch is then applied before it (as a callback it could come later:
+        # seen once in 200 devices that sent their DeviceInfo and first batch back to back)
+        self._info_sub = sess.declare_subscriber(self.key_info, zenoh.handlers.FifoChannel(_INFO_CHANNEL))
+        self._decl.append(self._info_sub)
         self._decl.append(sess.declare_queryable(self.key_state, self._on_state_query))
         self._decl.append(sess.declare_queryable(self.key_calib, self._on_calib_query))
         self._decl.append(sess.declare_queryable(self.key_status, self._on_status_query))
@@ -640,10 +648,19 @@ class AlignerService:
         if len(self._batches) > self._backlog_peak:
             self._backlog_peak = len(self._batches)
 
-    def _on_info(self, sample: zenoh.Sample) -> None:
-        with self._cv:
-            self._commands.append(("info", (str(sample.key_expr), sample.payload.to_bytes())))
-            self._cv.notify()
+    def _pull_info(self) -> None:
+        """The DeviceInfo samples that came, as commands (run before the batches pulled just
+        before them: ``_run``)."""
+        sub = self._info_sub
+        while True:
+            try:
+                sample = sub.try_recv()
+            except zenoh.ZError:  # undeclared by stop()
+                return
+            if sample is None:
+                return
+            with self._cv:
+                self._commands.append(("info", (str(sample.key_expr), sample.payload.to_bytes())))
 
     def _owns(self, name: str) -> bool:
         """Whether this instance serves the device (always, unsharded)."""
@@ -781,6 +798,7 @@ class AlignerService:
             stopping = self._stop.is_set()
             if not stopping and self._raw_sub is not None:
                 self._pull_raw()
+                self._pull_info()  # after the raw channel: every DeviceInfo sent before a batch pulled
             now = time.monotonic()
             if self._dropped and now - self._dropped_reported >= 1.0:
                 self._collect_dropped()

@@ -96,9 +96,30 @@ def test_a_device_that_changes_its_estimator_is_told_the_new_one_in_every_batch(
         client.put("imu/switcher/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
     wait_for(lambda: att.rows("imu/switcher/attitude") == 10 * len(msgs), 10, what="every batch")
     before, after = att.messages["imu/switcher/attitude"][:20], att.messages["imu/switcher/attitude"][20:]
-    assert all(m["filter"] == "paper" for m in before) and all(m["filter"] == "mekf" for m in after)
+    assert all(m["filter"] == "paper" for m in before) and all(m["filter"] == "mekf" for m in after), [(m["seq"], m["filter"]) for m in att.messages["imu/switcher/attitude"]]
     seen = {(m["status"], tuple(sorted(m["flags"].items()))) for m in before}
     assert any((m["status"], tuple(sorted(m["flags"].items()))) in seen for m in after)  # the case that once failed
+    att.close()
+
+
+def test_a_device_info_sent_just_before_the_first_batch_applies_to_it(service: ServiceProcess, client: zenoh.Session) -> None:
+    """300 devices each send a DeviceInfo (estimator ``paper``, the service's default being
+    ``mekf``) and, right after it, their first batches: every device's first AttitudeBatch is
+    the paper filter's. DeviceInfo came through a callback thread once and could be overtaken
+    by the batches behind it (1 device in 200-1,000 here)."""
+    _ready(client)
+    att = Collector(client, "imu/*/attitude")
+    rec = simulate(simulated_phone(0, 100.0), 0.3, "static", seed=2)
+    msgs = [encode(m) for m in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10)]
+    info = encode({**device_info(simulated_phone(0, 100.0)), "filter": "paper"})
+    names = [f"early{i}" for i in range(300)]
+    for name in names:
+        client.put(f"imu/{name}/info", info, encoding=ENC)
+        for msg in msgs:
+            client.put(f"imu/{name}/raw", msg, encoding=ENC, congestion_control=BLOCK)
+    wait_for(lambda: all(att.rows(f"imu/{n}/attitude") >= 10 * len(msgs) for n in names), 30, what="every device's batches")
+    late = [n for n in names if att.messages[f"imu/{n}/attitude"][0]["filter"] != "paper"]
+    assert late == [], f"{len(late)} devices' first batch ran before their DeviceInfo"
     att.close()
 
 
