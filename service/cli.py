@@ -71,7 +71,7 @@ def _settings_from_args(args: argparse.Namespace) -> ServiceSettings:
         value = getattr(args, name)
         if value is not None:
             data[name] = value
-    for name in ("acc_noise_m_s2", "gyr_noise_rad_s", "mag_noise_uT", "default_filter", "default_frame", "max_gap_s", "init_window_s"):
+    for name in ("acc_noise_m_s2", "gyr_noise_rad_s", "mag_noise_uT", "default_filter", "default_frame", "max_gap_s", "init_window_s", "publish_rate_hz"):
         value = getattr(args, name)
         if value is not None:
             data["filter"][name] = value
@@ -340,6 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--default-frame", default=None, choices=["FRD", "FLU", "RFU"], help="body frame when neither batch nor DeviceInfo says (default RFU)")
     p.add_argument("--max-gap-s", type=float, default=None, help="time gap that degrades and re-initialises, s (default 0.5)")
     p.add_argument("--init-window-s", type=float, default=None, help="initial stationary gyro-drift window, s (default 0.5)")
+    p.add_argument("--publish-rate-hz", type=float, default=None, metavar="HZ", help="decimate: at most HZ rows per second per device (each batch keeps its last row); default 0, every row")
     p.add_argument("--auto-calibration", action="store_true", default=None, help="automatic magnetometer calibration for every device (default off; DeviceInfo auto_calibration per device)")
     p.add_argument("--simulate", type=int, default=0, metavar="N", help="also run N simulated phones in this process and print their attitude once a second")
     p.add_argument("--simulate-rate", type=float, default=100.0, metavar="HZ", help="rate of the simulated phones (default 100 Hz)")

@@ -54,6 +54,9 @@ class FilterSettings(BaseModel):
     aligned_yaw_sigma_deg: float = Field(2.0, gt=0)
     aligned_gyro_bias_sigma_deg_s: float = Field(0.05, gt=0)
     pitch_guard_deg: float = Field(80.0, gt=0, le=90)
+    # rows per second each device's AttitudeBatches carry at most (0: every input sample's row);
+    # the estimator still runs on every sample, and every batch carries at least its last row
+    publish_rate_hz: float = Field(0.0, ge=0, allow_inf_nan=False)
 
 
 class CalibrationSettings(BaseModel):
@@ -160,4 +163,5 @@ class ServiceSettings(BaseModel):
             ),
             frame=f.default_frame,
             filter=f.default_filter,
+            publish_rate_hz=f.publish_rate_hz,
         )

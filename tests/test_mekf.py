@@ -423,3 +423,33 @@ def test_a_device_resumed_from_its_handover_state_goes_on_bit_for_bit(estimator:
     assert "format" in str(broken.resume({**snap, "v": 99}))
     assert not broken.streamed and broken.status == "initializing" and _batches(broken, rec, 0, n) == ref
     assert Device("d", defaults).handover_state() is None  # nothing streamed: nothing to hand over
+
+
+@pytest.mark.parametrize(("batch", "rows_per_batch"), [(10, [2]), (50, [10]), (3, [1])])
+def test_decimated_attitude_batches_carry_the_due_rows_of_the_full_stream(batch: int, rows_per_batch: list[int]) -> None:
+    """``publish_rate_hz`` 20 on a 100 Hz stream: the AttitudeBatches carry the rows due every
+    50 ms (a batch of 3 samples, 30 ms, has at most one due row and otherwise its last), each
+    equal to that sample's row of the undecimated stream (the estimator runs on every sample),
+    and the device's state (status, bias) is the same."""
+    rec = simulate(S5, 6.0, "wave", seed=8)
+    full, thin = Device("d", DeviceDefaults(filter="mekf")), Device("d", DeviceDefaults(filter="mekf", publish_rate_hz=20.0))
+    rows = {}
+    thin_batches = []
+    for k, i in enumerate(range(0, len(rec.t_s) - batch + 1, batch)):
+        sl = slice(i, i + batch)
+        a = full.process_arrays(k, rec.frame, rec.t_s[sl], rec.acc_m_s2[sl], rec.gyr_rad_s[sl], rec.mag_uT[sl])
+        b = thin.process_arrays(k, rec.frame, rec.t_s[sl], rec.acc_m_s2[sl], rec.gyr_rad_s[sl], rec.mag_uT[sl])
+        rows.update({t: (q, c) for t, q, c in zip(a["t"], a["q"], a["cov"], strict=True)})
+        thin_batches.append(b)
+        assert (b["status"], b["gyro_bias"], b["flags"]) == (a["status"], a["gyro_bias"], a["flags"])
+    assert {len(b["t"]) for b in thin_batches} == set(rows_per_batch)
+    times = np.array([t for b in thin_batches for t in b["t"]])
+    assert all(rows[t] == (q, c) for b in thin_batches for t, q, c in zip(b["t"], b["q"], b["cov"], strict=True))
+    on_grid = np.abs(times / 0.05 - np.round(times / 0.05)) < 1e-6  # the rows due every 50 ms
+    if batch >= 5:  # a due row in every batch: exactly one every 50 ms, nothing else
+        assert np.allclose(np.diff(times), 0.05) and on_grid.all()
+    else:  # 30 ms batches: each has a due row or else its last row
+        assert abs(on_grid.sum() / 6.0 - 20.0) <= 1.0 and np.all(np.diff(times) > 0.0)
+        batch_ends = {float(rec.t_s[i + batch - 1]) for i in range(0, len(rec.t_s) - batch + 1, batch)}
+        assert all(g or t in batch_ends for t, g in zip(times, on_grid, strict=True))
+        assert not all(t in batch_ends for t in times)

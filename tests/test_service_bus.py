@@ -306,6 +306,31 @@ def test_history_rollback_and_refusal_survive_kill_9(tmp_path: Path) -> None:
         svc.stop()
 
 
+def test_publish_rate_decimates_the_attitude_batches_over_zenoh(tmp_path: Path) -> None:
+    """``serve --publish-rate-hz 20``: a 100 Hz phone in batches of 10 (one RawBatch every
+    100 ms) gets one AttitudeBatch per RawBatch carrying the two rows due in it, 50 ms apart,
+    through the hot path and the full path alike (the first batch); the state query still
+    reports the latest sample and counts every one."""
+    svc = ServiceProcess(tmp_path, extra=["--publish-rate-hz", "20"]).start()
+    session = zenoh.open(client_config(svc.endpoint))
+    try:
+        _ready(session)
+        att = Collector(session, "imu/thin/attitude")
+        rec = simulate(simulated_phone(0, 100.0), 3.0, "wave", seed=4)
+        n = _stream(session, "thin", rec)
+        wait_for(lambda: len(att.messages.get("imu/thin/attitude", [])) == n, 10, what="one AttitudeBatch per RawBatch")
+        msgs = att.messages["imu/thin/attitude"]
+        assert [m["seq"] for m in msgs] == list(range(n)) and all(len(m["t"]) == len(m["q"]) == len(m["cov"]) == 2 for m in msgs)
+        times = np.concatenate([m["t"] for m in msgs])
+        assert np.allclose(np.diff(times), 0.05) and np.allclose(times, rec.t_s[::5])
+        ((_, ok, state),) = get_replies(session, "imu/thin/state")
+        assert ok and state["t"] == float(rec.t_s[-1]) and state["samples"] == len(rec.t_s)
+        att.close()
+    finally:
+        session.close()
+        svc.stop()
+
+
 def test_a_learned_gyro_bias_survives_kill_9_and_starts_the_next_run(tmp_path: Path) -> None:
     """A device that learned its gyro bias keeps it across an abrupt restart of the aligner (saved
     every ``--gyro-bias-save-s``): its first AttitudeBatch afterwards carries the bias, widened to

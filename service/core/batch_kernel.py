@@ -41,7 +41,7 @@ _ACC_LIMIT, _GYR_LIMIT, _MAG_LIMIT = (SAMPLE_LIMITS[k][0] for k in ("acc", "gyr"
 SUM_FIRST_OK, SUM_LAST_OK, SUM_LAST_RESTART, SUM_ANY_ACCD, SUM_ANY_MAGU, SUM_BIAS_IN, SUM_BSIG_IN = 0, 1, 2, 3, 4, 5, 8
 N_SUMMARY = 11
 # thresholds (float64[N_THR]), radians and rad/s
-THR_RP, THR_YAW, THR_BIAS, THR_GUARD = range(4)
+THR_RP, THR_YAW, THR_BIAS, THR_GUARD, THR_PUBLISH = range(5)  # THR_PUBLISH: the published rows' period, s (0: every row)
 N_THR = 4
 YAW_UNKNOWN_VAR_RAD2 = math.pi**2 / 3.0  # variance of an angle uniform over ±π
 # ``run_device`` arguments for input that is already FRD and calibrated (the offline ``process``)
@@ -257,9 +257,10 @@ def finish_rows(rows: np.ndarray, thr: np.ndarray, use_yaw: bool, guard_on: bool
 
 
 # the alignment state a device carries from batch to batch (float64[N_ALIGN]): the time of the
-# first aligned row (NaN: not yet) and the degraded latch (0/1)
-ALIGN_AT, ALIGN_LATCHED = 0, 1
-N_ALIGN = 2
+# first aligned row (NaN: not yet), the degraded latch (0/1), and when the next row is due to be
+# published when the rows are decimated (NaN: the next one; ``wire_kernel.published_rows``)
+ALIGN_AT, ALIGN_LATCHED, ALIGN_NEXT_PUBLISH = 0, 1, 2
+N_ALIGN = 3
 STATUS_INITIALIZING, STATUS_ALIGNING, STATUS_ALIGNED, STATUS_DEGRADED = range(4)
 STATUS_NAMES = ("initializing", "aligning", "aligned", "degraded")
 

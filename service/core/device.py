@@ -51,7 +51,7 @@ from service.core.calibration import (
 from service.core.mekf import Mekf, MekfParams
 from service.core.paper_filter import PaperFilter, PaperFilterParams
 from service.core.rotations import FRD_FROM_FRAME
-from service.core.wire_kernel import FRAME_CODES, MAX_SAMPLES, close_batch, decode_raw, out_size
+from service.core.wire_kernel import ATT_COLS, FRAME_CODES, MAX_SAMPLES, close_batch, decode_raw, out_size
 from service.core.wire_kernel import FRAME_NAMES as WIRE_FRAMES
 from service.core.wire_kernel import OK as WIRE_OK
 
@@ -146,13 +146,16 @@ class DeviceDefaults:
     gates: CalibrationGates = field(default_factory=CalibrationGates)
     frame: str = "RFU"
     filter: str = "paper"
+    publish_rate_hz: float = 0.0  # rows per second an AttitudeBatch stream carries at most (0: every row)
 
     @functools.cached_property
     def thresholds_rad(self) -> FloatArray:
-        """The alignment thresholds as the kernels take them (rad, rad/s), one array shared by
-        every device (read once: the defaults do not change while the service runs)."""
+        """The alignment thresholds as the kernels take them (rad, rad/s; ``batch_kernel.THR_*``)
+        and the published rows' period (s, 0: every row), one array shared by every device
+        (read once: the defaults do not change while the service runs)."""
         thr = self.thresholds
-        return np.radians([thr.roll_pitch_sigma_deg, thr.yaw_sigma_deg, thr.gyro_bias_sigma_deg_s, thr.pitch_guard_deg])
+        period = 1.0 / self.publish_rate_hz if self.publish_rate_hz > 0 else 0.0
+        return np.array([*np.radians([thr.roll_pitch_sigma_deg, thr.yaw_sigma_deg, thr.gyro_bias_sigma_deg_s, thr.pitch_guard_deg]), period])
 
 
 @dataclass
@@ -453,7 +456,7 @@ class Device:
     def _restart_alignment(self) -> None:
         self._start_from_remembered()
         self.first_t: float | None = None
-        self._align = np.array([math.nan, 0.0])  # batch_kernel ALIGN_*: aligned_at, degraded latch
+        self._align = np.array([math.nan, 0.0, math.nan])  # batch_kernel ALIGN_*: aligned_at, degraded latch, next row to publish
         # the last batch's summary and last row (written by the kernels; what a state query reports
         # once a batch ran since the restart, i.e. ``first_t`` is set)
         self._summary = np.zeros(N_SUMMARY)
@@ -525,22 +528,10 @@ class Device:
         """``process`` for a batch already validated as arrays (``wire_kernel.decode_raw``,
         ``raw_arrays`` or the RawBatch model): device axes, raw magnetometer with NaN rows where
         there is none. Out-of-order input raises before anything changes."""
-        rows, _, _ = self._run_batch(seq, frame, t, acc, gyr, mag)
-        summary = self._summary
-        return {
-            "v": 1,
-            "device": self.name,
-            "seq": seq,
-            "t": t.tolist(),
-            "q": rows[:, ROW_Q : ROW_Q + 4].tolist(),
-            "rpy": rows[:, ROW_RPY : ROW_RPY + 3].tolist(),
-            "cov": rows[:, ROW_COV : ROW_COV + 9].tolist(),
-            "gyro_bias": summary[SUM_BIAS_IN : SUM_BIAS_IN + 3].tolist(),
-            "gyro_bias_sigma": summary[SUM_BSIG_IN : SUM_BSIG_IN + 3].tolist(),
-            "status": self.status,
-            "flags": self.flags,
-            "filter": self.filter_name,
-        }
+        _, out, size = self._run_batch(seq, frame, t, acc, gyr, mag)
+        # the float arrays as the wire carries them (the published rows only, when decimated)
+        arrays = msgpack.unpackb(bytes([0x80 | len(ATT_COLS)]) + out[:size].tobytes())
+        return {"v": 1, "device": self.name, "seq": seq, **arrays, "status": self.status, "flags": self.flags, "filter": self.filter_name}
 
     @property
     def flags(self) -> dict[str, bool]:

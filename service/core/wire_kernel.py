@@ -10,7 +10,8 @@ error. So the fast path never accepts what the model would reject, nor reports a
 
 ``encode_rows`` writes the float arrays of an AttitudeBatch (``t``, ``q``, ``rpy``, ``cov``,
 ``gyro_bias``, ``gyro_bias_sigma``) with their keys, byte for byte what ``msgpack.packb`` writes
-for the same lists.
+for the same lists; of the rows ``published_rows`` keeps (all of them unless the service
+decimates).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import msgpack
 import numpy as np
 from numba import njit
 
-from service.core.batch_kernel import ROW_COV, ROW_Q, ROW_RPY, SUM_BIAS_IN, SUM_BSIG_IN, batch_status, check_batch, finish_rows
+from service.core.batch_kernel import ALIGN_NEXT_PUBLISH, ROW_COV, ROW_Q, ROW_RPY, SUM_BIAS_IN, SUM_BSIG_IN, THR_PUBLISH, batch_status, check_batch, finish_rows
 from service.core.rotations import FRD_FROM_FRAME
 
 OK, FALLBACK, RESTART, OUT_OF_ORDER = 0, 1, 2, 3  # RESTART, OUT_OF_ORDER: ``open_batch`` only
@@ -280,25 +281,58 @@ def _put_array_header(out: np.ndarray, pos: int, n: int) -> int:
 
 
 @njit(cache=True)
-def encode_rows(t: np.ndarray, rows: np.ndarray, summary: np.ndarray, cols: np.ndarray, keys: np.ndarray, out: np.ndarray) -> int:
+def published_rows(t: np.ndarray, period: float, align: np.ndarray, keep: np.ndarray) -> int:
+    """The rows an AttitudeBatch carries (protocol: "the service may be configured to decimate;
+    then rows are a subset"), their indices into ``keep``; returns how many.
+
+    ``period`` 0: every row. Otherwise a row is published once its time reaches the device's
+    next due time (``align[ALIGN_NEXT_PUBLISH]``, carried from batch to batch), which then moves
+    on by ``period`` (to the row's time + ``period`` after a gap), so a stream is published at
+    1/``period`` rows per second whatever its batch size. A batch without a due row still
+    carries its last row: one AttitudeBatch per RawBatch, never an empty one (so batches of
+    one sample are never decimated). A hundredth of a sample period of timing jitter is
+    tolerated."""
+    n = t.shape[0]
+    if period <= 0.0:
+        for i in range(n):
+            keep[i] = i
+        return n
+    m = 0
+    due = align[ALIGN_NEXT_PUBLISH]
+    slack = 0.01 * (t[n - 1] - t[0]) / (n - 1) if n > 1 else 0.0
+    for i in range(n):
+        if math.isnan(due) or t[i] + slack >= due:
+            keep[m] = i
+            m += 1
+            due = due + period if not math.isnan(due) and t[i] - due < period else t[i] + period
+    align[ALIGN_NEXT_PUBLISH] = due
+    if m == 0:
+        keep[0] = n - 1
+        m = 1
+    return m
+
+
+@njit(cache=True)
+def encode_rows(t: np.ndarray, rows: np.ndarray, summary: np.ndarray, cols: np.ndarray, keys: np.ndarray, keep: np.ndarray, m: int, out: np.ndarray) -> int:
     """Key/value pairs of an AttitudeBatch's float arrays into ``out``; returns the byte count.
 
     ``cols`` rows are (source, first column, width, key offset, key length in ``keys``, the
     keys' MessagePack bytes). Source 0 is ``t`` itself (float64[N]); source 1 the N × width
     array ``rows[:, col:col + width]`` as an array of arrays (width ≤ 15: fixarray); source 2
-    the one array ``summary[col:col + width]``. Floats are float64, as ``msgpack.packb``
-    writes Python floats. Everything inline: no call per number."""
+    the one array ``summary[col:col + width]``. Of ``t`` and the rows, the ``m`` rows whose
+    indices are in ``keep``. Floats are float64, as ``msgpack.packb`` writes Python floats.
+    Everything inline: no call per number."""
     w = np.empty(1)
     wu = w.view(np.uint64)
-    n = t.shape[0]
     pos = 0
     for c in range(cols.shape[0]):
         source, col, width, k0, kn = cols[c, 0], cols[c, 1], cols[c, 2], cols[c, 3], cols[c, 4]
         for i in range(kn):
             out[pos + i] = keys[k0 + i]
         pos += kn
-        pos = _put_array_header(out, pos, width if source == 2 else n)
-        for k in range(1 if source == 2 else n):
+        pos = _put_array_header(out, pos, width if source == 2 else m)
+        for kk in range(1 if source == 2 else m):
+            k = keep[kk]
             if source == 1:
                 out[pos] = 0x90 | width
                 pos += 1
@@ -353,7 +387,9 @@ def close_batch(
     finish_rows(rows, thr, use_yaw, guard_on, frame_m, summary)
     last[:] = rows[rows.shape[0] - 1]
     status = batch_status(rows, summary, t, align)
-    size = encode_rows(t, rows, summary, ATT_COLS, ATT_KEYS, out)
+    keep = np.empty(t.shape[0], dtype=np.int64)
+    m = published_rows(t, thr[THR_PUBLISH], align, keep)
+    size = encode_rows(t, rows, summary, ATT_COLS, ATT_KEYS, keep, m, out)
     return status, size
 
 
