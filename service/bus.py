@@ -244,6 +244,7 @@ class AlignerService:
         # handovers (``--shard auto``): a device that moves from one member to another carries
         # its whole streaming state through the store (``_take_held``); meanwhile its batches wait
         self._held: dict[str, _Held] = {}
+        self._held_batches = 0  # in all of them; at most queue_batches (then devices start afresh)
         self._held_due = 0.0
         self._join_hold_until = 0.0  # set when joining a pool that has members: they will hand devices over
         p = settings.imu_prefix
@@ -383,6 +384,10 @@ class AlignerService:
             time.sleep(0.5)
         if members:  # they hand this member its devices (``_pool_changed``) as they see it come
             self._join_hold_until = time.monotonic() + _JOIN_HOLD_S
+        try:
+            self.store.purge_handovers()  # devices handed over once that nobody took (their stream ended)
+        except sqlite3.Error as err:
+            log.warning("the store's stale handovers could not be deleted: %s", err)
         self._pool_token = sess.liveliness().declare_token(f"{s.aligner_prefix}/{s.instance}/pool")
         self._decl.append(self._pool_token)
         self._pool = tuple(sorted(members | {s.instance}))
@@ -420,7 +425,7 @@ class AlignerService:
         if released and alive:  # to the member that came: their states, for it to go on from
             self._save_handovers({name: self.devices[name] for name in released})
         for name in [n for n in self._held if not self._owns(n)]:
-            del self._held[name]  # in transit to this member, now another's: its batches are the other's to answer
+            self._held_batches -= len(self._held.pop(name).batches)  # in transit to this member, now another's: its batches are the other's to answer
         rows = [row for name in released if (row := self._drop_device(name)) is not None]
         for name in [n for n in self._snap_calib if not self._owns(n)]:
             del self._snap_calib[name]
@@ -458,12 +463,15 @@ class AlignerService:
                 return False
             if row is None and time.monotonic() >= self._join_hold_until:
                 return False  # nobody hands it over: a new device, or its owner failed
+            if self._held_batches >= self.settings.queue_batches:
+                return False  # held batches are queued batches too: the queue's bound holds
             now = time.monotonic()
             # a state announced is waited for up to _HANDOVER_WAIT_S; otherwise until the join window ends
             held = self._held[name] = _Held(now, row, now + _HANDOVER_WAIT_S if row is not None else self._join_hold_until)
             self._held_due = 0.0
         held.batches.append((key, payload))
-        if len(held.batches) >= _HELD_MAX_BATCHES:
+        self._held_batches += 1
+        if len(held.batches) >= _HELD_MAX_BATCHES or self._held_batches >= self.settings.queue_batches:
             held.until = 0.0  # started afresh at the next look
             self._held_due = 0.0
         return True
@@ -488,6 +496,7 @@ class AlignerService:
                 if held.state is None and now < held.until:
                     continue
             del self._held[name]
+            self._held_batches -= len(held.batches)
             dev = self._device(name)
             last_seq = None
             if held.state is not None:

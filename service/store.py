@@ -189,6 +189,12 @@ class CalibrationStore:
             cur.executemany("INSERT OR REPLACE INTO handovers VALUES (?, ?, ?, ?)", [(d, instance, b, now) for d, b in states.items() if b is not None])
             cur.executemany("DELETE FROM handovers WHERE device = ? AND from_instance = ? AND state IS NULL", [(d, instance) for d, b in states.items() if b is None])
 
+    def purge_handovers(self) -> int:
+        """Delete the handover rows gone stale (devices handed over that no member took, their
+        stream ended); returns how many."""
+        with self._transaction() as cur:
+            return cur.execute("DELETE FROM handovers WHERE updated_unix_s < ?", (time.time() - HANDOVER_MAX_AGE_S,)).rowcount
+
     def take_handover(self, device: str) -> tuple[str, bytes | None] | None:
         """(from instance, state) of a device in transit, None when there is none (or only a
         stale row, which goes). A row with its state is deleted as it is read: taken once; a

@@ -123,5 +123,9 @@ def test_a_handover_is_announced_filled_taken_once_and_goes_stale(tmp_path: Path
     assert taker.take_handover("c") is None
     with sqlite3.connect(path) as db:
         assert db.execute("SELECT COUNT(*) FROM handovers").fetchone()[0] == 0
+    giver.mark_handovers("m1", ["d", "e"])
+    with sqlite3.connect(path) as db:
+        db.execute("UPDATE handovers SET updated_unix_s = updated_unix_s - ? WHERE device = 'd'", (HANDOVER_MAX_AGE_S + 1.0,))
+    assert taker.purge_handovers() == 1 and taker.take_handover("e") == ("m1", None)
     giver.close()
     taker.close()
