@@ -13,9 +13,9 @@ from tests.conftest import ROOT
 
 
 def test_zenoh_configs_load_with_their_modes() -> None:
-    """Both json5 files parse in zenoh itself, with scouting off, the documented mode and the
+    """The json5 files parse in zenoh itself, with scouting off, the documented mode and the
     embedded default's transport settings."""
-    for name, mode in (("zenoh-embedded.json5", "router"), ("zenoh-client.json5", "client")):
+    for name, mode in (("zenoh-embedded.json5", "router"), ("zenoh-client.json5", "client"), ("zenoh-secure.json5", "router")):
         cfg = zenoh.Config.from_file(str(ROOT / "deploy" / name))
         assert json.loads(cfg.get_json("mode")) == mode
         assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
@@ -138,3 +138,102 @@ def test_aligner_behind_a_router_carries_on_after_the_router_restarts(tmp_path: 
             sensor.close()
         svc.stop()
         hub.close()
+
+
+def _tls_files(folder: Path) -> Path:
+    """A CA and a server certificate for localhost / 127.0.0.1 issued by it (openssl), in
+    ``folder``; returns the CA certificate's path."""
+    import subprocess
+
+    def openssl(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=folder, check=True, capture_output=True, timeout=60)
+
+    curve = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
+    openssl("req", "-x509", *curve, "-keyout", "ca.key", "-out", "ca.pem", "-days", "2", "-subj", "/CN=imu-aligner test CA")
+    openssl("req", *curve, "-keyout", "server.key", "-out", "server.csr", "-subj", "/CN=localhost")
+    (folder / "san.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n", encoding="utf-8")
+    openssl("x509", "-req", "-in", "server.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out", "server.pem", "-days", "2", "-extfile", "san.cnf")
+    return folder / "ca.pem"
+
+
+def test_the_secure_config_gives_each_identity_its_share_and_nothing_more(tmp_path: Path) -> None:
+    """deploy/zenoh-secure.json5 as written (its /etc/imu-aligner paths moved to a temporary
+    folder, its port to a free one), an aligner serving it, and clients over TLS:
+    - a sensor streams (the CLI's ``simulate``) and the aligner answers it;
+    - the sensor cannot publish an AttitudeBatch for a device, nor query a calibration;
+    - a viewer reads attitude, state and status (the CLI's ``query``) but its calibration
+      command gets no answer and changes nothing;
+    - an operator's calibration command is carried out;
+    - a wrong password, an unknown user and a plain-TCP client do not connect (exit 2, one line)."""
+    import shutil
+    import subprocess
+    import sys
+    import time
+
+    import msgpack
+    import pytest
+
+    from tests.conftest import ServiceProcess, free_port, get_replies, wait_for
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed: no certificates for the TLS test")
+    etc = tmp_path / "etc"
+    (etc / "tls").mkdir(parents=True)
+    ca = _tls_files(etc / "tls")
+    (etc / "users.txt").write_text("aligner:change-me\nsensor:s3nsor\nviewer:v1ewer\noperator:0perator\n", encoding="utf-8")
+    port = free_port()
+    text = (ROOT / "deploy" / "zenoh-secure.json5").read_text(encoding="utf-8")
+    assert text.count("/etc/imu-aligner/") == 3 and text.count('"tls/0.0.0.0:7447"') == 1
+    secure = tmp_path / "secure.json5"
+    secure.write_text(text.replace("/etc/imu-aligner/", f"{etc}/").replace('"tls/0.0.0.0:7447"', f'"tls/127.0.0.1:{port}"'), encoding="utf-8")
+
+    def client_file(user: str, password: str, endpoint: str = f"tls/127.0.0.1:{port}") -> Path:
+        path = tmp_path / f"{user}-{password}.json5"
+        cfg = {"mode": "client", "connect": {"endpoints": [endpoint]}, "scouting": {"multicast": {"enabled": False}}}
+        cfg["transport"] = {"link": {"tls": {"root_ca_certificate": str(ca)}}, "auth": {"usrpwd": {"user": user, "password": password}}}
+        path.write_text(json.dumps(cfg), encoding="utf-8")
+        return path
+
+    def cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "service.cli", *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, check=False)
+
+    sensor_cfg, viewer_cfg, operator_cfg = client_file("sensor", "s3nsor"), client_file("viewer", "v1ewer"), client_file("operator", "0perator")
+    svc = ServiceProcess(tmp_path, extra=["--zenoh-config", str(secure)])
+    svc.extra_listen = False
+    svc.start()
+    sessions: list[zenoh.Session] = []
+    try:
+        viewer = zenoh.open(zenoh.Config.from_file(str(viewer_cfg)))
+        sensor = zenoh.open(zenoh.Config.from_file(str(sensor_cfg)))
+        sessions += [viewer, sensor]
+        status = wait_for(lambda: get_replies(viewer, "aligner/test/status", timeout_s=1.0), 20, what="the viewer's status query")
+        assert status[0][1] and status[0][2]["instance"] == "test"
+        seen: list[dict[str, object]] = []
+        sub = viewer.declare_subscriber("imu/*/attitude", lambda s: seen.append(msgpack.unpackb(s.payload.to_bytes())))
+        time.sleep(0.5)  # the subscription reaches the aligner
+        sim = cli("simulate", "--zenoh-config", str(sensor_cfg), "--devices", "1", "--rate", "100", "--duration", "1", "--script", "static")
+        assert sim.returncode == 0, sim.stderr
+        wait_for(lambda: len(seen) >= 10, 10, what="the sensor's attitude at the viewer")
+        assert {m["device"] for m in seen} == {"sim0"}
+        # the sensor's forged AttitudeBatch and calibration query go nowhere
+        forged = {**seen[-1], "seq": 10_000}
+        sensor.put("imu/sim0/attitude", msgpack.packb(forged))
+        assert get_replies(sensor, "imu/sim0/calibration", timeout_s=1.0) == []
+        state = cli("query", "state", "sim0", "--zenoh-config", str(viewer_cfg))
+        assert state.returncode == 0 and json.loads(state.stdout)["samples"] == 100, state.stderr
+        assert cli("query", "calibration", "sim0", "--zenoh-config", str(viewer_cfg), "--timeout", "2").stdout == ""
+        refused = cli("calibrate", "sim0", "start", "--zenoh-config", str(viewer_cfg), "--timeout", "2")
+        assert refused.returncode != 0 and refused.stdout == ""
+        done = cli("calibrate", "sim0", "start", "--zenoh-config", str(operator_cfg))
+        assert done.returncode == 0 and json.loads(done.stdout)["status"] == "collecting", done.stderr
+        time.sleep(0.5)
+        assert all(m["seq"] != 10_000 for m in seen)
+        sub.undeclare()
+        for bad in (client_file("viewer", "wrong"), client_file("intruder", "x"), client_file("viewer", "v1ewer", f"tcp/127.0.0.1:{port}")):
+            res = cli("query", "status", "--zenoh-config", str(bad), "--timeout", "2")
+            assert res.returncode == 2 and "cannot open the zenoh session" in res.stderr and "Traceback" not in res.stderr, res.stderr
+        assert "Traceback" not in svc.output()
+    finally:
+        for session in sessions:
+            session.close()
+        svc.stop()
