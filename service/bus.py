@@ -483,12 +483,14 @@ class AlignerService:
         now = time.monotonic()
         self._held_due = now + _HELD_POLL_S
         outgoing: list[tuple[Any, bytes]] = []
+        waiting = [name for name, held in self._held.items() if held.state is None]
+        try:
+            rows = self.store.take_handovers(waiting) if waiting else {}
+        except sqlite3.Error:
+            rows = {}
         for name, held in list(self._held.items()):
             if held.state is None:
-                try:
-                    row = self.store.take_handover(name)
-                except sqlite3.Error:
-                    row = None
+                row = rows.get(name)
                 if row is not None:
                     held.source, held.state = row
                     if row[1] is None:

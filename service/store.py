@@ -199,15 +199,25 @@ class CalibrationStore:
         """(from instance, state) of a device in transit, None when there is none (or only a
         stale row, which goes). A row with its state is deleted as it is read: taken once; a
         row without one (``mark_handovers``: the state is coming) stays."""
+        return self.take_handovers([device]).get(device)
+
+    def take_handovers(self, devices: list[str]) -> dict[str, tuple[str, bytes | None]]:
+        """``take_handover`` for many devices at once: one read (per 500 names) and at most one
+        delete, so a member holding hundreds of devices looks for their states cheaply."""
+        rows = []
         with self._lock:  # a plain read first: most devices a member meets are in nobody's transit
-            row = self._db.execute("SELECT from_instance, state, updated_unix_s FROM handovers WHERE device = ?", (device,)).fetchone()
-        if row is None:
-            return None
-        stale = time.time() - float(row[2]) > HANDOVER_MAX_AGE_S
-        if row[1] is not None or stale:
-            with self._transaction() as cur:  # taken once (the row read above, not a newer one)
-                cur.execute("DELETE FROM handovers WHERE device = ? AND updated_unix_s = ?", (device, row[2]))
-        return None if stale else (str(row[0]), None if row[1] is None else bytes(row[1]))
+            for i in range(0, len(devices), 500):
+                part = devices[i : i + 500]
+                marks = ",".join("?" * len(part))
+                rows += self._db.execute(f"SELECT device, from_instance, state, updated_unix_s FROM handovers WHERE device IN ({marks})", part).fetchall()  # noqa: S608 - placeholders only
+        if not rows:
+            return {}
+        oldest = time.time() - HANDOVER_MAX_AGE_S
+        taken = [(r[0], r[3]) for r in rows if r[2] is not None or float(r[3]) < oldest]
+        if taken:
+            with self._transaction() as cur:  # taken once (the rows read above, not newer ones)
+                cur.executemany("DELETE FROM handovers WHERE device = ? AND updated_unix_s = ?", taken)
+        return {str(r[0]): (str(r[1]), None if r[2] is None else bytes(r[2])) for r in rows if float(r[3]) >= oldest}
 
     def load_biases(self) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
         """device → (bias FRD rad/s, 1-σ rad/s, saved at unix s)."""

@@ -127,5 +127,10 @@ def test_a_handover_is_announced_filled_taken_once_and_goes_stale(tmp_path: Path
     with sqlite3.connect(path) as db:
         db.execute("UPDATE handovers SET updated_unix_s = updated_unix_s - ? WHERE device = 'd'", (HANDOVER_MAX_AGE_S + 1.0,))
     assert taker.purge_handovers() == 1 and taker.take_handover("e") == ("m1", None)
+    # many at once (read in parts of 500 names): the ready one taken, the announced one seen
+    giver.save_handovers("m1", {"f": b"\x80"})
+    names = [f"n{i}" for i in range(1200)] + ["e", "f"]
+    assert taker.take_handovers(names) == {"e": ("m1", None), "f": ("m1", b"\x80")}
+    assert taker.take_handovers(names) == {"e": ("m1", None)}
     giver.close()
     taker.close()
