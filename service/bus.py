@@ -72,6 +72,7 @@ _JOIN_HOLD_S = 1.5  # a member that joins a pool holds the devices it gains this
 _HELD_MAX_BATCHES = 1000  # a held device's batches beyond this: it starts afresh instead (memory stays bounded)
 _INFO_CHANNEL = 4096  # DeviceInfo samples waiting for the worker
 _HELD_POLL_S = 0.01  # how often the worker looks for the states of held devices
+_HELD_PER_PASS = 8  # held devices resumed per pass of the worker's loop: the queue's batches go between
 _POOL_NAME_WAIT_S = 12.0  # how long a new pool member waits for an old one of its name to go
 
 
@@ -488,17 +489,21 @@ class AlignerService:
             rows = self.store.take_handovers(waiting) if waiting else {}
         except sqlite3.Error:
             rows = {}
+        for name, row in rows.items():  # every state read is kept: it was taken from the store
+            held = self._held[name]
+            held.source, held.state = row
+            if row[1] is None:  # announced, not written yet
+                held.until = max(held.until, held.since + _HANDOVER_WAIT_S)
+        resumed = 0
         for name, held in list(self._held.items()):
-            if held.state is None:
-                row = rows.get(name)
-                if row is not None:
-                    held.source, held.state = row
-                    if row[1] is None:
-                        held.until = max(held.until, held.since + _HANDOVER_WAIT_S)
-                if held.state is None and now < held.until:
-                    continue
+            if held.state is None and now < held.until:
+                continue
+            if resumed >= _HELD_PER_PASS:
+                self._held_due = now  # the others at the next pass, after a run of the queue's batches
+                break
             del self._held[name]
             self._held_batches -= len(held.batches)
+            resumed += 1
             dev = self._device(name)
             last_seq = None
             if held.state is not None:

@@ -739,10 +739,11 @@ def test_a_device_moved_between_pool_members_goes_on_where_it_was(tmp_path: Path
         _ready(session)
         wait_for(lambda: pool_of("test") == both and pool_of("test-b") == both, 10, what="a pool of two")
         names = [f"dev{i}" for i in range(40)]
-        mover = next(n for n in names if pool_owner(n, tuple(both)) == "test-b")
+        movers = [n for n in names if pool_owner(n, tuple(both)) == "test-b"][:12]  # more than one pass resumes (bus._HELD_PER_PASS)
+        mover = movers[0]
         twin = next(n for n in names if pool_owner(n, tuple(both)) == "test")
         phone = simulated_phone(3, 100.0)
-        for name in (mover, twin):
+        for name in (*movers, twin):
             session.put(f"imu/{name}/info", encode({**device_info(phone), "filter": "mekf"}), encoding=ENC)
             ok, body = _command(session, name, {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": phone.hard_iron_uT.tolist(), "field_uT": 50.0})
             assert ok and body["revision"] == 1
@@ -761,7 +762,7 @@ def test_a_device_moved_between_pool_members_goes_on_where_it_was(tmp_path: Path
         roller = threading.Timer(4.0, restart_b)  # stop at 4 s (the mover is aligned by then), back a few s later
         roller.start()
         for i, msg in enumerate(batches):  # 20 batches of 5 samples per second, in real time
-            for name in (mover, twin):
+            for name in (*movers, twin):
                 session.put(f"imu/{name}/raw", msg, encoding=ENC, congestion_control=BLOCK)
             time.sleep(max(0.0, mover_at["start"] + (i + 1) * 0.05 - time.monotonic()))
         roller.join()
@@ -769,7 +770,7 @@ def test_a_device_moved_between_pool_members_goes_on_where_it_was(tmp_path: Path
         wait_for(lambda: pool_of("test-b") == both, 10, what="the member back in the pool")
         key_m, key_t = f"imu/{mover}/attitude", f"imu/{twin}/attitude"
         try:
-            wait_for(lambda: att.rows(key_m) >= 5 * len(batches) and att.rows(key_t) >= 5 * len(batches), 15, what="every batch answered")
+            wait_for(lambda: all(att.rows(f"imu/{n}/attitude") >= 5 * len(batches) for n in (*movers, twin)), 15, what="every batch answered")
         except AssertionError:
             pass  # which are missing is said below
         time.sleep(0.5)  # a second answer would have come by now
@@ -782,6 +783,10 @@ def test_a_device_moved_between_pool_members_goes_on_where_it_was(tmp_path: Path
         assert first_aligned < 60  # within 3 s, before the first move (at 4 s, seq 80)
         assert all(m["status"] == "aligned" for m in got_m if first_aligned <= m["seq"] < 140)  # through the stop
         assert all(m["status"] != "initializing" for m in got_m if m["seq"] >= first_aligned)  # never restarted
+        for other in movers[1:]:  # every device moved goes on: each batch answered once, never restarted
+            got_o = att.messages[f"imu/{other}/attitude"]
+            assert sorted(m["seq"] for m in got_o) == list(range(len(batches))), other
+            assert [m["status"] for m in sorted(got_o, key=lambda m: m["seq"])] == [m["status"] for m in sorted(got_m, key=lambda m: m["seq"])], other
         for m in got_m:
             twin_m = by_seq[m["seq"]]
             assert (m["q"], m["cov"], m["gyro_bias"], m["status"], m["flags"]) == (twin_m["q"], twin_m["cov"], twin_m["gyro_bias"], twin_m["status"], twin_m["flags"]), m["seq"]
