@@ -724,7 +724,8 @@ def test_a_device_moved_between_pool_members_goes_on_where_it_was(tmp_path: Path
     device moves there and back. It is never re-aligned: it stays ``aligned`` through the stop
     and never says ``initializing`` again, every batch is answered exactly once, and each one's
     attitude, covariance and bias equal those of ``twin`` (the same batches and calibration on
-    the member that stays), bit for bit. Before handovers the moved filter started afresh
+    the member that stays), bit for bit, and the calibration being collected for it has every
+    magnetometer sample of the stream. Before handovers the moved filter started afresh
     (``initializing`` again, ``benchmarks/failover.py``: aligned again after 0.7 s)."""
     from service.bus import pool_owner
 
@@ -747,6 +748,8 @@ def test_a_device_moved_between_pool_members_goes_on_where_it_was(tmp_path: Path
             session.put(f"imu/{name}/info", encode({**device_info(phone), "filter": "mekf"}), encoding=ENC)
             ok, body = _command(session, name, {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": phone.hard_iron_uT.tolist(), "field_uT": 50.0})
             assert ok and body["revision"] == 1
+        ok, body = _command(session, mover, {"v": 1, "action": "start"})  # a calibration collected through both moves
+        assert ok and body["status"] == "collecting"
         rec = simulate(phone, 14.0, "yaw_step", seed=11)  # still, aligned after ≈1.3 s; a turn from 7.5 s
         batches = [encode(m) for m in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 5, 0)]
         att = Collector(session, "imu/*/attitude")
@@ -790,6 +793,11 @@ def test_a_device_moved_between_pool_members_goes_on_where_it_was(tmp_path: Path
         for m in got_m:
             twin_m = by_seq[m["seq"]]
             assert (m["q"], m["cov"], m["gyro_bias"], m["status"], m["flags"]) == (twin_m["q"], twin_m["cov"], twin_m["gyro_bias"], twin_m["status"], twin_m["flags"]), m["seq"]
+        mag_samples = int(np.isfinite(rec.mag_uT[: 5 * len(batches), 0]).sum())
+        collected = wait_for(
+            lambda: (r := get_replies(session, f"imu/{mover}/calibration")[0][2]).get("collecting", {}).get("samples") == mag_samples and r, 5, what="every magnetometer sample collected"
+        )
+        assert collected["status"] == "collecting"
         assert f"device {mover}: goes on from test-b's state" in a.output()  # the stop
         assert f"device {mover}: goes on from test's state" in pair.b.output()  # the return
         assert "Traceback" not in a.output() + pair.b.output()
