@@ -384,8 +384,8 @@ def _batches(dev: Device, rec: object, lo: int, hi: int, every: int = 10) -> lis
 @pytest.mark.parametrize("estimator", ["mekf", "paper"])
 def test_a_device_resumed_from_its_handover_state_goes_on_bit_for_bit(estimator: str) -> None:
     """``Device.handover_state`` through MessagePack, ``resume`` in another ``Device``: every
-    later AttitudeBatch equals that of the device that never moved (also a calibration being
-    collected comes along). A snapshot made with another calibration revision, estimator or
+    later AttitudeBatch equals that of the device that never moved (a calibration being
+    collected and the automatic calibration's buffer come along). A snapshot made with another calibration revision, estimator or
     layout is refused with its reason and leaves the device as it was."""
     import msgpack
 
@@ -396,7 +396,7 @@ def test_a_device_resumed_from_its_handover_state_goes_on_bit_for_bit(estimator:
 
     def device() -> Device:
         dev = Device("d", defaults)
-        dev.apply_info(DeviceInfo(v=1, frame=rec.frame, gyr_noise_rad_s=0.004))
+        dev.apply_info(DeviceInfo(v=1, frame=rec.frame, gyr_noise_rad_s=0.004, auto_calibration=True))
         dev.set_calibration(cal, 1)
         return dev
 
@@ -413,6 +413,12 @@ def test_a_device_resumed_from_its_handover_state_goes_on_bit_for_bit(estimator:
     assert taker.filter_name == estimator and taker.collect_n == 3
     assert _batches(taker, rec, half, n) == ref[half // 10 :]
     assert taker.samples == n and taker.batches == len(ref)
+
+    def auto_state(dev: Device) -> list[object]:
+        buffer = sorted((r, [(t, row.tolist()) for t, row in entries]) for r, entries in dev.auto_buffer.items())
+        return [buffer, dev.auto_new, None if dev.auto_centre is None else dev.auto_centre.tolist(), dev.auto_live_residual, dev.auto_misfit_since]
+
+    assert stay.auto_buffer and auto_state(taker) == auto_state(stay)  # the automatic calibration went on too
 
     other = device()
     other.set_calibration(StoredCalibration(cal.calibration, 2, 0.0), 2)

@@ -640,8 +640,8 @@ class Device:
     # ----- handing a device over to another pool member ---------------------------------
     def handover_state(self) -> dict[str, Any] | None:
         """What another aligner needs to go on exactly where this one stopped (``resume``):
-        the estimator's state, the alignment state, the stream's position and counters, and a
-        calibration being collected. Plain numbers and lists (MessagePack), no code. None for a
+        the estimator's state, the alignment state, the stream's position and counters, a
+        calibration being collected and the automatic calibration's buffer. Plain numbers and lists (MessagePack), no code. None for a
         device that has not streamed since its last restart (a fresh start loses nothing)."""
         if not self.streamed or self.first_t is None:
             return None
@@ -663,6 +663,13 @@ class Device:
             "last_seq": self.last_seq,
             "counts": [self.samples, self.batches, self.rejected, self.gaps],
             "collect": None if self.collect is None else np.concatenate(self.collect).tolist() if self.collect else [],
+            "auto": {  # the automatic calibration's buffer and its live-fit watch
+                "buffer": [[region, [[t, *row.tolist()] for t, row in entries]] for region, entries in self.auto_buffer.items()],
+                "new": self.auto_new,
+                "centre": None if self.auto_centre is None else self.auto_centre.tolist(),
+                "times": [self.auto_last_t, self.auto_live_residual, self.auto_misfit_since],
+                "flushed": self.auto_flushed,
+            },
         }
 
     def resume(self, snap: dict[str, Any]) -> str | None:
@@ -694,6 +701,12 @@ class Device:
             collect = None if snap["collect"] is None else _shaped(snap["collect"], None)
             if len(counts) != 4 or (collect is not None and collect.size and (collect.ndim != 2 or collect.shape[1] != 6)):
                 return "its counters or collected samples are malformed"
+            auto = snap["auto"]
+            auto_buffer = {int(region): [(float(e[0]), _shaped(e[1:], (3,))) for e in entries] for region, entries in auto["buffer"]}
+            auto_centre = None if auto["centre"] is None else _shaped(auto["centre"], (3,))
+            auto_times = [None if v is None else float(v) for v in auto["times"]]
+            if len(auto_times) != 3:
+                return "its automatic calibration state is malformed"
         except (KeyError, TypeError, ValueError, ProtocolError) as err:
             return f"malformed ({err})"
         for name, value in arrays.items():
@@ -710,6 +723,9 @@ class Device:
         if collect is not None:
             self.collect = [collect.reshape(-1, 6)] if collect.size else []
             self.collect_n = len(self.collect[0]) if self.collect else 0
+        self.auto_buffer, self.auto_new, self.auto_centre = auto_buffer, int(auto["new"]), auto_centre
+        self.auto_last_t, self.auto_live_residual, self.auto_misfit_since = auto_times
+        self.auto_flushed = bool(auto["flushed"])
         return None
 
     # ----- calibration collection ----------------------------------------------------
