@@ -246,6 +246,9 @@ class AlignerService:
         # its whole streaming state through the store (``_take_held``); meanwhile its batches wait
         self._held: dict[str, _Held] = {}
         self._held_batches = 0  # in all of them; at most queue_batches (then devices start afresh)
+        # devices whose state this member wrote for another, resumed from another's, and started
+        # afresh although handed over (the state refused, or announced and not written in time)
+        self._handovers = {"given": 0, "resumed": 0, "afresh": 0}
         self._held_due = 0.0
         self._join_hold_until = 0.0  # set when joining a pool that has members: they will hand devices over
         p = settings.imu_prefix
@@ -449,6 +452,7 @@ class AlignerService:
         except sqlite3.Error as err:
             log.warning("handing over %d devices: the store could not be written (%s); they start afresh on the others", len(states), err)
             return
+        self._handovers["given"] += sum(b is not None for b in states.values())
         log.info("auto pool: handed %d devices over (%d with a state to go on from)", len(states), sum(b is not None for b in states.values()))
 
     def _hold(self, name: str, key: str, payload: bytes) -> bool:
@@ -513,12 +517,15 @@ class AlignerService:
                 except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as err:
                     why = f"not MessagePack ({err})"
                 if why is None:
+                    self._handovers["resumed"] += 1
                     last_seq = dev.last_seq
                     log.info("device %s: goes on from %s's state at seq %s (%d batches held)", name, held.source, last_seq, len(held.batches))
                 else:
                     log.warning("device %s: the state handed over by %s cannot be resumed (%s); it starts afresh", name, held.source, why)
             else:
                 log.info("device %s: no state handed over; it starts afresh (%d batches held)", name, len(held.batches))
+            if last_seq is None and held.source:  # announced or written, but not resumed
+                self._handovers["afresh"] += 1
             for key, payload in held.batches:
                 if last_seq is not None and (seq := _readable_seq(payload)) is not None and 0 < seq <= last_seq:
                     continue  # answered by the previous owner
@@ -794,6 +801,7 @@ class AlignerService:
         if pool is not None:
             status["shard"] = [pool.index(self.settings.instance), len(pool)]
             status["pool"] = list(pool)
+            status["handovers"] = dict(self._handovers)
         elif self._shards > 1:
             status["shard"] = [self._shard, self._shards]
         params = query.parameters

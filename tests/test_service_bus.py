@@ -798,6 +798,10 @@ def test_a_device_moved_between_pool_members_goes_on_where_it_was(tmp_path: Path
             lambda: (r := get_replies(session, f"imu/{mover}/calibration")[0][2]).get("collecting", {}).get("samples") == mag_samples and r, 5, what="every magnetometer sample collected"
         )
         assert collected["status"] == "collecting"
+        ((_, _, status_a),) = get_replies(session, "aligner/test/status")
+        ((_, _, status_b),) = get_replies(session, "aligner/test-b/status")
+        assert status_a["handovers"] == {"given": 12, "resumed": 12, "afresh": 0}  # took them at the stop, gave them back
+        assert status_b["handovers"] == {"given": 0, "resumed": 12, "afresh": 0}  # the member that came back
         assert f"device {mover}: goes on from test-b's state" in a.output()  # the stop
         assert f"device {mover}: goes on from test's state" in pair.b.output()  # the return
         assert "Traceback" not in a.output() + pair.b.output()
