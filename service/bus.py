@@ -461,6 +461,8 @@ class AlignerService:
         others are releasing its devices); then ``_take_held`` goes on from the state."""
         held = self._held.get(name)
         if held is None:
+            if not valid_device(name):
+                return False  # rejected on the full path, as anywhere
             try:
                 row = self.store.take_handover(name)
             except sqlite3.Error as err:

@@ -808,6 +808,44 @@ def test_a_device_moved_between_pool_members_goes_on_where_it_was(tmp_path: Path
         att.close()
 
 
+def test_a_device_name_outside_the_protocol_is_refused_also_while_a_member_joins(tmp_path: Path) -> None:
+    """Batches on ``imu/{name}/raw`` with a name outside ``[A-Za-z0-9_.-]{1,64}`` (65 characters,
+    a character outside the set) are rejected (logged: there is no valid diagnostics key to
+    report on) and answered by no attitude, also by a ``--shard auto`` member during its first
+    1.5 s in the pool, when it holds the devices it gains for their handed-over states (a held
+    invalid name was once made a device after the wait)."""
+    from service.bus import pool_owner
+
+    bad_names = ["a" * 65, "ph\u00f6ne", "ph@ne"]
+    batch = msgpack.packb({"v": 1, "seq": 0, "t": [1.0], "acc": [[0.0, 0.0, 9.8]], "gyr": [[0.0, 0.0, 0.0]]})
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    shared = tmp_path / "shared.sqlite3"
+    a = ServiceProcess(tmp_path / "a", store=shared, extra=["--shard", "auto"]).start()
+    session = zenoh.open(client_config(a.endpoint))
+    b = None
+    try:
+        _ready(session)
+        att = Collector(session, "imu/*/attitude")
+        b = ServiceProcess(tmp_path / "b", store=shared, extra=["--shard", "auto", "--instance", "test-b", "--connect", a.endpoint])
+        b.start()  # returns once it has joined: its join window is open for 1.5 s
+        for name in [*bad_names, "good"]:
+            session.put(f"imu/{name}/raw", batch, encoding=ENC)
+        assert "test-b" in {pool_owner(n, ("test", "test-b")) for n in bad_names}  # one at least goes to the member that just joined
+        joined = b
+        wait_for(lambda: all(f"device name {n!r} must match" in a.output() + joined.output() for n in bad_names), 10, what="each bad name rejected")
+        wait_for(lambda: att.rows("imu/good/attitude") == 1, 10, what="the good device answered")
+        time.sleep(2.0)  # past the join window: nothing held comes out as a device
+        assert sorted(att.messages) == ["imu/good/attitude"]
+        assert "Traceback" not in a.output() + b.output()
+        att.close()
+    finally:
+        session.close()
+        if b is not None:
+            b.stop()
+        a.stop()
+
+
 def test_a_second_auto_pool_member_of_the_same_name_is_refused(tmp_path: Path) -> None:
     """Two members of one name would both serve the same devices: the second waits for the
     first to leave (a killed predecessor whose links have not closed yet) and, when it stays,
