@@ -452,8 +452,9 @@ class AlignerService:
         except sqlite3.Error as err:
             log.warning("handing over %d devices: the store could not be written (%s); they start afresh on the others", len(states), err)
             return
-        self._handovers["given"] += sum(b is not None for b in states.values())
-        log.info("auto pool: handed %d devices over (%d with a state to go on from)", len(states), sum(b is not None for b in states.values()))
+        given = sum(b is not None for b in states.values())
+        self._handovers["given"] += given
+        log.info("auto pool: handed %d devices over (%d with a state to go on from)", len(states), given)
 
     def _hold(self, name: str, key: str, payload: bytes) -> bool:
         """A batch of a device new to this pool member: held (True) while its previous owner's

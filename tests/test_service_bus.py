@@ -7,7 +7,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -595,6 +595,22 @@ def _two_aligners(tmp_path: Path, a_extra: list[str], b_extra: list[str]) -> Ite
         a.stop()
 
 
+POOL_OF_TWO = ["test", "test-b"]
+
+
+def _pool_of_two(session: zenoh.Session) -> Callable[[str], list[str] | None]:
+    """Wait until both ``--shard auto`` members of ``_two_aligners`` list each other; returns
+    ``pool_of``: an instance's pool as its status says (None: no reply)."""
+
+    def pool_of(instance: str) -> list[str] | None:
+        replies = get_replies(session, f"aligner/{instance}/status", timeout_s=1.0)
+        return replies[0][2].get("pool") if replies else None
+
+    _ready(session)
+    wait_for(lambda: pool_of("test") == POOL_OF_TWO and pool_of("test-b") == POOL_OF_TWO, 10, what="a pool of two")
+    return pool_of
+
+
 def test_two_shards_serve_each_device_exactly_once(tmp_path: Path) -> None:
     """Two instances on one bus, ``--shard 0/2`` and ``--shard 1/2`` (the second a router
     connected to the first) sharing one store file: every device's batches are answered by one
@@ -648,19 +664,13 @@ def test_an_auto_pool_takes_over_a_failed_members_devices_and_gives_them_back(tm
     stopped cleanly in the middle of a stream, it hands them over without losing a batch."""
     from service.bus import pool_owner
 
-    both = ["test", "test-b"]
     with _two_aligners(tmp_path, ["--shard", "auto"], ["--shard", "auto", "--instance", "test-b"]) as pair:
         a, b, session, shared = pair.a, pair.b, pair.session, pair.store
 
-        def pool_of(instance: str) -> list[str] | None:
-            replies = get_replies(session, f"aligner/{instance}/status", timeout_s=1.0)
-            return replies[0][2].get("pool") if replies else None
-
-        _ready(session)
-        wait_for(lambda: pool_of("test") == both and pool_of("test-b") == both, 10, what="a pool of two")
+        pool_of = _pool_of_two(session)
         names = [f"phone{i}" for i in range(8)]
-        owners = {n: pool_owner(n, tuple(both)) for n in names}
-        assert set(owners.values()) == set(both)  # both members have devices
+        owners = {n: pool_owner(n, tuple(POOL_OF_TWO)) for n in names}
+        assert set(owners.values()) == set(POOL_OF_TWO)  # both members have devices
         target = next(n for n in names if owners[n] == "test-b")
         session.put(f"imu/{target}/info", encode({**device_info(simulated_phone(0, 100.0)), "filter": "paper"}), encoding=ENC)
         ok, body = _command(session, target, {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": [1.0, 2.0, 3.0], "field_uT": 48.0})
@@ -695,7 +705,7 @@ def test_an_auto_pool_takes_over_a_failed_members_devices_and_gives_them_back(tm
         ((_, ok, cal),) = get_replies(session, f"imu/{target}/calibration")
         assert ok and cal["revision"] == 1 and cal["hard_iron_uT"] == [1.0, 2.0, 3.0]
         b = pair.b = ServiceProcess(tmp_path / "b", store=shared, extra=b.extra).start()
-        wait_for(lambda: pool_of("test") == both and pool_of("test-b") == both, 10, what="the pool of two again")
+        wait_for(lambda: pool_of("test") == POOL_OF_TWO and pool_of("test-b") == POOL_OF_TWO, 10, what="the pool of two again")
         # the returning member loaded its devices' calibrations at start; the other let them go
         cals = [body for key, ok, body in get_replies(session, "imu/*/calibration") if ok and key == f"imu/{target}/calibration"]
         assert [c["revision"] for c in cals] == [1]
@@ -729,20 +739,14 @@ def test_a_device_moved_between_pool_members_goes_on_where_it_was(tmp_path: Path
     (``initializing`` again, ``benchmarks/failover.py``: aligned again after 0.7 s)."""
     from service.bus import pool_owner
 
-    both = ["test", "test-b"]
     with _two_aligners(tmp_path, ["--shard", "auto"], ["--shard", "auto", "--instance", "test-b"]) as pair:
         a, b, session, shared = pair.a, pair.b, pair.session, pair.store
 
-        def pool_of(instance: str) -> list[str] | None:
-            replies = get_replies(session, f"aligner/{instance}/status", timeout_s=1.0)
-            return replies[0][2].get("pool") if replies else None
-
-        _ready(session)
-        wait_for(lambda: pool_of("test") == both and pool_of("test-b") == both, 10, what="a pool of two")
+        pool_of = _pool_of_two(session)
         names = [f"dev{i}" for i in range(40)]
-        movers = [n for n in names if pool_owner(n, tuple(both)) == "test-b"][:12]  # more than one pass resumes (bus._HELD_PER_PASS)
+        movers = [n for n in names if pool_owner(n, tuple(POOL_OF_TWO)) == "test-b"][:12]  # more than one pass resumes (bus._HELD_PER_PASS)
         mover = movers[0]
-        twin = next(n for n in names if pool_owner(n, tuple(both)) == "test")
+        twin = next(n for n in names if pool_owner(n, tuple(POOL_OF_TWO)) == "test")
         phone = simulated_phone(3, 100.0)
         for name in (*movers, twin):
             session.put(f"imu/{name}/info", encode({**device_info(phone), "filter": "mekf"}), encoding=ENC)
@@ -770,7 +774,7 @@ def test_a_device_moved_between_pool_members_goes_on_where_it_was(tmp_path: Path
             time.sleep(max(0.0, mover_at["start"] + (i + 1) * 0.05 - time.monotonic()))
         roller.join()
         assert len(moves) == 2 and moves[1] < time.monotonic() - 2.0, "the member came back well before the stream ended"
-        wait_for(lambda: pool_of("test-b") == both, 10, what="the member back in the pool")
+        wait_for(lambda: pool_of("test-b") == POOL_OF_TWO, 10, what="the member back in the pool")
         key_m, key_t = f"imu/{mover}/attitude", f"imu/{twin}/attitude"
         try:
             wait_for(lambda: all(att.rows(f"imu/{n}/attitude") >= 5 * len(batches) for n in (*movers, twin)), 15, what="every batch answered")
@@ -831,7 +835,7 @@ def test_a_device_name_outside_the_protocol_is_refused_also_while_a_member_joins
         b.start()  # returns once it has joined: its join window is open for 1.5 s
         for name in [*bad_names, "good"]:
             session.put(f"imu/{name}/raw", batch, encoding=ENC)
-        assert "test-b" in {pool_owner(n, ("test", "test-b")) for n in bad_names}  # one at least goes to the member that just joined
+        assert "test-b" in {pool_owner(n, tuple(POOL_OF_TWO)) for n in bad_names}  # one at least goes to the member that just joined
         joined = b
         wait_for(lambda: all(f"device name {n!r} must match" in a.output() + joined.output() for n in bad_names), 10, what="each bad name rejected")
         wait_for(lambda: att.rows("imu/good/attitude") == 1, 10, what="the good device answered")

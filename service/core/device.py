@@ -73,7 +73,6 @@ def _thread_buffer() -> NDArray[np.uint8]:
 # threads that encode may share it)
 _WIRE_TAILS: dict[tuple[str, tuple[bool, ...], str], bytes] = {}
 _FLAG_NAMES = ("mag_calibrated", "mag_used", "at_rest", "accel_disturbed", "mag_disturbed")
-_FLAG_AT_REST, _FLAG_MAG_DISTURBED = _FLAG_NAMES.index("at_rest"), _FLAG_NAMES.index("mag_disturbed")
 
 FloatArray = NDArray[np.float64]
 FILTERS = ("paper", "mekf")
@@ -641,8 +640,9 @@ class Device:
     def handover_state(self) -> dict[str, Any] | None:
         """What another aligner needs to go on exactly where this one stopped (``resume``):
         the estimator's state, the alignment state, the stream's position and counters, a
-        calibration being collected and the automatic calibration's buffer. Plain numbers and lists (MessagePack), no code. None for a
-        device that has not streamed since its last restart (a fresh start loses nothing)."""
+        calibration being collected and the automatic calibration's buffer. Plain numbers and
+        lists (MessagePack), no code. None for a device that has not streamed since its last
+        restart (a fresh start loses nothing)."""
         if not self.streamed or self.first_t is None:
             return None
         state = self.filter.state
@@ -674,7 +674,8 @@ class Device:
 
     def resume(self, snap: dict[str, Any]) -> str | None:
         """Go on from another aligner's ``handover_state``; returns None when resumed, else
-        why not (nothing changed then: the device starts afresh, as before handovers existed).
+        why not (the device then starts afresh, as before handovers existed; only a DeviceInfo
+        that came with the state may have been applied).
 
         The device's DeviceInfo comes with it when this aligner has heard none (it joined the
         bus after the device sent it). Refused unless the snapshot was made with what this
@@ -712,8 +713,6 @@ class Device:
         for name, value in arrays.items():
             setattr(fresh, name, value)
         self.filter.state = fresh
-        if isinstance(self.filter, PaperFilter):
-            self.filter.resume_flags(flag_bits[_FLAG_AT_REST], flag_bits[_FLAG_MAG_DISTURBED])
         self._apply_reference()  # the field reference of this device's calibration
         self._align, self._summary, self._last_row = align, summary, last_row
         self.status, self._flag_bits = status, flag_bits

@@ -51,7 +51,6 @@ from numpy.typing import NDArray
 from service.core import paper_kernel as kernel
 from service.core.batch_kernel import N_ROW, BatchEstimator, WireResult
 from service.core.params import SensorParams
-from service.core.wire_kernel import OK as WIRE_OK
 
 FloatArray = NDArray[np.float64]
 GRAVITY_M_S2 = 9.80665
@@ -79,11 +78,13 @@ class PaperFilterParams(SensorParams):
 @dataclass(slots=True)
 class PaperFilterState:
     """Snapshot of the three 2-state filters: the vector ``x`` laid out as ``paper_kernel``
-    documents it, and the magnetic references ``ref`` (field strength µT, dip rad; NaN: not
-    yet), also as ``mag_ref_norm`` and ``mag_ref_dip`` (None: not yet)."""
+    documents it, the magnetic references ``ref`` (field strength µT, dip rad; NaN: not
+    yet), also as ``mag_ref_norm`` and ``mag_ref_dip`` (None: not yet), and the last batch's
+    ``status`` (at rest, magnetic disturbance; ``paper_kernel.run_device``)."""
 
     x: FloatArray = field(default_factory=lambda: _fresh_vector())
     ref: FloatArray = field(default_factory=lambda: np.full(2, np.nan))
+    status: FloatArray = field(default_factory=lambda: np.zeros(2))
 
     @property
     def angle(self) -> FloatArray:
@@ -119,16 +120,14 @@ class PaperFilter(BatchEstimator):
 
     name = "paper"
 
-    __slots__ = ("_mag_disturbed", "_mpar", "_par", "_status", "params", "state")
+    __slots__ = ("_mpar", "_par", "params", "state")
 
     def __init__(self, params: PaperFilterParams | None = None) -> None:
         self.params = params or PaperFilterParams()
         self.state = PaperFilterState()
-        self._mag_disturbed = False
         p = self.params  # read once, here
         self._par = np.array([p.gyr_noise_rad_s, p.bias_random_walk_rad_s2, p.bias_prior_rad_s, p.init_window_s, p.rest_gyro_std_rad_s, p.max_gap_s])
         self._mpar = np.array([p.acc_noise_m_s2, p.mag_noise_uT, p.accel_disturbance_m_s2, p.mag_norm_limit, p.mag_dip_limit_rad])
-        self._status = np.zeros(2)
 
     def reset(self, keep_drift: bool = False) -> None:
         """Forget the attitude; with ``keep_drift`` keep the drift estimate and its variance."""
@@ -141,8 +140,7 @@ class PaperFilter(BatchEstimator):
         rows; one compiled call (``process`` is the same call in FRD, uncalibrated)."""
         rows = np.zeros((len(t_s), N_ROW))
         mag = mag_uT if mag_uT is not None else acc_m_s2
-        kernel.run_device(self._par, self._mpar, self.state.x, self.state.ref, frame_m, cal, calibrated, t_s, acc_m_s2, gyr_rad_s, mag, mag_uT is not None, rows, self._status)
-        self._take_status()
+        kernel.run_device(self._par, self._mpar, self.state.x, self.state.ref, frame_m, cal, calibrated, t_s, acc_m_s2, gyr_rad_s, mag, mag_uT is not None, rows, self.state.status)
         return rows
 
     def run_wire(
@@ -161,25 +159,13 @@ class PaperFilter(BatchEstimator):
         out: NDArray[np.uint8],
     ) -> WireResult:
         """``paper_kernel.run_wire``: RawBatch bytes to AttitudeBatch arrays, one compiled call."""
-        res: WireResult = kernel.run_wire(self._par, self._mpar, self.state.x, self.state.ref, cal, calibrated, frame, buf, has_last, last_seq, last_t, thr, align, summary, last, out, self._status)
-        if res[0] == WIRE_OK:  # the filter ran
-            self._take_status()
-        return res
-
-    def _take_status(self) -> None:
-        if self._status[1] >= 0:  # a batch without magnetometer leaves the flag as it was
-            self._mag_disturbed = bool(self._status[1])
-
-    def resume_flags(self, at_rest: bool, mag_disturbed: bool) -> None:
-        """The two flags another aligner's filter last reported (``Device.resume``): they are
-        kept outside ``state``, between batches."""
-        self._status[0] = 1.0 if at_rest else 0.0
-        self._mag_disturbed = mag_disturbed
+        s = self.state
+        return kernel.run_wire(self._par, self._mpar, s.x, s.ref, cal, calibrated, frame, buf, has_last, last_seq, last_t, thr, align, summary, last, out, s.status)  # type: ignore[no-any-return]
 
     @property
     def at_rest(self) -> bool:
-        return bool(self._status[0])
+        return bool(self.state.status[0])
 
     @property
     def mag_disturbed(self) -> bool:
-        return self._mag_disturbed
+        return bool(self.state.status[1])

@@ -269,9 +269,10 @@ def run_device(
 ) -> None:
     """One batch in the device's axes (as ``mekf_kernel.run_device``): frame and calibration,
     ``prepare``, ``run_batch``, then ``rows`` (``batch_kernel`` layout; the quaternion from
-    the Euler angles, the covariance diagonal). ``status`` gets [at rest, magnetic disturbance
-    seen (-1: no magnetometer in the batch)]; at rest means every rate is explained by the drift
-    within ``par[4]`` and no sample was accelerometer-disturbed."""
+    the Euler angles, the covariance diagonal). ``status`` (the filter's, kept from batch to
+    batch) gets [at rest, magnetic disturbance seen]; a batch without a magnetometer leaves the
+    second as it was. At rest means every rate is explained by the drift within ``par[4]`` and
+    no sample was accelerometer-disturbed."""
     n = t_s.shape[0]
     acc_f, gyr_f, mag_f = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
     has_mag = np.empty(n, dtype=np.bool_)
@@ -311,7 +312,8 @@ def run_device(
         if not math.sqrt(e2) < par[4] or meas[k, C_DIST] != 0.0:
             rest = False
     status[0] = 1.0 if rest else 0.0
-    status[1] = (1.0 if bad else 0.0) if mag_present else -1.0
+    if mag_present:
+        status[1] = 1.0 if bad else 0.0
 
 
 @njit(cache=True)
