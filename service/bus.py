@@ -71,6 +71,7 @@ _HANDOVER_WAIT_S = 2.0  # how long a member holds a device's batches for the sta
 _JOIN_HOLD_S = 1.5  # a member that joins a pool holds the devices it gains this long for their states
 _HELD_MAX_BATCHES = 1000  # a held device's batches beyond this: it starts afresh instead (memory stays bounded)
 _INFO_CHANNEL = 4096  # DeviceInfo samples waiting for the worker
+_INFO_KEPT = 4  # a device's DeviceInfos applied per pass of the worker (older ones of the same pass: dropped)
 _HELD_POLL_S = 0.01  # how often the worker looks for the states of held devices
 _HELD_PER_PASS = 8  # held devices resumed per pass of the worker's loop: the queue's batches go between
 _POOL_NAME_WAIT_S = 12.0  # how long a new pool member waits for an old one of its name to go
@@ -86,7 +87,30 @@ class _Held:
         self.since = since
         self.source, self.state = row if row is not None else ("", None)
         self.until = until  # then it starts afresh, state or not
-        self.batches: list[tuple[str, bytes]] = []
+        self.batches: list[tuple[str, Any]] = []  # (raw key, payload), or (info key, _Info)
+
+
+class _Info:
+    """A DeviceInfo in its device's lane of the worker's queue (``_pull_info``), among the
+    raw samples."""
+
+    __slots__ = ("info", "key", "name", "stamp")
+
+    def __init__(self, key: str, name: str, info: DeviceInfo, stamp: Any) -> None:
+        self.key, self.name, self.info = key, name, info
+        self.stamp = stamp  # its zenoh timestamp (None: not stamped)
+
+
+def _stamp(item: Any) -> Any:
+    """The zenoh timestamp of a queue item (``_Info`` or a raw sample), None if not stamped."""
+    return item.stamp if type(item) is _Info else item.timestamp
+
+
+def _stamp_order(item: Any) -> int:
+    """A sort key: the timestamp's time (NTP64; one router's clock, so a device's items sort
+    in the order they came), unstamped items last."""
+    stamp = _stamp(item)
+    return stamp.get_time_as_ntp64() if stamp is not None else 1 << 64
 
 
 class ServiceStartError(RuntimeError):
@@ -188,7 +212,8 @@ class AlignerService:
         self.store = CalibrationStore(settings.store)
         self._own_session = session is None
         self._session = session
-        self._batches = FairQueue(settings.queue_batches)  # the worker's own: raw samples by raw key
+        self._batches = FairQueue(settings.queue_batches)  # the worker's own: raw samples (and _Info) by raw key
+        self._waiting: list[tuple[str, Any]] = []  # DeviceInfos and the batches after them, for one pass (``_queue_pass``)
         self._raw_sub: Any = None
         self._channel_batches = 0
         self._commands: collections.deque[tuple[str, Any]] = collections.deque()
@@ -204,12 +229,12 @@ class AlignerService:
         self._calib_dirty: set[str] = set()
         self._diag_limit = _RateLimiter(settings.diagnostics_per_s, max(settings.diagnostics_per_s, 5.0))
         self.started_mono = time.monotonic()
-        self.counters = {"samples_in": 0, "batches_in": 0, "batches_rejected": 0, "batches_dropped": 0}
+        self.counters = {"samples_in": 0, "batches_in": 0, "batches_rejected": 0, "batches_dropped": 0, "infos_dropped": 0}
         self._rate_window: collections.deque[list[float]] = collections.deque()  # [start, samples] per 0.1 s
         self._routes: dict[str, tuple[Device, Any]] = {}  # raw key → device and its attitude publisher
         self._wire_buffer = np.empty(WIRE_BUFFER_BYTES, dtype=np.uint8)  # the worker's encoder scratch
-        self._dropped: dict[str, int] = {}  # raw key → batches dropped since the last collection
-        self._drop_reports: dict[str, int] = {}  # raw key → dropped batches to report
+        self._dropped: dict[str, int] = {}  # raw key → batches (info key → DeviceInfos) dropped since the last collection
+        self._drop_reports: dict[str, int] = {}  # raw key → dropped batches (info key → DeviceInfos) to report
         self._dropped_reported = time.monotonic()
         self._stored_biases: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # for devices not seen yet
         self._bias_saved_at: dict[str, int] = {}  # device → its batch count when its bias was last saved
@@ -530,6 +555,9 @@ class AlignerService:
             if last_seq is None and held.source:  # announced or written, but not resumed
                 self._handovers["afresh"] += 1
             for key, payload in held.batches:
+                if type(payload) is _Info:  # sent while held: after the state, in order
+                    self._apply_info(payload)
+                    continue
                 if last_seq is not None and (seq := _readable_seq(payload)) is not None and 0 < seq <= last_seq:
                     continue  # answered by the previous owner
                 try:
@@ -605,6 +633,7 @@ class AlignerService:
         self._decl.clear()
         abandoned = len(self._batches)
         self._batches.clear()
+        self._waiting.clear()
         for pub in self._publishers.values():
             try:
                 pub.undeclare()
@@ -640,16 +669,12 @@ class AlignerService:
         self._stop_requested.set()
 
     # ----- zenoh callbacks: enqueue only ---------------------------------------------
-    def _pull_raw(self) -> None:
-        """Move what the raw channel holds into the worker's queue. Overload: when the queue is
-        full the oldest batch goes, whole (a calm device's spared while a flooder pays:
-        ``FairQueue``); counted here, reported by the worker once a second per device (never
-        one message per drop: that would feed the overload)."""
-        sub, push, dropped_by = self._raw_sub, self._batches.push, self._dropped
-        sharded, mine = self._sharded, self._mine
-        n = drops = 0
-        limit = self._channel_batches
-        while n < limit:
+    def _pull_raw(self) -> list[tuple[str, Any]]:
+        """What the raw channel holds, this instance's devices only: queued by ``_queue`` after
+        ``_pull_info``."""
+        sub, sharded, mine = self._raw_sub, self._sharded, self._mine
+        fresh: list[tuple[str, Any]] = []
+        for _ in range(self._channel_batches):
             try:
                 sample = sub.try_recv()
             except zenoh.ZError:  # undeclared by stop()
@@ -662,31 +687,150 @@ class AlignerService:
                 if ours is None:
                     ours = self._owns_key(key)
                 if not ours:
-                    n += 1
                     continue  # another instance's device
-            dropped = push(key, sample)
+            fresh.append((key, sample))
+        return fresh
+
+    def _queue(self, items: list[tuple[str, Any]]) -> None:
+        """Into the worker's queue: raw samples, or ``_Info``. Overload: when the queue is full
+        the oldest item goes, whole (a calm device's spared while a flooder pays:
+        ``FairQueue``); counted here, reported by the worker once a second per device (never one
+        message per drop: that would feed the overload)."""
+        queue, dropped_by = self._batches, self._dropped
+        drops = info_drops = 0
+        for key, item in items:
+            dropped = queue.push(key, item)
             if dropped is not None:
-                drops += 1
+                lost = queue.last_dropped
+                if type(lost) is _Info:
+                    info_drops += 1
+                    dropped = lost.key
+                else:
+                    drops += 1
                 dropped_by[dropped] = dropped_by.get(dropped, 0) + 1
-            n += 1
         if drops:
             self.counters["batches_dropped"] += drops
-        if len(self._batches) > self._backlog_peak:
-            self._backlog_peak = len(self._batches)
+        if info_drops:
+            self.counters["infos_dropped"] += info_drops
+        if len(queue) > self._backlog_peak:
+            self._backlog_peak = len(queue)
 
-    def _pull_info(self) -> None:
-        """The DeviceInfo samples that came, as commands (run before the batches pulled just
-        before them: ``_run``)."""
+    def _queue_pass(self, fresh: list[tuple[str, Any]], infos: list[tuple[str, _Info]]) -> None:
+        """One pass's batches (read first) and DeviceInfos (read right after) into the queue,
+        each device's in the order they came.
+
+        The two channels are read one after the other. Every DeviceInfo sent before a batch
+        read is read too (the DeviceInfo channel is read after the raw one, up to its capacity,
+        ``_pull_info``), but a batch sent before a DeviceInfo read may have come while the
+        DeviceInfo channel was read, and be read only in the next pass. So a DeviceInfo waits
+        here for one pass, and so do its device's batches stamped after it; then they go into
+        the queue with the next pass's batches, in the order of their zenoh timestamps (a
+        router stamps every sample it receives: the aligner in its default router mode, or the
+        router it connects to). Without timestamps (peer mode) a DeviceInfo goes at once, ahead
+        of the batches read in its pass: no batch sent after it misses it, and the batches sent
+        within the few ms before it may take it too."""
+        waiting, self._waiting = self._waiting, []
+        if not waiting and not infos:
+            self._queue(fresh)
+            return
+        unstamped = [(key, info) for key, info in infos if info.stamp is None]
+        if unstamped:
+            self._queue(unstamped)
+        first: dict[str, Any] = {}  # raw key → the stamp of its earliest DeviceInfo of this pass
+        for key, info in infos:
+            if info.stamp is not None and (key not in first or info.stamp < first[key]):
+                first[key] = info.stamp
+        ready: list[tuple[str, Any]] = []
+        for key, item in waiting + fresh:
+            stamp = _stamp(item)
+            later = first.get(key)
+            if later is not None and (stamp is None or not stamp < later):
+                self._waiting.append((key, item))
+            else:
+                ready.append((key, item))
+        self._waiting.extend((key, info) for key, info in infos if info.stamp is not None)
+        if waiting:  # the last pass's DeviceInfos and batches among this pass's batches
+            ready.sort(key=lambda ki: _stamp_order(ki[1]))
+        self._queue(ready)
+
+    def _pull_info(self) -> list[tuple[str, _Info]]:
+        """The DeviceInfo samples that came, decoded, as ``_Info`` items, which ``_queue_pass``
+        puts in their devices' lanes of the queue among the batches in the order they came: a
+        DeviceInfo applies to every batch sent after it and to none sent before it, whatever the
+        backlog. Before, a DeviceInfo applied at once, also to the queued batches sent before it.
+
+        At most the channel's capacity per pass: that empties what the channel held when the raw
+        one was pulled (a FIFO), and a device that floods DeviceInfo cannot keep the worker here
+        (while the channel is full, zenoh pushes back on the links it comes by). Of one device's
+        DeviceInfos in a pass, its last ``_INFO_KEPT`` are taken in order and the older ones
+        dropped: counted in ``infos_dropped`` and reported to the device as ``overloaded``, once
+        a second (``_report_dropped``). Before, each became a command run before any batch, and
+        a device putting DeviceInfo in a loop (560,000/s on loopback) stopped every device's
+        batches and grew the aligner from 190 to 721-812 MB in 5 s (``benchmarks/info_flood.py``)."""
         sub = self._info_sub
-        while True:
+        pulled: dict[str, collections.deque[Any]] = {}
+        drops = 0
+        for _ in range(_INFO_CHANNEL):
             try:
                 sample = sub.try_recv()
             except zenoh.ZError:  # undeclared by stop()
-                return
+                break
             if sample is None:
-                return
-            with self._cv:
-                self._commands.append(("info", (str(sample.key_expr), sample.payload.to_bytes())))
+                break
+            key = str(sample.key_expr)
+            kept = pulled.get(key)
+            if kept is None:
+                kept = pulled[key] = collections.deque(maxlen=_INFO_KEPT)
+            elif len(kept) == _INFO_KEPT:
+                drops += 1
+                self._dropped[key] = self._dropped.get(key, 0) + 1
+            kept.append(sample)
+        if drops:
+            self.counters["infos_dropped"] += drops
+        items: list[tuple[str, _Info]] = []
+        for key, kept in pulled.items():
+            for sample in kept:
+                item = self._take_info(key, sample.payload.to_bytes(), sample.timestamp)
+                if item is not None:
+                    items.append((key[: -len("info")] + "raw", item))
+        return items
+
+    def _take_info(self, key: str, payload: bytes, stamp: Any) -> _Info | None:
+        """One DeviceInfo, decoded: to be applied in its device's lane (``_apply_info``), or a
+        ``bad_request`` on its diagnostics now. A pool member keeps every device's last one,
+        its own or not (the owner may change: ``_take_over``)."""
+        name = self._device_of(key)
+        owned = self._owns(name)
+        if not owned and self._pool is None:
+            return None  # another shard's device (an invalid name too: one instance reports it)
+        try:
+            if not valid_device(name):
+                raise ProtocolError("bad_request", f"device name {name!r} must match [A-Za-z0-9_.-]{{1,64}}")
+            info = decode(DeviceInfo, payload)
+        except ProtocolError as err:
+            if owned:
+                self._diagnose(name, err)
+            return None
+        if self._pool is not None:
+            if len(self._infos_seen) >= 100_000 and name not in self._infos_seen:
+                self._infos_seen.clear()
+            self._infos_seen[name] = info
+        return _Info(key, name, info, stamp) if owned else None
+
+    def _apply_info(self, item: _Info) -> None:
+        """A DeviceInfo at its place in its device's lane. A pool member's device that is not
+        here yet takes it from ``_infos_seen`` when it comes (``_take_over``); one held for its
+        handover state, after the state (in its held batches' order)."""
+        name = item.name
+        if self._pool is not None and name not in self.devices:
+            held = self._held.get(name)
+            if held is not None:
+                held.batches.append((item.key, item))
+            return
+        try:
+            self._device(name).apply_info(item.info)
+        except ProtocolError as err:  # an estimator this aligner does not offer
+            self._diagnose(name, err)
 
     def _owns(self, name: str) -> bool:
         """Whether this instance serves the device (always, unsharded)."""
@@ -797,6 +941,7 @@ class AlignerService:
             "batches_in": c["batches_in"],
             "batches_rejected": c["batches_rejected"],
             "batches_dropped": c["batches_dropped"],
+            "infos_dropped": c["infos_dropped"],
             "samples_per_s": sum(recent) / span,
             "queue_batches": len(self._batches),
         }
@@ -824,8 +969,9 @@ class AlignerService:
         while True:
             stopping = self._stop.is_set()
             if not stopping and self._raw_sub is not None:
-                self._pull_raw()
-                self._pull_info()  # after the raw channel: every DeviceInfo sent before a batch pulled
+                fresh = self._pull_raw()
+                # after the raw channel: every DeviceInfo sent before a batch read is read too
+                self._queue_pass(fresh, self._pull_info())
             now = time.monotonic()
             if self._dropped and now - self._dropped_reported >= 1.0:
                 self._collect_dropped()
@@ -846,7 +992,7 @@ class AlignerService:
                 for name in list(self._calib_dirty):
                     self._refresh_calib(name)
             with self._cv:
-                if not self._commands and (stopping or not self._batches):
+                if not self._commands and (stopping or not (self._batches or self._waiting)):
                     if stopping:
                         return
                     # nothing to do: poll the raw channel again soon (backing off to 1 ms);
@@ -880,7 +1026,10 @@ class AlignerService:
                 if pool_mode and not self._owns_key(key):
                     continue  # queued before the pool changed: its new owner has it
                 try:
-                    self._handle_batch(key, batch.payload.to_bytes(), outgoing)
+                    if type(batch) is _Info:
+                        self._apply_info(batch)
+                    else:
+                        self._handle_batch(key, batch.payload.to_bytes(), outgoing)
                 except Exception:
                     log.exception("internal error while handling a batch")
                 if len(outgoing) >= _PUT_GROUP:
@@ -913,7 +1062,12 @@ class AlignerService:
         for _ in range(min(_DIAG_PER_PASS, len(reports))):
             key = next(iter(reports))
             count = reports.pop(key)
-            self._diagnose(self._device_of(key), ProtocolError("overloaded", f"the aligner's queue was full; {count} of this device's oldest queued batches were dropped whole", dropped=count))
+            if key.endswith("/info"):
+                why = f"more than {_INFO_KEPT} came between two passes of the aligner (a few ms), and only the last {_INFO_KEPT} of a pass are applied"
+                err = ProtocolError("overloaded", f"{count} of this device's DeviceInfo messages were dropped: {why}", dropped=count)
+            else:
+                err = ProtocolError("overloaded", f"the aligner's queue was full; {count} of this device's oldest queued batches were dropped whole", dropped=count)
+            self._diagnose(self._device_of(key), err)
 
     def _refresh_calib(self, name: str) -> None:
         self._snap_calib[name] = self.devices[name].record()
@@ -1101,27 +1255,7 @@ class AlignerService:
         return now
 
     def _handle_command(self, kind: str, arg: Any) -> None:
-        if kind == "info":
-            key, payload = arg
-            name = self._device_of(key)
-            if not self._owns(name) and self._pool is None:
-                return  # another shard's device (an invalid name too: one instance reports it)
-            try:
-                if not valid_device(name):
-                    raise ProtocolError("bad_request", f"device name {name!r} must match [A-Za-z0-9_.-]{{1,64}}")
-                info = decode(DeviceInfo, payload)
-                if self._pool is not None:
-                    # the device's owner may change: every member keeps every DeviceInfo
-                    if len(self._infos_seen) >= 100_000 and name not in self._infos_seen:
-                        self._infos_seen.clear()
-                    self._infos_seen[name] = info
-                    if not self._owns(name):
-                        return
-                self._device(name).apply_info(info)
-            except ProtocolError as err:
-                if self._owns(name):
-                    self._diagnose(name, err)
-        elif kind == "pool":
+        if kind == "pool":
             self._pool_changed(*arg)
         elif kind == "calib":
             key, query, payload = arg

@@ -61,7 +61,7 @@ class _Lane:
 class FairQueue:
     """Arrival-order service, per-device lanes, at most ``cap`` items (module docstring)."""
 
-    __slots__ = ("_busy", "_heavy", "_lanes", "_n", "_order", "cap")
+    __slots__ = ("_busy", "_heavy", "_lanes", "_n", "_order", "cap", "last_dropped")
 
     def __init__(self, cap: int) -> None:
         if cap < 1:
@@ -72,6 +72,7 @@ class FairQueue:
         self._busy = 0  # lanes with items
         self._heavy: _Lane | None = None  # the last lane seen above its share while full
         self._n = 0
+        self.last_dropped: Any = None  # the item the last dropping ``push`` dropped
 
     def __len__(self) -> int:
         return self._n
@@ -81,7 +82,7 @@ class FairQueue:
 
     def push(self, key: str, item: Any) -> str | None:
         """Queue ``item`` in ``key``'s lane; returns the key whose oldest item was dropped to
-        make room, if one was."""
+        make room, if one was (the item: ``last_dropped``)."""
         lane = self._lanes.get(key)
         if lane is None:
             lane = self._lanes[key] = _Lane(key)
@@ -105,7 +106,7 @@ class FairQueue:
                 else:
                     victim = head
                     order.popleft()
-            victim.popleft()
+            self.last_dropped = victim.popleft()
             self._n -= 1
             if not victim.n:
                 self._busy -= 1

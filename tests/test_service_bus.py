@@ -123,6 +123,100 @@ def test_a_device_info_sent_just_before_the_first_batch_applies_to_it(service: S
     att.close()
 
 
+def test_a_device_info_applies_to_the_batches_sent_after_it_not_to_a_backlog_before_it(service: ServiceProcess, client: zenoh.Session) -> None:
+    """20 devices put 60 batches each back to back (a backlog in the aligner's queue); halfway,
+    one of them switches from ``paper`` to ``mekf``. Its batches sent before the DeviceInfo are
+    ``paper``'s and those after it ``mekf``'s. A DeviceInfo once applied at once, also to the
+    batches sent before it that were still queued."""
+    _ready(client)
+    att = Collector(client, "imu/*/attitude")
+    rec = simulate(simulated_phone(0, 100.0), 6.0, "wave", seed=5)
+    msgs = [encode(m) for m in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10)]
+    info = device_info(simulated_phone(0, 100.0))
+    names = [f"busy{i}" for i in range(20)]
+    for name in names:
+        client.put(f"imu/{name}/info", encode({**info, "filter": "paper"}), encoding=ENC, congestion_control=BLOCK)
+    switch = len(msgs) // 2
+    for k, msg in enumerate(msgs):
+        if k == switch:
+            client.put("imu/busy0/info", encode({**info, "filter": "mekf"}), encoding=ENC, congestion_control=BLOCK)
+        for name in names:
+            client.put(f"imu/{name}/raw", msg, encoding=ENC, congestion_control=BLOCK)
+    wait_for(lambda: all(att.rows(f"imu/{n}/attitude") == 10 * len(msgs) for n in names), 30, what="every batch answered")
+    ((_, _, status),) = get_replies(client, "aligner/test/status")
+    assert status["batches_dropped"] == 0
+    filters = [m["filter"] for m in att.messages["imu/busy0/attitude"]]
+    assert filters == ["paper"] * switch + ["mekf"] * (len(msgs) - switch), filters
+    assert all(m["filter"] == "paper" for n in names[1:] for m in att.messages[f"imu/{n}/attitude"])
+    att.close()
+
+
+_FLOODER = """
+import sys, time, zenoh, msgpack
+cfg = zenoh.Config()
+cfg.insert_json5("mode", '"client"')
+cfg.insert_json5("scouting/multicast/enabled", "false")
+cfg.insert_json5("connect/endpoints", '["' + sys.argv[1] + '"]')
+s = zenoh.open(cfg)
+pub = s.declare_publisher("imu/flooder/info")
+infos = [msgpack.packb({"v": 1, "filter": f}) for f in ("mekf", "paper")] + [msgpack.packb({"v": 1, "filter": "none such"})]
+print("flooding", flush=True)
+n, end = 0, time.monotonic() + float(sys.argv[2])
+while time.monotonic() < end:
+    pub.put(infos[n % 3])
+    n += 1
+s.put("imu/flooder/info", infos[1], congestion_control=zenoh.CongestionControl.BLOCK)  # the last: paper
+print(n, flush=True)
+s.close()
+"""
+
+
+def test_a_device_flooding_device_info_neither_stalls_the_others_nor_loses_their_device_info(service: ServiceProcess, client: zenoh.Session) -> None:
+    """A device puts DeviceInfo in a loop for 3 s (hundreds of thousands; valid, switching
+    estimators, and invalid) while another streams in real time and switches its estimator
+    mid-stream. The calm device gets every batch answered, each by the estimator its last
+    DeviceInfo before that batch chose; the flooder's last DeviceInfo is applied, the excess is
+    counted and reported to it as ``overloaded``. Each DeviceInfo once became a queued command,
+    run before any batch: the calm device's batches waited behind the whole flood (over a minute)."""
+    _ready(client)
+    att = Collector(client, "imu/*/attitude")
+    diags = Collector(client, "imu/flooder/diagnostics")
+    rec = simulate(simulated_phone(0, 100.0), 3.0, "wave", seed=4)
+    msgs = [encode(m) for m in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10)]
+    info = device_info(simulated_phone(0, 100.0))
+    with subprocess.Popen([sys.executable, "-c", _FLOODER, service.endpoint, "3.0"], stdout=subprocess.PIPE, text=True) as flooder:
+        try:
+            assert flooder.stdout is not None and flooder.stdout.readline().strip() == "flooding"
+            time.sleep(0.3)
+            switch = len(msgs) // 2
+            start = time.monotonic()
+            for k, msg in enumerate(msgs):  # 100 Hz in batches of 10, in real time
+                if k in (0, switch):
+                    client.put("imu/calm/info", encode({**info, "filter": "paper" if k == 0 else "mekf"}), encoding=ENC)
+                time.sleep(max(0.0, start + 0.1 * k - time.monotonic()))
+                client.put("imu/calm/raw", msg, encoding=ENC, congestion_control=BLOCK)
+            sent = int(flooder.stdout.readline())
+            assert flooder.wait(10) == 0
+        finally:
+            flooder.kill()
+    assert sent > 20_000, f"the flooder put only {sent} DeviceInfos"
+    wait_for(lambda: att.rows("imu/calm/attitude") == 10 * len(msgs), 15, what="every batch of the calm device answered")
+    calm = att.messages["imu/calm/attitude"]
+    assert [m["seq"] for m in calm] == list(range(len(msgs)))
+    assert [m["filter"] for m in calm] == ["paper"] * switch + ["mekf"] * (len(msgs) - switch)
+    client.put("imu/flooder/raw", msgs[0], encoding=ENC, congestion_control=BLOCK)
+    wait_for(lambda: att.rows("imu/flooder/attitude") == 10, 10, what="the flooder's batch answered")
+    assert att.messages["imu/flooder/attitude"][0]["filter"] == "paper"  # its last DeviceInfo
+    ((_, _, status),) = get_replies(client, "aligner/test/status")
+    assert 0 < status["infos_dropped"] < sent, status
+    wait_for(lambda: any(d["error"] == "overloaded" for d in diags.messages.get("imu/flooder/diagnostics", [])), 5, what="an overloaded diagnostic")
+    reported = [d for d in diags.messages["imu/flooder/diagnostics"] if d["error"] == "overloaded"]
+    assert all(d["dropped"] > 0 and "DeviceInfo" in d["message"] for d in reported), reported
+    assert any(d["error"] == "bad_request" for d in diags.messages["imu/flooder/diagnostics"])  # its invalid ones
+    att.close()
+    diags.close()
+
+
 def test_calibration_on_a_rotating_device_survives_kill_9(tmp_path: Path) -> None:
     """start → tumbling stream → finish stores an offset within 1 µT of the truth; a kill -9 and restart keep it;
     imu/*/calibration answers for every device the aligner knows."""

@@ -1,0 +1,142 @@
+"""One device putting DeviceInfo in a loop, beside calm devices streaming in real time.
+
+    python benchmarks/info_flood.py [--devices 10] [--duration 8] [--flood 5]
+
+An aligner (``imu-aligner serve``) serves ``--devices`` calm phones at 100 Hz in batches of 10,
+put in real time from one client session, for ``--duration`` s. From 0.5 s before the first
+calm batch, a flooder in another process (its own zenoh session) puts DeviceInfo on
+``imu/flooder/info`` as fast as it can for ``--flood`` s, one run per kind of DeviceInfo:
+- ``none``: no flooder (the reference);
+- ``same``: the same valid DeviceInfo over and over;
+- ``switching``: valid, switching estimators (``paper``, ``mekf``), each one restarts its filter;
+- ``invalid``: a ``filter`` the aligner does not offer (a ``bad_request`` each).
+
+Printed per run: the DeviceInfos the flooder put, the calm batches never answered (within 2 s
+of the last), the latency put → AttitudeBatch receipt of the calm batches (p50, p99, max), the
+aligner's resident memory before the flood, 2.5 s into it and at the end, and its
+``infos_dropped``. Before ``_pull_info`` bounded its work (session 11), all 790 calm batches of
+the ``same``, ``switching`` and ``invalid`` runs went unanswered, and the aligner grew from 190 MB
+to 721-812 MB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from load import _free_port, _payloads, _proc_rss_kb, compile_kernels, open_client, serve_cmd, wait_status  # noqa: E402
+
+KINDS = ("none", "same", "switching", "invalid")
+
+
+def flooder_main(endpoint: str, kind: str, seconds: float, sent: Any) -> None:
+    """Put DeviceInfo on ``imu/flooder/info`` as fast as one Python loop can, for ``seconds``."""
+    import zenoh
+
+    session = open_client(endpoint, 30)
+    pub = session.declare_publisher("imu/flooder/info", congestion_control=zenoh.CongestionControl.BLOCK)
+    infos = {
+        "same": [msgpack.packb({"v": 1, "filter": "mekf"})],
+        "switching": [msgpack.packb({"v": 1, "filter": f}) for f in ("paper", "mekf")],
+        "invalid": [msgpack.packb({"v": 1, "filter": "none such"})],
+    }[kind]
+    end, n = time.monotonic() + seconds, 0
+    while time.monotonic() < end:
+        pub.put(infos[n % len(infos)])
+        n += 1
+    sent.value = n
+    session.close()
+
+
+def run(kind: str, devices: int, duration_s: float, flood_s: float) -> str:
+    import zenoh
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    with tempfile.TemporaryDirectory() as tmp:
+        proc = subprocess.Popen(serve_cmd(endpoint, Path(tmp) / "store.sqlite3", "bench"), cwd=ROOT)
+        session = open_client(endpoint, 60)
+        try:
+            wait_status(session, "bench", 90)
+            rate_hz, batch = 100.0, 10
+            payloads, per_device = _payloads(devices, batch, rate_hz, duration_s)
+            received = np.full((devices, per_device), np.nan)
+
+            def on_attitude(sample: zenoh.Sample) -> None:
+                now = time.perf_counter()
+                name = str(sample.key_expr).split("/")[1]
+                if name.startswith("calm"):
+                    received[int(name[4:]), msgpack.unpackb(sample.payload.to_bytes())["seq"]] = now
+
+            sub = session.declare_subscriber("imu/*/attitude", on_attitude)
+            pubs = [session.declare_publisher(f"imu/calm{d}/raw", congestion_control=zenoh.CongestionControl.BLOCK) for d in range(devices)]
+            for d in range(devices):  # each device's first batch, before the clock starts
+                pubs[d].put(payloads[d][0])
+            time.sleep(1.0)
+            sent = mp.get_context("spawn").Value("q", 0)
+            flooder = None
+            if kind != "none":
+                flooder = mp.get_context("spawn").Process(target=flooder_main, args=(endpoint, kind, flood_s, sent))
+                flooder.start()
+                time.sleep(0.5)  # its session open and flooding
+            rss_before = _proc_rss_kb(proc.pid)
+            rss_mid = rss_before
+            sent_at = np.zeros((devices, per_device))
+            t0 = time.perf_counter()
+            for k in range(1, per_device):
+                wait = t0 + k * batch / rate_hz - time.perf_counter()
+                if wait > 0:
+                    time.sleep(wait)
+                for d in range(devices):
+                    sent_at[d, k] = time.perf_counter()
+                    pubs[d].put(payloads[d][k])
+                if k == int(2.5 * rate_hz / batch):
+                    rss_mid = _proc_rss_kb(proc.pid)
+            time.sleep(2.0)
+            if flooder is not None:
+                flooder.join(60)
+            latency_ms = (received[:, 1:] - sent_at[:, 1:]) * 1e3
+            lost = int(np.isnan(latency_ms).sum())
+            answered = latency_ms[~np.isnan(latency_ms)]
+            p50, p99, worst = (np.percentile(answered, 50), np.percentile(answered, 99), answered.max()) if answered.size else (np.nan, np.nan, np.nan)
+            status = next(iter(session.get("aligner/bench/status", timeout=10)), None)
+            dropped = msgpack.unpackb(status.ok.payload.to_bytes()).get("infos_dropped", "-") if status is not None and status.ok is not None else "no answer"
+            sub.undeclare()
+            return (
+                f"{kind:>9s} {sent.value:>10d} {latency_ms.size:>6d} {lost:>5d} {p50:>7.2f} {p99:>7.2f} {worst:>7.1f}"
+                f" {rss_before / 1024:>7.0f} {rss_mid / 1024:>7.0f} {_proc_rss_kb(proc.pid) / 1024:>7.0f} {dropped!s:>10s}"
+            )
+        finally:
+            session.close()
+            proc.terminate()
+            proc.wait(30)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--devices", type=int, default=10, help="calm devices (default 10)")
+    parser.add_argument("--duration", type=float, default=8.0, help="seconds the calm devices stream (default 8)")
+    parser.add_argument("--flood", type=float, default=5.0, help="seconds the flooder puts DeviceInfo (default 5)")
+    args = parser.parse_args()
+    compile_kernels()
+    print(f"{args.devices} calm devices × 100 Hz × batch 10 for {args.duration:.0f} s; one flooder putting DeviceInfo for {args.flood:.0f} s")
+    print("                          calm batches      latency ms           aligner MB")
+    print(f"{'flood':>9s} {'DeviceInfo':>10s} {'sent':>6s} {'lost':>5s} {'p50':>7s} {'p99':>7s} {'max':>7s} {'before':>7s} {'2.5 s':>7s} {'end':>7s} {'infos_dropped':>10s}")
+    for kind in KINDS:
+        print(run(kind, args.devices, args.duration, args.flood), flush=True)
+
+
+if __name__ == "__main__":
+    main()
