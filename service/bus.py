@@ -276,6 +276,8 @@ class AlignerService:
         self._handovers = {"given": 0, "resumed": 0, "afresh": 0}
         self._held_due = 0.0
         self._join_hold_until = 0.0  # set when joining a pool that has members: they will hand devices over
+        self._pool_settled_at = 0.0  # _HANDOVER_WAIT_S after the pool last changed: devices may be in transit
+        self._waiting_queries: list[tuple[float, str, zenoh.Query]] = []  # state queries for a device in transit (until, name, query)
         p = settings.imu_prefix
         self.key_raw = f"{p}/*/raw"
         self.key_info = f"{p}/*/info"
@@ -371,15 +373,9 @@ class AlignerService:
         self._raw_sub = sess.declare_subscriber(self.key_raw, zenoh.handlers.FifoChannel(self._channel_batches))
         self._decl.append(self._raw_sub)
         if self._pool is not None:
-            self._join_pool(sess)
-        # DeviceInfo in a channel too, drained by the worker right after the raw one: a DeviceInfo
-        # sent before a batch is then applied before it (as a callback it could come later:
-        # seen once in 200 devices that sent their DeviceInfo and first batch back to back)
-        self._info_sub = sess.declare_subscriber(self.key_info, zenoh.handlers.FifoChannel(_INFO_CHANNEL))
-        self._decl.append(self._info_sub)
-        self._decl.append(sess.declare_queryable(self.key_state, self._on_state_query))
-        self._decl.append(sess.declare_queryable(self.key_calib, self._on_calib_query))
-        self._decl.append(sess.declare_queryable(self.key_status, self._on_status_query))
+            self._join_pool(sess)  # declares the rest before its pool token
+        else:
+            self._declare_inputs(sess)
         self._decl.append(sess.liveliness().declare_token(f"{s.aligner_prefix}/{s.instance}"))
         self._worker = threading.Thread(target=self._run, name="aligner-worker", daemon=True)
         self._worker.start()
@@ -393,6 +389,17 @@ class AlignerService:
             s.store,
             len(self.devices),
         )
+
+    def _declare_inputs(self, sess: zenoh.Session) -> None:
+        """The DeviceInfo subscriber and the queryables."""
+        # DeviceInfo in a channel too, drained by the worker right after the raw one: a DeviceInfo
+        # sent before a batch is then applied before it (as a callback it could come later:
+        # seen once in 200 devices that sent their DeviceInfo and first batch back to back)
+        self._info_sub = sess.declare_subscriber(self.key_info, zenoh.handlers.FifoChannel(_INFO_CHANNEL))
+        self._decl.append(self._info_sub)
+        self._decl.append(sess.declare_queryable(self.key_state, self._on_state_query))
+        self._decl.append(sess.declare_queryable(self.key_calib, self._on_calib_query))
+        self._decl.append(sess.declare_queryable(self.key_status, self._on_status_query))
 
     def _join_pool(self, sess: zenoh.Session) -> None:
         """Declare this instance's pool token, learn the members already there (before the
@@ -417,9 +424,13 @@ class AlignerService:
             self.store.purge_handovers()  # devices handed over once that nobody took (their stream ended)
         except sqlite3.Error as err:
             log.warning("the store's stale handovers could not be deleted: %s", err)
+        self._pool = tuple(sorted(members | {s.instance}))
+        # answering before the others see this member come: once they see it, they release its
+        # devices and answer no query for them (a member that answered only later left a gap
+        # in which nobody answered a device's state query)
+        self._declare_inputs(sess)
         self._pool_token = sess.liveliness().declare_token(f"{s.aligner_prefix}/{s.instance}/pool")
         self._decl.append(self._pool_token)
-        self._pool = tuple(sorted(members | {s.instance}))
         # an instance on the bus outside the pool (unsharded or --shard K/N) answers devices
         # the pool answers too: say so (the operator's choice, not refused)
         outside = sorted({str(r.ok.key_expr)[len(s.aligner_prefix) + 1 :] for r in sess.liveliness().get(f"{s.aligner_prefix}/*", timeout=1.0) if r.ok is not None} - set(self._pool))
@@ -449,6 +460,7 @@ class AlignerService:
         if tuple(sorted(members)) == self._pool:
             return
         self._pool = tuple(sorted(members))
+        self._pool_settled_at = time.monotonic() + _HANDOVER_WAIT_S
         self._mine.clear()
         released = [name for name in list(self.devices) if not self._owns(name)]
         if released and alive:  # to the member that came: their states, for it to go on from
@@ -625,6 +637,8 @@ class AlignerService:
             # raw subscriber is undeclared: zenoh refuses (RuntimeError "Already mutably
             # borrowed") an undeclare and a try_recv at the same time, in either thread
             self._worker.join(timeout=10)
+        if self._waiting_queries:  # state queries waiting for a device in transit: answered as it is
+            self._answer_waiting_queries(float("inf"))
         for d in reversed(self._decl):
             try:
                 d.undeclare()
@@ -877,19 +891,58 @@ class AlignerService:
             self._commands.append(("state", query))
             self._cv.notify()
 
-    def _answer_state(self, query: zenoh.Query) -> None:
+    def _answer_state(self, query: zenoh.Query, may_wait: bool = True) -> bool:
+        """Reply to a state query; False when it waits instead (``_wait_for_device``)."""
         key = str(query.key_expr)
         if self._others(key):
-            return
+            return True
         reported = set(self._reported_names())
+        if may_wait and self._pool is not None and self._is_literal(key) and self._device_of(key) not in reported:
+            until = self._device_expected_until(self._device_of(key))
+            if until is not None:
+                self._waiting_queries.append((until, self._device_of(key), query))
+                return False
         names = self._matching(query.key_expr, "state", sorted(reported | set(self._snap_calib)))
         if self._is_literal(key) and not names:
             self._reply_err(query, ProtocolError("unknown_device", f"no device {self._device_of(key)!r} has streamed to this aligner", device=self._device_of(key)))
-            return
+            return True
         for name in names:
             # a device known from the store only has not streamed: its state is a fresh one's
             state = self.devices[name].state() if name in reported else Device(name, self.defaults).state()
             query.reply(f"{self.settings.imu_prefix}/{name}/state", encode(state), encoding=_ENC)
+        return True
+
+    def _device_expected_until(self, name: str) -> float | None:
+        """Until when a pool member expects a device it owns but does not know yet: one held
+        for its handover state, or any in the first ``_HANDOVER_WAIT_S`` after the pool
+        changed (its previous owner is handing it over, or its next batch is on the way).
+        None: not expected."""
+        held = self._held.get(name)
+        now = time.monotonic()
+        if held is not None:
+            return max(held.until, now + _HELD_POLL_S)
+        settle = max(self._pool_settled_at, self._join_hold_until)
+        return settle if now < settle else None
+
+    def _answer_waiting_queries(self, now: float) -> None:
+        """The state queries that wait for a device in transit: answered once it is here (its
+        state goes on from the handed-over one) or its wait is over. Before, a member answered
+        them at once during a rolling restart: ``unknown_device`` for a streaming device, or a
+        fresh ``initializing`` state for one with a stored calibration, beside the other
+        member's ``aligned``."""
+        still = []
+        for until, name, query in self._waiting_queries:
+            dev = self.devices.get(name)
+            if now < until and not (dev is not None and (dev.batches or dev.rejected)):
+                still.append((until, name, query))
+                continue
+            try:
+                self._answer_state(query, may_wait=False)
+            except Exception:
+                log.exception("internal error while answering a state query")
+            finally:
+                query.drop()
+        self._waiting_queries = still
 
     def _on_calib_query(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
@@ -988,6 +1041,8 @@ class AlignerService:
                 _trim_heap()
             if self._held and now >= self._held_due:
                 self._take_held()
+            if self._waiting_queries:
+                self._answer_waiting_queries(now)
             if self._calib_dirty and not self._batches:
                 for name in list(self._calib_dirty):
                     self._refresh_calib(name)
@@ -1270,10 +1325,12 @@ class AlignerService:
             finally:
                 query.drop()
         elif kind == "state":
+            answered = True
             try:
-                self._answer_state(arg)
+                answered = self._answer_state(arg)
             finally:
-                arg.drop()
+                if answered:
+                    arg.drop()
 
     def _calibration_command(self, name: str, payload: bytes) -> dict[str, Any]:
         if not valid_device(name):

@@ -862,11 +862,31 @@ def test_a_device_moved_between_pool_members_goes_on_where_it_was(tmp_path: Path
         mover_at = {"start": time.monotonic()}
         roller = threading.Timer(4.0, restart_b)  # stop at 4 s (the mover is aligned by then), back a few s later
         roller.start()
+        answers: list[list[tuple[str, bool, dict[str, Any]]]] = []
+        streaming = threading.Event()
+        streaming.set()
+
+        def ask_state() -> None:  # the mover's state, as INS software polls it, from 3.5 s to the end
+            time.sleep(3.5)
+            while streaming.is_set():
+                answers.append(get_replies(session, f"imu/{mover}/state", timeout_s=5.0))
+                time.sleep(0.02)
+
+        asker = threading.Thread(target=ask_state)
+        asker.start()
         for i, msg in enumerate(batches):  # 20 batches of 5 samples per second, in real time
             for name in (*movers, twin):
                 session.put(f"imu/{name}/raw", msg, encoding=ENC, congestion_control=BLOCK)
             time.sleep(max(0.0, mover_at["start"] + (i + 1) * 0.05 - time.monotonic()))
+        streaming.clear()
+        asker.join()
         roller.join()
+        # every state query through both moves answered by the owner of the moment, as the
+        # attitude stream says (once: unknown_device, or a fresh initializing state beside the
+        # other member's aligned one)
+        assert len(answers) > 100
+        odd = [a for a in answers if not a or any(not ok or body["status"] == "initializing" for _, ok, body in a)]
+        assert odd == [], f"{len(odd)} of {len(answers)} state queries: {[[(ok, b.get('error'), b.get('status'), b.get('t')) for _, ok, b in a] for a in odd[:5]]}"
         assert len(moves) == 2 and moves[1] < time.monotonic() - 2.0, "the member came back well before the stream ended"
         wait_for(lambda: pool_of("test-b") == POOL_OF_TWO, 10, what="the member back in the pool")
         key_m, key_t = f"imu/{mover}/attitude", f"imu/{twin}/attitude"
@@ -876,6 +896,8 @@ def test_a_device_moved_between_pool_members_goes_on_where_it_was(tmp_path: Path
             pass  # which are missing is said below
         time.sleep(0.5)  # a second answer would have come by now
         got_m, got_t = att.messages[key_m], att.messages[key_t]
+        published = {m["t"][-1]: m["status"] for m in got_m}
+        assert all(body["status"] == published[body["t"]] for a in answers for _, _, body in a)
         seqs = sorted(m["seq"] for m in got_m)
         missing = sorted(set(range(len(batches))) - set(seqs))
         assert seqs == list(range(len(batches))), f"missing {missing}, twice {sorted({q for q in seqs if seqs.count(q) > 1})}\n{a.output()[-3000:]}\n{pair.b.output()[-3000:]}"  # each once
