@@ -71,6 +71,8 @@ _HANDOVER_WAIT_S = 2.0  # how long a member holds a device's batches for the sta
 _JOIN_HOLD_S = 1.5  # a member that joins a pool holds the devices it gains this long for their states
 _HELD_MAX_BATCHES = 1000  # a held device's batches beyond this: it starts afresh instead (memory stays bounded)
 _INFO_CHANNEL = 4096  # DeviceInfo samples waiting for the worker
+_QUERIES_WAITING = 1000  # state queries and calibration commands waiting for the worker; more: overloaded
+_BATCH_TIME_PER_COMMAND_TIME = 3.0  # while batches wait, they get this much of the worker's time per unit a command took
 _INFO_KEPT = 4  # a device's DeviceInfos applied per pass of the worker (older ones of the same pass: dropped)
 _HELD_POLL_S = 0.01  # how often the worker looks for the states of held devices
 _HELD_PER_PASS = 8  # held devices resumed per pass of the worker's loop: the queue's batches go between
@@ -217,6 +219,11 @@ class AlignerService:
         self._raw_sub: Any = None
         self._channel_batches = 0
         self._commands: collections.deque[tuple[str, Any]] = collections.deque()
+        self._queries_waiting = 0  # state queries and calibration commands in _commands (at most _QUERIES_WAITING)
+        # the worker's time the waiting batches are owed for the commands it ran meanwhile: while
+        # batches wait, commands get a quarter of the worker (a client asking imu/*/state in a
+        # loop once kept every batch waiting)
+        self._command_debt = 0.0
         self._cv = threading.Condition()
         self._stop = threading.Event()  # the worker's: set by stop()
         self._stop_requested = StopFlag()  # wait()'s: set by request_stop() (a signal handler: no lock)
@@ -780,7 +787,7 @@ class AlignerService:
         dropped: counted in ``infos_dropped`` and reported to the device as ``overloaded``, once
         a second (``_report_dropped``). Before, each became a command run before any batch, and
         a device putting DeviceInfo in a loop (560,000/s on loopback) stopped every device's
-        batches and grew the aligner from 190 to 721-812 MB in 5 s (``benchmarks/info_flood.py``)."""
+        batches and grew the aligner from 190 to 721-812 MB in 5 s (``benchmarks/floods.py``)."""
         sub = self._info_sub
         pulled: dict[str, collections.deque[Any]] = {}
         drops = 0
@@ -887,9 +894,23 @@ class AlignerService:
     def _on_state_query(self, query: zenoh.Query) -> None:
         # answered by the worker, which owns the devices: the state is the one after the last
         # batch handled, never half of one, and no batch pays for a snapshot
+        self._enqueue_query("state", query, query)
+
+    def _enqueue_query(self, kind: str, query: zenoh.Query, arg: Any) -> None:
+        """A query for the worker (a state query, a calibration command), unless
+        ``_QUERIES_WAITING`` wait already: then ``overloaded`` at once, from zenoh's thread
+        (one client asking in a loop would otherwise grow the queue without bound)."""
         with self._cv:
-            self._commands.append(("state", query))
-            self._cv.notify()
+            room = self._queries_waiting < _QUERIES_WAITING
+            if room:
+                self._queries_waiting += 1
+                self._commands.append((kind, arg))
+                self._cv.notify()
+        if not room:
+            try:
+                self._reply_err(query, ProtocolError("overloaded", f"{_QUERIES_WAITING} queries are waiting for this aligner already; ask again later"))
+            finally:
+                query.drop()
 
     def _answer_state(self, query: zenoh.Query, may_wait: bool = True) -> bool:
         """Reply to a state query; False when it waits instead (``_wait_for_device``)."""
@@ -953,9 +974,7 @@ class AlignerService:
             if not self._is_literal(key):
                 self._reply_err(query, ProtocolError("bad_request", "calibration commands address one device; the key must not contain wildcards"))
                 return
-            with self._cv:
-                self._commands.append(("calib", (key, query, payload.to_bytes())))
-                self._cv.notify()
+            self._enqueue_query("calib", query, (key, query, payload.to_bytes()))
             return
         snaps = dict(self._snap_calib)
         names = self._matching(query.key_expr, "calibration", sorted(set(snaps) | set(self._reported_names())))
@@ -1058,24 +1077,36 @@ class AlignerService:
                     idle_wait = min(2.0 * idle_wait, ceiling)
                     continue
                 idle_wait = _POLL_MIN_S
-                command = self._commands.popleft() if self._commands else None
+                command = None
+                if not self._batches:
+                    self._command_debt = 0.0
+                if self._commands and (self._command_debt <= 0.0 or stopping):
+                    command = self._commands.popleft()
+                    if command[0] in ("state", "calib"):
+                        self._queries_waiting -= 1
             if command is not None:
+                started = time.perf_counter()
                 try:
                     self._handle_command(*command)
                 except Exception:  # the worker must survive anything; the failure is logged
                     log.exception("internal error while handling %s", command[0])
+                if self._batches:  # the batches waiting get three times as long before the next command
+                    self._command_debt += _BATCH_TIME_PER_COMMAND_TIME * (time.perf_counter() - started)
                 continue
             if stopping:
                 continue
-            # a run of batches without the loop's checks; a command waiting ends the run
+            # a run of batches without the loop's checks; a command waiting ends the run, unless
+            # commands have had their share of the worker (``_command_debt``)
             batches, commands, stop = self._batches, self._commands, self._stop
             pool_mode = self._pool is not None
             outgoing: list[tuple[Any, bytes]] = []
             last_batch = now
             if len(batches) >= 2:
                 busy_until = now + _BUSY_FOR_S
+            run_started = time.perf_counter()
+            owed = self._command_debt > 0.0
             for _ in range(_RUN_BATCHES):
-                if not batches or commands or stop.is_set():
+                if not batches or (commands and not owed) or stop.is_set():
                     break
                 key, batch = batches.pop()
                 if pool_mode and not self._owns_key(key):
@@ -1090,6 +1121,8 @@ class AlignerService:
                 if len(outgoing) >= _PUT_GROUP:
                     self._put_all(outgoing)
             self._put_all(outgoing)
+            if owed:
+                self._command_debt = max(0.0, self._command_debt - (time.perf_counter() - run_started))
 
     @staticmethod
     def _put_all(outgoing: list[tuple[Any, bytes]]) -> None:

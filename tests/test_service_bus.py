@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import subprocess
 import sys
 import threading
@@ -215,6 +216,62 @@ def test_a_device_flooding_device_info_neither_stalls_the_others_nor_loses_their
     assert any(d["error"] == "bad_request" for d in diags.messages["imu/flooder/diagnostics"])  # its invalid ones
     att.close()
     diags.close()
+
+
+_ASKER = """
+import collections, json, sys, threading, time, zenoh, msgpack
+cfg = zenoh.Config()
+cfg.insert_json5("mode", '"client"')
+cfg.insert_json5("scouting/multicast/enabled", "false")
+cfg.insert_json5("connect/endpoints", '["' + sys.argv[1] + '"]')
+s = zenoh.open(cfg)
+seen, lock = collections.Counter(), threading.Lock()
+def on_reply(reply):
+    kind = "ok" if reply.ok is not None else msgpack.unpackb(reply.err.payload.to_bytes()).get("error")
+    with lock:
+        seen[kind] += 1
+print("asking", flush=True)
+n, end = 0, time.monotonic() + float(sys.argv[2])
+while time.monotonic() < end:
+    s.get("imu/*/state", handler=on_reply, timeout=30.0)
+    n += 1
+time.sleep(1.0)
+with lock:
+    print(json.dumps({"asked": n, **seen}), flush=True)
+s.close()
+"""
+
+
+def test_a_client_asking_every_device_state_in_a_loop_does_not_stall_the_batches(service: ServiceProcess, client: zenoh.Session) -> None:
+    """300 devices stream in real time while another client asks ``imu/*/state`` in a loop
+    for 3 s (about 2,000 queries/s, each answered with 300 states): every batch is answered
+    within 15 s of the end, and the queries the aligner has no room for are told
+    ``overloaded``. Queries once ran before any batch and without bound: every batch of this
+    run waited behind the whole backlog of queries (tens of seconds)."""
+    _ready(client)
+    att = Collector(client, "imu/*/attitude")
+    rec = simulate(simulated_phone(0, 100.0), 3.0, "static", seed=6)
+    msgs = [encode(m) for m in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10)]
+    names = [f"polled{i}" for i in range(300)]
+    for name in names:
+        client.put(f"imu/{name}/raw", msgs[0], encoding=ENC, congestion_control=BLOCK)
+    wait_for(lambda: all(att.rows(f"imu/{n}/attitude") == 10 for n in names), 15, what="every device known")
+    with subprocess.Popen([sys.executable, "-c", _ASKER, service.endpoint, "3.0"], stdout=subprocess.PIPE, text=True) as asker:
+        try:
+            assert asker.stdout is not None and asker.stdout.readline().strip() == "asking"
+            start = time.monotonic()
+            for k, msg in enumerate(msgs[1:], start=1):  # 100 Hz in batches of 10, in real time
+                time.sleep(max(0.0, start + 0.1 * k - time.monotonic()))
+                for name in names:
+                    client.put(f"imu/{name}/raw", msg, encoding=ENC, congestion_control=BLOCK)
+            wait_for(lambda: all(att.rows(f"imu/{n}/attitude") == 10 * len(msgs) for n in names), 15, what="every batch answered")
+            seen = json.loads(asker.stdout.readline())
+            assert asker.wait(10) == 0
+        finally:
+            asker.kill()
+    assert seen["asked"] > 1000 and seen.get("ok", 0) > 0 and seen.get("overloaded", 0) > 0, seen
+    assert all([m["seq"] for m in att.messages[f"imu/{n}/attitude"]] == list(range(len(msgs))) for n in names)
+    att.close()
 
 
 def test_calibration_on_a_rotating_device_survives_kill_9(tmp_path: Path) -> None:

@@ -1,22 +1,25 @@
-"""One device putting DeviceInfo in a loop, beside calm devices streaming in real time.
+"""One client flooding the aligner with DeviceInfo or state queries, beside calm devices streaming.
 
-    python benchmarks/info_flood.py [--devices 10] [--duration 8] [--flood 5]
+    python benchmarks/floods.py [--devices 10] [--duration 8] [--flood 5] [--kinds ...]
 
 An aligner (``imu-aligner serve``) serves ``--devices`` calm phones at 100 Hz in batches of 10,
 put in real time from one client session, for ``--duration`` s. From 0.5 s before the first
-calm batch, a flooder in another process (its own zenoh session) puts DeviceInfo on
-``imu/flooder/info`` as fast as it can for ``--flood`` s, one run per kind of DeviceInfo:
+calm batch, a flooder in another process (its own zenoh session) puts or asks as fast as one
+Python loop can for ``--flood`` s, one run per kind:
 - ``none``: no flooder (the reference);
-- ``same``: the same valid DeviceInfo over and over;
-- ``switching``: valid, switching estimators (``paper``, ``mekf``), each one restarts its filter;
-- ``invalid``: a ``filter`` the aligner does not offer (a ``bad_request`` each).
+- ``info-same``: the same valid DeviceInfo on ``imu/flooder/info`` over and over;
+- ``info-switching``: valid, switching estimators (``paper``, ``mekf``): each restarts a filter;
+- ``info-invalid``: a ``filter`` the aligner does not offer (a ``bad_request`` each);
+- ``state-one``: ``imu/calm0/state`` queries, not waiting for the replies;
+- ``state-all``: ``imu/*/state`` queries (one reply per device each), not waiting.
 
-Printed per run: the DeviceInfos the flooder put, the calm batches never answered (within 2 s
-of the last), the latency put → AttitudeBatch receipt of the calm batches (p50, p99, max), the
+Printed per run: the messages the flooder sent, the calm batches never answered (within 2 s of
+the last), the latency put → AttitudeBatch receipt of the calm batches (p50, p99, max), the
 aligner's resident memory before the flood, 2.5 s into it and at the end, and its
-``infos_dropped``. Before ``_pull_info`` bounded its work (session 11), all 790 calm batches of
-the ``same``, ``switching`` and ``invalid`` runs went unanswered, and the aligner grew from 190 MB
-to 721-812 MB.
+``infos_dropped``. Before session 11 bounded the worker's DeviceInfo and query work, all 790
+calm batches of the three ``info`` runs went unanswered, and the aligner grew from 190 MB to
+721-812 MB; with ``--devices 100``, ``state-all`` delayed the calm batches by 3.9 s (p50) to
+7.7 s, and with 300 devices none was answered.
 """
 
 from __future__ import annotations
@@ -39,24 +42,31 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from load import _free_port, _payloads, _proc_rss_kb, compile_kernels, open_client, serve_cmd, wait_status  # noqa: E402
 
-KINDS = ("none", "same", "switching", "invalid")
+KINDS = ("none", "info-same", "info-switching", "info-invalid", "state-one", "state-all")
 
 
 def flooder_main(endpoint: str, kind: str, seconds: float, sent: Any) -> None:
-    """Put DeviceInfo on ``imu/flooder/info`` as fast as one Python loop can, for ``seconds``."""
+    """Put DeviceInfo on ``imu/flooder/info``, or ask for states, as fast as one Python loop
+    can, for ``seconds``."""
     import zenoh
 
     session = open_client(endpoint, 30)
-    pub = session.declare_publisher("imu/flooder/info", congestion_control=zenoh.CongestionControl.BLOCK)
-    infos = {
-        "same": [msgpack.packb({"v": 1, "filter": "mekf"})],
-        "switching": [msgpack.packb({"v": 1, "filter": f}) for f in ("paper", "mekf")],
-        "invalid": [msgpack.packb({"v": 1, "filter": "none such"})],
-    }[kind]
     end, n = time.monotonic() + seconds, 0
-    while time.monotonic() < end:
-        pub.put(infos[n % len(infos)])
-        n += 1
+    if kind.startswith("state"):
+        key = "imu/*/state" if kind == "state-all" else "imu/calm0/state"
+        while time.monotonic() < end:
+            session.get(key, handler=lambda reply: None, timeout=10.0)
+            n += 1
+    else:
+        pub = session.declare_publisher("imu/flooder/info", congestion_control=zenoh.CongestionControl.BLOCK)
+        infos = {
+            "info-same": [msgpack.packb({"v": 1, "filter": "mekf"})],
+            "info-switching": [msgpack.packb({"v": 1, "filter": f}) for f in ("paper", "mekf")],
+            "info-invalid": [msgpack.packb({"v": 1, "filter": "none such"})],
+        }[kind]
+        while time.monotonic() < end:
+            pub.put(infos[n % len(infos)])
+            n += 1
     sent.value = n
     session.close()
 
@@ -115,7 +125,7 @@ def run(kind: str, devices: int, duration_s: float, flood_s: float) -> str:
             dropped = msgpack.unpackb(status.ok.payload.to_bytes()).get("infos_dropped", "-") if status is not None and status.ok is not None else "no answer"
             sub.undeclare()
             return (
-                f"{kind:>9s} {sent.value:>10d} {latency_ms.size:>6d} {lost:>5d} {p50:>7.2f} {p99:>7.2f} {worst:>7.1f}"
+                f"{kind:>14s} {sent.value:>9d} {latency_ms.size:>6d} {lost:>5d} {p50:>7.2f} {p99:>7.2f} {worst:>7.1f}"
                 f" {rss_before / 1024:>7.0f} {rss_mid / 1024:>7.0f} {_proc_rss_kb(proc.pid) / 1024:>7.0f} {dropped!s:>10s}"
             )
         finally:
@@ -128,13 +138,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--devices", type=int, default=10, help="calm devices (default 10)")
     parser.add_argument("--duration", type=float, default=8.0, help="seconds the calm devices stream (default 8)")
-    parser.add_argument("--flood", type=float, default=5.0, help="seconds the flooder puts DeviceInfo (default 5)")
+    parser.add_argument("--flood", type=float, default=5.0, help="seconds the flooder floods (default 5)")
+    parser.add_argument("--kinds", nargs="*", default=list(KINDS), choices=KINDS, help="the runs (default: all)")
     args = parser.parse_args()
     compile_kernels()
-    print(f"{args.devices} calm devices × 100 Hz × batch 10 for {args.duration:.0f} s; one flooder putting DeviceInfo for {args.flood:.0f} s")
-    print("                          calm batches      latency ms           aligner MB")
-    print(f"{'flood':>9s} {'DeviceInfo':>10s} {'sent':>6s} {'lost':>5s} {'p50':>7s} {'p99':>7s} {'max':>7s} {'before':>7s} {'2.5 s':>7s} {'end':>7s} {'infos_dropped':>10s}")
-    for kind in KINDS:
+    print(f"{args.devices} calm devices × 100 Hz × batch 10 for {args.duration:.0f} s; one flooder for {args.flood:.0f} s")
+    print("                           calm batches       latency ms           aligner MB")
+    print(f"{'flood':>14s} {'sent':>9s} {'sent':>6s} {'lost':>5s} {'p50':>7s} {'p99':>7s} {'max':>7s} {'before':>7s} {'2.5 s':>7s} {'end':>7s} {'infos_dropped':>10s}")
+    for kind in args.kinds:
         print(run(kind, args.devices, args.duration, args.flood), flush=True)
 
 
