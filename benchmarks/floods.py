@@ -11,7 +11,9 @@ Python loop can for ``--flood`` s, one run per kind:
 - ``info-switching``: valid, switching estimators (``paper``, ``mekf``): each restarts a filter;
 - ``info-invalid``: a ``filter`` the aligner does not offer (a ``bad_request`` each);
 - ``state-one``: ``imu/calm0/state`` queries, not waiting for the replies;
-- ``state-all``: ``imu/*/state`` queries (one reply per device each), not waiting.
+- ``state-all``: ``imu/*/state`` queries (one reply per device each), not waiting;
+- ``calibration-all``: ``imu/*/calibration`` queries (a record per device), not waiting;
+- ``status-devices``: ``aligner/bench/status?devices=true`` (every device's counters), not waiting.
 
 Printed per run: the messages the flooder sent, the calm batches never answered (within 2 s of
 the last), the latency put → AttitudeBatch receipt of the calm batches (p50, p99, max), the
@@ -42,7 +44,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from load import _free_port, _payloads, _proc_rss_kb, compile_kernels, open_client, serve_cmd, wait_status  # noqa: E402
 
-KINDS = ("none", "info-same", "info-switching", "info-invalid", "state-one", "state-all")
+KINDS = ("none", "info-same", "info-switching", "info-invalid", "state-one", "state-all", "calibration-all", "status-devices")
+_ASKED = {"state-one": "imu/calm0/state", "state-all": "imu/*/state", "calibration-all": "imu/*/calibration", "status-devices": "aligner/bench/status?devices=true"}
 
 
 def flooder_main(endpoint: str, kind: str, seconds: float, sent: Any) -> None:
@@ -52,8 +55,8 @@ def flooder_main(endpoint: str, kind: str, seconds: float, sent: Any) -> None:
 
     session = open_client(endpoint, 30)
     end, n = time.monotonic() + seconds, 0
-    if kind.startswith("state"):
-        key = "imu/*/state" if kind == "state-all" else "imu/calm0/state"
+    if kind in _ASKED:
+        key = _ASKED[kind]
         while time.monotonic() < end:
             session.get(key, handler=lambda reply: None, timeout=10.0)
             n += 1

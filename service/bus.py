@@ -71,7 +71,7 @@ _HANDOVER_WAIT_S = 2.0  # how long a member holds a device's batches for the sta
 _JOIN_HOLD_S = 1.5  # a member that joins a pool holds the devices it gains this long for their states
 _HELD_MAX_BATCHES = 1000  # a held device's batches beyond this: it starts afresh instead (memory stays bounded)
 _INFO_CHANNEL = 4096  # DeviceInfo samples waiting for the worker
-_QUERIES_WAITING = 1000  # state queries and calibration commands waiting for the worker; more: overloaded
+_QUERIES_WAITING = 1000  # state and calibration queries waiting for the worker; more: overloaded
 _BATCH_TIME_PER_COMMAND_TIME = 3.0  # while batches wait, they get this much of the worker's time per unit a command took
 _INFO_KEPT = 4  # a device's DeviceInfos applied per pass of the worker (older ones of the same pass: dropped)
 _HELD_POLL_S = 0.01  # how often the worker looks for the states of held devices
@@ -219,7 +219,7 @@ class AlignerService:
         self._raw_sub: Any = None
         self._channel_batches = 0
         self._commands: collections.deque[tuple[str, Any]] = collections.deque()
-        self._queries_waiting = 0  # state queries and calibration commands in _commands (at most _QUERIES_WAITING)
+        self._queries_waiting = 0  # state and calibration queries in _commands (at most _QUERIES_WAITING)
         # the worker's time the waiting batches are owed for the commands it ran meanwhile: while
         # batches wait, commands get a quarter of the worker (a client asking imu/*/state in a
         # loop once kept every batch waiting)
@@ -976,6 +976,14 @@ class AlignerService:
                 return
             self._enqueue_query("calib", query, (key, query, payload.to_bytes()))
             return
+        # read by the worker too: from zenoh's threads, a client reading imu/*/calibration in a
+        # loop took the GIL from the worker (300 devices streaming: p99 649 ms, ``benchmarks/floods.py``)
+        self._enqueue_query("calib-read", query, query)
+
+    def _answer_calibration(self, query: zenoh.Query) -> None:
+        """Reply to a calibration query without a payload: the records, from the worker's
+        snapshots (``_snap_calib``)."""
+        key = str(query.key_expr)
         snaps = dict(self._snap_calib)
         names = self._matching(query.key_expr, "calibration", sorted(set(snaps) | set(self._reported_names())))
         if self._is_literal(key):
@@ -1082,7 +1090,7 @@ class AlignerService:
                     self._command_debt = 0.0
                 if self._commands and (self._command_debt <= 0.0 or stopping):
                     command = self._commands.popleft()
-                    if command[0] in ("state", "calib"):
+                    if command[0] in ("state", "calib", "calib-read"):
                         self._queries_waiting -= 1
             if command is not None:
                 started = time.perf_counter()
@@ -1357,6 +1365,11 @@ class AlignerService:
                 self._reply_err(query, ProtocolError("store_error", f"the calibration store could not be written ({err}); nothing was changed"))
             finally:
                 query.drop()
+        elif kind == "calib-read":
+            try:
+                self._answer_calibration(arg)
+            finally:
+                arg.drop()
         elif kind == "state":
             answered = True
             try:

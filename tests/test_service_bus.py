@@ -15,6 +15,7 @@ from typing import Any
 
 import msgpack
 import numpy as np
+import pytest
 import zenoh
 
 from clients.publish import device_info, raw_batches, simulated_phone
@@ -233,7 +234,7 @@ def on_reply(reply):
 print("asking", flush=True)
 n, end = 0, time.monotonic() + float(sys.argv[2])
 while time.monotonic() < end:
-    s.get("imu/*/state", handler=on_reply, timeout=30.0)
+    s.get(sys.argv[3], handler=on_reply, timeout=30.0)
     n += 1
 time.sleep(1.0)
 with lock:
@@ -242,12 +243,15 @@ s.close()
 """
 
 
-def test_a_client_asking_every_device_state_in_a_loop_does_not_stall_the_batches(service: ServiceProcess, client: zenoh.Session) -> None:
-    """300 devices stream in real time while another client asks ``imu/*/state`` in a loop
-    for 3 s (about 2,000 queries/s, each answered with 300 states): every batch is answered
-    within 15 s of the end, and the queries the aligner has no room for are told
-    ``overloaded``. Queries once ran before any batch and without bound: every batch of this
-    run waited behind the whole backlog of queries (tens of seconds)."""
+@pytest.mark.parametrize("asked", ["imu/*/state", "imu/*/calibration"])
+def test_a_client_asking_every_device_in_a_loop_does_not_stall_the_batches(service: ServiceProcess, client: zenoh.Session, asked: str) -> None:
+    """300 devices stream in real time while another client asks ``imu/*/state`` (or
+    ``imu/*/calibration``) in a loop for 3 s (about 2,000 queries/s, each answered with 300
+    replies): every batch is answered within 15 s of the end, and the queries the aligner has
+    no room for are told ``overloaded``. State queries once ran before any batch and without
+    bound: every batch of this run waited behind the whole backlog of queries (tens of
+    seconds); calibration queries were answered from zenoh's threads, without bound, taking
+    the GIL from the worker (p99 latency 0.65 s, ``benchmarks/floods.py``)."""
     _ready(client)
     att = Collector(client, "imu/*/attitude")
     rec = simulate(simulated_phone(0, 100.0), 3.0, "static", seed=6)
@@ -256,7 +260,7 @@ def test_a_client_asking_every_device_state_in_a_loop_does_not_stall_the_batches
     for name in names:
         client.put(f"imu/{name}/raw", msgs[0], encoding=ENC, congestion_control=BLOCK)
     wait_for(lambda: all(att.rows(f"imu/{n}/attitude") == 10 for n in names), 15, what="every device known")
-    with subprocess.Popen([sys.executable, "-c", _ASKER, service.endpoint, "3.0"], stdout=subprocess.PIPE, text=True) as asker:
+    with subprocess.Popen([sys.executable, "-c", _ASKER, service.endpoint, "3.0", asked], stdout=subprocess.PIPE, text=True) as asker:
         try:
             assert asker.stdout is not None and asker.stdout.readline().strip() == "asking"
             start = time.monotonic()
