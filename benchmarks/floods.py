@@ -13,7 +13,11 @@ Python loop can for ``--flood`` s, one run per kind:
 - ``state-one``: ``imu/calm0/state`` queries, not waiting for the replies;
 - ``state-all``: ``imu/*/state`` queries (one reply per device each), not waiting;
 - ``calibration-all``: ``imu/*/calibration`` queries (a record per device), not waiting;
-- ``status-devices``: ``aligner/bench/status?devices=true`` (every device's counters), not waiting.
+- ``status-devices``: ``aligner/bench/status?devices=true`` (every device's counters), not waiting;
+- ``new-names``: one RawBatch each under a new device name (``imu/new{n}/raw``), a client that
+  invents its device's name per batch. Not protected against (session 11's note): the aligner
+  makes a device of each, and zenoh's first put and publisher declaration for a new key take
+  longer the more keys it knows.
 
 Printed per run: the messages the flooder sent, the calm batches never answered (within 2 s of
 the last), the latency put → AttitudeBatch receipt of the calm batches (p50, p99, max), the
@@ -44,7 +48,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from load import _free_port, _payloads, _proc_rss_kb, compile_kernels, open_client, serve_cmd, wait_status  # noqa: E402
 
-KINDS = ("none", "info-same", "info-switching", "info-invalid", "state-one", "state-all", "calibration-all", "status-devices")
+KINDS = ("none", "info-same", "info-switching", "info-invalid", "state-one", "state-all", "calibration-all", "status-devices", "new-names")
 _ASKED = {"state-one": "imu/calm0/state", "state-all": "imu/*/state", "calibration-all": "imu/*/calibration", "status-devices": "aligner/bench/status?devices=true"}
 
 
@@ -55,7 +59,12 @@ def flooder_main(endpoint: str, kind: str, seconds: float, sent: Any) -> None:
 
     session = open_client(endpoint, 30)
     end, n = time.monotonic() + seconds, 0
-    if kind in _ASKED:
+    if kind == "new-names":
+        batch = msgpack.packb({"v": 1, "seq": 0, "t": [1.0], "acc": [[0.0, 0.0, 9.8]], "gyr": [[0.0, 0.0, 0.0]]})
+        while time.monotonic() < end:
+            session.put(f"imu/new{n}/raw", batch, congestion_control=zenoh.CongestionControl.BLOCK)
+            n += 1
+    elif kind in _ASKED:
         key = _ASKED[kind]
         while time.monotonic() < end:
             session.get(key, handler=lambda reply: None, timeout=10.0)
