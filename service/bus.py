@@ -71,6 +71,7 @@ _HANDOVER_WAIT_S = 2.0  # how long a member holds a device's batches for the sta
 _JOIN_HOLD_S = 1.5  # a member that joins a pool holds the devices it gains this long for their states
 _HELD_MAX_BATCHES = 1000  # a held device's batches beyond this: it starts afresh instead (memory stays bounded)
 _INFO_CHANNEL = 4096  # DeviceInfo samples waiting for the worker
+_QUEUED_WAIT_S = 5.0  # a state query for a device whose first batches are queued waits this long at most for them
 _QUERIES_WAITING = 1000  # state and calibration queries waiting for the worker; more: overloaded
 _BATCH_TIME_PER_COMMAND_TIME = 3.0  # while batches wait, they get this much of the worker's time per unit a command took
 _INFO_KEPT = 4  # a device's DeviceInfos applied per pass of the worker (older ones of the same pass: dropped)
@@ -918,7 +919,7 @@ class AlignerService:
         if self._others(key):
             return True
         reported = set(self._reported_names())
-        if may_wait and self._pool is not None and self._is_literal(key) and self._device_of(key) not in reported:
+        if may_wait and self._is_literal(key) and self._device_of(key) not in reported:
             until = self._device_expected_until(self._device_of(key))
             if until is not None:
                 self._waiting_queries.append((until, self._device_of(key), query))
@@ -934,20 +935,27 @@ class AlignerService:
         return True
 
     def _device_expected_until(self, name: str) -> float | None:
-        """Until when a pool member expects a device it owns but does not know yet: one held
-        for its handover state, or any in the first ``_HANDOVER_WAIT_S`` after the pool
-        changed (its previous owner is handing it over, or its next batch is on the way).
-        None: not expected."""
-        held = self._held.get(name)
+        """Until when the aligner expects a device it serves but does not know yet: one whose
+        first batches wait in the queue (``_QUEUED_WAIT_S``: before, a state query sent right
+        after a device's first batch was answered ``unknown_device`` while the batch waited
+        behind others, or for the kernels of a starting aligner); or, in a pool, one held for
+        its handover state, or any in the first ``_HANDOVER_WAIT_S`` after the pool changed (its
+        previous owner is handing it over, or its next batch is on the way). None: not expected."""
         now = time.monotonic()
+        if self._batches.queued(f"{self.settings.imu_prefix}/{name}/raw"):
+            return now + _QUEUED_WAIT_S
+        if self._pool is None:
+            return None
+        held = self._held.get(name)
         if held is not None:
             return max(held.until, now + _HELD_POLL_S)
         settle = max(self._pool_settled_at, self._join_hold_until)
         return settle if now < settle else None
 
     def _answer_waiting_queries(self, now: float) -> None:
-        """The state queries that wait for a device in transit: answered once it is here (its
-        state goes on from the handed-over one) or its wait is over. Before, a member answered
+        """The state queries that wait for a device whose batches are queued or in transit:
+        answered once it is here (a moved one's state goes on from the handed-over one) or its
+        wait is over. Before, a member answered
         them at once during a rolling restart: ``unknown_device`` for a streaming device, or a
         fresh ``initializing`` state for one with a stored calibration, beside the other
         member's ``aligned``."""

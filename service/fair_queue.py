@@ -80,6 +80,11 @@ class FairQueue:
     def __bool__(self) -> bool:
         return self._n > 0
 
+    def queued(self, key: str) -> int:
+        """How many items ``key``'s lane holds."""
+        lane = self._lanes.get(key)
+        return lane.n if lane is not None else 0
+
     def push(self, key: str, item: Any) -> str | None:
         """Queue ``item`` in ``key``'s lane; returns the key whose oldest item was dropped to
         make room, if one was (the item: ``last_dropped``)."""

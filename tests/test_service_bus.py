@@ -278,6 +278,23 @@ def test_a_client_asking_every_device_in_a_loop_does_not_stall_the_batches(servi
     att.close()
 
 
+def test_a_state_query_right_after_a_first_batch_waits_for_it_behind_a_backlog(service: ServiceProcess, client: zenoh.Session) -> None:
+    """300 devices put their first batch back to back, and the last one's state is asked right
+    after: the query waits for that batch, queued behind the others, and gets the device's
+    state, with the batch counted. It was answered ``unknown_device`` while the batch waited."""
+    _ready(client)
+    rec = simulate(simulated_phone(0, 100.0), 0.1, "static", seed=7)
+    (first,) = [encode(m) for m in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10)]
+    names = [f"queued{i}" for i in range(300)]
+    for name in names:
+        client.put(f"imu/{name}/raw", first, encoding=ENC, congestion_control=BLOCK)
+    replies = get_replies(client, f"imu/{names[-1]}/state")
+    assert [(ok, body.get("error")) for _, ok, body in replies] == [(True, None)], replies
+    assert replies[0][2]["batches"] == 1 and replies[0][2]["samples"] == 10
+    ((_, ok, body),) = get_replies(client, "imu/never-streamed/state")  # nothing queued: at once, as before
+    assert not ok and body["error"] == "unknown_device"
+
+
 def test_calibration_on_a_rotating_device_survives_kill_9(tmp_path: Path) -> None:
     """start → tumbling stream → finish stores an offset within 1 µT of the truth; a kill -9 and restart keep it;
     imu/*/calibration answers for every device the aligner knows."""
