@@ -40,6 +40,7 @@ import sys
 import threading
 import time
 import zlib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -102,6 +103,19 @@ class _Info:
     def __init__(self, key: str, name: str, info: DeviceInfo, stamp: Any) -> None:
         self.key, self.name, self.info = key, name, info
         self.stamp = stamp  # its zenoh timestamp (None: not stamped)
+
+
+def _drained(sub: Any, limit: int) -> Iterator[Any]:
+    """Up to ``limit`` samples a FIFO-channel subscriber holds now, oldest first (none once
+    ``stop`` has undeclared it)."""
+    for _ in range(limit):
+        try:
+            sample = sub.try_recv()
+        except zenoh.ZError:  # undeclared by stop()
+            return
+        if sample is None:
+            return
+        yield sample
 
 
 def _stamp(item: Any) -> Any:
@@ -696,13 +710,7 @@ class AlignerService:
         ``_pull_info``."""
         sub, sharded, mine = self._raw_sub, self._sharded, self._mine
         fresh: list[tuple[str, Any]] = []
-        for _ in range(self._channel_batches):
-            try:
-                sample = sub.try_recv()
-            except zenoh.ZError:  # undeclared by stop()
-                break
-            if sample is None:
-                break
+        for sample in _drained(sub, self._channel_batches):
             key = str(sample.key_expr)
             if sharded:
                 ours = mine.get(key)
@@ -792,13 +800,7 @@ class AlignerService:
         sub = self._info_sub
         pulled: dict[str, collections.deque[Any]] = {}
         drops = 0
-        for _ in range(_INFO_CHANNEL):
-            try:
-                sample = sub.try_recv()
-            except zenoh.ZError:  # undeclared by stop()
-                break
-            if sample is None:
-                break
+        for sample in _drained(sub, _INFO_CHANNEL):
             key = str(sample.key_expr)
             kept = pulled.get(key)
             if kept is None:
@@ -919,14 +921,15 @@ class AlignerService:
         if self._others(key):
             return True
         reported = set(self._reported_names())
-        if may_wait and self._is_literal(key) and self._device_of(key) not in reported:
-            until = self._device_expected_until(self._device_of(key))
+        literal, device = self._is_literal(key), self._device_of(key)
+        if may_wait and literal and device not in reported:
+            until = self._device_expected_until(device)
             if until is not None:
-                self._waiting_queries.append((until, self._device_of(key), query))
+                self._waiting_queries.append((until, device, query))
                 return False
         names = self._matching(query.key_expr, "state", sorted(reported | set(self._snap_calib)))
-        if self._is_literal(key) and not names:
-            self._reply_err(query, ProtocolError("unknown_device", f"no device {self._device_of(key)!r} has streamed to this aligner", device=self._device_of(key)))
+        if literal and not names:
+            self._reply_err(query, ProtocolError("unknown_device", f"no device {device!r} has streamed to this aligner", device=device))
             return True
         for name in names:
             # a device known from the store only has not streamed: its state is a fresh one's

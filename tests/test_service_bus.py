@@ -153,13 +153,19 @@ def test_a_device_info_applies_to_the_batches_sent_after_it_not_to_a_backlog_bef
     att.close()
 
 
-_FLOODER = """
-import sys, time, zenoh, msgpack
+# the start of a client script run as ``python -c SCRIPT ENDPOINT ...``: its session ``s``
+_CLIENT_SCRIPT = """
+import collections, json, sys, threading, time, zenoh, msgpack
 cfg = zenoh.Config()
 cfg.insert_json5("mode", '"client"')
 cfg.insert_json5("scouting/multicast/enabled", "false")
 cfg.insert_json5("connect/endpoints", '["' + sys.argv[1] + '"]')
 s = zenoh.open(cfg)
+"""
+
+_FLOODER = (
+    _CLIENT_SCRIPT
+    + """
 pub = s.declare_publisher("imu/flooder/info")
 infos = [msgpack.packb({"v": 1, "filter": f}) for f in ("mekf", "paper")] + [msgpack.packb({"v": 1, "filter": "none such"})]
 print("flooding", flush=True)
@@ -171,6 +177,7 @@ s.put("imu/flooder/info", infos[1], congestion_control=zenoh.CongestionControl.B
 print(n, flush=True)
 s.close()
 """
+)
 
 
 def test_a_device_flooding_device_info_neither_stalls_the_others_nor_loses_their_device_info(service: ServiceProcess, client: zenoh.Session) -> None:
@@ -219,13 +226,9 @@ def test_a_device_flooding_device_info_neither_stalls_the_others_nor_loses_their
     diags.close()
 
 
-_ASKER = """
-import collections, json, sys, threading, time, zenoh, msgpack
-cfg = zenoh.Config()
-cfg.insert_json5("mode", '"client"')
-cfg.insert_json5("scouting/multicast/enabled", "false")
-cfg.insert_json5("connect/endpoints", '["' + sys.argv[1] + '"]')
-s = zenoh.open(cfg)
+_ASKER = (
+    _CLIENT_SCRIPT
+    + """
 seen, lock = collections.Counter(), threading.Lock()
 def on_reply(reply):
     kind = "ok" if reply.ok is not None else msgpack.unpackb(reply.err.payload.to_bytes()).get("error")
@@ -241,6 +244,7 @@ with lock:
     print(json.dumps({"asked": n, **seen}), flush=True)
 s.close()
 """
+)
 
 
 @pytest.mark.parametrize("asked", ["imu/*/state", "imu/*/calibration"])
