@@ -15,14 +15,16 @@ Python loop can for ``--flood`` s, one run per kind:
 - ``calibration-all``: ``imu/*/calibration`` queries (a record per device), not waiting;
 - ``status-devices``: ``aligner/bench/status?devices=true`` (every device's counters), not waiting;
 - ``new-names``: one RawBatch each under a new device name (``imu/new{n}/raw``), a client that
-  invents its device's name per batch. Not protected against (session 11's note): the aligner
-  makes a device of each, and zenoh's first put and publisher declaration for a new key take
-  longer the more keys it knows.
+  invents its device's name per batch. Before session 12 the aligner made a device (and a
+  zenoh publisher, slower the more it has: ``benchmarks/zenoh_keys.py``) of each: 720-730 of
+  the 790 calm batches lost, and 191 → 308-363 MB. Now such names wait in a queue of their own
+  behind the streaming devices, at most ``max_devices`` (10,000) are held, and the names that
+  send once never get a publisher (``service/bus.py``).
 
 Printed per run: the messages the flooder sent, the calm batches never answered (within 2 s of
 the last), the latency put → AttitudeBatch receipt of the calm batches (p50, p99, max), the
-aligner's resident memory before the flood, 2.5 s into it and at the end, and its
-``infos_dropped``. Before session 11 bounded the worker's DeviceInfo and query work, all 790
+aligner's resident memory before the flood, 2.5 s into it and at the end, and its status's
+``infos_dropped``, ``devices`` and ``devices_refused`` at the end. Before session 11 bounded the worker's DeviceInfo and query work, all 790
 calm batches of the three ``info`` runs went unanswered, and the aligner grew from 190 MB to
 721-812 MB; with ``--devices 100``, ``state-all`` delayed the calm batches by 3.9 s (p50) to
 7.7 s, and with 300 devices none was answered.
@@ -134,11 +136,12 @@ def run(kind: str, devices: int, duration_s: float, flood_s: float) -> str:
             answered = latency_ms[~np.isnan(latency_ms)]
             p50, p99, worst = (np.percentile(answered, 50), np.percentile(answered, 99), answered.max()) if answered.size else (np.nan, np.nan, np.nan)
             status = next(iter(session.get("aligner/bench/status", timeout=10)), None)
-            dropped = msgpack.unpackb(status.ok.payload.to_bytes()).get("infos_dropped", "-") if status is not None and status.ok is not None else "no answer"
+            st = msgpack.unpackb(status.ok.payload.to_bytes()) if status is not None and status.ok is not None else {}
+            counts = " ".join(f"{st.get(name, '-')!s:>{width}s}" for name, width in (("infos_dropped", 13), ("devices", 7), ("devices_refused", 15)))
             sub.undeclare()
             return (
                 f"{kind:>14s} {sent.value:>9d} {latency_ms.size:>6d} {lost:>5d} {p50:>7.2f} {p99:>7.2f} {worst:>7.1f}"
-                f" {rss_before / 1024:>7.0f} {rss_mid / 1024:>7.0f} {_proc_rss_kb(proc.pid) / 1024:>7.0f} {dropped!s:>10s}"
+                f" {rss_before / 1024:>7.0f} {rss_mid / 1024:>7.0f} {_proc_rss_kb(proc.pid) / 1024:>7.0f} {counts}"
             )
         finally:
             session.close()
@@ -156,7 +159,7 @@ def main() -> None:
     compile_kernels()
     print(f"{args.devices} calm devices × 100 Hz × batch 10 for {args.duration:.0f} s; one flooder for {args.flood:.0f} s")
     print("                           calm batches       latency ms           aligner MB")
-    print(f"{'flood':>14s} {'sent':>9s} {'sent':>6s} {'lost':>5s} {'p50':>7s} {'p99':>7s} {'max':>7s} {'before':>7s} {'2.5 s':>7s} {'end':>7s} {'infos_dropped':>10s}")
+    print(f"{'flood':>14s} {'sent':>9s} {'sent':>6s} {'lost':>5s} {'p50':>7s} {'p99':>7s} {'max':>7s} {'before':>7s} {'2.5 s':>7s} {'end':>7s}", "infos_dropped devices devices_refused")
     for kind in args.kinds:
         print(run(kind, args.devices, args.duration, args.flood), flush=True)
 

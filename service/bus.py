@@ -25,6 +25,14 @@ oldest of a device above its share goes, so a device that floods loses its own b
 calm one nothing. Drops are counted in ``batches_dropped`` and
 reported to the device as an ``overloaded`` diagnostic, a few devices per pass of the worker's
 loop (a thousand at once would stall the batches after them).
+
+A device that has not streamed here yet (no route: its first batch, or a DeviceInfo before it)
+waits in a second such queue, the newcomers'; while streaming devices' batches wait, newcomers
+get a quarter of the worker, and their drops are reported to a few devices a second in all. The
+aligner holds at most ``max_devices`` devices: beyond, the devices silent for 10 s are
+forgotten to make room, else the new one is refused ``overloaded`` (``devices_refused``). So a
+client that invents a device name per batch costs the streaming devices neither batches nor
+more than a bounded memory (``benchmarks/floods.py`` ``new-names``).
 """
 
 from __future__ import annotations
@@ -74,11 +82,34 @@ _HELD_MAX_BATCHES = 1000  # a held device's batches beyond this: it starts afres
 _INFO_CHANNEL = 4096  # DeviceInfo samples waiting for the worker
 _QUEUED_WAIT_S = 3.0  # a state query for a device whose first batches are queued waits this long at most for them (less than the CLI query timeout, 5 s)
 _QUERIES_WAITING = 1000  # state and calibration queries waiting for the worker; more: overloaded
+_CROWDED_FORGET_S = 10.0  # at max_devices, devices silent this long are forgotten for new ones
+_CROWDED_SLICE, _CROWDED_EVERY_S = 500, 0.05  # ... looked at this many at a time, at most this often
+_NEWCOMERS_RUN_S = 0.002  # a run of batches ends once newcomers have had this long of it
+_DECLARE_AT_BATCH = 2  # a device's attitude publisher is declared at this batch (the ones before: ``_Put``)
+_NEWCOMER_DIAG_PER_S = 5  # devices not streaming yet told of their drops or refusal a second, all together (a name per batch: one each)
 _BATCH_TIME_PER_COMMAND_TIME = 3.0  # while batches wait, they get this much of the worker's time per unit a command took
 _INFO_KEPT = 4  # a device's DeviceInfos applied per pass of the worker (older ones of the same pass: dropped)
 _HELD_POLL_S = 0.01  # how often the worker looks for the states of held devices
 _HELD_PER_PASS = 8  # held devices resumed per pass of the worker's loop: the queue's batches go between
 _POOL_NAME_WAIT_S = 12.0  # how long a new pool member waits for an old one of its name to go
+
+
+class _Put:
+    """A device's first AttitudeBatch, published without a publisher of its own (``session.put``:
+    the same key, encoding and order). zenoh 1.10's ``declare_publisher`` costs more the more
+    publishers the session has (each declaration scans them all), and so does a put to a key
+    without one (``benchmarks/zenoh_keys.py``); a client inventing a device name per batch
+    made the aligner declare one per name, each slower than the last, and its worker spent
+    182 of 187 samples there. The publisher is declared at the device's second batch
+    (``_DECLARE_AT_BATCH``), so the names that send once never have one."""
+
+    __slots__ = ("key", "session")
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.session, self.key = session, key
+
+    def put(self, wire: bytes) -> None:
+        self.session.put(self.key, wire, encoding=_ENC)
 
 
 class _Held:
@@ -188,7 +219,8 @@ def _readable_seq(payload: bytes) -> int | None:
 
 
 class _RateLimiter:
-    """Token bucket per device for diagnostics."""
+    """Token bucket per device for diagnostics (forgotten all at once at 100,000 devices, so
+    a client inventing names cannot grow it without bound)."""
 
     def __init__(self, per_s: float, burst: float) -> None:
         self.per_s, self.burst = per_s, burst
@@ -196,7 +228,10 @@ class _RateLimiter:
 
     def allow(self, key: str) -> bool:
         now = time.monotonic()
-        tokens, last = self.tokens.get(key, (self.burst, now))
+        found = self.tokens.get(key)
+        if found is None and len(self.tokens) >= 100_000:
+            self.tokens.clear()
+        tokens, last = found or (self.burst, now)
         tokens = min(self.burst, tokens + (now - last) * self.per_s)
         if tokens >= 1.0:
             self.tokens[key] = (tokens - 1.0, now)
@@ -230,6 +265,17 @@ class AlignerService:
         self._own_session = session is None
         self._session = session
         self._batches = FairQueue(settings.queue_batches)  # the worker's own: raw samples (and _Info) by raw key
+        # the same for devices that have not streamed here yet (no route, ``_queue``): while the
+        # others' batches wait, these get a quarter of the worker (``_newcomer_debt``), so a client
+        # that invents a device name per batch cannot crowd the streaming devices out
+        self._newcomers = FairQueue(settings.queue_batches, transient=True)
+        self._newcomer_debt = 0.0
+        self._crowded_due = 0.0  # no look for devices to forget for a new one before (``_room_for``)
+        self._crowded_names: list[str] = []  # the devices still to look at in this round
+        self._crowded_forgotten = 0  # forgotten for new ones since the last log line
+        self._crowded_logged_at = -1e9
+        self._refusal_logged_at = -1e9
+        self._newcomer_diag = _RateLimiter(_NEWCOMER_DIAG_PER_S, _NEWCOMER_DIAG_PER_S)  # one bucket for all refusals (``_refuse``)
         self._waiting: list[tuple[str, Any]] = []  # DeviceInfos and the batches after them, for one pass (``_queue_pass``)
         self._raw_sub: Any = None
         self._channel_batches = 0
@@ -251,11 +297,12 @@ class AlignerService:
         self._calib_dirty: set[str] = set()
         self._diag_limit = _RateLimiter(settings.diagnostics_per_s, max(settings.diagnostics_per_s, 5.0))
         self.started_mono = time.monotonic()
-        self.counters = {"samples_in": 0, "batches_in": 0, "batches_rejected": 0, "batches_dropped": 0, "infos_dropped": 0}
+        self.counters = {"samples_in": 0, "batches_in": 0, "batches_rejected": 0, "batches_dropped": 0, "infos_dropped": 0, "devices_refused": 0}
         self._rate_window: collections.deque[list[float]] = collections.deque()  # [start, samples] per 0.1 s
         self._routes: dict[str, tuple[Device, Any]] = {}  # raw key → device and its attitude publisher
         self._wire_buffer = np.empty(WIRE_BUFFER_BYTES, dtype=np.uint8)  # the worker's encoder scratch
         self._dropped: dict[str, int] = {}  # raw key → batches (info key → DeviceInfos) dropped since the last collection
+        self._newcomers_dropped = 0  # devices among them whose batches the newcomers' queue dropped (a few a second are told)
         self._drop_reports: dict[str, int] = {}  # raw key → dropped batches (info key → DeviceInfos) to report
         self._dropped_reported = time.monotonic()
         self._stored_biases: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # for devices not seen yet
@@ -667,8 +714,9 @@ class AlignerService:
             except zenoh.ZError:  # already gone with a closed session
                 pass
         self._decl.clear()
-        abandoned = len(self._batches)
+        abandoned = len(self._batches) + len(self._newcomers)
         self._batches.clear()
+        self._newcomers.clear()
         self._waiting.clear()
         for pub in self._publishers.values():
             try:
@@ -726,24 +774,33 @@ class AlignerService:
         the oldest item goes, whole (a calm device's spared while a flooder pays:
         ``FairQueue``); counted here, reported by the worker once a second per device (never one
         message per drop: that would feed the overload)."""
-        queue, dropped_by = self._batches, self._dropped
+        queue, newcomers, routes, dropped_by = self._batches, self._newcomers, self._routes, self._dropped
         drops = info_drops = 0
         for key, item in items:
-            dropped = queue.push(key, item)
+            # a device's items are in one of the two queues at a time, so they run in order
+            if newcomers.queued(key) or (key not in routes and not queue.queued(key)):
+                target = newcomers
+            else:
+                target = queue
+            dropped = target.push(key, item)
             if dropped is not None:
-                lost = queue.last_dropped
+                lost = target.last_dropped
                 if type(lost) is _Info:
                     info_drops += 1
                     dropped = lost.key
                 else:
                     drops += 1
+                if target is newcomers and dropped not in dropped_by and self._newcomers_dropped >= _NEWCOMER_DIAG_PER_S:
+                    continue  # counted; a new name per batch is not told each time (that would feed the overload)
+                if target is newcomers:
+                    self._newcomers_dropped += 1
                 dropped_by[dropped] = dropped_by.get(dropped, 0) + 1
         if drops:
             self.counters["batches_dropped"] += drops
         if info_drops:
             self.counters["infos_dropped"] += info_drops
-        if len(queue) > self._backlog_peak:
-            self._backlog_peak = len(queue)
+        if len(queue) + len(newcomers) > self._backlog_peak:
+            self._backlog_peak = len(queue) + len(newcomers)
 
     def _queue_pass(self, fresh: list[tuple[str, Any]], infos: list[tuple[str, _Info]]) -> None:
         """One pass's batches (read first) and DeviceInfos (read right after) into the queue,
@@ -851,6 +908,10 @@ class AlignerService:
             if held is not None:
                 held.batches.append((item.key, item))
             return
+        if not self._room_for(name):
+            self.counters["infos_dropped"] += 1
+            self._refuse(name, "DeviceInfo", None)
+            return
         try:
             self._device(name).apply_info(item.info)
         except ProtocolError as err:  # an estimator this aligner does not offer
@@ -945,7 +1006,8 @@ class AlignerService:
         its handover state, or any in the first ``_HANDOVER_WAIT_S`` after the pool changed (its
         previous owner is handing it over, or its next batch is on the way). None: not expected."""
         now = time.monotonic()
-        if self._batches.queued(f"{self.settings.imu_prefix}/{name}/raw"):
+        key = f"{self.settings.imu_prefix}/{name}/raw"
+        if self._batches.queued(key) or self._newcomers.queued(key):
             return now + _QUEUED_WAIT_S
         if self._pool is None:
             return None
@@ -1033,8 +1095,9 @@ class AlignerService:
             "batches_rejected": c["batches_rejected"],
             "batches_dropped": c["batches_dropped"],
             "infos_dropped": c["infos_dropped"],
+            "devices_refused": c["devices_refused"],
             "samples_per_s": sum(recent) / span,
-            "queue_batches": len(self._batches),
+            "queue_batches": len(self._batches) + len(self._newcomers),
         }
         pool = self._pool
         if pool is not None:
@@ -1074,18 +1137,18 @@ class AlignerService:
             if self.settings.forget_after_s > 0 and now >= self._forget_due:
                 self._forget_due = now + self._forget_every
                 self._forget_silent(now)
-            if self._backlog_peak >= self._trim_after and not self._batches and now - self._trimmed_at >= 1.0:
+            if self._backlog_peak >= self._trim_after and not (self._batches or self._newcomers) and now - self._trimmed_at >= 1.0:
                 self._backlog_peak, self._trimmed_at = 0, now
                 _trim_heap()
             if self._held and now >= self._held_due:
                 self._take_held()
             if self._waiting_queries:
                 self._answer_waiting_queries(now)
-            if self._calib_dirty and not self._batches:
+            if self._calib_dirty and not (self._batches or self._newcomers):
                 for name in list(self._calib_dirty):
                     self._refresh_calib(name)
             with self._cv:
-                if not self._commands and (stopping or not (self._batches or self._waiting)):
+                if not self._commands and (stopping or not (self._batches or self._newcomers or self._waiting)):
                     if stopping:
                         return
                     # nothing to do: poll the raw channel again soon (backing off to 1 ms);
@@ -1097,7 +1160,7 @@ class AlignerService:
                     continue
                 idle_wait = _POLL_MIN_S
                 command = None
-                if not self._batches:
+                if not (self._batches or self._newcomers):
                     self._command_debt = 0.0
                 if self._commands and (self._command_debt <= 0.0 or stopping):
                     command = self._commands.popleft()
@@ -1109,25 +1172,33 @@ class AlignerService:
                     self._handle_command(*command)
                 except Exception:  # the worker must survive anything; the failure is logged
                     log.exception("internal error while handling %s", command[0])
-                if self._batches:  # the batches waiting get three times as long before the next command
+                if self._batches or self._newcomers:  # the batches waiting get three times as long before the next command
                     self._command_debt += _BATCH_TIME_PER_COMMAND_TIME * (time.perf_counter() - started)
                 continue
             if stopping:
                 continue
             # a run of batches without the loop's checks; a command waiting ends the run, unless
             # commands have had their share of the worker (``_command_debt``)
-            batches, commands, stop = self._batches, self._commands, self._stop
+            batches, newcomers, commands, stop = self._batches, self._newcomers, self._commands, self._stop
             pool_mode = self._pool is not None
             outgoing: list[tuple[Any, bytes]] = []
             last_batch = now
-            if len(batches) >= 2:
+            if len(batches) + len(newcomers) >= 2:
                 busy_until = now + _BUSY_FOR_S
             run_started = time.perf_counter()
             owed = self._command_debt > 0.0
+            if not batches:
+                self._newcomer_debt = 0.0  # nobody streaming waits: the newcomers may have it all
+            streamed_s = 0.0  # the streaming devices' share of this run, while newcomers are owed
+            newcomers_s = 0.0  # the newcomers' share of this run
             for _ in range(_RUN_BATCHES):
-                if not batches or (commands and not owed) or stop.is_set():
+                if not (batches or newcomers) or (commands and not owed) or stop.is_set():
                     break
-                key, batch = batches.pop()
+                # a newcomer goes when no streaming device's batch waits, or when the newcomers
+                # have had no more than their share while they did (``_newcomer_debt``)
+                newcomer = bool(newcomers) and (not batches or self._newcomer_debt <= 0.0)
+                started = time.perf_counter() if newcomer or self._newcomer_debt > 0.0 else 0.0
+                key, batch = newcomers.pop() if newcomer else batches.pop()
                 if pool_mode and not self._owns_key(key):
                     continue  # queued before the pool changed: its new owner has it
                 try:
@@ -1137,9 +1208,21 @@ class AlignerService:
                         self._handle_batch(key, batch.payload.to_bytes(), outgoing)
                 except Exception:
                     log.exception("internal error while handling a batch")
+                if started:
+                    took = time.perf_counter() - started
+                    if newcomer:
+                        if batches:
+                            self._newcomer_debt += _BATCH_TIME_PER_COMMAND_TIME * took
+                        newcomers_s += took
+                        if newcomers_s >= _NEWCOMERS_RUN_S:
+                            break  # a look at the raw channel: a streaming device's batch may have come
+                    else:
+                        streamed_s += took
                 if len(outgoing) >= _PUT_GROUP:
                     self._put_all(outgoing)
             self._put_all(outgoing)
+            if streamed_s:
+                self._newcomer_debt = max(0.0, self._newcomer_debt - streamed_s)
             if owed:
                 self._command_debt = max(0.0, self._command_debt - (time.perf_counter() - run_started))
 
@@ -1159,6 +1242,7 @@ class AlignerService:
         for key, count in self._dropped.items():
             self._drop_reports[key] = self._drop_reports.get(key, 0) + count
         self._dropped = {}
+        self._newcomers_dropped = 0
         self._dropped_reported = time.monotonic()
 
     def _report_dropped(self) -> None:
@@ -1243,17 +1327,26 @@ class AlignerService:
         self._diag_limit.tokens.pop(name, None)
         return row
 
-    def _forget_silent(self, now: float) -> None:
+    def _forget_silent(self, now: float, limit: float | None = None, names: list[str] | None = None) -> int:
         """Forget the devices that sent nothing for ``forget_after_s``: a service that runs for
         months while phones come and go would otherwise keep every phone it ever saw (its filter,
         its publisher and zenoh's state for its keys: ≈7 KB each once silent, ``benchmarks/forget_memory.py``). What the device's next batch
         needs is kept (its calibration and revision, its DeviceInfo: frame, noise hints and
         estimator) and its gyro bias is saved; its attitude, which any gap longer than
-        ``max_gap_s`` restarts anyway, and its counters go. A device being calibrated stays."""
-        limit = self.settings.forget_after_s
-        self._batches.discard_idle()  # the queue's lanes of devices with nothing queued
+        ``max_gap_s`` restarts anyway, and its counters go. A device being calibrated stays.
+        ``limit`` and ``names``: silent for this long, among these (``_room_for``); returns how
+        many were forgotten."""
+        if names is None:
+            self._batches.discard_idle()  # the queues' lanes of devices with nothing queued
+            self._newcomers.discard_idle()
+            names = list(self.devices)
+        if limit is None:
+            limit = self.settings.forget_after_s
         forgotten, rows = [], []
-        for name, dev in list(self.devices.items()):
+        for name in names:
+            dev = self.devices.get(name)
+            if dev is None:
+                continue
             count = dev.batches + dev.rejected
             seen = self._activity.get(name)
             if seen is None or seen[0] != count:
@@ -1269,9 +1362,48 @@ class AlignerService:
             if dev.revision == 0:
                 self._snap_calib.pop(name, None)  # a record with nothing in it: answered as for any unknown name
             forgotten.append(name)
-        if forgotten:
+        if rows:
             self._write_biases_off_worker(rows, wait=False)
+        if forgotten and limit == self.settings.forget_after_s:
             log.info("forgot %d devices silent for %.0f s (kept: %d calibrations or DeviceInfos); %d devices remain", len(forgotten), limit, len(self._dormant), len(self.devices))
+        return len(forgotten)
+
+    def _room_for(self, name: str) -> bool:
+        """Whether a device may be made for ``name``: one known, or fewer than ``max_devices``.
+        At the cap, the devices silent for ``_CROWDED_FORGET_S`` are forgotten to make room: a
+        look at the next ``_CROWDED_SLICE`` devices every ``_CROWDED_EVERY_S`` (all of them a
+        second at the default cap; one pass over all at once held the worker for ≈40 ms). A
+        client that invents a device name per batch made a device of each, 85,000 in 5 s and
+        150 MB (``benchmarks/floods.py`` ``new-names``); now it fills the cap, and its names are
+        forgotten as they fall silent."""
+        devices, cap = self.devices, self.settings.max_devices
+        if name in devices or len(devices) < cap:
+            return True
+        now = time.monotonic()
+        if now >= self._crowded_due:
+            self._crowded_due = now + _CROWDED_EVERY_S
+            if not self._crowded_names:
+                self._crowded_names = list(devices)
+            names = self._crowded_names[-_CROWDED_SLICE:]
+            del self._crowded_names[-_CROWDED_SLICE:]
+            self._crowded_forgotten += self._forget_silent(now, _CROWDED_FORGET_S, names)
+            if self._crowded_forgotten and now >= self._crowded_logged_at + 60.0:
+                log.info("forgot %d devices silent for %.0f s to make room for new ones (max_devices %d)", self._crowded_forgotten, _CROWDED_FORGET_S, cap)
+                self._crowded_forgotten, self._crowded_logged_at = 0, now
+        return len(devices) < cap
+
+    def _refuse(self, name: str, what: str, payload: bytes | None) -> None:
+        """A new device's batch or DeviceInfo dropped at ``max_devices`` (``_room_for``):
+        counted, logged once a minute, and told ``overloaded`` (a few a second, all such
+        devices together)."""
+        self.counters["devices_refused"] += 1
+        now = time.monotonic()
+        if now >= self._refusal_logged_at + 60.0:
+            self._refusal_logged_at = now
+            log.warning("refusing new devices (%s among them): this aligner holds %d devices, its most (max_devices); %d refused so far", name, len(self.devices), self.counters["devices_refused"])
+        if valid_device(name) and self._newcomer_diag.allow(""):
+            why = f"this aligner holds its most devices ({self.settings.max_devices}, max_devices), none silent for {_CROWDED_FORGET_S:.0f} s; the {what} was dropped: send it again later"
+            self._diagnose(name, ProtocolError("overloaded", why), None if payload is None else _readable_seq(payload))
 
     def _diagnose(self, device: str | None, err: ProtocolError, seq: int | None = None) -> None:
         if device is None or not valid_device(device):
@@ -1299,12 +1431,16 @@ class AlignerService:
                 self.counters["batches_in"] += 1
                 self.counters["samples_in"] += done[1]
                 self._count_rate(done[1])
-                outgoing.append((pub, done[0]))
+                outgoing.append((self._publisher(key, route) if type(pub) is _Put else pub, done[0]))
                 return
         # the full path: a new device, or a batch the hot path declined (it changed nothing)
         name = self._device_of(key)
         if self._pool is not None and name not in self.devices and self._hold(name, key, payload):
             return  # in transit from another member: ``_take_held`` runs it
+        if not self._room_for(name):
+            self.counters["batches_dropped"] += 1
+            self._refuse(name, "batch", payload)
+            return
         self.counters["batches_in"] += 1
         seq: int | None = None
         try:
@@ -1327,12 +1463,11 @@ class AlignerService:
             return
         self.counters["samples_in"] += n
         now = self._count_rate(n)
-        pub = self._publishers.get(name)
-        if pub is None:
-            pub = self._session.declare_publisher(f"{self.settings.imu_prefix}/{name}/attitude", encoding=_ENC)  # type: ignore[union-attr]
-            self._publishers[name] = pub
-            self._routes[key] = (dev, pub)
-        outgoing.append((pub, wire))
+        route = self._routes.get(key)
+        if route is None or route[0] is not dev:
+            pub = self._publishers.get(name) or _Put(self._session, f"{self.settings.imu_prefix}/{name}/attitude")  # type: ignore[arg-type]
+            route = self._routes[key] = (dev, pub)
+        outgoing.append((self._publisher(key, route) if type(route[1]) is _Put else route[1], wire))
         if dev.pending_auto is not None:
             cal, dev.pending_auto = dev.pending_auto, None
             self._store(dev, cal, "auto")
@@ -1343,6 +1478,20 @@ class AlignerService:
             self._calib_dirty.add(name)
             if now - self._snap_calib_t.get(name, 0.0) >= 0.5:
                 self._refresh_calib(name)
+
+    def _publisher(self, key: str, route: tuple[Device, Any]) -> Any:
+        """The publisher for a device's batch: ``_Put`` for its first one, declared at its
+        second (``_Put``), which the route keeps from then on; declared at the first already when
+        more of the device's batches are queued behind it (a fleet that starts at once: two
+        calls that cost more the more publishers there are would double its start,
+        ``benchmarks/load.py`` 1000 × 10: p99 30 → 358 ms)."""
+        dev, put = route
+        if dev.batches < _DECLARE_AT_BATCH and not (self._newcomers.queued(key) or self._batches.queued(key)):
+            return put
+        pub = self._session.declare_publisher(put.key, encoding=_ENC)  # type: ignore[union-attr]
+        self._publishers[dev.name] = pub
+        self._routes[key] = (dev, pub)
+        return pub
 
     def _reported_names(self) -> list[str]:
         """Devices with a state to report: they streamed, or had a batch rejected. A list of
@@ -1393,6 +1542,10 @@ class AlignerService:
         if not valid_device(name):
             raise ProtocolError("bad_request", f"device name {name!r} must match [A-Za-z0-9_.-]{{1,64}}")
         cmd = decode(CalibrationCommand, payload)
+        if not self._room_for(name):
+            self.counters["devices_refused"] += 1
+            cap = self.settings.max_devices
+            raise ProtocolError("overloaded", f"this aligner holds its most devices ({cap}, max_devices), none silent for {_CROWDED_FORGET_S:.0f} s; send the command later")
         dev = self._device(name, log_new=False)
         gates = self.defaults.gates
         if cmd.action == "start":

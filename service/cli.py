@@ -67,7 +67,7 @@ def _shard(text: str) -> tuple[int, int] | str:
 def _settings_from_args(args: argparse.Namespace) -> ServiceSettings:
     settings = ServiceSettings.from_file(args.settings) if args.settings else ServiceSettings()
     data = settings.model_dump()
-    for name in ("mode", "listen", "connect", "zenoh_config", "store", "instance", "imu_prefix", "aligner_prefix", "queue_batches", "gyro_bias_save_s", "forget_after_s", "shard"):
+    for name in ("mode", "listen", "connect", "zenoh_config", "store", "instance", "imu_prefix", "aligner_prefix", "queue_batches", "gyro_bias_save_s", "forget_after_s", "max_devices", "shard"):
         value = getattr(args, name)
         if value is not None:
             data[name] = value
@@ -330,6 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
             "the devices with every instance started with 'auto' on the bus, taking over a stopped or failed one's (give them one shared --store)"
         ),
     )
+    p.add_argument("--max-devices", type=int, default=None, help="the most devices in memory; beyond, those silent for 10 s are forgotten, else a new one is refused (default 10000)")
     p.add_argument("--forget-after-s", type=float, default=None, help="forget a device silent this long, keeping its calibration, DeviceInfo and gyro bias, s (default 3600; 0: never)")
     p.add_argument("--acc-noise-m-s2", dest="acc_noise_m_s2", type=float, default=None, help="default accelerometer noise, 1-σ per sample, m/s²")
     p.add_argument("--gyr-noise-rad-s", dest="gyr_noise_rad_s", type=float, default=None, help="default gyroscope noise, 1-σ per sample, rad/s")

@@ -18,7 +18,8 @@ flooded a 200-batch queue; ``tests/test_service_bus.py``,
 The arrival order is a deque of lanes, one entry per batch queued; an entry whose batch went
 to a drop is skipped, or serves its lane's next batch early (still in the lane's order). Every
 push and pop is O(1) (amortised). A lane outlives its last batch (made once per device, not per
-batch); ``discard_idle`` frees the empty ones. A lane is a list read from a head index, not a
+batch); ``discard_idle`` frees the empty ones, or, in a queue made ``transient``, a lane goes as
+it empties (for devices that may send one batch each: a client inventing a name per batch). A lane is a list read from a head index, not a
 deque: an empty deque keeps a 64-slot block (≈ 0.6 KB per device, a thousand devices' lanes
 0.6 MB); an emptied list keeps nothing. Not thread-safe: the worker alone pushes and pops.
 """
@@ -61,12 +62,13 @@ class _Lane:
 class FairQueue:
     """Arrival-order service, per-device lanes, at most ``cap`` items (module docstring)."""
 
-    __slots__ = ("_busy", "_heavy", "_lanes", "_n", "_order", "cap", "last_dropped")
+    __slots__ = ("_busy", "_heavy", "_lanes", "_n", "_order", "_transient", "cap", "last_dropped")
 
-    def __init__(self, cap: int) -> None:
+    def __init__(self, cap: int, transient: bool = False) -> None:
         if cap < 1:
             raise ValueError("a queue needs room for one batch")
         self.cap = cap
+        self._transient = transient  # a lane goes as it empties (its stale entries are skipped)
         self._lanes: dict[str, _Lane] = {}
         self._order: collections.deque[_Lane] = collections.deque()  # one entry per batch pushed
         self._busy = 0  # lanes with items
@@ -114,8 +116,10 @@ class FairQueue:
             self.last_dropped = victim.popleft()
             self._n -= 1
             if not victim.n:
-                self._busy -= 1
+                self._emptied(victim)
             dropped = victim.key
+            if victim is lane and self._transient:
+                self._lanes[key] = lane  # emptied by its own drop, and filled again now
         if not lane.n:
             self._busy += 1
         lane.items.append(item)
@@ -136,8 +140,13 @@ class FairQueue:
         item = lane.popleft()
         self._n -= 1
         if not lane.n:
-            self._busy -= 1
+            self._emptied(lane)
         return lane.key, item
+
+    def _emptied(self, lane: _Lane) -> None:
+        self._busy -= 1
+        if self._transient and self._lanes.get(lane.key) is lane:
+            del self._lanes[lane.key]
 
     def clear(self) -> None:
         self._lanes.clear()

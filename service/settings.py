@@ -102,6 +102,9 @@ class ServiceSettings(BaseModel):
     # the others take its devices over, and when it comes back it gets them back
     shard: tuple[int, int] | Literal["auto"] = (0, 1)
     forget_after_s: float = Field(3600.0, ge=0)  # a device silent this long is forgotten (AlignerService._forget_silent); 0: never
+    # the most devices in memory: a new one beyond makes room by forgetting those silent for
+    # 10 s, else it is refused ``overloaded`` (AlignerService._room_for)
+    max_devices: int = Field(10000, ge=1)
     filter: FilterSettings = Field(default_factory=FilterSettings)
     calibration: CalibrationSettings = Field(default_factory=CalibrationSettings)
 

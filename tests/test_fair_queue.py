@@ -95,3 +95,41 @@ def test_a_lane_that_never_empties_keeps_its_order_and_stays_bounded() -> None:
     lane = q._lanes["busy"]
     assert len(q) == lane.n == len(expected) >= 1
     assert len(lane.items) <= 2 * _COMPACT_AT + 8  # popped slots are dropped
+
+
+@pytest.mark.parametrize("transient", [False, True])
+def test_a_random_mix_keeps_every_devices_order_and_a_transient_queue_keeps_no_empty_lane(transient: bool) -> None:
+    """Pushes and pops at random into a small full queue, devices that send once among ones
+    that send many, against a model: every device's items leave in order, nothing but the
+    dropped goes missing, and a ``transient`` queue (the aligner's for devices not streaming
+    yet, which a client inventing a name per batch fills) holds a lane only for a device with
+    items queued, also when a lane is emptied by a drop and filled again by the same push."""
+    rng = np.random.default_rng(11)
+    q = FairQueue(8, transient=transient)
+    sent: dict[str, list[int]] = collections.defaultdict(list)
+    out: dict[str, list[int]] = collections.defaultdict(list)
+    dropped: dict[str, int] = collections.defaultdict(int)
+    for i in range(20000):
+        key = f"once{i}" if rng.random() < 0.3 else f"dev{rng.integers(4)}"
+        sent[key].append(i)
+        victim = q.push(key, i)
+        if victim is not None:
+            dropped[victim] += 1
+        while q and rng.random() < 0.45:
+            k, item = q.pop()
+            out[k].append(item)
+        assert q.queued(key) == len(sent[key]) - len(out[key]) - dropped[key]  # what the aligner sorts by
+        if transient:
+            assert all(lane.n for lane in q._lanes.values())
+    while q:
+        k, item = q.pop()
+        out[k].append(item)
+    assert sum(dropped.values()) > 1000  # the cap was reached again and again
+    for key, items in sent.items():
+        got = out.get(key, [])
+        assert got == sorted(got) and set(got) <= set(items)
+        assert len(items) - len(got) == dropped.get(key, 0)  # what a device lost is what was dropped from it
+    if transient:
+        assert not q._lanes
+    else:
+        assert len(q._lanes) > 1000

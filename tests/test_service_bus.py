@@ -635,6 +635,88 @@ def test_a_flooding_device_loses_its_own_batches_not_a_calm_ones(tmp_path: Path)
         svc.stop()
 
 
+def test_a_client_inventing_a_device_name_per_batch_neither_stalls_a_calm_device_nor_grows_past_the_cap(tmp_path: Path) -> None:
+    """``--max-devices 50``: a flooder puts one batch under a new name each, 3,000 names as fast
+    as it can, while a calm device streams. Every calm batch is answered in order; the aligner
+    holds at most 50 devices, and every name it took got its one AttitudeBatch (published before
+    the name had a publisher of its own); the others were refused or dropped, counted, and a few
+    were told ``overloaded``. Once the flooder's names have been silent for 10 s, a new device
+    is taken in their place. (Before, every name became a device, 85,000 in 5 s and 150 MB, and
+    the calm devices' batches waited behind them: 730 of 790 lost, ``benchmarks/floods.py``.)"""
+    svc = ServiceProcess(tmp_path, extra=["--max-devices", "50"]).start()
+    session = zenoh.open(client_config(svc.endpoint))
+    flooder = zenoh.open(client_config(svc.endpoint))
+    done = threading.Event()
+
+    def one(seq: int, t: float) -> bytes:
+        return bytes(msgpack.packb({"v": 1, "seq": seq, "t": [t], "acc": [[0.0, 0.0, 9.81]], "gyr": [[0.0, 0.0, 0.0]]}))
+
+    names = 3000
+
+    def flood() -> None:
+        for i in range(names):
+            flooder.put(f"imu/new{i}/raw", one(1, 1.0), congestion_control=BLOCK)
+        done.set()
+
+    try:
+        _ready(session)
+        att = Collector(session, "imu/*/attitude")
+        diags = Collector(session, "imu/*/diagnostics")
+        calm = session.declare_publisher("imu/calm/raw", congestion_control=BLOCK)
+        calm.put(one(1, 0.0))
+        wait_for(lambda: att.rows("imu/calm/attitude") == 1, 10, what="the calm device streaming")
+        th = threading.Thread(target=flood)
+        th.start()
+        seq = 1
+        while not done.is_set() or seq < 50:
+            seq += 1
+            calm.put(one(seq, seq * 0.01))
+            time.sleep(0.01)
+        th.join()
+        wait_for(lambda: att.rows("imu/calm/attitude") == seq, 20, what="every calm batch answered")
+        assert [m["seq"] for m in att.messages["imu/calm/attitude"]] == list(range(1, seq + 1))
+        wait_for(lambda: get_replies(session, "aligner/test/status")[0][2]["queue_batches"] == 0, 30, what="the backlog gone")
+        ((_, _, status),) = get_replies(session, "aligner/test/status")
+        taken = status["batches_in"] - seq  # the flooder's names made devices of
+        assert status["devices"] <= 50 and 1 <= taken <= 49 and status["devices"] == taken + 1
+        assert status["devices_refused"] > 0 and taken + status["batches_dropped"] == names
+        wait_for(lambda: sum(k.startswith("imu/new") for k in att.messages) == taken, 10, what="each name taken answered")
+        assert all(len(msgs) == 1 for k, msgs in att.messages.items() if k.startswith("imu/new"))
+        told = [d for k, ds in diags.messages.items() for d in ds if k.startswith("imu/new")]
+        assert told and all(d["error"] == "overloaded" for d in told) and len(told) < names // 10
+        assert any("max_devices" in d["message"] for d in told)
+        assert "imu/calm/diagnostics" not in diags.messages
+        # at the cap, a new device waits until the names have been silent for 10 s
+        session.put("imu/late/raw", one(1, 1.0), encoding=ENC, congestion_control=BLOCK)
+        wait_for(lambda: any(d["error"] == "overloaded" for d in diags.messages.get("imu/late/diagnostics", [])), 10, what="the late device refused")
+        hard_iron = {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": [1.0, 2.0, 3.0], "field_uT": 48.0}
+        ok, body = _command(session, "operated", hard_iron)  # a command would make a device too
+        assert not ok and body["error"] == "overloaded" and "max_devices" in body["message"]
+        ok, body = _command(session, "calm", hard_iron)  # a device it holds is served as ever
+        assert ok and body["revision"] == 1
+
+        calm_seq = [seq]
+
+        def late_taken() -> bool:
+            calm_seq[0] += 1
+            calm.put(one(calm_seq[0], calm_seq[0] * 0.01))  # streaming, the calm device keeps its place
+            session.put("imu/late/raw", one(1, 1.0), encoding=ENC, congestion_control=BLOCK)
+            return att.rows("imu/late/attitude") >= 1
+
+        wait_for(late_taken, 20, interval_s=0.5, what="a new device taken once the names fell silent")
+        wait_for(lambda: att.rows("imu/calm/attitude") == calm_seq[0], 10, what="the calm device's later batches")
+        ((_, _, status),) = get_replies(session, "aligner/test/status")
+        assert status["devices"] <= 50 and "forgot" in svc.output()
+        assert "Traceback" not in svc.output()
+        att.close()
+        diags.close()
+    finally:
+        done.set()
+        flooder.close()
+        session.close()
+        svc.stop()
+
+
 def test_sigterm_landing_on_another_thread_still_stops_the_aligner(tmp_path: Path) -> None:
     """The kernel may hand SIGTERM to any of zenoh's threads, and Python runs the handler in the
     main thread only when it next runs Python code: ``AlignerService.wait`` must wake up by
