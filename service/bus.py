@@ -82,6 +82,7 @@ _HELD_MAX_BATCHES = 1000  # a held device's batches beyond this: it starts afres
 _INFO_CHANNEL = 4096  # DeviceInfo samples waiting for the worker
 _QUEUED_WAIT_S = 3.0  # a state query for a device whose first batches are queued waits this long at most for them (less than the CLI query timeout, 5 s)
 _QUERIES_WAITING = 1000  # state and calibration queries waiting for the worker; more: overloaded
+_DEVICE_LINES_PER_MIN = 100  # INFO lines about single devices a minute (``_LogBudget``)
 _CROWDED_FORGET_S = 10.0  # at max_devices, devices silent this long are forgotten for new ones
 _CROWDED_SLICE, _CROWDED_EVERY_S = 500, 0.05  # ... looked at this many at a time, at most this often
 _NEWCOMERS_RUN_S = 0.002  # a run of batches ends once newcomers have had this long of it
@@ -218,6 +219,29 @@ def _readable_seq(payload: bytes) -> int | None:
     return seq if isinstance(seq, int) and not isinstance(seq, bool) else None
 
 
+class _LogBudget:
+    """INFO lines about single devices, at most ``per_min`` a minute; the others are counted
+    and summed up in one line when the next minute's first comes. A fleet starting, a pool
+    handing a thousand devices over, or a client inventing a device name per batch would
+    otherwise write a line per device (thousands a second)."""
+
+    def __init__(self, per_min: int) -> None:
+        self.per_min = per_min
+        self.since, self.lines, self.held_back = -1e9, 0, 0
+
+    def info(self, fmt: str, *args: Any) -> None:
+        now = time.monotonic()
+        if now - self.since >= 60.0:
+            if self.held_back:
+                log.info("%d lines about single devices not written in the last %.0f s (at most %d a minute)", self.held_back, now - self.since, self.per_min)
+            self.since, self.lines, self.held_back = now, 0, 0
+        if self.lines < self.per_min:
+            self.lines += 1
+            log.info(fmt, *args)
+        else:
+            self.held_back += 1
+
+
 class _RateLimiter:
     """Token bucket per device for diagnostics (forgotten all at once at 100,000 devices, so
     a client inventing names cannot grow it without bound)."""
@@ -270,6 +294,7 @@ class AlignerService:
         # that invents a device name per batch cannot crowd the streaming devices out
         self._newcomers = FairQueue(settings.queue_batches, transient=True)
         self._newcomer_debt = 0.0
+        self._device_log = _LogBudget(_DEVICE_LINES_PER_MIN)  # "new device ..." and handover lines
         self._crowded_due = 0.0  # no look for devices to forget for a new one before (``_room_for``)
         self._crowded_names: list[str] = []  # the devices still to look at in this round
         self._crowded_forgotten = 0  # forgotten for new ones since the last log line
@@ -628,11 +653,11 @@ class AlignerService:
                 if why is None:
                     self._handovers["resumed"] += 1
                     last_seq = dev.last_seq
-                    log.info("device %s: goes on from %s's state at seq %s (%d batches held)", name, held.source, last_seq, len(held.batches))
+                    self._device_log.info("device %s: goes on from %s's state at seq %s (%d batches held)", name, held.source, last_seq, len(held.batches))
                 else:
                     log.warning("device %s: the state handed over by %s cannot be resumed (%s); it starts afresh", name, held.source, why)
             else:
-                log.info("device %s: no state handed over; it starts afresh (%d batches held)", name, len(held.batches))
+                self._device_log.info("device %s: no state handed over; it starts afresh (%d batches held)", name, len(held.batches))
             if last_seq is None and held.source:  # announced or written, but not resumed
                 self._handovers["afresh"] += 1
             for key, payload in held.batches:
@@ -1282,7 +1307,7 @@ class AlignerService:
             elif self._pool is not None:  # new to this member of a pool: what the store and the bus know
                 self._take_over(name, dev)
             if log_new:
-                log.info("%s device %s", "returning" if dormant is not None else "new", name)
+                self._device_log.info("%s device %s", "returning" if dormant is not None else "new", name)
         return dev
 
     def _take_over(self, name: str, dev: Device) -> None:

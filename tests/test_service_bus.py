@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import subprocess
 import sys
 import threading
@@ -22,6 +23,7 @@ from clients.publish import device_info, raw_batches, simulated_phone
 from clients.simulation import simulate
 from schemas.codec import encode
 from schemas.messages import AttitudeBatch, CalibrationRecord, DeviceState, ErrorMessage, ServiceStatus
+from service.bus import _LogBudget
 from tests.conftest import ROOT, Collector, ServiceProcess, client_config, free_port, get_replies, wait_for
 
 ENC = zenoh.Encoding("application/msgpack")
@@ -715,6 +717,25 @@ def test_a_client_inventing_a_device_name_per_batch_neither_stalls_a_calm_device
         flooder.close()
         session.close()
         svc.stop()
+
+
+def test_lines_about_single_devices_are_at_most_a_hundred_a_minute_and_the_rest_summed_up(caplog: pytest.LogCaptureFixture) -> None:
+    """A fleet starting, a pool handing devices over, or a client inventing a name per batch
+    once wrote an INFO line per device (thousands a second in the last case): at most
+    ``per_min`` a minute are written, and the next minute's first line says how many were not."""
+    budget = _LogBudget(3)
+    with caplog.at_level(logging.INFO, logger="imu_aligner"):
+        for i in range(10):
+            budget.info("new device %s", f"d{i}")
+        budget.since -= 61.0  # a minute on
+        budget.info("new device %s", "d10")
+    assert [r.getMessage() for r in caplog.records] == [
+        "new device d0",
+        "new device d1",
+        "new device d2",
+        "7 lines about single devices not written in the last 61 s (at most 3 a minute)",
+        "new device d10",
+    ]
 
 
 def test_sigterm_landing_on_another_thread_still_stops_the_aligner(tmp_path: Path) -> None:
