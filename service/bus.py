@@ -795,18 +795,37 @@ class AlignerService:
         return fresh
 
     def _queue(self, items: list[tuple[str, Any]]) -> None:
-        """Into the worker's queue: raw samples, or ``_Info``. Overload: when the queue is full
-        the oldest item goes, whole (a calm device's spared while a flooder pays:
-        ``FairQueue``); counted here, reported by the worker once a second per device (never one
+        """Into the worker's queues: raw samples, or ``_Info``; a device's into the newcomers'
+        until it has a route (its first batch handled). Overload: when a queue is full the oldest
+        item goes, whole (a calm device's spared while a flooder pays: ``FairQueue``), but a new
+        device's first item when the newcomers' is full goes itself; counted here, reported by the worker once a second per device (never one
         message per drop: that would feed the overload)."""
         queue, newcomers, routes, dropped_by = self._batches, self._newcomers, self._routes, self._dropped
         drops = info_drops = 0
+        full = newcomers.cap
         for key, item in items:
             # a device's items are in one of the two queues at a time, so they run in order
-            if newcomers.queued(key) or (key not in routes and not queue.queued(key)):
+            if newcomers.queued(key):
                 target = newcomers
-            else:
+            elif key in routes or queue.queued(key):
                 target = queue
+            elif len(newcomers) >= full:
+                # a device with nothing queued, while the newcomers fill their queue: its item
+                # goes now, not the oldest (the same count of drops, at a tenth of the cost:
+                # a client inventing a name per batch sends 160,000 a second)
+                if type(item) is _Info:
+                    info_drops += 1
+                    key = item.key
+                else:
+                    drops += 1
+                if key in dropped_by:
+                    dropped_by[key] += 1
+                elif self._newcomers_dropped < _NEWCOMER_DIAG_PER_S:  # told, a few a second in all
+                    self._newcomers_dropped += 1
+                    dropped_by[key] = 1
+                continue
+            else:
+                target = newcomers
             dropped = target.push(key, item)
             if dropped is not None:
                 lost = target.last_dropped
