@@ -20,6 +20,8 @@ Python loop can for ``--flood`` s, one run per kind:
   the 790 calm batches lost, and 191 → 308-363 MB. Now such names wait in a queue of their own
   behind the streaming devices, at most ``max_devices`` (10,000) are held, and the names that
   send once never get a publisher (``service/bus.py``).
+- ``new-info-names``: the same with a DeviceInfo each (``imu/new{n}/info``): a device is made
+  of each name too, within the same cap.
 
 Printed per run: the messages the flooder sent, the calm batches never answered (within 2 s of
 the last), the latency put → AttitudeBatch receipt of the calm batches (p50, p99, max), the
@@ -50,7 +52,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from load import _free_port, _payloads, _proc_rss_kb, compile_kernels, open_client, serve_cmd, wait_status  # noqa: E402
 
-KINDS = ("none", "info-same", "info-switching", "info-invalid", "state-one", "state-all", "calibration-all", "status-devices", "new-names")
+KINDS = ("none", "info-same", "info-switching", "info-invalid", "state-one", "state-all", "calibration-all", "status-devices", "new-names", "new-info-names")
 _ASKED = {"state-one": "imu/calm0/state", "state-all": "imu/*/state", "calibration-all": "imu/*/calibration", "status-devices": "aligner/bench/status?devices=true"}
 
 
@@ -61,10 +63,12 @@ def flooder_main(endpoint: str, kind: str, seconds: float, sent: Any) -> None:
 
     session = open_client(endpoint, 30)
     end, n = time.monotonic() + seconds, 0
-    if kind == "new-names":
+    if kind in ("new-names", "new-info-names"):
         batch = msgpack.packb({"v": 1, "seq": 0, "t": [1.0], "acc": [[0.0, 0.0, 9.8]], "gyr": [[0.0, 0.0, 0.0]]})
+        info = msgpack.packb({"v": 1, "filter": "mekf"})
+        key, payload = ("imu/new{}/raw", batch) if kind == "new-names" else ("imu/new{}/info", info)
         while time.monotonic() < end:
-            session.put(f"imu/new{n}/raw", batch, congestion_control=zenoh.CongestionControl.BLOCK)
+            session.put(key.format(n), payload, congestion_control=zenoh.CongestionControl.BLOCK)
             n += 1
     elif kind in _ASKED:
         key = _ASKED[kind]

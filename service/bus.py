@@ -128,11 +128,11 @@ class _Held:
 
 class _Info:
     """A DeviceInfo in its device's lane of the worker's queue (``_pull_info``), among the
-    raw samples."""
+    raw samples: decoded, or its payload, decoded when its turn comes (``_apply_info``)."""
 
     __slots__ = ("info", "key", "name", "stamp")
 
-    def __init__(self, key: str, name: str, info: DeviceInfo, stamp: Any) -> None:
+    def __init__(self, key: str, name: str, info: DeviceInfo | bytes, stamp: Any) -> None:
         self.key, self.name, self.info = key, name, info
         self.stamp = stamp  # its zenoh timestamp (None: not stamped)
 
@@ -901,10 +901,32 @@ class AlignerService:
         sub = self._info_sub
         pulled: dict[str, collections.deque[Any]] = {}
         drops = 0
+        newcomers, queue, routes, dropped_by = self._newcomers, self._batches, self._routes, self._dropped
+        # a device with nothing queued loses its DeviceInfo now, before any work on it (a client
+        # putting one under a new name each), when the newcomers' queue is full (as its batch
+        # would: ``_queue``) or when the aligner holds its most devices (``_room_for``)
+        crowded = self._pool is None and len(newcomers) >= newcomers.cap
+        capped = self._pool is None and len(self.devices) >= self.settings.max_devices
         for sample in _drained(sub, _INFO_CHANNEL):
             key = str(sample.key_expr)
             kept = pulled.get(key)
             if kept is None:
+                if crowded or capped:
+                    raw = key[: -len("info")] + "raw"
+                    if raw not in routes and not newcomers.queued(raw) and not queue.queued(raw):
+                        if crowded:
+                            drops += 1
+                            if key in dropped_by:
+                                dropped_by[key] += 1
+                            elif self._newcomers_dropped < _NEWCOMER_DIAG_PER_S:  # told, a few a second in all
+                                self._newcomers_dropped += 1
+                                dropped_by[key] = 1
+                            continue
+                        name = self._device_of(key)
+                        if not self._room_for(name):
+                            drops += 1
+                            self._refuse(name, "DeviceInfo", None)
+                            continue
                 kept = pulled[key] = collections.deque(maxlen=_INFO_KEPT)
             elif len(kept) == _INFO_KEPT:
                 drops += 1
@@ -921,9 +943,12 @@ class AlignerService:
         return items
 
     def _take_info(self, key: str, payload: bytes, stamp: Any) -> _Info | None:
-        """One DeviceInfo, decoded: to be applied in its device's lane (``_apply_info``), or a
-        ``bad_request`` on its diagnostics now. A pool member keeps every device's last one,
-        its own or not (the owner may change: ``_take_over``)."""
+        """One DeviceInfo: to be applied in its device's lane (``_apply_info``), which decodes
+        it when its turn comes (one client putting a DeviceInfo under a new name each kept the
+        worker decoding 4,096 a pass, ≈60 ms, before the queues' fair share could drop them:
+        ``benchmarks/floods.py`` ``new-info-names``), or a ``bad_request`` for its name on its
+        diagnostics now. A pool member decodes it now and keeps every device's last one, its own
+        or not (the owner may change: ``_take_over``)."""
         name = self._device_of(key)
         owned = self._owns(name)
         if not owned and self._pool is None:
@@ -931,6 +956,8 @@ class AlignerService:
         try:
             if not valid_device(name):
                 raise ProtocolError("bad_request", f"device name {name!r} must match [A-Za-z0-9_.-]{{1,64}}")
+            if self._pool is None:
+                return _Info(key, name, payload, stamp)
             info = decode(DeviceInfo, payload)
         except ProtocolError as err:
             if owned:
@@ -957,8 +984,9 @@ class AlignerService:
             self._refuse(name, "DeviceInfo", None)
             return
         try:
-            self._device(name).apply_info(item.info)
-        except ProtocolError as err:  # an estimator this aligner does not offer
+            info = item.info if isinstance(item.info, DeviceInfo) else decode(DeviceInfo, item.info)
+            self._device(name).apply_info(info)
+        except ProtocolError as err:  # not a DeviceInfo, or an estimator this aligner does not offer
             self._diagnose(name, err)
 
     def _owns(self, name: str) -> bool:
@@ -1298,7 +1326,7 @@ class AlignerService:
             key = next(iter(reports))
             count = reports.pop(key)
             if key.endswith("/info"):
-                why = f"more than {_INFO_KEPT} came between two passes of the aligner (a few ms), and only the last {_INFO_KEPT} of a pass are applied"
+                why = f"more than {_INFO_KEPT} came within one pass of the aligner (a few ms; the last {_INFO_KEPT} of a pass are applied), or its queue was full"
                 err = ProtocolError("overloaded", f"{count} of this device's DeviceInfo messages were dropped: {why}", dropped=count)
             else:
                 err = ProtocolError("overloaded", f"the aligner's queue was full; {count} of this device's oldest queued batches were dropped whole", dropped=count)

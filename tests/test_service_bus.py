@@ -644,7 +644,8 @@ def test_a_client_inventing_a_device_name_per_batch_neither_stalls_a_calm_device
     the name had a publisher of its own); the others were refused or dropped, counted, and a few
     were told ``overloaded``. Once the flooder's names have been silent for 10 s, a new device
     is taken in their place. (Before, every name became a device, 85,000 in 5 s and 150 MB, and
-    the calm devices' batches waited behind them: 730 of 790 lost, ``benchmarks/floods.py``.)"""
+    the calm devices' batches waited behind them: 730 of 790 lost, ``benchmarks/floods.py``.)
+    At the cap, 1,000 DeviceInfos under new names make no device and are all counted dropped."""
     svc = ServiceProcess(tmp_path, extra=["--max-devices", "50"]).start()
     session = zenoh.open(client_config(svc.endpoint))
     flooder = zenoh.open(client_config(svc.endpoint))
@@ -688,9 +689,24 @@ def test_a_client_inventing_a_device_name_per_batch_neither_stalls_a_calm_device
         assert told and all(d["error"] == "overloaded" for d in told) and len(told) < names // 10
         assert any("max_devices" in d["message"] for d in told)
         assert "imu/calm/diagnostics" not in diags.messages
+        # at the cap, a DeviceInfo under a new name makes no device either: each is dropped, counted
+        info = encode(device_info(simulated_phone(0, 100.0)))
+        for i in range(1000):
+            flooder.put(f"imu/newinfo{i}/info", info, encoding=ENC, congestion_control=BLOCK)
+
+        def infos_counted() -> dict[str, Any] | None:
+            st = get_replies(session, "aligner/test/status")[0][2]
+            return st if st["infos_dropped"] - status["infos_dropped"] == 1000 else None
+
+        after = wait_for(infos_counted, 10, what="every new name's DeviceInfo dropped and counted")
+        assert after["devices"] == status["devices"]
+
         # at the cap, a new device waits until the names have been silent for 10 s
-        session.put("imu/late/raw", one(1, 1.0), encoding=ENC, congestion_control=BLOCK)
-        wait_for(lambda: any(d["error"] == "overloaded" for d in diags.messages.get("imu/late/diagnostics", [])), 10, what="the late device refused")
+        def late_told() -> bool:  # a few refusals a second are told, in all: it may take a retry
+            session.put("imu/late/raw", one(1, 1.0), encoding=ENC, congestion_control=BLOCK)
+            return any(d["error"] == "overloaded" for d in diags.messages.get("imu/late/diagnostics", []))
+
+        wait_for(late_told, 5, interval_s=0.3, what="the late device refused")
         hard_iron = {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": [1.0, 2.0, 3.0], "field_uT": 48.0}
         ok, body = _command(session, "operated", hard_iron)  # a command would make a device too
         assert not ok and body["error"] == "overloaded" and "max_devices" in body["message"]
