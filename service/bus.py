@@ -815,14 +815,10 @@ class AlignerService:
                 # a client inventing a name per batch sends 160,000 a second)
                 if type(item) is _Info:
                     info_drops += 1
-                    key = item.key
+                    self._newcomer_dropped(item.key)
                 else:
                     drops += 1
-                if key in dropped_by:
-                    dropped_by[key] += 1
-                elif self._newcomers_dropped < _NEWCOMER_DIAG_PER_S:  # told, a few a second in all
-                    self._newcomers_dropped += 1
-                    dropped_by[key] = 1
+                    self._newcomer_dropped(key)
                 continue
             else:
                 target = newcomers
@@ -834,17 +830,28 @@ class AlignerService:
                     dropped = lost.key
                 else:
                     drops += 1
-                if target is newcomers and dropped not in dropped_by and self._newcomers_dropped >= _NEWCOMER_DIAG_PER_S:
-                    continue  # counted; a new name per batch is not told each time (that would feed the overload)
                 if target is newcomers:
-                    self._newcomers_dropped += 1
-                dropped_by[dropped] = dropped_by.get(dropped, 0) + 1
+                    self._newcomer_dropped(dropped)
+                else:
+                    dropped_by[dropped] = dropped_by.get(dropped, 0) + 1
         if drops:
             self.counters["batches_dropped"] += drops
         if info_drops:
             self.counters["infos_dropped"] += info_drops
         if len(queue) + len(newcomers) > self._backlog_peak:
             self._backlog_peak = len(queue) + len(newcomers)
+
+    def _newcomer_dropped(self, key: str) -> None:
+        """One item of a device not streaming yet dropped: counted for its ``overloaded`` report,
+        which goes to a few such devices a second in all (a client inventing a name per batch
+        would otherwise be answered once per name, a put to a new key each: that would feed the
+        overload)."""
+        dropped_by = self._dropped
+        if key in dropped_by:
+            dropped_by[key] += 1
+        elif self._newcomers_dropped < _NEWCOMER_DIAG_PER_S:
+            self._newcomers_dropped += 1
+            dropped_by[key] = 1
 
     def _queue_pass(self, fresh: list[tuple[str, Any]], infos: list[tuple[str, _Info]]) -> None:
         """One pass's batches (read first) and DeviceInfos (read right after) into the queue,
@@ -901,7 +908,7 @@ class AlignerService:
         sub = self._info_sub
         pulled: dict[str, collections.deque[Any]] = {}
         drops = 0
-        newcomers, queue, routes, dropped_by = self._newcomers, self._batches, self._routes, self._dropped
+        newcomers, queue, routes = self._newcomers, self._batches, self._routes
         # a device with nothing queued loses its DeviceInfo now, before any work on it (a client
         # putting one under a new name each), when the newcomers' queue is full (as its batch
         # would: ``_queue``) or when the aligner holds its most devices (``_room_for``)
@@ -916,11 +923,7 @@ class AlignerService:
                     if raw not in routes and not newcomers.queued(raw) and not queue.queued(raw):
                         if crowded:
                             drops += 1
-                            if key in dropped_by:
-                                dropped_by[key] += 1
-                            elif self._newcomers_dropped < _NEWCOMER_DIAG_PER_S:  # told, a few a second in all
-                                self._newcomers_dropped += 1
-                                dropped_by[key] = 1
+                            self._newcomer_dropped(key)
                             continue
                         name = self._device_of(key)
                         if not self._room_for(name):
