@@ -739,7 +739,7 @@ class AlignerService:
             except zenoh.ZError:  # already gone with a closed session
                 pass
         self._decl.clear()
-        abandoned = len(self._batches) + len(self._newcomers)
+        abandoned = self._queued()
         self._batches.clear()
         self._newcomers.clear()
         self._waiting.clear()
@@ -838,8 +838,13 @@ class AlignerService:
             self.counters["batches_dropped"] += drops
         if info_drops:
             self.counters["infos_dropped"] += info_drops
-        if len(queue) + len(newcomers) > self._backlog_peak:
-            self._backlog_peak = len(queue) + len(newcomers)
+        queued = self._queued()
+        if queued > self._backlog_peak:
+            self._backlog_peak = queued
+
+    def _queued(self) -> int:
+        """Items (batches and DeviceInfos) waiting in the worker's two queues."""
+        return len(self._batches) + len(self._newcomers)
 
     def _newcomer_dropped(self, key: str) -> None:
         """One item of a device not streaming yet dropped: counted for its ``overloaded`` report,
@@ -892,7 +897,7 @@ class AlignerService:
         self._queue(ready)
 
     def _pull_info(self) -> list[tuple[str, _Info]]:
-        """The DeviceInfo samples that came, decoded, as ``_Info`` items, which ``_queue_pass``
+        """The DeviceInfo samples that came, as ``_Info`` items, which ``_queue_pass``
         puts in their devices' lanes of the queue among the batches in the order they came: a
         DeviceInfo applies to every batch sent after it and to none sent before it, whatever the
         backlog. Before, a DeviceInfo applied at once, also to the queued batches sent before it.
@@ -966,10 +971,9 @@ class AlignerService:
             if owned:
                 self._diagnose(name, err)
             return None
-        if self._pool is not None:
-            if len(self._infos_seen) >= 100_000 and name not in self._infos_seen:
-                self._infos_seen.clear()
-            self._infos_seen[name] = info
+        if len(self._infos_seen) >= 100_000 and name not in self._infos_seen:
+            self._infos_seen.clear()
+        self._infos_seen[name] = info
         return _Info(key, name, info, stamp) if owned else None
 
     def _apply_info(self, item: _Info) -> None:
@@ -1172,7 +1176,7 @@ class AlignerService:
             "infos_dropped": c["infos_dropped"],
             "devices_refused": c["devices_refused"],
             "samples_per_s": sum(recent) / span,
-            "queue_batches": len(self._batches) + len(self._newcomers),
+            "queue_batches": self._queued(),
         }
         pool = self._pool
         if pool is not None:
@@ -1212,18 +1216,18 @@ class AlignerService:
             if self.settings.forget_after_s > 0 and now >= self._forget_due:
                 self._forget_due = now + self._forget_every
                 self._forget_silent(now)
-            if self._backlog_peak >= self._trim_after and not (self._batches or self._newcomers) and now - self._trimmed_at >= 1.0:
+            if self._backlog_peak >= self._trim_after and not self._queued() and now - self._trimmed_at >= 1.0:
                 self._backlog_peak, self._trimmed_at = 0, now
                 _trim_heap()
             if self._held and now >= self._held_due:
                 self._take_held()
             if self._waiting_queries:
                 self._answer_waiting_queries(now)
-            if self._calib_dirty and not (self._batches or self._newcomers):
+            if self._calib_dirty and not self._queued():
                 for name in list(self._calib_dirty):
                     self._refresh_calib(name)
             with self._cv:
-                if not self._commands and (stopping or not (self._batches or self._newcomers or self._waiting)):
+                if not self._commands and (stopping or not (self._queued() or self._waiting)):
                     if stopping:
                         return
                     # nothing to do: poll the raw channel again soon (backing off to 1 ms);
@@ -1235,7 +1239,7 @@ class AlignerService:
                     continue
                 idle_wait = _POLL_MIN_S
                 command = None
-                if not (self._batches or self._newcomers):
+                if not self._queued():
                     self._command_debt = 0.0
                 if self._commands and (self._command_debt <= 0.0 or stopping):
                     command = self._commands.popleft()
@@ -1247,7 +1251,7 @@ class AlignerService:
                     self._handle_command(*command)
                 except Exception:  # the worker must survive anything; the failure is logged
                     log.exception("internal error while handling %s", command[0])
-                if self._batches or self._newcomers:  # the batches waiting get three times as long before the next command
+                if self._queued():  # the batches waiting get three times as long before the next command
                     self._command_debt += _BATCH_TIME_PER_COMMAND_TIME * (time.perf_counter() - started)
                 continue
             if stopping:
@@ -1477,8 +1481,11 @@ class AlignerService:
             self._refusal_logged_at = now
             log.warning("refusing new devices (%s among them): this aligner holds %d devices, its most (max_devices); %d refused so far", name, len(self.devices), self.counters["devices_refused"])
         if valid_device(name) and self._newcomer_diag.allow(""):
-            why = f"this aligner holds its most devices ({self.settings.max_devices}, max_devices), none silent for {_CROWDED_FORGET_S:.0f} s; the {what} was dropped: send it again later"
-            self._diagnose(name, ProtocolError("overloaded", why), None if payload is None else _readable_seq(payload))
+            self._diagnose(name, self._full_error(f"the {what} was dropped: send it again later"), None if payload is None else _readable_seq(payload))
+
+    def _full_error(self, then: str) -> ProtocolError:
+        """The ``overloaded`` error for a new device at ``max_devices``, and what became of it."""
+        return ProtocolError("overloaded", f"this aligner holds its most devices ({self.settings.max_devices}, max_devices), none silent for {_CROWDED_FORGET_S:.0f} s; {then}")
 
     def _diagnose(self, device: str | None, err: ProtocolError, seq: int | None = None) -> None:
         if device is None or not valid_device(device):
@@ -1619,8 +1626,7 @@ class AlignerService:
         cmd = decode(CalibrationCommand, payload)
         if not self._room_for(name):
             self.counters["devices_refused"] += 1
-            cap = self.settings.max_devices
-            raise ProtocolError("overloaded", f"this aligner holds its most devices ({cap}, max_devices), none silent for {_CROWDED_FORGET_S:.0f} s; send the command later")
+            raise self._full_error("send the command later")
         dev = self._device(name, log_new=False)
         gates = self.defaults.gates
         if cmd.action == "start":

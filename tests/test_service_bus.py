@@ -43,6 +43,11 @@ def _stream(session: zenoh.Session, device: str, rec: Any, batch: int = 10, seq0
     return n
 
 
+def _one_sample(seq: int, t: float) -> bytes:
+    """A RawBatch of one level, still sample (no magnetometer) at ``t``."""
+    return bytes(msgpack.packb({"v": 1, "seq": seq, "t": [t], "acc": [[0.0, 0.0, 9.81]], "gyr": [[0.0, 0.0, 0.0]]}))
+
+
 def test_three_devices_stream_at_once_and_each_gets_every_row(service: ServiceProcess, client: zenoh.Session) -> None:
     """Three devices publishing concurrently each get one AttitudeBatch per batch with one row per sample."""
     _ready(client)
@@ -599,14 +604,11 @@ def test_a_flooding_device_loses_its_own_batches_not_a_calm_ones(tmp_path: Path)
     flooder = zenoh.open(client_config(svc.endpoint))
     done = threading.Event()
 
-    def one(seq: int, t: float) -> bytes:
-        return bytes(msgpack.packb({"v": 1, "seq": seq, "t": [t], "acc": [[0.0, 0.0, 9.81]], "gyr": [[0.0, 0.0, 0.0]]}))
-
     def flood() -> None:
         pub = flooder.declare_publisher("imu/flood/raw", congestion_control=BLOCK)
         i = 0
         while not done.is_set():
-            pub.put(one(i, i * 1e-4))
+            pub.put(_one_sample(i, i * 1e-4))
             i += 1
 
     try:
@@ -618,7 +620,7 @@ def test_a_flooding_device_loses_its_own_batches_not_a_calm_ones(tmp_path: Path)
         time.sleep(0.3)
         calm = session.declare_publisher("imu/calm/raw", congestion_control=BLOCK)
         for i in range(100):
-            calm.put(one(i, i * 0.01))
+            calm.put(_one_sample(i, i * 0.01))
             time.sleep(0.01)
         done.set()
         th.join()
@@ -651,14 +653,11 @@ def test_a_client_inventing_a_device_name_per_batch_neither_stalls_a_calm_device
     flooder = zenoh.open(client_config(svc.endpoint))
     done = threading.Event()
 
-    def one(seq: int, t: float) -> bytes:
-        return bytes(msgpack.packb({"v": 1, "seq": seq, "t": [t], "acc": [[0.0, 0.0, 9.81]], "gyr": [[0.0, 0.0, 0.0]]}))
-
     names = 3000
 
     def flood() -> None:
         for i in range(names):
-            flooder.put(f"imu/new{i}/raw", one(1, 1.0), congestion_control=BLOCK)
+            flooder.put(f"imu/new{i}/raw", _one_sample(1, 1.0), congestion_control=BLOCK)
         done.set()
 
     try:
@@ -666,14 +665,14 @@ def test_a_client_inventing_a_device_name_per_batch_neither_stalls_a_calm_device
         att = Collector(session, "imu/*/attitude")
         diags = Collector(session, "imu/*/diagnostics")
         calm = session.declare_publisher("imu/calm/raw", congestion_control=BLOCK)
-        calm.put(one(1, 0.0))
+        calm.put(_one_sample(1, 0.0))
         wait_for(lambda: att.rows("imu/calm/attitude") == 1, 10, what="the calm device streaming")
         th = threading.Thread(target=flood)
         th.start()
         seq = 1
         while not done.is_set() or seq < 50:
             seq += 1
-            calm.put(one(seq, seq * 0.01))
+            calm.put(_one_sample(seq, seq * 0.01))
             time.sleep(0.01)
         th.join()
         wait_for(lambda: att.rows("imu/calm/attitude") == seq, 20, what="every calm batch answered")
@@ -703,7 +702,7 @@ def test_a_client_inventing_a_device_name_per_batch_neither_stalls_a_calm_device
 
         # at the cap, a new device waits until the names have been silent for 10 s
         def late_told() -> bool:  # a few refusals a second are told, in all: it may take a retry
-            session.put("imu/late/raw", one(1, 1.0), encoding=ENC, congestion_control=BLOCK)
+            session.put("imu/late/raw", _one_sample(1, 1.0), encoding=ENC, congestion_control=BLOCK)
             return any(d["error"] == "overloaded" for d in diags.messages.get("imu/late/diagnostics", []))
 
         wait_for(late_told, 5, interval_s=0.3, what="the late device refused")
@@ -717,8 +716,8 @@ def test_a_client_inventing_a_device_name_per_batch_neither_stalls_a_calm_device
 
         def late_taken() -> bool:
             calm_seq[0] += 1
-            calm.put(one(calm_seq[0], calm_seq[0] * 0.01))  # streaming, the calm device keeps its place
-            session.put("imu/late/raw", one(1, 1.0), encoding=ENC, congestion_control=BLOCK)
+            calm.put(_one_sample(calm_seq[0], calm_seq[0] * 0.01))  # streaming, the calm device keeps its place
+            session.put("imu/late/raw", _one_sample(1, 1.0), encoding=ENC, congestion_control=BLOCK)
             return att.rows("imu/late/attitude") >= 1
 
         wait_for(late_taken, 20, interval_s=0.5, what="a new device taken once the names fell silent")
