@@ -18,6 +18,13 @@ magnetometer corrected by the hard-iron offset Android itself started from (firs
 started from (first drift row of ``gyroscope.txt``), widened by the run-to-run repeatability:
 what the service does for a device whose bias it saved in an earlier run. The gyro stream it
 is fed stays the uncalibrated one; ``mekf`` (cold, zero bias) is the row beside it.
+``mekf·cal`` (tyrex only) is ``mekf`` from a cold start as the service runs it for a phone it
+calibrated itself: the raw field calibrated by the service's own fit (``fit_best``, the model
+the evidence supports, as ``finish`` or ``fit`` stores it) of the same phone's calibration
+recording (``tyrex/calib_mag_Nexus5_d1``: the same device ID, recorded 43 min before the
+texting trial, turned through all orientations), with the fit's field strength as the
+disturbance reference, instead of Android's starting offset. Issue #4's goal is the
+``mekf`` row (Android's offset); this row is what a user who calibrates with the service gets.
 After the table, for tyrex: the error after the fit's 10 s, per axis, as its mean (what the
 fitted rotation left in: one offset for every later sample, which no per-sample covariance can
 cover) apart from its spread, beside the published σ.
@@ -37,7 +44,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from clients.recordings import SensorLog, android_gyro_bias_rad_s, android_mag_bias_uT, load_broad, load_tyrex  # noqa: E402
+from clients.recordings import SensorLog, android_gyro_bias_rad_s, android_mag_bias_uT, load_broad, load_tyrex, raw_table  # noqa: E402
+from service.core.calibration import MagCalibration, apply_calibration, fit_best  # noqa: E402
 from service.core.device import DeviceDefaults, make_filter  # noqa: E402
 from service.core.mekf import Mekf  # noqa: E402
 from service.core.rotations import (  # noqa: E402
@@ -59,10 +67,12 @@ BROAD_TRIALS = (
     "32_disturbed_attached_magnet_1cm",
 )
 TYREX = "tyrex/Thibaud_Nexus5_NoDist_Texting"
+TYREX_CALIBRATION = "tyrex/calib_mag_Nexus5_d1"  # the same phone turned through all orientations, 43 min earlier
 ENU_FROM_NED = matrix_to_quat(np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]))
 ENU_FROM_NWU = matrix_to_quat(np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]))
 OURS = ("paper", "mekf")
 WARM = "mekf·warm"  # mekf started from a remembered gyro bias (tyrex: the one Android started from)
+OWN_CAL = "mekf·cal"  # mekf, cold, its field calibrated by the service's own fit of the phone's calibration recording
 PEERS = ("vqf", "imufusion", "madgwick")
 
 
@@ -99,14 +109,21 @@ def load_trials(data: Path, quick: bool) -> list[Trial]:
     return trials
 
 
-def run_ours(name: str, log: SensorLog, start_bias_rad_s: np.ndarray | None = None, defaults: DeviceDefaults | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+def run_ours(
+    name: str, log: SensorLog, start_bias_rad_s: np.ndarray | None = None, defaults: DeviceDefaults | None = None, mag_ref_norm_uT: float | None = None
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Our estimator over the whole log: (q sensor → ENU (N, 4), rpy covariance (N, 3, 3), µs/sample).
     ``start_bias_rad_s`` (sensor axes): a remembered gyro bias the ``mekf`` start begins from
     (``Mekf.start_from_bias``, widened by the run-to-run repeatability), as the service does
     for a device whose bias it saved in an earlier run. ``defaults``: other settings than the
-    service's defaults (``benchmarks/consistency.py --set``)."""
+    service's defaults (``benchmarks/consistency.py --set``). ``mag_ref_norm_uT``: the field
+    strength of the device's calibration, the reference of ``mekf``'s disturbance detector as
+    the service sets it (without: learned from the first samples)."""
     m = FRD_FROM_FRAME[log.frame]
     est = make_filter(name, defaults)
+    if mag_ref_norm_uT is not None:
+        assert isinstance(est, Mekf)
+        est.mag_ref_norm_uT = mag_ref_norm_uT
     if start_bias_rad_s is not None:
         assert isinstance(est, Mekf)
         est.start_from_bias(m @ start_bias_rad_s, np.zeros(3))
@@ -116,6 +133,20 @@ def run_ours(name: str, log: SensorLog, start_bias_rad_s: np.ndarray | None = No
     q = out.q if out.q is not None else euler_to_quat(out.rpy_rad[:, 0], out.rpy_rad[:, 1], out.rpy_rad[:, 2])
     cov = out.cov_rad2 if out.cov_rad2 is not None else np.einsum("ni,ij->nij", out.var_rad2, np.eye(3))
     return to_enu_sensor(q, log.frame), cov, us
+
+
+def own_calibration(data: Path) -> tuple[MagCalibration, np.ndarray]:
+    """The service's own fit (``fit_best``) of the tyrex phone's calibration recording, and the
+    raw field samples it was fitted on (µT, phone axes; what a ``fit`` command carries)."""
+    samples = raw_table(data / TYREX_CALIBRATION / "magnetometer.txt", 4)[:, 1:4]
+    return fit_best(samples)[0], samples
+
+
+def with_own_calibration(data: Path, trial: Trial, cal: MagCalibration) -> Trial:
+    """The tyrex trial with its raw field calibrated by ``cal`` instead of Android's starting
+    offset (the log ``load_trials`` gives carries the field less that offset)."""
+    raw = trial.log.mag_uT + android_mag_bias_uT(data / TYREX)[0]
+    return replace(trial, log=replace(trial.log, mag_uT=apply_calibration(raw, cal)))
 
 
 def to_enu_sensor(q_ned_frd: np.ndarray, frame: str) -> np.ndarray:
@@ -249,11 +280,12 @@ def main() -> None:
     parser.add_argument("--no-service", action="store_true", help="skip the replay through a running aligner")
     args = parser.parse_args()
     trials = load_trials(args.data, args.quick)
-    names = [*OURS, WARM, *PEERS, "android"]
+    names = [*OURS, WARM, OWN_CAL, *PEERS, "android"]
     table: dict[str, dict[str, dict[str, float]]] = {n: {} for n in names}
     speed: dict[str, list[float]] = {n: [] for n in names}
     for name in OURS:  # compile (or load) the kernels first: the cost per sample is the run's alone
         run_ours(name, replace(trials[0].log, **{k: getattr(trials[0].log, k)[:50] for k in ("t_s", "acc_m_s2", "gyr_rad_s", "mag_uT")}))
+    own: tuple[Trial, np.ndarray, np.ndarray] | None = None
     for trial in trials:
         for name in OURS:
             q, cov, us = run_ours(name, trial.log)
@@ -269,6 +301,10 @@ def main() -> None:
             # (its first gyroscope.txt drift row), as the service remembers one per device
             q, cov, us = run_ours("mekf", trial.log, android_gyro_bias_rad_s(args.data / TYREX)[0])
             table[WARM][trial.name] = score(trial, q, cov)
+            cal, cal_samples = own_calibration(args.data)
+            q, cov, _ = run_ours("mekf", with_own_calibration(args.data, trial, cal).log, mag_ref_norm_uT=cal.field_uT)
+            table[OWN_CAL][trial.name] = score(trial, q, cov)
+            own = (trial, q, cal_samples)
             rv = np.loadtxt(args.data / TYREX / "rotation-vector.txt")
             q_android = np.stack([rv[:, 4], rv[:, 1], rv[:, 2], rv[:, 3]], axis=1)
             idx = np.clip(np.searchsorted(rv[:, 0], trial.log.t_s), 0, len(rv) - 1)
@@ -283,16 +319,22 @@ def main() -> None:
     if table.get("vqf"):
         ratios = [table["mekf"][t]["total"] / table["vqf"][t]["total"] for t in broad]
         print(f"mekf / vqf per BROAD trial: {' '.join(f'{r:.2f}' for r in ratios)} (max {max(ratios):.2f})")
-    fitted = [(name, trial.name, table[name][trial.name]) for trial in trials for name in (*OURS, WARM) if "after_mean" in table[name].get(trial.name, {})]
+    fitted = [(name, trial.name, table[name][trial.name]) for trial in trials for name in (*OURS, WARM, OWN_CAL) if "after_mean" in table[name].get(trial.name, {})]
     if fitted:
         print("after the 10 s the phone-to-marker rotation is fitted on (roll / pitch / yaw, °): the error's mean, its spread (sd), the published σ (rms)")
     fmt = lambda v, f: " / ".join(f"{x:{f}}" for x in v)  # noqa: E731
     for name, trial_name, r in fitted:
         print(f"  {trial_name:16s} {name:10s} mean {fmt(r['after_mean'], '+6.2f')}   sd {fmt(r['after_sd'], '5.2f')}   σ {fmt(r['after_sigma'], '5.2f')}")
     if not args.no_service:
-        from benchmarks.service_replay import compare_service_offline
+        from benchmarks.service_replay import Replay, compare_service_offline
 
-        compare_service_offline(trials[:2], score, run_ours)
+        replays = [Replay(t.name, t, t.log, run_ours("mekf", t.log)[0]) for t in trials[:2]]
+        if own is not None:
+            # the phone provisioned with its calibration by a `fit` command, then its raw field streamed
+            tyrex, q_own, cal_samples = own
+            raw = replace(tyrex.log, mag_uT=tyrex.log.mag_uT + android_mag_bias_uT(args.data / TYREX)[0])
+            replays.append(Replay(f"{tyrex.name} {OWN_CAL}", tyrex, raw, q_own, cal_samples))
+        compare_service_offline(replays, score)
 
 
 def print_table(trials: list[Trial], table: dict[str, dict[str, dict[str, float]]], speed: dict[str, list[float]]) -> None:

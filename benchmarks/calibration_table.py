@@ -6,6 +6,11 @@ Synthetic: 600 samples over the sphere, 0.3 µT noise, offset (20, -35, 12) µT,
 distortion (none, diagonal, full soft iron). Real: tyrex ``calib_mag_Nexus5_d1``, offset error
 against Android's own final bias estimate (no truth for the matrix there). ``chosen`` marks
 the model the information criterion picks.
+
+Then what each fit is worth to the attitude: ``mekf`` from a cold start on the tyrex texting
+trial (the same phone, 43 min later), scored as ``benchmarks/accuracy.py`` scores it, with the
+field calibrated by each model fitted on the calibration recording, and with the hard-iron
+offset Android started the texting recording from (issue #4's input).
 """
 
 from __future__ import annotations
@@ -54,6 +59,24 @@ def main() -> None:
     if folder.exists():
         rec = load_recording(folder)
         print_rows("tyrex Nexus 5 (vs Android)", rec.mag_uT[np.isfinite(rec.mag_uT[:, 0])], android_mag_bias_uT(folder)[-1], None)
+        attitude_rows(ROOT.parent / "shared" / "data")
+
+
+def attitude_rows(data: Path) -> None:
+    """``mekf`` on the tyrex texting trial with each model's fit of the calibration recording."""
+    from benchmarks.accuracy import Trial, load_trials, own_calibration, run_ours, score, with_own_calibration
+
+    tyrex = [t for t in load_trials(data, quick=True) if t.name == "tyrex_texting"]
+    if not tyrex:
+        return
+    (trial,) = tyrex
+    _, samples = own_calibration(data)
+    print(f"\n{'tyrex texting, mekf cold, field calibrated by':52s} {'total °':>8s} {'heading °':>10s} {'incl °':>8s}")
+    rows: list[tuple[str, Trial, float | None]] = [("Android's starting hard-iron offset", trial, None)]
+    rows += [(f"the {model} fit of calib_mag_Nexus5_d1", with_own_calibration(data, trial, cal), cal.field_uT) for model in FIT_MODELS for cal in [fit_model(samples, model)]]
+    for label, t, field_uT in rows:
+        r = score(t, *run_ours("mekf", t.log, mag_ref_norm_uT=field_uT)[:2])
+        print(f"{label:52s} {r['total']:8.2f} {r['heading']:10.2f} {r['incl']:8.2f}")
 
 
 if __name__ == "__main__":

@@ -2,7 +2,9 @@
 
 Used by ``benchmarks/accuracy.py``: proves the service computes what the offline run
 computes (the same RMSE within 0.05°). The aligner runs as ``imu-aligner serve`` in a
-subprocess on a free loopback port; the recording is published in batches of 10 samples,
+subprocess on a free loopback port; a recording that comes with calibration samples has them
+sent first as a ``fit`` command (the service fits, stores and applies the calibration, and the
+raw field is streamed); the recording is published in batches of 10 samples,
 as fast as the aligner takes them (congestion control BLOCK), and every AttitudeBatch is
 collected until the last ``seq`` arrives.
 """
@@ -14,6 +16,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,8 +30,23 @@ from clients.publish import publish_log  # noqa: E402
 from schemas.codec import decode_map, encode  # noqa: E402
 
 
-def replay_through_service(trials: list[Any], filter_name: str = "mekf", batch: int = 10) -> dict[str, np.ndarray]:
-    """Publish each trial's log to a fresh aligner; returns trial name → published q (N, 4), NED ← FRD."""
+@dataclass
+class Replay:
+    """One recording to replay: ``log`` as the device sends it (raw field), ``offline_q`` what
+    the offline run gives for it (sensor → ENU), scored against ``trial``'s truth.
+    ``fit_mag_uT``: raw field samples sent as a ``fit`` calibration command (stored) before
+    the stream, as an operator provisions a phone with its own calibration."""
+
+    label: str
+    trial: Any
+    log: Any
+    offline_q: np.ndarray
+    fit_mag_uT: np.ndarray | None = None
+
+
+def replay_through_service(replays: list[Replay], filter_name: str = "mekf", batch: int = 10) -> dict[str, np.ndarray]:
+    """Publish each log to a fresh aligner, each under its own device name; returns label →
+    published q (N, 4), NED ← FRD."""
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     out: dict[str, np.ndarray] = {}
@@ -37,11 +55,16 @@ def replay_through_service(trials: list[Any], filter_name: str = "mekf", batch: 
         try:
             session = open_client(endpoint, 30.0)
             wait_status(session, "bench", 30.0)
-            for trial in trials:
-                device = trial.name.replace(" ", "_")
+            for i, replay in enumerate(replays):
+                device = f"replay{i}"
+                log = replay.log
+                if replay.fit_mag_uT is not None:
+                    record = _fit(session, device, replay.fit_mag_uT)
+                    fitted = f"model {record['model']}, revision {record['revision']}, residual {record['residual_uT']:.2f} µT, coverage {record['coverage']:.2f}"
+                    print(f"  {replay.label}: calibration stored through the bus by a fit command: {fitted}")
                 rows: dict[int, np.ndarray] = {}
                 done = threading.Event()
-                n_batches = (len(trial.log.t_s) + batch - 1) // batch
+                n_batches = (len(log.t_s) + batch - 1) // batch
 
                 def on_att(sample: zenoh.Sample, rows: dict[int, np.ndarray] = rows, done: threading.Event = done, n: int = n_batches) -> None:
                     msg = decode_map(sample.payload.to_bytes())
@@ -50,14 +73,13 @@ def replay_through_service(trials: list[Any], filter_name: str = "mekf", batch: 
                         done.set()
 
                 sub = session.declare_subscriber(f"imu/{device}/attitude", on_att)
-                session.put(f"imu/{device}/info", encode({"v": 1, "model": trial.name, "frame": trial.log.frame, "filter": filter_name}))
+                session.put(f"imu/{device}/info", encode({"v": 1, "model": replay.label, "frame": log.frame, "filter": filter_name}))
                 time.sleep(0.2)
-                log = trial.log
                 publish_log(session, f"imu/{device}/raw", log.t_s, log.acc_m_s2, log.gyr_rad_s, log.mag_uT, batch, None, frame=log.frame)
                 if not done.wait(600):
-                    raise RuntimeError(f"{trial.name}: {len(rows)} of {n_batches} attitude batches arrived")
+                    raise RuntimeError(f"{replay.label}: {len(rows)} of {n_batches} attitude batches arrived")
                 sub.undeclare()
-                out[trial.name] = np.concatenate([rows[i] for i in range(n_batches)])
+                out[replay.label] = np.concatenate([rows[i] for i in range(n_batches)])
             session.close()
         finally:
             proc.terminate()
@@ -65,14 +87,22 @@ def replay_through_service(trials: list[Any], filter_name: str = "mekf", batch: 
     return out
 
 
-def compare_service_offline(trials: list[Any], score: Callable[..., dict[str, float]], run_ours: Callable[..., Any], filter_name: str = "mekf") -> None:
-    """Print offline and through-the-service RMSE side by side for the given trials."""
+def _fit(session: Any, device: str, mag_uT: np.ndarray) -> dict[str, Any]:
+    """A ``fit`` calibration command (stored); the CalibrationRecord it answers."""
+    replies = list(session.get(f"imu/{device}/calibration", payload=encode({"v": 1, "action": "fit", "mag": mag_uT.tolist()}), timeout=30.0))
+    if len(replies) != 1 or replies[0].ok is None:
+        raise RuntimeError(f"{device}: the fit command got {[decode_map(r.err.payload.to_bytes()) if r.ok is None else 'ok' for r in replies]}")
+    record: dict[str, Any] = decode_map(replies[0].ok.payload.to_bytes())
+    return record
+
+
+def compare_service_offline(replays: list[Replay], score: Callable[..., dict[str, float]], filter_name: str = "mekf") -> None:
+    """Print offline and through-the-service RMSE side by side for each replay."""
     from benchmarks.accuracy import to_enu_sensor
 
-    published = replay_through_service(trials, filter_name)
     print(f"\nthrough a running aligner over zenoh ({filter_name}, batches of 10):")
-    for trial in trials:
-        q_off, _, _ = run_ours(filter_name, trial.log)
-        off = score(trial, q_off)["total"]
-        svc = score(trial, to_enu_sensor(published[trial.name], trial.log.frame))["total"]
-        print(f"  {trial.name:24s} offline {off:.3f}°  service {svc:.3f}°  difference {abs(off - svc):.4f}°")
+    published = replay_through_service(replays, filter_name)
+    for replay in replays:
+        off = score(replay.trial, replay.offline_q)["total"]
+        svc = score(replay.trial, to_enu_sensor(published[replay.label], replay.log.frame))["total"]
+        print(f"  {replay.label:24s} offline {off:.3f}°  service {svc:.3f}°  difference {abs(off - svc):.4f}°")

@@ -57,7 +57,8 @@ def load_broad(path: Path) -> SensorLog:
     )
 
 
-def _table(path: Path, columns: int) -> FloatArray:
+def raw_table(path: Path, columns: int) -> FloatArray:
+    """A space-separated Android log (tyrex), at least ``columns`` columns; column 0 is time, s."""
     data = np.loadtxt(path, dtype=np.float64, ndmin=2)
     if data.shape[1] < columns:
         raise ValueError(f"{path}: expected at least {columns} columns, got {data.shape[1]}")
@@ -72,9 +73,9 @@ def load_tyrex(folder: Path, calibrated_gyro: bool = False) -> SensorLog:
     first row at or after its own time, and other rows are nil. Raw (uncalibrated) gyro and
     magnetometer unless ``calibrated_gyro``.
     """
-    gyr = _table(folder / ("gyroscope-calibrated.txt" if calibrated_gyro else "gyroscope.txt"), 4)
-    acc = _table(folder / "accelerometer.txt", 4)
-    mag = _table(folder / "magnetometer.txt", 4)
+    gyr = raw_table(folder / ("gyroscope-calibrated.txt" if calibrated_gyro else "gyroscope.txt"), 4)
+    acc = raw_table(folder / "accelerometer.txt", 4)
+    mag = raw_table(folder / "magnetometer.txt", 4)
     t = gyr[:, 0]
     keep = (t >= acc[0, 0]) & (t <= acc[-1, 0])
     gyr = gyr[keep]
@@ -126,9 +127,9 @@ def load_recording(path: str | Path) -> SensorLog:
 def android_gyro_bias_rad_s(folder: str | Path) -> FloatArray:
     """Android's own gyro drift estimates from a tyrex ``gyroscope.txt`` (uncalibrated), rad/s,
     device axes, (N, 3); the first row is the bias Android's fusion started the recording from."""
-    return _table(Path(folder) / "gyroscope.txt", 7)[:, 4:7]
+    return raw_table(Path(folder) / "gyroscope.txt", 7)[:, 4:7]
 
 
 def android_mag_bias_uT(folder: str | Path) -> FloatArray:
     """Android's own hard-iron estimates from a tyrex ``magnetometer.txt``, µT, (N, 3)."""
-    return _table(Path(folder) / "magnetometer.txt", 7)[:, 4:7]
+    return raw_table(Path(folder) / "magnetometer.txt", 7)[:, 4:7]

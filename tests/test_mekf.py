@@ -327,8 +327,10 @@ def test_tyrex_texting_regression_cold_and_from_a_remembered_bias() -> None:
     """The tyrex texting trial scored as benchmarks/accuracy.py does (raw gyro, one phone → marker
     rotation fitted on the first 10 s): the total RMSE stays below 1.1 × what we reached, from a
     cold start (9.70° when written) and from the gyro bias Android started from (5.42°, below
-    Android's own fusion at 6.77°)."""
-    from benchmarks.accuracy import load_trials, run_ours, score
+    Android's own fusion at 6.77°); and from a cold start with the field calibrated by the
+    service's own fit of the same phone's calibration recording instead of Android's starting
+    offset (4.83°; the fit the evidence picks there is the ellipsoid)."""
+    from benchmarks.accuracy import load_trials, own_calibration, run_ours, score, with_own_calibration
     from clients.recordings import android_gyro_bias_rad_s
 
     (t,) = [x for x in load_trials(Path(DATA), quick=True) if x.name == "tyrex_texting"]
@@ -336,6 +338,10 @@ def test_tyrex_texting_regression_cold_and_from_a_remembered_bias() -> None:
     warm = score(t, *run_ours("mekf", t.log, android_gyro_bias_rad_s(TYREX)[0])[:2])
     assert cold["total"] < 1.1 * 9.70, cold
     assert warm["total"] < 1.1 * 5.42 and warm["total"] < 6.77, warm
+    cal, _ = own_calibration(Path(DATA))
+    assert cal.model == "ellipsoid", cal
+    own = score(t, *run_ours("mekf", with_own_calibration(Path(DATA), t, cal).log, mag_ref_norm_uT=cal.field_uT)[:2])
+    assert own["total"] < 1.1 * 4.83 and own["total"] < 6.77, own
 
 
 @pytest.mark.skipif(not BROAD.exists(), reason="../shared/data is not beside the project")
