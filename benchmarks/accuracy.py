@@ -25,6 +25,7 @@ recording (``tyrex/calib_mag_Nexus5_d1``: the same device ID, recorded 43 min be
 texting trial, turned through all orientations), with the fit's field strength as the
 disturbance reference, instead of Android's starting offset. Issue #4's goal is the
 ``mekf`` row (Android's offset); this row is what a user who calibrates with the service gets.
+``vqf·cal``, ``imufusion·cal`` and ``madgwick·cal`` are the peers fed that same field.
 After the table, for tyrex: the error after the fit's 10 s, per axis, as its mean (what the
 fitted rotation left in: one offset for every later sample, which no per-sample covariance can
 cover) apart from its spread, beside the published σ.
@@ -280,7 +281,7 @@ def main() -> None:
     parser.add_argument("--no-service", action="store_true", help="skip the replay through a running aligner")
     args = parser.parse_args()
     trials = load_trials(args.data, args.quick)
-    names = [*OURS, WARM, OWN_CAL, *PEERS, "android"]
+    names = [*OURS, WARM, OWN_CAL, *PEERS, *(f"{p}·cal" for p in PEERS), "android"]
     table: dict[str, dict[str, dict[str, float]]] = {n: {} for n in names}
     speed: dict[str, list[float]] = {n: [] for n in names}
     for name in OURS:  # compile (or load) the kernels first: the cost per sample is the run's alone
@@ -302,8 +303,13 @@ def main() -> None:
             q, cov, us = run_ours("mekf", trial.log, android_gyro_bias_rad_s(args.data / TYREX)[0])
             table[WARM][trial.name] = score(trial, q, cov)
             cal, cal_samples = own_calibration(args.data)
-            q, cov, _ = run_ours("mekf", with_own_calibration(args.data, trial, cal).log, mag_ref_norm_uT=cal.field_uT)
+            cal_log = with_own_calibration(args.data, trial, cal).log
+            q, cov, _ = run_ours("mekf", cal_log, mag_ref_norm_uT=cal.field_uT)
             table[OWN_CAL][trial.name] = score(trial, q, cov)
+            for name in PEERS:  # the peers fed the same calibrated field
+                res = run_peer(name, cal_log)
+                if res is not None:
+                    table[f"{name}·cal"][trial.name] = score(trial, res[0])
             own = (trial, q, cal_samples)
             rv = np.loadtxt(args.data / TYREX / "rotation-vector.txt")
             q_android = np.stack([rv[:, 4], rv[:, 1], rv[:, 2], rv[:, 3]], axis=1)
@@ -339,14 +345,14 @@ def main() -> None:
 
 def print_table(trials: list[Trial], table: dict[str, dict[str, dict[str, float]]], speed: dict[str, list[float]]) -> None:
     """One row per (recording, estimator): total / heading / inclination RMSE, consistency."""
-    print(f"{'recording':24s} {'estimator':10s} {'total °':>8s} {'heading °':>10s} {'incl °':>8s} {'in 2σ %':>8s} {'NEES':>7s}")
+    print(f"{'recording':24s} {'estimator':13s} {'total °':>8s} {'heading °':>10s} {'incl °':>8s} {'in 2σ %':>8s} {'NEES':>7s}")
     for trial in trials:
         for name, rows in table.items():
             r = rows.get(trial.name)
             if r is None:
                 continue
             extra = f"{r['in2sigma']:8.1f} {r['nees']:7.2f}" if "in2sigma" in r else f"{'':8s} {'':7s}"
-            print(f"{trial.name:24s} {name:10s} {r['total']:8.2f} {r['heading']:10.2f} {r['incl']:8.2f} {extra}")
+            print(f"{trial.name:24s} {name:13s} {r['total']:8.2f} {r['heading']:10.2f} {r['incl']:8.2f} {extra}")
     print("cost per sample (this machine, one core): " + ", ".join(f"{n} {np.mean(v):.1f} µs" for n, v in speed.items() if v))
 
 
