@@ -18,7 +18,9 @@ is heading error the magnetometer brings into any filter that trusts it, which a
 yaw σ has to cover. For tyrex (whose truth is the marker's, so the phone → marker rotation comes
 from the filter started from Android's bias, fitted on 20 s to the end) it prints the field's
 heading per second over the first 12 s and its mean over the scoring fit's first 10 s against
-later: what a cold start has to learn the gyro bias from (docs/CONSISTENCY.md).
+later: what a cold start has to learn the gyro bias from (docs/CONSISTENCY.md); once with the
+field as the accuracy benchmark feeds ``mekf`` (Android's starting offset), once as it feeds
+``mekf·cal`` (the service's own fit of the phone's calibration recording).
 """
 
 from __future__ import annotations
@@ -33,7 +35,20 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.accuracy import ENU_FROM_NED, TYREX, Trial, at_truth, fit_body_rotation, held_mag, load_trials, rpy_errors, run_ours, truth_index  # noqa: E402
+from benchmarks.accuracy import (  # noqa: E402
+    ENU_FROM_NED,
+    TYREX,
+    Trial,
+    at_truth,
+    fit_body_rotation,
+    held_mag,
+    load_trials,
+    own_calibration,
+    rpy_errors,
+    run_ours,
+    truth_index,
+    with_own_calibration,
+)
 from clients.recordings import android_gyro_bias_rad_s  # noqa: E402
 from service.core.device import DeviceDefaults  # noqa: E402
 from service.core.mekf import Mekf, MekfParams  # noqa: E402
@@ -130,7 +145,11 @@ def main() -> None:
             if trial.fit_first_s is None:
                 print(field_row(trial), flush=True)
             else:
-                print("\n".join(tyrex_field_rows(trial, android_gyro_bias_rad_s(args.data / TYREX)[0])), flush=True)
+                bias = android_gyro_bias_rad_s(args.data / TYREX)[0]
+                print("\n".join(tyrex_field_rows(trial, bias)), flush=True)
+                # the same field calibrated by the service's own fit of the phone (accuracy.py's mekf·cal)
+                own = replace(with_own_calibration(args.data, trial, own_calibration(args.data)[0]), name="tyrex_texting·cal")
+                print("\n".join(tyrex_field_rows(own, bias)), flush=True)
 
 
 if __name__ == "__main__":
