@@ -45,7 +45,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from clients.recordings import SensorLog, android_gyro_bias_rad_s, android_mag_bias_uT, load_broad, load_tyrex, raw_table  # noqa: E402
+from clients.recordings import SensorLog, android_gyro_bias_rad_s, android_mag_bias_uT, load_broad, load_tyrex, magnetometer_samples  # noqa: E402
 from service.core.calibration import MagCalibration, apply_calibration, fit_best  # noqa: E402
 from service.core.device import DeviceDefaults, make_filter  # noqa: E402
 from service.core.mekf import Mekf  # noqa: E402
@@ -139,7 +139,7 @@ def run_ours(
 def own_calibration(data: Path) -> tuple[MagCalibration, np.ndarray]:
     """The service's own fit (``fit_best``) of the tyrex phone's calibration recording, and the
     raw field samples it was fitted on (µT, phone axes; what a ``fit`` command carries)."""
-    samples = raw_table(data / TYREX_CALIBRATION / "magnetometer.txt", 4)[:, 1:4]
+    samples = magnetometer_samples(data / TYREX_CALIBRATION)
     return fit_best(samples)[0], samples
 
 

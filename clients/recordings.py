@@ -124,6 +124,18 @@ def load_recording(path: str | Path) -> SensorLog:
     raise ValueError(f"{p}: not a BROAD .npz, a tyrex folder or an x-io .csv")
 
 
+def magnetometer_samples(path: str | Path) -> FloatArray:
+    """Every raw magnetometer sample of a recording, µT, device axes, (N, 3): what a ``fit``
+    calibration command carries. A tyrex folder's are read from its ``magnetometer.txt`` as
+    they are (``load_tyrex`` puts them on the gyroscope's rows, and loses one of two that
+    fall between the same two rows); the other formats' are their non-nil rows."""
+    p = Path(path)
+    if p.is_dir():
+        return raw_table(p / "magnetometer.txt", 4)[:, 1:4]
+    mag = load_recording(p).mag_uT
+    return mag[np.all(np.isfinite(mag), axis=1)]
+
+
 def android_gyro_bias_rad_s(folder: str | Path) -> FloatArray:
     """Android's own gyro drift estimates from a tyrex ``gyroscope.txt`` (uncalibrated), rad/s,
     device axes, (N, 3); the first row is the bias Android's fusion started the recording from."""

@@ -295,9 +295,29 @@ def cmd_query(args: argparse.Namespace) -> int:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """Send a calibration command."""
     _fix_client(args)
+    command: dict[str, Any] = {"v": 1, "action": args.action}
+    if args.action == "fit":
+        from clients.recordings import magnetometer_samples
+
+        if args.samples is None:
+            print("imu-aligner calibrate: fit needs --samples PATH (a recording whose magnetometer samples to fit)", file=sys.stderr)
+            return 2
+        try:
+            mag = magnetometer_samples(args.samples)
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as err:  # missing, unknown or broken: one line, exit 2
+            reason = str(err) if str(args.samples) in str(err) else f"{args.samples}: {err}"
+            print(f"imu-aligner calibrate: cannot read {reason}", file=sys.stderr)
+            return 2
+        command.update(mag=mag.tolist(), store=not args.no_store)
+        if args.model is not None:
+            command["fit"] = args.model
+    elif args.action == "rollback":
+        if args.revision is None:
+            print("imu-aligner calibrate: rollback needs --revision N (see query calibration DEVICE?history=true)", file=sys.stderr)
+            return 2
+        command["revision"] = args.revision
     with _client_session(args) as session:
-        payload = encode({"v": 1, "action": args.action})
-        return _print_replies(session.get(f"{args.prefix}/{args.device}/calibration", payload=payload, timeout=args.timeout))
+        return _print_replies(session.get(f"{args.prefix}/{args.device}/calibration", payload=encode(command), timeout=args.timeout))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -394,10 +414,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=5.0, help="query timeout, s (default 5)")
     p.set_defaults(func=cmd_query)
 
-    p = sub.add_parser("calibrate", help="send a calibration command", description="Send start, finish, cancel or reset for DEVICE and print the reply.")
+    p = sub.add_parser(
+        "calibrate",
+        help="send a calibration command",
+        description="Send start, finish, cancel, reset, fit or rollback for DEVICE and print the reply (the resulting CalibrationRecord).",
+    )
     _add_client_options(p)
     p.add_argument("device")
-    p.add_argument("action", choices=["start", "finish", "cancel", "reset"])
+    p.add_argument("action", choices=["start", "finish", "cancel", "reset", "fit", "rollback"])
+    p.add_argument("--samples", type=Path, default=None, metavar="PATH", help="fit: the recording whose raw magnetometer samples to fit (a tyrex folder, a BROAD .npz, an x-io .csv)")
+    p.add_argument("--model", default=None, choices=["hard_iron", "diagonal", "ellipsoid"], help="fit: this model instead of the one the evidence picks")
+    p.add_argument("--no-store", action="store_true", help="fit: reply with the fit without storing it")
+    p.add_argument("--revision", type=int, default=None, help="rollback: the stored revision to apply again")
     p.add_argument("--timeout", type=float, default=10.0, help="query timeout, s (default 10)")
     p.set_defaults(func=cmd_calibrate)
     return parser

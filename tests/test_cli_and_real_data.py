@@ -130,6 +130,58 @@ def test_simulate_watch_query_calibrate_through_the_cli(service: ServiceProcess)
     assert len(rows) == 3 and "roll" in rows[0] and "°" in rows[0] and "±" in rows[0]
 
 
+def _xio_csv(path: Path, offset_uT: tuple[float, float, float], seed: int) -> Path:
+    """An x-io style CSV (time, gyroscope °/s, accelerometer g, magnetometer µT) whose field
+    covers the sphere around ``offset_uT``: 48 µT, 0.3 µT noise, a new sample every row."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(600, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    mag = 48.0 * d + np.asarray(offset_uT) + rng.normal(0.0, 0.3, (600, 3))
+    rows = ["Time (s)," + ",".join(f"{sensor} {axis} ({unit})" for sensor, unit in (("Gyroscope", "deg/s"), ("Accelerometer", "g"), ("Magnetometer", "uT")) for axis in "XYZ")]
+    rows += [f"{0.01 * i:.2f},0,0,0,0,0,1,{m[0]:.4f},{m[1]:.4f},{m[2]:.4f}" for i, m in enumerate(mag)]
+    path.write_text("\n".join(rows) + "\n", encoding="utf-8")
+    return path
+
+
+def test_calibrate_fit_from_a_recording_and_rollback_through_the_cli(service: ServiceProcess, tmp_path: Path) -> None:
+    """``calibrate DEVICE fit --samples PATH`` sends a recording's magnetometer samples as a
+    ``fit`` command and prints the stored record; ``--no-store`` stores nothing;
+    ``rollback --revision N`` applies an earlier revision again; a fit without samples, a file
+    that cannot be read and a rollback without a revision end in one line, exit 2."""
+    ep = service.endpoint
+    first, second = (20.0, -35.0, 12.0), (-5.0, 8.0, 30.0)
+
+    def command(*args: str) -> dict[str, object]:
+        res = run_cli("calibrate", "phone-7", *args, "--connect", ep)
+        assert res.returncode == 0, res.stderr
+        record: dict[str, object] = json.loads(res.stdout)
+        return record
+
+    def offset_error(record: dict[str, object], offset: tuple[float, float, float]) -> float:
+        return float(np.abs(np.asarray(record["hard_iron_uT"]) - np.asarray(offset)).max())
+
+    # a sphere: the evidence picks the hard-iron model (below), so the forced ellipsoid shows --model
+    rec = command("fit", "--samples", str(_xio_csv(tmp_path / "a.csv", first, 1)), "--model", "ellipsoid")
+    assert rec["status"] == "calibrated" and rec["model"] == "ellipsoid" and rec["revision"] == 1 and rec["samples"] == 600
+    assert offset_error(rec, first) < 0.2
+    candidate = command("fit", "--samples", str(_xio_csv(tmp_path / "b.csv", second, 2)), "--no-store")
+    assert offset_error(candidate, second) < 0.2
+    assert json.loads(run_cli("query", "calibration", "phone-7", "--connect", ep).stdout)["revision"] == 1  # --no-store stored nothing
+    rec = command("fit", "--samples", str(tmp_path / "b.csv"))
+    assert rec["revision"] == 2 and rec["model"] == "hard_iron" and offset_error(rec, second) < 0.2
+    rec = command("rollback", "--revision", "1")
+    assert rec["revision"] == 3 and rec["model"] == "ellipsoid" and offset_error(rec, first) < 0.2
+    stored = json.loads(run_cli("query", "calibration", "phone-7", "--connect", ep).stdout)
+    assert stored["revision"] == 3 and offset_error(stored, first) < 0.2
+    for args, words in (
+        (["fit"], "fit needs --samples"),
+        (["fit", "--samples", str(tmp_path / "missing.csv")], "cannot read"),
+        (["rollback"], "rollback needs --revision"),
+    ):
+        res = run_cli("calibrate", "phone-7", *args, "--connect", ep)
+        assert res.returncode == 2 and words in res.stderr and len(res.stderr.strip().splitlines()) == 1 and res.stdout == "", (args, res.stderr)
+
+
 def test_wait_returns_once_every_device_streams_aligned(service: ServiceProcess) -> None:
     """``imu-aligner wait`` (what INS software runs before navigating): exit 0 with one line per
     device once both stream ``aligned`` (a still phone: within a second of its data); exit 1
