@@ -11,8 +11,9 @@ import sys
 import threading
 import time
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import zenoh
 from pydantic import ValidationError
@@ -21,6 +22,8 @@ from schemas.codec import decode_map, encode
 from service.settings import DEFAULT_LISTEN, ServiceSettings
 from service.stop import StopFlag
 from service.zenoh_config import SessionOpenError, open_session
+
+T = TypeVar("T")
 
 log = logging.getLogger("imu_aligner")
 
@@ -145,17 +148,25 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _read_recording(command: str, path: Path, read: Callable[[Path], T]) -> T | None:
+    """``read(path)``, or None after one line on stderr naming the file and what is wrong
+    with it (missing, unknown or broken)."""
+    try:
+        return read(path)
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as err:
+        reason = str(err) if str(path) in str(err) else f"{path}: {err}"
+        print(f"imu-aligner {command}: cannot read {reason}", file=sys.stderr)
+        return None
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     """Publish a real recording as RawBatches."""
     from clients.publish import publish_log
     from clients.recordings import load_recording
 
     _fix_client(args)
-    try:
-        rec = load_recording(args.path)
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as err:  # missing, unknown or broken: one line, exit 2
-        reason = str(err) if str(args.path) in str(err) else f"{args.path}: {err}"
-        print(f"imu-aligner replay: cannot read {reason}", file=sys.stderr)
+    rec = _read_recording("replay", args.path, load_recording)
+    if rec is None:
         return 2
     device = args.device or "".join(c if c.isalnum() or c in "_.-" else "_" for c in rec.name)[:64]
     speed = None if args.as_fast_as_possible else args.speed
@@ -302,11 +313,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         if args.samples is None:
             print("imu-aligner calibrate: fit needs --samples PATH (a recording whose magnetometer samples to fit)", file=sys.stderr)
             return 2
-        try:
-            mag = magnetometer_samples(args.samples)
-        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as err:  # missing, unknown or broken: one line, exit 2
-            reason = str(err) if str(args.samples) in str(err) else f"{args.samples}: {err}"
-            print(f"imu-aligner calibrate: cannot read {reason}", file=sys.stderr)
+        mag = _read_recording("calibrate", args.samples, magnetometer_samples)
+        if mag is None:
             return 2
         command.update(mag=mag.tolist(), store=not args.no_store)
         if args.model is not None:
