@@ -11,7 +11,8 @@ flooded a 200-batch queue; ``tests/test_service_bus.py``,
 - at ``cap`` queued batches the oldest batch goes, whole, unless its device holds less than
   its fair share of the queue (``cap`` over the devices with batches queued): then the oldest
   batch of a device above its share goes instead, the arriving batch's own device's if it is
-  above, else the last one seen above (and only when none is, the oldest after all). So a
+  above, else the last one seen above its share on a push (and only when that one no longer
+  is, the oldest after all). So a
   flooder loses its own batches and a calm device none; devices that overload together lose
   their oldest, exactly as from one FIFO.
 
@@ -126,7 +127,36 @@ class FairQueue:
         lane.n += 1
         self._n += 1
         self._order.append(lane)
+        if lane.n * self._busy >= self.cap:
+            # remembered whether or not this push dropped: a flooder whose batches filled the
+            # queue while the worker served the older ones has never been named by a drop, and
+            # the calm device at the head would pay for it
+            self._heavy = lane
         return dropped
+
+    def take(self, key: str) -> list[Any]:
+        """Remove ``key``'s queued items and return them, oldest first (a device moved to
+        another queue); their arrival-order entries are skipped from then on."""
+        lane = self._lanes.get(key)
+        if lane is None or not lane.n:
+            return []
+        items = lane.items[lane.head :]
+        self._n -= lane.n
+        lane.items, lane.head, lane.n = [], 0, 0
+        self._emptied(lane)
+        # the lane goes (a new one for what the device sends next), so its entries in the
+        # arrival order, all stale now, are skipped rather than serve its next items early
+        self._lanes.pop(key, None)
+        return items
+
+    def crowded_by_one(self) -> bool:
+        """Whether a device holds more than one item and more than its share, were one more
+        device to queue: the last one seen above its share on a push, if it still is. Then a
+        device with nothing queued should push (that device pays, ``push``) rather than lose
+        its item at once, which is only fair when every device holds one (a client inventing a
+        name per item)."""
+        heavy = self._heavy
+        return heavy is not None and heavy.n > 1 and heavy.n * (self._busy + 1) > self.cap
 
     def pop(self) -> tuple[str, Any]:
         """(key, item): the oldest item of the lane at the head of the arrival order.

@@ -98,6 +98,54 @@ def test_a_lane_that_never_empties_keeps_its_order_and_stays_bounded() -> None:
 
 
 @pytest.mark.parametrize("transient", [False, True])
+def test_a_calm_device_at_the_head_is_spared_before_any_drop_has_named_the_flooder(transient: bool) -> None:
+    """The flooder's batches fill the queue without a drop (the worker has just served the
+    older ones), so no drop has yet seen it above its share; the calm device's oldest batch is
+    at the head and its next one arrives: the flooder pays, not the calm device. (Before, the
+    head went: a calm device's first batch lost in the aligner, 1 run in 8 of
+    ``test_a_flooding_device_loses_its_own_batches_not_a_calm_ones``.)"""
+    q = FairQueue(4, transient=transient)
+    for i in range(4):
+        q.push("flood", i)
+    assert q.push("calm", 100) == "flood"  # the flooder's oldest goes (it holds the whole queue)
+    for _ in range(3):
+        assert q.pop()[0] == "flood"  # served: the calm batch is at the head
+    for i in range(4, 7):
+        assert q.push("flood", i) is None  # full again, with no drop
+    assert q.push("calm", 101) == "flood"
+    assert [q.pop() for _ in range(4)] == [("calm", 100), ("flood", 5), ("flood", 6), ("calm", 101)]
+
+
+@pytest.mark.parametrize("transient", [False, True])
+def test_a_device_taken_out_leaves_in_order_and_the_others_stay_in_theirs(transient: bool) -> None:
+    """``take``: one device's queued items, oldest first, out of the queue (the aligner moves a
+    device that starts streaming to the streaming devices' queue); the others are served as
+    before and the taken device's lane is reused, in order, by what it sends next."""
+    q = FairQueue(8, transient=transient)
+    for i in range(6):
+        q.push("a" if i % 2 else "b", i)
+    assert q.take("a") == [1, 3, 5] and q.take("a") == [] and q.take("nobody") == []
+    assert len(q) == 3 and q.queued("a") == 0
+    q.push("a", 6)
+    assert [q.pop() for _ in range(4)] == [("b", 0), ("b", 2), ("b", 4), ("a", 6)]
+    assert not q and (not q._lanes if transient else True)
+
+
+def test_crowded_by_one_tells_one_device_above_its_share_from_many_with_one_each() -> None:
+    """What decides whether a device with nothing queued pushes (someone above their share pays)
+    or loses its item at once (every device holds one: a client inventing names)."""
+    one_each = FairQueue(4, transient=True)
+    for i in range(4):
+        one_each.push(f"name{i}", i)
+    assert not one_each.crowded_by_one()
+    flooded = FairQueue(4, transient=True)
+    for i in range(4):
+        flooded.push("flood", i)
+    assert flooded.crowded_by_one()
+    assert flooded.push("calm", 9) == "flood" and flooded.queued("calm") == 1
+
+
+@pytest.mark.parametrize("transient", [False, True])
 def test_a_random_mix_keeps_every_devices_order_and_a_transient_queue_keeps_no_empty_lane(transient: bool) -> None:
     """Pushes and pops at random into a small full queue, devices that send once among ones
     that send many, against a model: every device's items leave in order, nothing but the

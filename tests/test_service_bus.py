@@ -639,6 +639,52 @@ def test_a_flooding_device_loses_its_own_batches_not_a_calm_ones(tmp_path: Path)
         svc.stop()
 
 
+def test_a_device_flooding_refused_batches_from_its_first_on_does_not_crowd_out_a_new_device(tmp_path: Path) -> None:
+    """A device whose every batch is refused (NaN) floods from its first batch on, so it never
+    streams and its batches keep the newcomers' queue full; 20 devices that start after it
+    still get every batch answered, in order, and none is told anything. (Before, the
+    newcomers' queue full of the flooder's batches dropped a new device's first batch at once,
+    as if a client were inventing a name per batch.)"""
+    svc = ServiceProcess(tmp_path, extra=["--queue-batches", "200"]).start()
+    session = zenoh.open(client_config(svc.endpoint))
+    flooder = zenoh.open(client_config(svc.endpoint))
+    done = threading.Event()
+    bad = bytes(msgpack.packb({"v": 1, "seq": 1, "t": [0.0], "acc": [[float("nan"), 0.0, 9.81]], "gyr": [[0.0, 0.0, 0.0]]}))
+
+    def flood() -> None:
+        pub = flooder.declare_publisher("imu/refused/raw", congestion_control=BLOCK)
+        while not done.is_set():
+            pub.put(bad)
+
+    try:
+        _ready(session)
+        att = Collector(session, "imu/*/attitude")
+        diags = Collector(session, "imu/*/diagnostics")
+        th = threading.Thread(target=flood)
+        th.start()
+        wait_for(lambda: get_replies(session, "aligner/test/status")[0][2]["batches_dropped"] > 1000, 20, what="the newcomers' queue overflowing")
+        # 20 devices start during the flood, one after the other, and send 10 batches each
+        late = [session.declare_publisher(f"imu/late{d}/raw", congestion_control=BLOCK) for d in range(20)]
+        for i in range(10):
+            for pub in late:
+                pub.put(_one_sample(i, i * 0.01))
+                time.sleep(0.002)
+        done.set()
+        th.join()
+        keys = [f"imu/late{d}/attitude" for d in range(20)]
+        wait_for(lambda: all(att.rows(k) == 10 for k in keys), 20, what="every batch of the devices that started later answered")
+        assert all([m["seq"] for m in att.messages[k]] == list(range(10)) for k in keys)
+        assert not [k for k in diags.messages if k.startswith("imu/late")]
+        assert any(d["error"] == "non_finite" for d in diags.messages.get("imu/refused/diagnostics", []))
+        att.close()
+        diags.close()
+    finally:
+        done.set()
+        flooder.close()
+        session.close()
+        svc.stop()
+
+
 def test_a_client_inventing_a_device_name_per_batch_neither_stalls_a_calm_device_nor_grows_past_the_cap(tmp_path: Path) -> None:
     """``--max-devices 50``: a flooder puts one batch under a new name each, 3,000 names as fast
     as it can, while a calm device streams. Every calm batch is answered in order; the aligner
