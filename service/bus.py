@@ -813,8 +813,9 @@ class AlignerService:
                 # a device with nothing queued, while the newcomers fill their queue one item a
                 # device: its item goes now, not the oldest (the same count of drops, at a tenth
                 # of the cost: a client inventing a name per batch sends 160,000 a second); but
-                # while one device holds more than its share (a flood under one name whose
-                # batches are refused), that device pays
+                # while one device holds more than its share (a flood under one name from its
+                # first batch on, whose lane there never empties, or whose batches are all
+                # refused), that device pays
                 if type(item) is _Info:
                     info_drops += 1
                     self._newcomer_dropped(item.key)
@@ -1551,12 +1552,6 @@ class AlignerService:
         if route is None or route[0] is not dev:
             pub = self._publishers.get(name) or _Put(self._session, f"{self.settings.imu_prefix}/{name}/attitude")  # type: ignore[arg-type]
             route = self._routes[key] = (dev, pub)
-            if self._newcomers.queued(key):
-                # streaming now: what came while its first batch waited joins the streaming
-                # devices' queue, in order, and so does all that comes later; left in the
-                # newcomers' queue, a device that floods from its first batch on would refill
-                # its lane there for ever and crowd out every device after it
-                self._queue([(key, item) for item in self._newcomers.take(key)])
         outgoing.append((self._publisher(key, route) if type(route[1]) is _Put else route[1], wire))
         if dev.pending_auto is not None:
             cal, dev.pending_auto = dev.pending_auto, None

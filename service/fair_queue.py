@@ -134,21 +134,6 @@ class FairQueue:
             self._heavy = lane
         return dropped
 
-    def take(self, key: str) -> list[Any]:
-        """Remove ``key``'s queued items and return them, oldest first (a device moved to
-        another queue); their arrival-order entries are skipped from then on."""
-        lane = self._lanes.get(key)
-        if lane is None or not lane.n:
-            return []
-        items = lane.items[lane.head :]
-        self._n -= lane.n
-        lane.items, lane.head, lane.n = [], 0, 0
-        self._emptied(lane)
-        # the lane goes (a new one for what the device sends next), so its entries in the
-        # arrival order, all stale now, are skipped rather than serve its next items early
-        self._lanes.pop(key, None)
-        return items
-
     def crowded_by_one(self) -> bool:
         """Whether a device holds more than one item and more than its share, were one more
         device to queue: the last one seen above its share on a push, if it still is. Then a

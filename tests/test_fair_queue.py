@@ -116,21 +116,6 @@ def test_a_calm_device_at_the_head_is_spared_before_any_drop_has_named_the_flood
     assert [q.pop() for _ in range(4)] == [("calm", 100), ("flood", 5), ("flood", 6), ("calm", 101)]
 
 
-@pytest.mark.parametrize("transient", [False, True])
-def test_a_device_taken_out_leaves_in_order_and_the_others_stay_in_theirs(transient: bool) -> None:
-    """``take``: one device's queued items, oldest first, out of the queue (the aligner moves a
-    device that starts streaming to the streaming devices' queue); the others are served as
-    before and the taken device's lane is reused, in order, by what it sends next."""
-    q = FairQueue(8, transient=transient)
-    for i in range(6):
-        q.push("a" if i % 2 else "b", i)
-    assert q.take("a") == [1, 3, 5] and q.take("a") == [] and q.take("nobody") == []
-    assert len(q) == 3 and q.queued("a") == 0
-    q.push("a", 6)
-    assert [q.pop() for _ in range(4)] == [("b", 0), ("b", 2), ("b", 4), ("a", 6)]
-    assert not q and (not q._lanes if transient else True)
-
-
 def test_crowded_by_one_tells_one_device_above_its_share_from_many_with_one_each() -> None:
     """What decides whether a device with nothing queued pushes (someone above their share pays)
     or loses its item at once (every device holds one: a client inventing names)."""
