@@ -798,8 +798,9 @@ class AlignerService:
         """Into the worker's queues: raw samples, or ``_Info``; a device's into the newcomers'
         until it has a route (its first batch handled). Overload: when a queue is full the oldest
         item goes, whole (a calm device's spared while a flooder pays: ``FairQueue``), but a new
-        device's first item when the newcomers' is full goes itself; counted here, reported by the worker once a second per device (never one
-        message per drop: that would feed the overload)."""
+        device's first item when the newcomers' is full of one item a device (a client inventing
+        names) goes itself; counted here, reported by the worker once a second per device (never
+        one message per drop: that would feed the overload)."""
         queue, newcomers, routes, dropped_by = self._batches, self._newcomers, self._routes, self._dropped
         drops = info_drops = 0
         full = newcomers.cap
