@@ -594,42 +594,35 @@ def test_overload_drops_oldest_whole_batches_counts_them_and_recovers(tmp_path: 
         svc.stop()
 
 
-def test_a_flooding_device_loses_its_own_batches_not_a_calm_ones(tmp_path: Path) -> None:
-    """One device floods a 200-batch queue from its own session for as long as another sends
-    100 batches at 100 Hz: every batch of the calm device is answered; the flooder's oldest
-    batches are the ones dropped, reported to it as ``overloaded``. (With one FIFO shared by
-    every device, the calm device lost 61 of its 100 batches here.)"""
+@contextlib.contextmanager
+def _flooded(tmp_path: Path, key: str, payload: Callable[[int], bytes]) -> Iterator[tuple[zenoh.Session, Collector, Collector, Callable[[], None]]]:
+    """An aligner with a 200-batch queue; a client session collecting every attitude and
+    diagnostics message; and a second session putting ``payload(i)`` on ``key`` in a loop from
+    the start until the ``stop`` it yields is called."""
     svc = ServiceProcess(tmp_path, extra=["--queue-batches", "200"]).start()
     session = zenoh.open(client_config(svc.endpoint))
     flooder = zenoh.open(client_config(svc.endpoint))
     done = threading.Event()
 
     def flood() -> None:
-        pub = flooder.declare_publisher("imu/flood/raw", congestion_control=BLOCK)
+        pub = flooder.declare_publisher(key, congestion_control=BLOCK)
         i = 0
         while not done.is_set():
-            pub.put(_one_sample(i, i * 1e-4))
+            pub.put(payload(i))
             i += 1
+
+    th = threading.Thread(target=flood)
+
+    def stop() -> None:
+        done.set()
+        th.join()
 
     try:
         _ready(session)
         att = Collector(session, "imu/*/attitude")
         diags = Collector(session, "imu/*/diagnostics")
-        th = threading.Thread(target=flood)
         th.start()
-        time.sleep(0.3)
-        calm = session.declare_publisher("imu/calm/raw", congestion_control=BLOCK)
-        for i in range(100):
-            calm.put(_one_sample(i, i * 0.01))
-            time.sleep(0.01)
-        done.set()
-        th.join()
-        wait_for(lambda: att.rows("imu/calm/attitude") == 100, 20, what="every calm batch answered")
-        wait_for(lambda: get_replies(session, "aligner/test/status")[0][2]["queue_batches"] == 0, 30, what="the backlog gone")
-        ((_, _, status),) = get_replies(session, "aligner/test/status")
-        assert status["batches_dropped"] > 100  # it really was overloaded
-        wait_for(lambda: any(d["error"] == "overloaded" for d in diags.messages.get("imu/flood/diagnostics", [])), 10, what="the flooder told")
-        assert "imu/calm/diagnostics" not in diags.messages
+        yield session, att, diags, stop
         att.close()
         diags.close()
     finally:
@@ -637,6 +630,26 @@ def test_a_flooding_device_loses_its_own_batches_not_a_calm_ones(tmp_path: Path)
         flooder.close()
         session.close()
         svc.stop()
+
+
+def test_a_flooding_device_loses_its_own_batches_not_a_calm_ones(tmp_path: Path) -> None:
+    """One device floods a 200-batch queue from its own session for as long as another sends
+    100 batches at 100 Hz: every batch of the calm device is answered; the flooder's oldest
+    batches are the ones dropped, reported to it as ``overloaded``. (With one FIFO shared by
+    every device, the calm device lost 61 of its 100 batches here.)"""
+    with _flooded(tmp_path, "imu/flood/raw", lambda i: _one_sample(i, i * 1e-4)) as (session, att, diags, stop):
+        time.sleep(0.3)
+        calm = session.declare_publisher("imu/calm/raw", congestion_control=BLOCK)
+        for i in range(100):
+            calm.put(_one_sample(i, i * 0.01))
+            time.sleep(0.01)
+        stop()
+        wait_for(lambda: att.rows("imu/calm/attitude") == 100, 20, what="every calm batch answered")
+        wait_for(lambda: get_replies(session, "aligner/test/status")[0][2]["queue_batches"] == 0, 30, what="the backlog gone")
+        ((_, _, status),) = get_replies(session, "aligner/test/status")
+        assert status["batches_dropped"] > 100  # it really was overloaded
+        wait_for(lambda: any(d["error"] == "overloaded" for d in diags.messages.get("imu/flood/diagnostics", [])), 10, what="the flooder told")
+        assert "imu/calm/diagnostics" not in diags.messages
 
 
 def test_a_device_flooding_refused_batches_from_its_first_on_does_not_crowd_out_a_new_device(tmp_path: Path) -> None:
@@ -645,23 +658,8 @@ def test_a_device_flooding_refused_batches_from_its_first_on_does_not_crowd_out_
     still get every batch answered, in order, and none is told anything. (Before, the
     newcomers' queue full of the flooder's batches dropped a new device's first batch at once,
     as if a client were inventing a name per batch.)"""
-    svc = ServiceProcess(tmp_path, extra=["--queue-batches", "200"]).start()
-    session = zenoh.open(client_config(svc.endpoint))
-    flooder = zenoh.open(client_config(svc.endpoint))
-    done = threading.Event()
     bad = bytes(msgpack.packb({"v": 1, "seq": 1, "t": [0.0], "acc": [[float("nan"), 0.0, 9.81]], "gyr": [[0.0, 0.0, 0.0]]}))
-
-    def flood() -> None:
-        pub = flooder.declare_publisher("imu/refused/raw", congestion_control=BLOCK)
-        while not done.is_set():
-            pub.put(bad)
-
-    try:
-        _ready(session)
-        att = Collector(session, "imu/*/attitude")
-        diags = Collector(session, "imu/*/diagnostics")
-        th = threading.Thread(target=flood)
-        th.start()
+    with _flooded(tmp_path, "imu/refused/raw", lambda i: bad) as (session, att, diags, stop):
         wait_for(lambda: get_replies(session, "aligner/test/status")[0][2]["batches_dropped"] > 1000, 20, what="the newcomers' queue overflowing")
         # 20 devices start during the flood, one after the other, and send 10 batches each
         late = [session.declare_publisher(f"imu/late{d}/raw", congestion_control=BLOCK) for d in range(20)]
@@ -669,20 +667,12 @@ def test_a_device_flooding_refused_batches_from_its_first_on_does_not_crowd_out_
             for pub in late:
                 pub.put(_one_sample(i, i * 0.01))
                 time.sleep(0.002)
-        done.set()
-        th.join()
+        stop()
         keys = [f"imu/late{d}/attitude" for d in range(20)]
         wait_for(lambda: all(att.rows(k) == 10 for k in keys), 20, what="every batch of the devices that started later answered")
         assert all([m["seq"] for m in att.messages[k]] == list(range(10)) for k in keys)
         assert not [k for k in diags.messages if k.startswith("imu/late")]
         assert any(d["error"] == "non_finite" for d in diags.messages.get("imu/refused/diagnostics", []))
-        att.close()
-        diags.close()
-    finally:
-        done.set()
-        flooder.close()
-        session.close()
-        svc.stop()
 
 
 def test_a_client_inventing_a_device_name_per_batch_neither_stalls_a_calm_device_nor_grows_past_the_cap(tmp_path: Path) -> None:
