@@ -19,6 +19,7 @@ import zenoh
 from pydantic import ValidationError
 
 from schemas.codec import decode_map, encode
+from service.core.calibration import FIT_MODELS
 from service.settings import DEFAULT_LISTEN, ServiceSettings
 from service.stop import StopFlag
 from service.zenoh_config import SessionOpenError, open_session
@@ -431,7 +432,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("device")
     p.add_argument("action", choices=["start", "finish", "cancel", "reset", "fit", "rollback"])
     p.add_argument("--samples", type=Path, default=None, metavar="PATH", help="fit: the recording whose raw magnetometer samples to fit (a tyrex folder, a BROAD .npz, an x-io .csv)")
-    p.add_argument("--model", default=None, choices=["hard_iron", "diagonal", "ellipsoid"], help="fit: this model instead of the one the evidence picks")
+    p.add_argument("--model", default=None, choices=FIT_MODELS, help="fit: this model instead of the one the evidence picks")
     p.add_argument("--no-store", action="store_true", help="fit: reply with the fit without storing it")
     p.add_argument("--revision", type=int, default=None, help="rollback: the stored revision to apply again")
     p.add_argument("--timeout", type=float, default=10.0, help="query timeout, s (default 10)")

@@ -106,7 +106,7 @@ class FairQueue:
                 victim = head
                 order.popleft()
             elif lane.n * busy >= cap:  # spare the calm device at the head; the arriving one pays
-                victim = self._heavy = lane
+                victim = lane  # (and stays the one remembered above its share, below)
             else:  # both calm: the last device seen above its share pays, if it still is
                 heavy = self._heavy
                 if heavy is not None and heavy.n * busy >= cap:

@@ -595,41 +595,50 @@ def test_overload_drops_oldest_whole_batches_counts_them_and_recovers(tmp_path: 
 
 
 @contextlib.contextmanager
-def _flooded(tmp_path: Path, key: str, payload: Callable[[int], bytes]) -> Iterator[tuple[zenoh.Session, Collector, Collector, Callable[[], None]]]:
-    """An aligner with a 200-batch queue; a client session collecting every attitude and
-    diagnostics message; and a second session putting ``payload(i)`` on ``key`` in a loop from
-    the start until the ``stop`` it yields is called."""
-    svc = ServiceProcess(tmp_path, extra=["--queue-batches", "200"]).start()
+def _with_flooder(tmp_path: Path, extra: list[str]) -> Iterator[tuple[ServiceProcess, zenoh.Session, zenoh.Session, Collector, Collector]]:
+    """An aligner (``extra`` options); a client session collecting every attitude and
+    diagnostics message; and a second session, the flooder's."""
+    svc = ServiceProcess(tmp_path, extra=extra).start()
     session = zenoh.open(client_config(svc.endpoint))
     flooder = zenoh.open(client_config(svc.endpoint))
-    done = threading.Event()
-
-    def flood() -> None:
-        pub = flooder.declare_publisher(key, congestion_control=BLOCK)
-        i = 0
-        while not done.is_set():
-            pub.put(payload(i))
-            i += 1
-
-    th = threading.Thread(target=flood)
-
-    def stop() -> None:
-        done.set()
-        th.join()
-
     try:
         _ready(session)
         att = Collector(session, "imu/*/attitude")
         diags = Collector(session, "imu/*/diagnostics")
-        th.start()
-        yield session, att, diags, stop
+        yield svc, session, flooder, att, diags
         att.close()
         diags.close()
     finally:
-        done.set()
         flooder.close()
         session.close()
         svc.stop()
+
+
+@contextlib.contextmanager
+def _flooded(tmp_path: Path, key: str, payload: Callable[[int], bytes]) -> Iterator[tuple[zenoh.Session, Collector, Collector, Callable[[], None]]]:
+    """``_with_flooder`` with a 200-batch queue, the flooder putting ``payload(i)`` on ``key``
+    in a loop from the start until the ``stop`` it yields is called."""
+    done = threading.Event()
+    with _with_flooder(tmp_path, ["--queue-batches", "200"]) as (_, session, flooder, att, diags):
+
+        def flood() -> None:
+            pub = flooder.declare_publisher(key, congestion_control=BLOCK)
+            i = 0
+            while not done.is_set():
+                pub.put(payload(i))
+                i += 1
+
+        th = threading.Thread(target=flood)
+
+        def stop() -> None:
+            done.set()
+            th.join()
+
+        th.start()
+        try:
+            yield session, att, diags, stop
+        finally:
+            stop()
 
 
 def test_a_flooding_device_loses_its_own_batches_not_a_calm_ones(tmp_path: Path) -> None:
@@ -684,22 +693,15 @@ def test_a_client_inventing_a_device_name_per_batch_neither_stalls_a_calm_device
     is taken in their place. (Before, every name became a device, 85,000 in 5 s and 150 MB, and
     the calm devices' batches waited behind them: 730 of 790 lost, ``benchmarks/floods.py``.)
     At the cap, 1,000 DeviceInfos under new names make no device and are all counted dropped."""
-    svc = ServiceProcess(tmp_path, extra=["--max-devices", "50"]).start()
-    session = zenoh.open(client_config(svc.endpoint))
-    flooder = zenoh.open(client_config(svc.endpoint))
     done = threading.Event()
-
     names = 3000
+    with _with_flooder(tmp_path, ["--max-devices", "50"]) as (svc, session, flooder, att, diags):
 
-    def flood() -> None:
-        for i in range(names):
-            flooder.put(f"imu/new{i}/raw", _one_sample(1, 1.0), congestion_control=BLOCK)
-        done.set()
+        def flood() -> None:
+            for i in range(names):
+                flooder.put(f"imu/new{i}/raw", _one_sample(1, 1.0), congestion_control=BLOCK)
+            done.set()
 
-    try:
-        _ready(session)
-        att = Collector(session, "imu/*/attitude")
-        diags = Collector(session, "imu/*/diagnostics")
         calm = session.declare_publisher("imu/calm/raw", congestion_control=BLOCK)
         calm.put(_one_sample(1, 0.0))
         wait_for(lambda: att.rows("imu/calm/attitude") == 1, 10, what="the calm device streaming")
@@ -761,13 +763,6 @@ def test_a_client_inventing_a_device_name_per_batch_neither_stalls_a_calm_device
         ((_, _, status),) = get_replies(session, "aligner/test/status")
         assert status["devices"] <= 50 and "forgot" in svc.output()
         assert "Traceback" not in svc.output()
-        att.close()
-        diags.close()
-    finally:
-        done.set()
-        flooder.close()
-        session.close()
-        svc.stop()
 
 
 def test_lines_about_single_devices_are_at_most_a_hundred_a_minute_and_the_rest_summed_up(caplog: pytest.LogCaptureFixture) -> None:
