@@ -5,7 +5,9 @@ trajectory ``q_ned_from_body(t)``; the sensors are derived from it exactly:
 
 - gyro sample k = rotation vector of ``q(t_{k-1})* ⊗ q(t_k)`` / dt (the mean body rate over
   the step the filter integrates), plus bias and white noise;
-- accelerometer = specific force ``C_b^n' (0, 0, -g)``, plus white noise;
+- accelerometer = specific force ``C_b^n' (0, 0, -g)`` in the attitude of the middle of the
+  same step (what an IMU whose samples average over their step delivers, centred where the
+  gyro's mean rate is; to second order the mean over the step), plus white noise;
 - magnetometer = ``C_b^n' m_ned`` plus the hard-iron offset and white noise, at its own rate,
   with the attitude of ``mag_delay_s`` before its time stamp (a part's low-pass and read-out).
 
@@ -155,7 +157,7 @@ def simulate(
     rate_frd = axis * (angle / dt)[:, None]
 
     body_from_ned = np.transpose(quat_to_matrix(q), (0, 2, 1))
-    f_frd = body_from_ned @ np.array([0.0, 0.0, -GRAVITY_M_S2])
+    f_frd = np.transpose(quat_to_matrix(att(t - 0.5 * dt)), (0, 2, 1)) @ np.array([0.0, 0.0, -GRAVITY_M_S2])
     mag_body_from_ned = body_from_ned if phone.mag_delay_s == 0.0 else np.transpose(quat_to_matrix(att(t - phone.mag_delay_s)), (0, 2, 1))
     m_frd = mag_body_from_ned @ phone.field_ned_uT
 

@@ -294,12 +294,25 @@ BROAD = DATA / "broad"
 # must not fall more than 3 points; the NEES must stay within 0.7-1.5 × (a covariance blown up
 # to pass the 2σ share fails the lower bound, an overconfident one the upper).
 REACHED = {
-    "01_undisturbed_slow_rotation_A": (1.47, 97.1, 3.29),
-    "06_undisturbed_fast_rotation_A": (3.67, 96.0, 4.06),
-    "10_undisturbed_slow_translation_A": (0.79, 99.8, 0.81),
-    "21_undisturbed_fast_combined": (2.38, 96.6, 2.81),
-    "24_disturbed_tapping_A": (1.26, 99.5, 1.10),
-    "32_disturbed_attached_magnet_1cm": (1.83, 99.7, 1.27),
+    "01_undisturbed_slow_rotation_A": (1.42, 97.2, 3.32),
+    "06_undisturbed_fast_rotation_A": (3.69, 93.6, 4.51),
+    "10_undisturbed_slow_translation_A": (0.80, 99.8, 0.86),
+    "21_undisturbed_fast_combined": (1.98, 97.8, 2.34),
+    "24_disturbed_tapping_A": (1.26, 99.4, 1.21),
+    "32_disturbed_attached_magnet_1cm": (1.81, 99.7, 1.28),
+}
+# The same trials decimated to a phone's rates, 50 Hz with the magnetometer at 25 Hz
+# (benchmarks/sample_rates.py): total RMSE (°) and share within 2σ (%) reached when written.
+# Before the accelerometer was read in the attitude of the middle of its step, and while the
+# design noise of the gyro's scale error was written per sample, these were 1.61, 3.88, 1.41,
+# 7.04, 1.39 and 2.31°.
+REACHED_50_HZ = {
+    "01_undisturbed_slow_rotation_A": (1.37, 97.3),
+    "06_undisturbed_fast_rotation_A": (4.03, 90.0),
+    "10_undisturbed_slow_translation_A": (1.06, 99.9),
+    "21_undisturbed_fast_combined": (2.16, 96.9),
+    "24_disturbed_tapping_A": (1.20, 99.5),
+    "32_disturbed_attached_magnet_1cm": (1.97, 99.8),
 }
 
 
@@ -319,6 +332,26 @@ def test_broad_regression(trial: str) -> None:
     assert 0.7 * nees <= result["nees"] <= 1.5 * nees, result
 
 
+@pytest.mark.skipif(not BROAD.exists(), reason="../shared/data is not beside the project")
+def test_broad_at_a_phones_sample_rate_regression() -> None:
+    """Every BROAD trial averaged down from 286 Hz to 50 Hz, its field to 25 Hz: the total RMSE
+    stays below 1.1 × what we reached and the covariance as consistent, so a noise model written
+    per sample instead of per second, or a half-step timing slip, fails here first."""
+    from benchmarks.accuracy import load_trials, run_ours, score
+    from benchmarks.sample_rates import decimate
+
+    trials = {x.name[:2]: x for x in load_trials(Path(DATA), quick=False) if x.fit_first_s is None}
+    results = {}
+    for trial in REACHED_50_HZ:
+        t = decimate(trials[trial[:2]], 50.0, 25.0)
+        assert abs(1.0 / np.median(np.diff(t.log.t_s)) - 47.7) < 0.5  # 286 Hz / 6
+        assert abs(np.isfinite(t.log.mag_uT[:, 0]).mean() - 0.5) < 0.01  # a field every other row
+        results[trial] = score(t, *run_ours("mekf", t.log)[:2])
+    for trial, (rmse, in2sigma) in REACHED_50_HZ.items():
+        assert results[trial]["total"] < 1.1 * rmse, (trial, results[trial])
+        assert results[trial]["in2sigma"] >= in2sigma - 3.0, (trial, results[trial])
+
+
 TYREX = DATA / "tyrex" / "Thibaud_Nexus5_NoDist_Texting"
 
 
@@ -326,10 +359,10 @@ TYREX = DATA / "tyrex" / "Thibaud_Nexus5_NoDist_Texting"
 def test_tyrex_texting_regression_cold_and_from_a_remembered_bias() -> None:
     """The tyrex texting trial scored as benchmarks/accuracy.py does (raw gyro, one phone → marker
     rotation fitted on the first 10 s): the total RMSE stays below 1.1 × what we reached, from a
-    cold start (9.70° when written) and from the gyro bias Android started from (5.42°, below
+    cold start (9.70° when written, 9.73° since the half-step accelerometer) and from the gyro bias Android started from (5.42°, below
     Android's own fusion at 6.77°); and from a cold start with the field calibrated by the
     service's own fit of the same phone's calibration recording instead of Android's starting
-    offset (4.83°; the fit the evidence picks there is the ellipsoid)."""
+    offset (4.83°, 4.84° since; the fit the evidence picks there is the ellipsoid)."""
     from benchmarks.accuracy import load_trials, own_calibration, run_ours, score, with_own_calibration
     from clients.recordings import android_gyro_bias_rad_s
 

@@ -43,6 +43,19 @@ Noise by evidence, not by fixed thresholds alone:
   to 2.02° (trial 21: 4.64° → 2.65°). The tyrex phone's learns 27-50 ms. With the field on
   time, the filter does better trusting it more in fast motion: ``gyr_scale_error`` went from
   2 % to 3 % (BROAD mean 2.02° → 1.90°; 1.5 %: 2.17°, 2.5 %: 1.94°, 4 %: 1.92°, 5 %: 1.99°).
+- Timing within a step: the prediction turns ``q`` by the step's rate over (t_{k-1}, t_k], so
+  the rate belongs to the middle of the step, and so does an accelerometer sample that averages
+  over its step (an IMU's digital low-pass). The specific force is therefore read in the
+  attitude half a step back, ``C(q ⊗ exp(-(ω - b) dt/2)) f``. The BROAD mean total RMSE falls
+  from 1.90° to 1.83° (trial 21: 2.38° → 1.98°); taking the gyro sample for the rate at its
+  stamp instead (trapezoid propagation, accelerometer at the stamp) gives 1.97°.
+- Rate independence: every noise enters per second, not per sample (a white noise of
+  per-sample variance ``σ² · T/dt`` for correlation time ``T``), so the tuning holds at any sample
+  rate. The gyro's scale error in the design Q is a white rate noise of correlation time
+  ``gyr_scale_white_s`` (3.5 ms, one BROAD step, where it was tuned); written per sample, as
+  ``(k|ω| dt)²``, it made a 50 Hz device trust its gyro 5.7 times less in motion. With both
+  changes the BROAD trials averaged down to 100 Hz and 50 Hz (field at 25 Hz) score 1.87° and
+  1.97° against 2.25° and 2.94° before (``benchmarks/sample_rates.py``).
 - Magnetic disturbance: field strength and dip angle are compared with a reference (the
   calibrated strength, or learned from the first undisturbed samples); beyond the limits the
   magnetometer is not used (``mag_disturbed``), and the yaw covariance grows by the gyro model
@@ -62,8 +75,10 @@ The published covariance is the error budget ``Pb``, not the design covariance `
   g-sensitivity grow with rotation, not time) and the magnetometer's slowly varying heading
   error ``budget_mag_heading_rad``. ``Pb`` is the covariance of the estimate as computed,
   under that sensor model; it is what ``cov``, ``gyro_bias_sigma`` and the alignment state use.
-  On the BROAD trials 96-100 % of the errors lie within its 2σ and the NEES is 0.8-4.1
-  (ideal 3); the design ``P`` had 52-98 %.
+  On the BROAD trials 93.6-99.8 % of the errors lie within its 2σ and the NEES is 0.9-4.5
+  (ideal 3); the design ``P`` had 52-98 %. ``budget_gyr_scale_error`` went from 0.6 % to
+  0.55 % when the accelerometer's half-step timing error, which the budget had covered, was
+  removed (trial 21 would otherwise sit at 98.4 %, just above the 90-98 % band).
 """
 
 from __future__ import annotations
@@ -114,6 +129,9 @@ class MekfParams(SensorParams):
         bias_repeatability_rad_s: how far a MEMS gyro's bias moves between one run and the next
             (turn-on repeatability, temperature; consumer parts 0.1-1 °/s): the 1-σ added to a
             remembered bias when a start begins from it (``start_from_bias``), rad/s.
+        gyr_scale_white_s: correlation time of the scale error as the design Q models it (a
+            white rate noise of variance ``(gyr_scale_error |ω|)² · gyr_scale_white_s / dt``,
+            the same per second at any sample rate), s.
     """
 
     gyr_scale_error: float = 0.03
@@ -130,7 +148,7 @@ class MekfParams(SensorParams):
     rest_rate_rad_s: float = math.radians(0.3)
     rest_min_s: float = 0.5
     rest_tau_s: float = 0.25
-    budget_gyr_scale_error: float = 0.006
+    budget_gyr_scale_error: float = 0.0055
     budget_scale_horizon_s: float = 0.25
     budget_rotation_walk: float = 0.003
     budget_mag_heading_rad: float = math.radians(0.8)
@@ -138,6 +156,7 @@ class MekfParams(SensorParams):
     mag_delay_sigma_s: float = 0.03
     bias_known_rad_s: float = math.radians(0.25)
     bias_repeatability_rad_s: float = math.radians(0.5)
+    gyr_scale_white_s: float = 0.0035
 
 
 @dataclass(slots=True)

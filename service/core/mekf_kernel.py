@@ -68,6 +68,7 @@ PARAMS = (
     "budget_mag_heading_rad",
     "mag_delay_s",
     "mag_delay_sigma_s",
+    "gyr_scale_white_s",
 )
 (
     P_ACC,
@@ -96,6 +97,7 @@ PARAMS = (
     P_BMAG,
     P_MAGDELAY,
     P_MAGDELAYSIG,
+    P_KSFWHITE,
 ) = range(len(PARAMS))
 
 
@@ -602,6 +604,7 @@ def run_batch(
     vec = np.empty(3)
     r3 = np.empty(3)
     dth = np.zeros(3)
+    f_mid = np.empty(3)
     g2 = GRAVITY_M_S2**2
     for k in range(n):
         tk = t_s[k]
@@ -621,7 +624,10 @@ def run_batch(
             _dcm_into(q, c)
             _mul_exp(q, w0 * dt, w1 * dt, w2 * dt, False)
             wn = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-            q_th = par[P_GYR] ** 2 * dt * dt + (par[P_KSF] * wn * dt) ** 2
+            # the scale error as a white rate noise of correlation time ``gyr_scale_white_s``: its
+            # variance per step, (k|ω|)² dt T, adds up to the same over a second at any sample rate
+            # (a per-sample (k|ω| dt)² would trust the gyro less the slower the device samples)
+            q_th = par[P_GYR] ** 2 * dt * dt + (par[P_KSF] * wn) ** 2 * dt * par[P_KSFWHITE]
             _propagate(p, c, dt, q_th, par[P_BRW] ** 2 * dt, gdd, ptb)
             # the error budget: the same dynamics with the gyro's scale error as it really acts,
             # coherently over ``budget_scale_horizon_s`` rather than as white noise per sample
@@ -663,8 +669,17 @@ def run_batch(
                 sc[REST_SINCE] = tk
             at_rest = not math.isnan(sc[REST_SINCE]) and tk - sc[REST_SINCE] >= par[P_RESTMIN]
             sc[AT_REST] = 1.0 if at_rest else 0.0
-            # ---- accelerometer
+            # ---- accelerometer, in the attitude half a step back: the prediction turned ``q`` by
+            # the rate of the whole step (t_{k-1}, t_k], whose middle is where that rate belongs
+            # (a point sample leads by dt/2; a sample averaged over the step, and the specific
+            # force with it, is centred there). ``f`` is turned by exp(-(ω - b) dt/2) instead of
+            # ``q``, which is the same: C(q ⊗ exp(-v)) f = C(q) (exp(-v) f). At 286 Hz this is
+            # 1.75 ms; at 50 Hz, 10 ms, a 3° tilt of the specific force at 300 °/s.
             _dcm_into(q, c)
+            for i in range(3):
+                f_mid[i] = f[i]
+            _rotate_by(f_mid, -0.5 * dt * w0, -0.5 * dt * w1, -0.5 * dt * w2)
+            f = f_mid
             e2 = 0.0
             for i in range(3):
                 d = f[i] + GRAVITY_M_S2 * c[2, i]  # f - Cᵀ (0, 0, -g)
