@@ -13,7 +13,8 @@ Decimation by ``k = round(286 Hz / hz)``: the gyro and the accelerometer are ave
 each ``k`` samples and stamped at the last (what a lower-rate IMU's digital low-pass delivers;
 ``--point`` takes every ``k``-th sample instead, an IMU without one); the magnetometer is the
 sample at that stamp on every ``round(hz / mag_hz)``-th row and a nil (NaN) row between; the
-truth is the motion capture at the stamp.
+truth is the motion capture at the stamp. The rows are labelled with the rates that gives (IMU
+/ magnetometer, Hz: 286 / 6 = 48 Hz for ``--hz 50``).
 """
 
 from __future__ import annotations
@@ -54,6 +55,13 @@ def decimate(trial: Trial, hz: float, mag_hz: float, point: bool = False) -> Tri
     )
 
 
+def rates(trial: Trial) -> str:
+    """The IMU and magnetometer rates a decimated trial really has, Hz."""
+    t = trial.log.t_s
+    imu = 1.0 / float(np.median(np.diff(t)))
+    return f"{imu:.0f} / {imu * np.isfinite(trial.log.mag_uT[:, 0]).mean():.0f} Hz"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
@@ -66,10 +74,10 @@ def main() -> None:
         raise SystemExit(f"sample_rates.py: no BROAD trials under {args.data}")
     print(f"{'rate':>14s} {'recording':24s} {'mekf °':>7s} {'heading °':>10s} {'incl °':>7s} {'in 2σ %':>8s} {'NEES':>6s} {'vqf °':>7s}")
     for hz in (float(h) for h in args.hz.split(",")):
-        label = "as recorded" if hz <= 0 else f"{hz:.0f} / {args.mag_hz:.0f} Hz"
         ours, peers = [], []
         for trial in trials:
             d = trial if hz <= 0 else decimate(trial, hz, args.mag_hz, args.point)
+            label = "as recorded" if hz <= 0 else rates(d)
             q, cov, _ = run_ours("mekf", d.log)
             s = score(d, q, cov)
             peer = run_peer("vqf", d.log)

@@ -301,12 +301,12 @@ REACHED = {
     "24_disturbed_tapping_A": (1.26, 99.4, 1.21),
     "32_disturbed_attached_magnet_1cm": (1.81, 99.7, 1.28),
 }
-# The same trials decimated to a phone's rates, 50 Hz with the magnetometer at 25 Hz
+# The same trials decimated to a phone's rates, 48 Hz with the magnetometer at 24 Hz
 # (benchmarks/sample_rates.py): total RMSE (°) and share within 2σ (%) reached when written.
 # Before the accelerometer was read in the attitude of the middle of its step, and while the
 # design noise of the gyro's scale error was written per sample, these were 1.61, 3.88, 1.41,
 # 7.04, 1.39 and 2.31°.
-REACHED_50_HZ = {
+REACHED_48_HZ = {
     "01_undisturbed_slow_rotation_A": (1.37, 97.3),
     "06_undisturbed_fast_rotation_A": (4.03, 90.0),
     "10_undisturbed_slow_translation_A": (1.06, 99.9),
@@ -334,7 +334,7 @@ def test_broad_regression(trial: str) -> None:
 
 @pytest.mark.skipif(not BROAD.exists(), reason="../shared/data is not beside the project")
 def test_broad_at_a_phones_sample_rate_regression() -> None:
-    """Every BROAD trial averaged down from 286 Hz to 50 Hz, its field to 25 Hz: the total RMSE
+    """Every BROAD trial averaged down from 286 Hz to 48 Hz, its field to 24 Hz: the total RMSE
     stays below 1.1 × what we reached and the covariance as consistent, so a noise model written
     per sample instead of per second, or a half-step timing slip, fails here first."""
     from benchmarks.accuracy import load_trials, run_ours, score
@@ -342,12 +342,12 @@ def test_broad_at_a_phones_sample_rate_regression() -> None:
 
     trials = {x.name[:2]: x for x in load_trials(Path(DATA), quick=False) if x.fit_first_s is None}
     results = {}
-    for trial in REACHED_50_HZ:
+    for trial in REACHED_48_HZ:
         t = decimate(trials[trial[:2]], 50.0, 25.0)
         assert abs(1.0 / np.median(np.diff(t.log.t_s)) - 47.7) < 0.5  # 286 Hz / 6
         assert abs(np.isfinite(t.log.mag_uT[:, 0]).mean() - 0.5) < 0.01  # a field every other row
         results[trial] = score(t, *run_ours("mekf", t.log)[:2])
-    for trial, (rmse, in2sigma) in REACHED_50_HZ.items():
+    for trial, (rmse, in2sigma) in REACHED_48_HZ.items():
         assert results[trial]["total"] < 1.1 * rmse, (trial, results[trial])
         assert results[trial]["in2sigma"] >= in2sigma - 3.0, (trial, results[trial])
 

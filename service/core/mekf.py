@@ -53,8 +53,8 @@ Noise by evidence, not by fixed thresholds alone:
   per-sample variance ``σ² · T/dt`` for correlation time ``T``), so the tuning holds at any sample
   rate. The gyro's scale error in the design Q is a white rate noise of correlation time
   ``gyr_scale_white_s`` (3.5 ms, one BROAD step, where it was tuned); written per sample, as
-  ``(k|ω| dt)²``, it made a 50 Hz device trust its gyro 5.7 times less in motion. With both
-  changes the BROAD trials averaged down to 100 Hz and 50 Hz (field at 25 Hz) score 1.87° and
+  ``(k|ω| dt)²``, it made a 48 Hz device trust its gyro 5.7 times less in motion. With both
+  changes the BROAD trials averaged down to 95 Hz and 48 Hz (field at 24 Hz) score 1.87° and
   1.97° against 2.25° and 2.94° before (``benchmarks/sample_rates.py``).
 - Magnetic disturbance: field strength and dip angle are compared with a reference (the
   calibrated strength, or learned from the first undisturbed samples); beyond the limits the
