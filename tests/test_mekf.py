@@ -108,6 +108,34 @@ def test_a_disturbed_field_never_tilts_roll_and_pitch() -> None:
     assert np.all(runs["bad"][1] <= runs["none"][1] + 0.05)
 
 
+def test_dropped_rows_cost_the_attitude_almost_nothing() -> None:
+    """A phone swung at up to ≈190 °/s whose stream loses 30 % of its rows at random: the step
+    over a gap integrates the rate halfway between the rows either side of it, so the attitude
+    error stays within 1.2 × that of the full stream (0.57° RMS after the first 10 s; holding the
+    later row's rate over the whole gap, as before, gave 2.52°)."""
+
+    def swing(t: np.ndarray) -> np.ndarray:
+        return euler_to_quat(0.6 * np.sin(2 * np.pi * 0.8 * t), 0.4 * np.sin(2 * np.pi * 0.6 * t + 1.0), 0.4 + 0.5 * np.sin(2 * np.pi * 0.3 * t))
+
+    phone = SimulatedPhone(rate_hz=100.0, mag_rate_hz=50.0)
+    rec = simulate(phone, 60.0, seed=7, attitude=swing)
+    rms = {}
+    for lost in (0.0, 0.3):
+        keep = np.random.default_rng(3).random(len(rec.t_s)) >= lost
+        keep[0] = True
+        out = Mekf(_hinted(phone)).process(
+            rec.t_s[keep],
+            to_frd(rec.acc_m_s2[keep], rec.frame),
+            to_frd(rec.gyr_rad_s[keep], rec.frame),
+            to_frd(rec.mag_uT[keep] - phone.hard_iron_uT, rec.frame),
+        )
+        assert out.q is not None
+        err = np.degrees(quat_angle(quat_multiply(out.q, quat_conjugate(rec.truth_q[keep]))))[rec.t_s[keep] > 10.0]
+        rms[lost] = float(np.sqrt(np.mean(err**2)))
+    assert np.degrees(np.abs(rec.gyr_rad_s).max()) > 150.0  # fast enough for a lost row to matter
+    assert rms[0.3] < 1.2 * rms[0.0], rms
+
+
 @pytest.mark.parametrize("delay_s", [0.0, 0.04])
 def test_a_late_magnetometer_is_learned_and_compensated(delay_s: float) -> None:
     """A magnetometer that reads the field 40 ms behind its time stamp (a part's low-pass and

@@ -33,9 +33,14 @@ WARM, STILL_SINCE = 16, 17  # started from a remembered bias, not yet checked; s
 # the magnetometer's delay behind the gyro (s) and its estimator (``_mag``): high-passed
 # heading innovation and its sensitivity to the delay, and their running sums
 MAG_DELAY, MAG_HP_Y, MAG_HP_G, MAG_SGG, MAG_SGY = 18, 19, 20, 21, 22
-N_SCALARS = 23
+# the device's sample period (the shortest step seen, creeping up by DT_NOM_CREEP per step) and
+# the raw gyro of the previous row, for a step that spans rows the device dropped
+DT_NOM, W_PREV = 23, 24  # W_PREV .. W_PREV + 2
+N_SCALARS = 27
 # the device's, not the attitude's: kept through a restart (``_reset``, ``Mekf.reset``)
-KEPT_ON_RESET = (MAG_REF_NORM, MAG_REF_DIP, MAG_REF_N, FIXED_REF, MAG_DELAY, MAG_SGG, MAG_SGY)
+KEPT_ON_RESET = (MAG_REF_NORM, MAG_REF_DIP, MAG_REF_N, FIXED_REF, MAG_DELAY, MAG_SGG, MAG_SGY, DT_NOM)
+DT_NOM_CREEP = 1e-3  # a device that slows down for good is followed within ≈ 700 steps per halving
+DROPPED_STEP = 1.75  # a step longer than this many sample periods spans dropped rows
 _KEPT_MASK = np.array([i in KEPT_ON_RESET for i in range(N_SCALARS)])
 MAG_DELAY_HP_S = 1.0  # the high-pass that keeps slowly varying field errors out of the delay's estimate, s
 MAG_DELAY_MEMORY_S = 120.0  # the estimate's memory (a sensor's delay is a property of the part), s
@@ -104,7 +109,7 @@ PARAMS = (
 def new_scalars() -> np.ndarray:
     """A fresh scalar block: nothing initialised, no times, no references."""
     sc = np.zeros(N_SCALARS)
-    for i in (LAST_T, REST_SINCE, MAG_CAND_SINCE, MAG_LAST_T, STILL_SINCE, MAG_DELAY, MAG_HP_Y):
+    for i in (LAST_T, REST_SINCE, MAG_CAND_SINCE, MAG_LAST_T, STILL_SINCE, MAG_DELAY, MAG_HP_Y, DT_NOM, W_PREV, W_PREV + 1, W_PREV + 2):
         sc[i] = math.nan
     return sc
 
@@ -416,6 +421,7 @@ def _reset(sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np.ndarray, pb: n
         if not _KEPT_MASK[i]:
             sc[i] = 0.0
     sc[LAST_T] = sc[REST_SINCE] = sc[MAG_CAND_SINCE] = sc[MAG_LAST_T] = sc[STILL_SINCE] = sc[MAG_HP_Y] = math.nan
+    sc[W_PREV] = sc[W_PREV + 1] = sc[W_PREV + 2] = math.nan
     q[:] = 0.0
     q[0] = 1.0
     for cv in (p, pb):
@@ -622,7 +628,24 @@ def run_batch(
             # ---- prediction: q ← q ⊗ exp((ω - b) dt), exact for any angle
             w0, w1, w2 = w_raw[0] - bias[0], w_raw[1] - bias[1], w_raw[2] - bias[2]
             _dcm_into(q, c)
-            _mul_exp(q, w0 * dt, w1 * dt, w2 * dt, False)
+            # a step that spans dropped rows: this row's rate covers its own sample period; over
+            # the rows missing before it the rate is taken halfway between the last row's and
+            # this one's (a straight line between the two: what it did besides is second order,
+            # and a noise of the rate's change times the missing time, (|Δω| t_m)² / 12, tried,
+            # costs more heading accuracy than it buys consistency)
+            if math.isnan(sc[DT_NOM]) or dt < sc[DT_NOM]:
+                sc[DT_NOM] = dt
+            else:
+                sc[DT_NOM] *= 1.0 + DT_NOM_CREEP
+            t_m = dt - sc[DT_NOM]
+            if t_m > (DROPPED_STEP - 1.0) * sc[DT_NOM] and not math.isnan(sc[W_PREV]):
+                d0, d1, d2 = w_raw[0] - sc[W_PREV], w_raw[1] - sc[W_PREV + 1], w_raw[2] - sc[W_PREV + 2]
+                _mul_exp(q, (w0 - 0.5 * d0) * t_m, (w1 - 0.5 * d1) * t_m, (w2 - 0.5 * d2) * t_m, False)
+                _mul_exp(q, w0 * sc[DT_NOM], w1 * sc[DT_NOM], w2 * sc[DT_NOM], False)
+            else:
+                _mul_exp(q, w0 * dt, w1 * dt, w2 * dt, False)
+            for i in range(3):
+                sc[W_PREV + i] = w_raw[i]
             wn = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
             # the scale error as a white rate noise of correlation time ``gyr_scale_white_s``: its
             # variance per step, (k|ω|)² dt T, adds up to the same over a second at any sample rate
@@ -678,7 +701,8 @@ def run_batch(
             _dcm_into(q, c)
             for i in range(3):
                 f_mid[i] = f[i]
-            _rotate_by(f_mid, -0.5 * dt * w0, -0.5 * dt * w1, -0.5 * dt * w2)
+            h = 0.5 * min(dt, sc[DT_NOM])  # the sample's own period: a step over dropped rows is longer
+            _rotate_by(f_mid, -h * w0, -h * w1, -h * w2)
             f = f_mid
             e2 = 0.0
             for i in range(3):
