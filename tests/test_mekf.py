@@ -136,6 +136,38 @@ def test_dropped_rows_cost_the_attitude_almost_nothing() -> None:
     assert rms[0.3] < 1.2 * rms[0.0], rms
 
 
+def test_one_odd_step_does_not_change_the_filters_timing() -> None:
+    """A row stamped 10 µs after the one before it (a sensor that delivers a sample twice) early in
+    a fast swing: the sample period the filter tracks (for rows a stream drops) is a median, so
+    the rest of the run is the clean run's (an estimate of the period as the shortest step seen
+    took every later step for one over dropped rows: the attitude then differed by up to 1.6°)."""
+
+    def swing(t: np.ndarray) -> np.ndarray:
+        return euler_to_quat(0.6 * np.sin(2 * np.pi * 0.8 * t), 0.4 * np.sin(2 * np.pi * 0.6 * t + 1.0), 0.4 + 0.5 * np.sin(2 * np.pi * 0.3 * t))
+
+    phone = SimulatedPhone(rate_hz=100.0, mag_rate_hz=50.0)
+    rec = simulate(phone, 30.0, seed=7, attitude=swing)
+    mag = rec.mag_uT - phone.hard_iron_uT
+
+    def run(t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, m: np.ndarray) -> np.ndarray:
+        out = Mekf(_hinted(phone)).process(t, to_frd(acc, rec.frame), to_frd(gyr, rec.frame), to_frd(m, rec.frame))
+        assert out.q is not None
+        return out.q
+
+    clean = run(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, mag)
+    i = 200  # 2 s in
+    twice = run(
+        np.insert(rec.t_s, i + 1, rec.t_s[i] + 1e-5),
+        np.insert(rec.acc_m_s2, i + 1, rec.acc_m_s2[i], axis=0),
+        np.insert(rec.gyr_rad_s, i + 1, rec.gyr_rad_s[i], axis=0),
+        np.insert(mag, i + 1, np.nan, axis=0),
+    )
+    diff = np.degrees(quat_angle(quat_multiply(clean, quat_conjugate(np.delete(twice, i + 1, axis=0)))))
+    assert diff[i + 1 :].max() < 0.05, diff.max()
+    err = np.degrees(quat_angle(quat_multiply(clean, quat_conjugate(rec.truth_q))))
+    assert np.sqrt(np.mean(err[rec.t_s > 10.0] ** 2)) < 1.0  # and the clean run itself is right
+
+
 @pytest.mark.parametrize("delay_s", [0.0, 0.04])
 def test_a_late_magnetometer_is_learned_and_compensated(delay_s: float) -> None:
     """A magnetometer that reads the field 40 ms behind its time stamp (a part's low-pass and

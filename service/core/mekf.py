@@ -56,9 +56,10 @@ Noise by evidence, not by fixed thresholds alone:
   ``(k|ω| dt)²``, it made a 48 Hz device trust its gyro 5.7 times less in motion. With both
   changes the BROAD trials averaged down to 95 Hz and 48 Hz (field at 24 Hz) score 1.87° and
   1.97° against 2.25° and 2.94° before (``benchmarks/sample_rates.py``).
-- Dropped rows: the filter tracks the device's sample period (the shortest step, creeping up
-  by 0.1 % per step so that a device that slows down for good is followed). A step longer than
-  1.75 periods spans rows the stream lost; the row's rate covers its own period and the rate
+- Dropped rows: the filter tracks the device's sample period as a running median of its steps
+  (2 % up or down per step: one odd step, a stamp microseconds after the last or a gap, moves it
+  by 2 %, and a device that changes its rate for good is followed within 35 steps per halving
+  or doubling). A step longer than 1.75 periods spans rows the stream lost; the row's rate covers its own period and the rate
   halfway between the previous row's and this one's covers the rest. On the BROAD trials at 95 Hz
   with 5 % / 20 % of the rows lost at random (``benchmarks/sample_rates.py --hz 100 --drop F``),
   the mean total RMSE is 1.96° / 2.33° (2.16° / 3.35° holding the row's rate over the whole

@@ -33,13 +33,15 @@ WARM, STILL_SINCE = 16, 17  # started from a remembered bias, not yet checked; s
 # the magnetometer's delay behind the gyro (s) and its estimator (``_mag``): high-passed
 # heading innovation and its sensitivity to the delay, and their running sums
 MAG_DELAY, MAG_HP_Y, MAG_HP_G, MAG_SGG, MAG_SGY = 18, 19, 20, 21, 22
-# the device's sample period (the shortest step seen, creeping up by DT_NOM_CREEP per step) and
-# the raw gyro of the previous row, for a step that spans rows the device dropped
+# the device's sample period (a running median of its steps: DT_NOM_STEP up or down per step)
+# and the raw gyro of the previous row, for a step that spans rows the device dropped
 DT_NOM, W_PREV = 23, 24  # W_PREV .. W_PREV + 2
 N_SCALARS = 27
 # the device's, not the attitude's: kept through a restart (``_reset``, ``Mekf.reset``)
 KEPT_ON_RESET = (MAG_REF_NORM, MAG_REF_DIP, MAG_REF_N, FIXED_REF, MAG_DELAY, MAG_SGG, MAG_SGY, DT_NOM)
-DT_NOM_CREEP = 1e-3  # a device that slows down for good is followed within ≈ 700 steps per halving
+# one odd step (a stamp 10 µs after the last, a gap) moves the median by 2 %, and a device that
+# changes its rate for good is followed within 35 steps per halving or doubling
+DT_NOM_STEP = 0.02
 DROPPED_STEP = 1.75  # a step longer than this many sample periods spans dropped rows
 _KEPT_MASK = np.array([i in KEPT_ON_RESET for i in range(N_SCALARS)])
 MAG_DELAY_HP_S = 1.0  # the high-pass that keeps slowly varying field errors out of the delay's estimate, s
@@ -633,12 +635,14 @@ def run_batch(
             # this one's (a straight line between the two: what it did besides is second order,
             # and a noise of the rate's change times the missing time, (|Δω| t_m)² / 12, tried,
             # costs more heading accuracy than it buys consistency)
-            if math.isnan(sc[DT_NOM]) or dt < sc[DT_NOM]:
+            if math.isnan(sc[DT_NOM]):
                 sc[DT_NOM] = dt
             else:
-                sc[DT_NOM] *= 1.0 + DT_NOM_CREEP
+                sc[DT_NOM] *= (1.0 + DT_NOM_STEP) if dt > sc[DT_NOM] else (1.0 - DT_NOM_STEP)
             t_m = dt - sc[DT_NOM]
+            own = dt  # the period this row's samples average over
             if t_m > (DROPPED_STEP - 1.0) * sc[DT_NOM] and not math.isnan(sc[W_PREV]):
+                own = sc[DT_NOM]
                 d0, d1, d2 = w_raw[0] - sc[W_PREV], w_raw[1] - sc[W_PREV + 1], w_raw[2] - sc[W_PREV + 2]
                 _mul_exp(q, (w0 - 0.5 * d0) * t_m, (w1 - 0.5 * d1) * t_m, (w2 - 0.5 * d2) * t_m, False)
                 _mul_exp(q, w0 * sc[DT_NOM], w1 * sc[DT_NOM], w2 * sc[DT_NOM], False)
@@ -701,7 +705,7 @@ def run_batch(
             _dcm_into(q, c)
             for i in range(3):
                 f_mid[i] = f[i]
-            h = 0.5 * min(dt, sc[DT_NOM])  # the sample's own period: a step over dropped rows is longer
+            h = 0.5 * own  # half the sample's own period: a step over dropped rows is longer
             _rotate_by(f_mid, -h * w0, -h * w1, -h * w2)
             f = f_mid
             e2 = 0.0
