@@ -1331,7 +1331,8 @@ class AlignerService:
     def _report_dropped(self) -> None:
         """A few devices' drop diagnostics per pass of the loop: after an overload of a thousand
         devices, their thousand diagnostics sent at once would stall the batches that come next
-        by tens of milliseconds (a backlog of its own)."""
+        by tens of milliseconds (a backlog of its own). A report the device's diagnostics budget
+        holds back is not lost: its count joins the next second's."""
         reports = self._drop_reports
         for _ in range(min(_DIAG_PER_PASS, len(reports))):
             key = next(iter(reports))
@@ -1341,7 +1342,10 @@ class AlignerService:
                 err = ProtocolError("overloaded", f"{count} of this device's DeviceInfo messages were dropped: {why}", dropped=count)
             else:
                 err = ProtocolError("overloaded", f"the aligner's queue was full; {count} of this device's oldest queued batches were dropped whole", dropped=count)
-            self._diagnose(self._device_of(key), err)
+            if not self._diagnose(self._device_of(key), err):
+                # its diagnostics budget went on other reports (a flood of invalid DeviceInfos
+                # draws a bad_request each): the count waits for next second's report, whole
+                self._dropped[key] = self._dropped.get(key, 0) + count
 
     def _refresh_calib(self, name: str) -> None:
         self._snap_calib[name] = self.devices[name].record()
@@ -1491,12 +1495,14 @@ class AlignerService:
         """The ``overloaded`` error for a new device at ``max_devices``, and what became of it."""
         return ProtocolError("overloaded", f"this aligner holds its most devices ({self.settings.max_devices}, max_devices), none silent for {_CROWDED_FORGET_S:.0f} s; {then}")
 
-    def _diagnose(self, device: str | None, err: ProtocolError, seq: int | None = None) -> None:
+    def _diagnose(self, device: str | None, err: ProtocolError, seq: int | None = None) -> bool:
+        """``err`` on the device's diagnostics key; False when its diagnostics budget
+        (``diagnostics_per_s``) held it back."""
         if device is None or not valid_device(device):
             log.warning("rejected input on an invalid key: %s", err)
-            return
+            return True
         if not self._diag_limit.allow(device):
-            return
+            return False
         msg = err.to_wire()
         msg["device"] = device
         if seq is not None:
@@ -1505,6 +1511,7 @@ class AlignerService:
         if dev is not None:
             msg["rejected"] = dev.rejected
         self._session.put(f"{self.settings.imu_prefix}/{device}/diagnostics", encode(msg), encoding=_ENC)  # type: ignore[union-attr]
+        return True
 
     def _handle_batch(self, key: str, payload: bytes, outgoing: list[tuple[Any, bytes]]) -> None:
         """One RawBatch: its AttitudeBatch goes into ``outgoing`` (published by the worker, in

@@ -181,6 +181,10 @@ while time.monotonic() < end:
     pub.put(infos[n % 3])
     n += 1
 s.put("imu/flooder/info", infos[1], congestion_control=zenoh.CongestionControl.BLOCK)  # the last: paper
+# its first batch, after it on the same link: a batch put from another session may overtake a
+# DeviceInfo still held back in the aligner's receive path (the flood fills its channel), and
+# the aligner rightly applies a DeviceInfo only to the batches that came after it
+s.put("imu/flooder/raw", bytes.fromhex(sys.argv[3]), encoding=zenoh.Encoding("application/msgpack"), congestion_control=zenoh.CongestionControl.BLOCK)
 print(n, flush=True)
 s.close()
 """
@@ -200,7 +204,7 @@ def test_a_device_flooding_device_info_neither_stalls_the_others_nor_loses_their
     rec = simulate(simulated_phone(0, 100.0), 3.0, "wave", seed=4)
     msgs = [encode(m) for m in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10)]
     info = device_info(simulated_phone(0, 100.0))
-    with subprocess.Popen([sys.executable, "-c", _FLOODER, service.endpoint, "3.0"], stdout=subprocess.PIPE, text=True) as flooder:
+    with subprocess.Popen([sys.executable, "-c", _FLOODER, service.endpoint, "3.0", msgs[0].hex()], stdout=subprocess.PIPE, text=True) as flooder:
         try:
             assert flooder.stdout is not None and flooder.stdout.readline().strip() == "flooding"
             time.sleep(0.3)
@@ -220,9 +224,8 @@ def test_a_device_flooding_device_info_neither_stalls_the_others_nor_loses_their
     calm = att.messages["imu/calm/attitude"]
     assert [m["seq"] for m in calm] == list(range(len(msgs)))
     assert [m["filter"] for m in calm] == ["paper"] * switch + ["mekf"] * (len(msgs) - switch)
-    client.put("imu/flooder/raw", msgs[0], encoding=ENC, congestion_control=BLOCK)
     wait_for(lambda: att.rows("imu/flooder/attitude") == 10, 10, what="the flooder's batch answered")
-    assert att.messages["imu/flooder/attitude"][0]["filter"] == "paper"  # its last DeviceInfo
+    assert att.messages["imu/flooder/attitude"][0]["filter"] == "paper"  # its last DeviceInfo before it
     ((_, _, status),) = get_replies(client, "aligner/test/status")
     assert 0 < status["infos_dropped"] < sent, status
     wait_for(lambda: any(d["error"] == "overloaded" for d in diags.messages.get("imu/flooder/diagnostics", [])), 5, what="an overloaded diagnostic")
