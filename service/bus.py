@@ -1068,6 +1068,12 @@ class AlignerService:
         literal, device = self._is_literal(key), self._device_of(key)
         if may_wait and literal and device not in reported:
             until = self._device_expected_until(device)
+            if until is None and self._raw_sub is not None and not self._stop.is_set():
+                # a batch put before this query on the same link is in the raw channel already,
+                # but may have come after this pass read it: read it now (a device's first
+                # batch and the state query right behind it were answered unknown_device)
+                self._queue_pass(self._pull_raw(), self._pull_info())
+                until = self._device_expected_until(device)
             if until is not None:
                 self._waiting_queries.append((until, device, query))
                 return False
