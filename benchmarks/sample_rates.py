@@ -63,10 +63,9 @@ def drop_rows(trial: Trial, share: float, seed: int = 0) -> Trial:
     """``trial`` with a share of its rows lost at random (never the first)."""
     keep = np.random.default_rng(seed).random(len(trial.log.t_s)) >= share
     keep[0] = True
-    log = trial.log
     return replace(
         trial,
-        log=SensorLog(log.t_s[keep], log.acc_m_s2[keep], log.gyr_rad_s[keep], log.mag_uT[keep], log.frame, log.name),
+        log=trial.log.rows(keep),
         truth_t=trial.truth_t[keep],
         truth_q=trial.truth_q[keep],
         mask=trial.mask[keep],

@@ -33,12 +33,16 @@ class SensorLog:
     frame: str
     name: str
 
+    def rows(self, keep: NDArray[np.bool_]) -> SensorLog:
+        """The rows where ``keep`` is true (a boolean mask over the samples)."""
+        return SensorLog(self.t_s[keep], self.acc_m_s2[keep], self.gyr_rad_s[keep], self.mag_uT[keep], self.frame, self.name)
+
 
 def _strictly_increasing(log: SensorLog) -> SensorLog:
     keep = np.concatenate([[True], np.diff(log.t_s) > 0])
     if keep.all():
         return log
-    return SensorLog(log.t_s[keep], log.acc_m_s2[keep], log.gyr_rad_s[keep], log.mag_uT[keep], log.frame, log.name)
+    return log.rows(keep)
 
 
 def load_broad(path: Path) -> SensorLog:

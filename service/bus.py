@@ -778,6 +778,12 @@ class AlignerService:
         self._stop_requested.set()
 
     # ----- zenoh callbacks: enqueue only ---------------------------------------------
+    def _read_channels(self) -> None:
+        """One pass of the worker's reading: the raw channel, then the DeviceInfo one (so every
+        DeviceInfo sent before a batch read is read too), into the queues."""
+        fresh = self._pull_raw()
+        self._queue_pass(fresh, self._pull_info())
+
     def _pull_raw(self) -> list[tuple[str, Any]]:
         """What the raw channel holds, this instance's devices only: queued by ``_queue`` after
         ``_pull_info``."""
@@ -1072,7 +1078,7 @@ class AlignerService:
                 # a batch put before this query on the same link is in the raw channel already,
                 # but may have come after this pass read it: read it now (a device's first
                 # batch and the state query right behind it were answered unknown_device)
-                self._queue_pass(self._pull_raw(), self._pull_info())
+                self._read_channels()
                 until = self._device_expected_until(device)
             if until is not None:
                 self._waiting_queries.append((until, device, query))
@@ -1212,9 +1218,7 @@ class AlignerService:
         while True:
             stopping = self._stop.is_set()
             if not stopping and self._raw_sub is not None:
-                fresh = self._pull_raw()
-                # after the raw channel: every DeviceInfo sent before a batch read is read too
-                self._queue_pass(fresh, self._pull_info())
+                self._read_channels()
             now = time.monotonic()
             if self._dropped and now - self._dropped_reported >= 1.0:
                 self._collect_dropped()

@@ -108,17 +108,19 @@ def test_a_disturbed_field_never_tilts_roll_and_pitch() -> None:
     assert np.all(runs["bad"][1] <= runs["none"][1] + 0.05)
 
 
+def _swing(t: np.ndarray) -> np.ndarray:
+    """A phone swung about every axis, up to ≈190 °/s."""
+    return euler_to_quat(0.6 * np.sin(2 * np.pi * 0.8 * t), 0.4 * np.sin(2 * np.pi * 0.6 * t + 1.0), 0.4 + 0.5 * np.sin(2 * np.pi * 0.3 * t))
+
+
 def test_dropped_rows_cost_the_attitude_almost_nothing() -> None:
     """A phone swung at up to ≈190 °/s whose stream loses 30 % of its rows at random: the step
     over a gap integrates the rate halfway between the rows either side of it, so the attitude
     error stays within 1.2 × that of the full stream (0.57° RMS after the first 10 s; holding the
     later row's rate over the whole gap, as before, gave 2.52°)."""
 
-    def swing(t: np.ndarray) -> np.ndarray:
-        return euler_to_quat(0.6 * np.sin(2 * np.pi * 0.8 * t), 0.4 * np.sin(2 * np.pi * 0.6 * t + 1.0), 0.4 + 0.5 * np.sin(2 * np.pi * 0.3 * t))
-
     phone = SimulatedPhone(rate_hz=100.0, mag_rate_hz=50.0)
-    rec = simulate(phone, 60.0, seed=7, attitude=swing)
+    rec = simulate(phone, 60.0, seed=7, attitude=_swing)
     rms = {}
     for lost in (0.0, 0.3):
         keep = np.random.default_rng(3).random(len(rec.t_s)) >= lost
@@ -142,11 +144,8 @@ def test_one_odd_step_does_not_change_the_filters_timing() -> None:
     the rest of the run is the clean run's (an estimate of the period as the shortest step seen
     took every later step for one over dropped rows: the attitude then differed by up to 1.6°)."""
 
-    def swing(t: np.ndarray) -> np.ndarray:
-        return euler_to_quat(0.6 * np.sin(2 * np.pi * 0.8 * t), 0.4 * np.sin(2 * np.pi * 0.6 * t + 1.0), 0.4 + 0.5 * np.sin(2 * np.pi * 0.3 * t))
-
     phone = SimulatedPhone(rate_hz=100.0, mag_rate_hz=50.0)
-    rec = simulate(phone, 30.0, seed=7, attitude=swing)
+    rec = simulate(phone, 30.0, seed=7, attitude=_swing)
     mag = rec.mag_uT - phone.hard_iron_uT
 
     def run(t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, m: np.ndarray) -> np.ndarray:

@@ -59,9 +59,9 @@ Noise by evidence, not by fixed thresholds alone:
 - Dropped rows: the filter tracks the device's sample period as a running median of its steps
   (2 % up or down per step: one odd step, a stamp microseconds after the last or a gap, moves it
   by 2 %, and a device that changes its rate for good is followed within 35 steps per halving
-  or doubling). A step longer than 1.75 periods spans rows the stream lost; the row's rate covers its own period and the rate
-  halfway between the previous row's and this one's covers the rest. On the BROAD trials at 95 Hz
-  with 5 % / 20 % of the rows lost at random (``benchmarks/sample_rates.py --hz 100 --drop F``),
+  or doubling). A step longer than 1.75 periods spans rows the stream lost; the row's rate
+  covers its own period and the rate halfway between the previous row's and this one's covers
+  the rest. On the BROAD trials at 95 Hz with 5 % / 20 % of the rows lost at random (``benchmarks/sample_rates.py --hz 100 --drop F``),
   the mean total RMSE is 1.96° / 2.33° (2.16° / 3.35° holding the row's rate over the whole
   step; 1.87° with every row).
 - Magnetic disturbance: field strength and dip angle are compared with a reference (the

@@ -44,6 +44,9 @@ KEPT_ON_RESET = (MAG_REF_NORM, MAG_REF_DIP, MAG_REF_N, FIXED_REF, MAG_DELAY, MAG
 DT_NOM_STEP = 0.02
 DROPPED_STEP = 1.75  # a step longer than this many sample periods spans dropped rows
 _KEPT_MASK = np.array([i in KEPT_ON_RESET for i in range(N_SCALARS)])
+# "none" (NaN) in a fresh block; the others start at 0 (``new_scalars``, ``_reset``)
+NONE_WHEN_FRESH = (LAST_T, REST_SINCE, MAG_CAND_SINCE, MAG_LAST_T, STILL_SINCE, MAG_DELAY, MAG_HP_Y, DT_NOM, W_PREV, W_PREV + 1, W_PREV + 2)
+_NONE_MASK = np.array([i in NONE_WHEN_FRESH for i in range(N_SCALARS)])
 MAG_DELAY_HP_S = 1.0  # the high-pass that keeps slowly varying field errors out of the delay's estimate, s
 MAG_DELAY_MEMORY_S = 120.0  # the estimate's memory (a sensor's delay is a property of the part), s
 MAG_DELAY_MAX_S = 0.1  # the delay estimated stays within 0 … this, s
@@ -111,8 +114,7 @@ PARAMS = (
 def new_scalars() -> np.ndarray:
     """A fresh scalar block: nothing initialised, no times, no references."""
     sc = np.zeros(N_SCALARS)
-    for i in (LAST_T, REST_SINCE, MAG_CAND_SINCE, MAG_LAST_T, STILL_SINCE, MAG_DELAY, MAG_HP_Y, DT_NOM, W_PREV, W_PREV + 1, W_PREV + 2):
-        sc[i] = math.nan
+    sc[_NONE_MASK] = math.nan
     return sc
 
 
@@ -421,9 +423,7 @@ def _reset(sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np.ndarray, pb: n
     keep = keep_drift and sc[INITIALISED] > 0
     for i in range(len(sc)):
         if not _KEPT_MASK[i]:
-            sc[i] = 0.0
-    sc[LAST_T] = sc[REST_SINCE] = sc[MAG_CAND_SINCE] = sc[MAG_LAST_T] = sc[STILL_SINCE] = sc[MAG_HP_Y] = math.nan
-    sc[W_PREV] = sc[W_PREV + 1] = sc[W_PREV + 2] = math.nan
+            sc[i] = math.nan if _NONE_MASK[i] else 0.0  # as in a fresh block
     q[:] = 0.0
     q[0] = 1.0
     for cv in (p, pb):
