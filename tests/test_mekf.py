@@ -167,6 +167,27 @@ def test_one_odd_step_does_not_change_the_filters_timing() -> None:
     assert np.sqrt(np.mean(err[rec.t_s > 10.0] ** 2)) < 1.0  # and the clean run itself is right
 
 
+def test_a_continuous_roll_reads_the_accelerometer_half_a_step_back() -> None:
+    """A phone at 50 Hz rolling on at 180 °/s for 30 s, whose accelerometer sample belongs to the
+    middle of its step (as an IMU whose samples average over their step delivers): the filter reads
+    it in the attitude half a step back, so the error stays below 1° RMS after the first 10 s
+    (0.57°; read in the attitude at the end of the step, as before session 14, it was 4.12°).
+    A swing back and forth averages this timing error out; a roll one way does not."""
+    rate = math.radians(180.0)
+
+    def rolling(t: np.ndarray) -> np.ndarray:
+        angle = rate * t
+        q_roll = np.stack([np.cos(angle / 2), np.sin(angle / 2), np.zeros_like(t), np.zeros_like(t)], axis=1)
+        return quat_multiply(euler_to_quat(np.zeros_like(t), np.full_like(t, 0.3), np.full_like(t, 0.5)), q_roll)
+
+    phone = SimulatedPhone(rate_hz=50.0, mag_rate_hz=25.0)
+    rec = simulate(phone, 30.0, seed=5, attitude=rolling)
+    out = Mekf(_hinted(phone)).process(rec.t_s, to_frd(rec.acc_m_s2, rec.frame), to_frd(rec.gyr_rad_s, rec.frame), to_frd(rec.mag_uT - phone.hard_iron_uT, rec.frame))
+    assert out.q is not None
+    err = np.degrees(quat_angle(quat_multiply(out.q, quat_conjugate(rec.truth_q))))[rec.t_s > 10.0]
+    assert np.sqrt(np.mean(err**2)) < 1.0, np.sqrt(np.mean(err**2))
+
+
 @pytest.mark.parametrize("delay_s", [0.0, 0.04])
 def test_a_late_magnetometer_is_learned_and_compensated(delay_s: float) -> None:
     """A magnetometer that reads the field 40 ms behind its time stamp (a part's low-pass and
