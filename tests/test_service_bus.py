@@ -245,8 +245,10 @@ def on_reply(reply):
     with lock:
         seen[kind] += 1
 print("asking", flush=True)
-n, end = 0, time.monotonic() + float(sys.argv[2])
-while time.monotonic() < end:
+# for argv[2] s, and on until the aligner says overloaded (at most 15 s): on a loaded machine
+# this process may ask too slowly to fill the aligner's query queue within the first seconds
+n, start = 0, time.monotonic()
+while (elapsed := time.monotonic() - start) < float(sys.argv[2]) or (not seen["overloaded"] and elapsed < 15.0):
     s.get(sys.argv[3], handler=on_reply, timeout=30.0)
     n += 1
 time.sleep(1.0)
@@ -261,7 +263,8 @@ s.close()
 def test_a_client_asking_every_device_in_a_loop_does_not_stall_the_batches(service: ServiceProcess, client: zenoh.Session, asked: str) -> None:
     """300 devices stream in real time while another client asks ``imu/*/state`` (or
     ``imu/*/calibration``) in a loop for 3 s (about 2,000 queries/s, each answered with 300
-    replies): every batch is answered within 15 s of the end, and the queries the aligner has
+    replies), and on until it is told ``overloaded`` (at most 15 s; a loaded machine slows the
+    asker too): every batch is answered within 15 s of the end, and the queries the aligner has
     no room for are told ``overloaded``. State queries once ran before any batch and without
     bound: every batch of this run waited behind the whole backlog of queries (tens of
     seconds); calibration queries were answered from zenoh's threads, without bound, taking
