@@ -63,14 +63,26 @@ def client_config(endpoint: str) -> zenoh.Config:
 class ServiceProcess:
     """``imu-aligner serve`` in a subprocess on its own port and store."""
 
-    def __init__(self, tmp: Path, store: Path | None = None, extra: list[str] | None = None) -> None:
+    def __init__(self, tmp: Path, store: Path | None = None, extra: list[str] | None = None, behind: str | None = None) -> None:
+        """``behind``: the endpoint of a router the aligner is a client of, as
+        deploy/zenoh-client.json5 has it; it listens on nothing of its own then, and
+        ``endpoint`` (what clients connect to) is the router's."""
+        self.tmp = tmp
         self.port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.endpoint = behind or f"tcp/127.0.0.1:{self.port}"
         self.store = store or (tmp / "calibrations.sqlite3")
         self.log = tmp / f"serve-{self.port}.log"
+        self.behind = behind
         self.extra = extra or []
-        self.extra_listen = True  # False: the aligner listens on nothing of its own (client mode)
+        if behind is not None:
+            self.extra = ["--zenoh-config", str(ROOT / "deploy" / "zenoh-client.json5"), "--connect", behind, *self.extra]
+        self.extra_listen = behind is None  # False: the aligner listens on nothing of its own (client mode)
         self.proc: subprocess.Popen[bytes] | None = None
+        self._again = (tmp, store, extra, behind)
+
+    def again(self) -> ServiceProcess:
+        """A new process with the same store, options and router (for a restart; not started)."""
+        return ServiceProcess(*self._again)
 
     def start(self) -> ServiceProcess:
         listen = ["--listen", self.endpoint] if self.extra_listen else []
@@ -102,6 +114,80 @@ class ServiceProcess:
 
     def output(self) -> str:
         return self.log.read_text(errors="replace")
+
+
+ZENOHD_VERSION = "1.10.2"  # the zenoh version of the eclipse-zenoh the project pins
+
+
+def zenohd_binary() -> Path | None:
+    """The real zenoh router, zenohd: ``$ZENOHD``, else on ``PATH``, else where ``cargo install``
+    puts it (``cargo install zenohd --version 1.10.2 --locked``; .ci/run does)."""
+    import shutil
+
+    for candidate in (os.environ.get("ZENOHD"), shutil.which("zenohd"), str(Path.home() / ".cargo" / "bin" / "zenohd")):
+        if candidate and Path(candidate).is_file() and os.access(candidate, os.X_OK):
+            return Path(candidate)
+    return None
+
+
+@pytest.fixture
+def zenohd_path() -> Path:
+    """zenohd of ``ZENOHD_VERSION``; the test is skipped, saying why, when there is none."""
+    binary = zenohd_binary()
+    if binary is None:
+        pytest.skip(f"zenohd not found ($ZENOHD, PATH, ~/.cargo/bin): cargo install zenohd --version {ZENOHD_VERSION} --locked")
+    version = subprocess.run([str(binary), "--version"], capture_output=True, text=True, timeout=30, check=False).stdout
+    if ZENOHD_VERSION not in version:
+        pytest.skip(f"{binary} is {version.strip()!r}, not zenohd {ZENOHD_VERSION}")
+    return binary
+
+
+class Zenohd:
+    """A real zenohd router on its own loopback port: TCP only, multicast scouting off, no
+    plugins; ``stop`` and ``start`` again keep the port (a router that restarts)."""
+
+    def __init__(self, binary: Path, tmp: Path) -> None:
+        self.binary = binary
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.config = tmp / f"zenohd-{self.port}.json5"
+        cfg = {"mode": "router", "listen": {"endpoints": [self.endpoint]}, "scouting": {"multicast": {"enabled": False}}, "plugins_loading": {"enabled": False}}
+        self.config.write_text(json.dumps(cfg), encoding="utf-8")
+        self.log = tmp / f"zenohd-{self.port}.log"
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> Zenohd:
+        log = self.log.open("ab")
+        self.proc = subprocess.Popen([str(self.binary), "--config", str(self.config)], stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "RUST_LOG": "warn"})
+        log.close()
+
+        def listening() -> bool:
+            if self.proc is not None and self.proc.poll() is not None:
+                raise AssertionError(f"zenohd exited: {self.log.read_text(errors='replace')}")
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                return s.connect_ex(("127.0.0.1", self.port)) == 0
+
+        wait_for(listening, 20, interval_s=0.05, what="zenohd listening")
+        return self
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+
+
+@pytest.fixture
+def zenohd(zenohd_path: Path, tmp_path: Path) -> Iterator[Zenohd]:
+    """A running zenohd (skipped when there is none); stopped in ``finally``."""
+    router = Zenohd(zenohd_path, tmp_path).start()
+    try:
+        yield router
+    finally:
+        router.stop()
 
 
 @pytest.fixture

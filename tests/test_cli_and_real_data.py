@@ -268,5 +268,4 @@ def test_readme_starts_with_the_two_commands() -> None:
     ci = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
     blocks = [b.split("```")[0].strip() for b in readme.split("```bash")[1:3]]
     assert "imu-aligner serve --simulate" in blocks[0]
-    assert blocks[1].splitlines()[-1] in ci
-    assert isinstance(Path, type)
+    assert len(blocks[1].splitlines()) == 1 and ci.strip().splitlines()[-1] == blocks[1]  # .ci/run ends with it, byte for byte

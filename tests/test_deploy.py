@@ -5,11 +5,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 import zenoh
 
 from service.settings import ServiceSettings
 from service.zenoh_config import TX_DATA_BATCHES, apply_embedded_defaults, make_config
-from tests.conftest import ROOT
+from tests.conftest import ROOT, Zenohd
 
 
 def test_zenoh_configs_load_with_their_modes() -> None:
@@ -48,64 +49,88 @@ def test_systemd_unit_runs_serve_with_a_config_file() -> None:
     assert "imu-aligner serve --zenoh-config" in unit and "StateDirectory=imu-aligner" in unit and "Restart=on-failure" in unit
 
 
-def test_aligner_behind_a_router_in_client_mode(tmp_path: Path) -> None:
-    """deploy/zenoh-client.json5: the aligner as a client of a router (here a Python session in
-    router mode standing in for zenohd); a sensor, also a client of that router, gets attitude."""
+class _PythonRouter:
+    """A zenoh-python session in router mode on ``port`` (zenoh's router, in a Python process)."""
+
+    def __init__(self, port: int) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.session: zenoh.Session | None = None
+
+    def start(self) -> _PythonRouter:
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", '"router"')
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+        cfg.insert_json5("listen/endpoints", json.dumps([self.endpoint]))
+        self.session = zenoh.open(cfg)
+        return self
+
+    def stop(self) -> None:
+        if self.session is not None:
+            self.session.close()
+
+
+ROUTERS = ["zenoh-python", "zenohd"]
+
+
+def _router(kind: str, request: pytest.FixtureRequest, tmp_path: Path) -> _PythonRouter | Zenohd:
+    """A started router of ``kind``: zenohd itself (skipped when it is not installed) or a
+    zenoh-python session in router mode."""
+    from tests.conftest import free_port
+
+    if kind == "zenohd":
+        return Zenohd(request.getfixturevalue("zenohd_path"), tmp_path).start()
+    return _PythonRouter(free_port()).start()
+
+
+@pytest.mark.parametrize("kind", ROUTERS)
+def test_aligner_behind_a_router_in_client_mode(kind: str, request: pytest.FixtureRequest, tmp_path: Path) -> None:
+    """deploy/zenoh-client.json5: the aligner as a client of a router (zenohd, or a Python session
+    in router mode); a sensor, also a client of that router, gets attitude and the state query's
+    answer, and an operator's calibration command is carried out, all through the router."""
     import msgpack
 
-    from tests.conftest import ServiceProcess, client_config, free_port, get_replies, wait_for
+    from tests.conftest import ServiceProcess, client_config, get_replies, wait_for
 
-    port = free_port()
-    router_cfg = zenoh.Config()
-    router_cfg.insert_json5("mode", '"router"')
-    router_cfg.insert_json5("scouting/multicast/enabled", "false")
-    router_cfg.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    router = zenoh.open(router_cfg)
-    svc = ServiceProcess(tmp_path, extra=["--zenoh-config", str(ROOT / "deploy" / "zenoh-client.json5"), "--connect", f"tcp/127.0.0.1:{port}"])
-    svc.endpoint = f"tcp/127.0.0.1:{port}"  # everyone talks to the router, not to the aligner
-    svc.extra_listen = False
+    hub = _router(kind, request, tmp_path)
+    svc = ServiceProcess(tmp_path, behind=hub.endpoint)
     sensor = None
     try:
         svc.start()
-        sensor = zenoh.open(client_config(f"tcp/127.0.0.1:{port}"))
+        sensor = zenoh.open(client_config(hub.endpoint))
         wait_for(lambda: get_replies(sensor, "aligner/test/status", timeout_s=1.0), 20, what="the aligner reachable through the router")
         got: list[bytes] = []
         sub = sensor.declare_subscriber("imu/behind/attitude", lambda s: got.append(s.payload.to_bytes()))
         batch = {"v": 1, "seq": 0, "t": [0.0, 0.01], "acc": [[0.0, 0.0, 9.81]] * 2, "gyr": [[0.0, 0.0, 0.0]] * 2}
         wait_for(lambda: sensor.put("imu/behind/raw", msgpack.packb(batch)) or got, 20, interval_s=0.5, what="attitude through the router")
         assert msgpack.unpackb(got[0])["device"] == "behind"
+        ((_, ok, state),) = get_replies(sensor, "imu/behind/state")
+        assert ok and state["samples"] >= 2 and state["device"] == "behind"
+        command = msgpack.packb({"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": [1.0, 2.0, 3.0], "field_uT": 48.0})
+        ((_, ok, record),) = get_replies(sensor, "imu/behind/calibration", payload=command)
+        assert ok and record["revision"] == 1 and record["hard_iron_uT"] == [1.0, 2.0, 3.0]
         assert "mode=client" in svc.output()
         sub.undeclare()
     finally:
         if sensor is not None:
             sensor.close()
         svc.stop()
-        router.close()
+        hub.stop()
 
 
-def test_aligner_behind_a_router_carries_on_after_the_router_restarts(tmp_path: Path) -> None:
-    """The router goes away for 2 s and comes back on the same port: the aligner (a client, as
-    in deploy/zenoh-client.json5) reconnects by itself and answers the same device's next
-    batches, its status query too; nothing is restarted by hand."""
+@pytest.mark.parametrize("kind", ROUTERS)
+def test_aligner_behind_a_router_carries_on_after_the_router_restarts(kind: str, request: pytest.FixtureRequest, tmp_path: Path) -> None:
+    """The router (zenohd, or a Python session in router mode) goes away for 2 s and comes back
+    on the same port: the aligner (a client, as in deploy/zenoh-client.json5) reconnects by
+    itself and answers the same device's next batches, its status query too; nothing is
+    restarted by hand."""
     import time
 
     import msgpack
 
-    from tests.conftest import ServiceProcess, client_config, free_port, get_replies, wait_for
+    from tests.conftest import ServiceProcess, client_config, get_replies, wait_for
 
-    port = free_port()
-
-    def router() -> zenoh.Session:
-        cfg = zenoh.Config()
-        cfg.insert_json5("mode", '"router"')
-        cfg.insert_json5("scouting/multicast/enabled", "false")
-        cfg.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-        return zenoh.open(cfg)
-
-    hub = router()
-    svc = ServiceProcess(tmp_path, extra=["--zenoh-config", str(ROOT / "deploy" / "zenoh-client.json5"), "--connect", f"tcp/127.0.0.1:{port}"])
-    svc.endpoint = f"tcp/127.0.0.1:{port}"
-    svc.extra_listen = False
+    hub = _router(kind, request, tmp_path)
+    svc = ServiceProcess(tmp_path, behind=hub.endpoint)
     sensors: list[zenoh.Session] = []
     seq = [0]
     got: list[bytes] = []
@@ -119,14 +144,14 @@ def test_aligner_behind_a_router_carries_on_after_the_router_restarts(tmp_path: 
 
     try:
         svc.start()
-        sensors.append(zenoh.open(client_config(f"tcp/127.0.0.1:{port}")))
+        sensors.append(zenoh.open(client_config(hub.endpoint)))
         sensor = sensors[0]
         wait_for(lambda: get_replies(sensor, "aligner/test/status", timeout_s=1.0), 20, what="the aligner reachable through the router")
         sensor.declare_subscriber("imu/roaming/attitude", lambda s: got.append(s.payload.to_bytes()))
         wait_for(lambda: put() or got, 20, interval_s=0.5, what="attitude through the router")
-        hub.close()
+        hub.stop()
         time.sleep(2.0)
-        hub = router()
+        hub.start()
         before = len(got)
         wait_for(lambda: put() or len(got) > before, 60, interval_s=0.5, what="attitude after the router came back")
         assert msgpack.unpackb(got[-1])["device"] == "roaming"
@@ -137,7 +162,7 @@ def test_aligner_behind_a_router_carries_on_after_the_router_restarts(tmp_path: 
         for sensor in sensors:
             sensor.close()
         svc.stop()
-        hub.close()
+        hub.stop()
 
 
 def _tls_files(folder: Path) -> Path:
@@ -171,7 +196,6 @@ def test_the_secure_config_gives_each_identity_its_share_and_nothing_more(tmp_pa
     import time
 
     import msgpack
-    import pytest
 
     from tests.conftest import ServiceProcess, free_port, get_replies, wait_for
 

@@ -907,16 +907,19 @@ class _Pair:
 
 
 @contextlib.contextmanager
-def _two_aligners(tmp_path: Path, a_extra: list[str], b_extra: list[str]) -> Iterator[_Pair]:
-    """Two aligners on one bus sharing one store file, the second a router connected to the
-    first, and a client session on the first; closed and stopped at the end."""
+def _two_aligners(tmp_path: Path, a_extra: list[str], b_extra: list[str], behind: str | None = None) -> Iterator[_Pair]:
+    """Two aligners on one bus sharing one store file, and a client session; closed and
+    stopped at the end. Without ``behind`` the second is a router connected to the first, and
+    the client's session is on the first; with it (a router's endpoint, zenohd) both are
+    clients of that router (deploy/zenoh-client.json5), and so is the client."""
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
     shared = tmp_path / "shared.sqlite3"
-    a = ServiceProcess(tmp_path / "a", store=shared, extra=a_extra).start()
+    a = ServiceProcess(tmp_path / "a", store=shared, extra=a_extra, behind=behind).start()
     pair = None
     try:
-        b = ServiceProcess(tmp_path / "b", store=shared, extra=[*b_extra, "--connect", a.endpoint]).start()
+        b_connect = [] if behind is not None else ["--connect", a.endpoint]
+        b = ServiceProcess(tmp_path / "b", store=shared, extra=[*b_extra, *b_connect], behind=behind).start()
         pair = _Pair(a, b, zenoh.open(client_config(a.endpoint)), shared)
         yield pair
     finally:
@@ -924,6 +927,17 @@ def _two_aligners(tmp_path: Path, a_extra: list[str], b_extra: list[str]) -> Ite
             pair.session.close()
             pair.b.stop()
         a.stop()
+
+
+# how two pool members meet: the second a router connected to the first, or both clients of a
+# real zenohd (deploy/zenoh-client.json5; skipped, saying why, without zenohd)
+TOPOLOGIES = ["second routes through the first", "both behind zenohd"]
+
+
+def _behind(topology: str, request: pytest.FixtureRequest) -> str | None:
+    """The router endpoint ``_two_aligners`` puts both behind for ``topology`` (a zenohd the
+    test owns), or None."""
+    return str(request.getfixturevalue("zenohd").endpoint) if topology == TOPOLOGIES[1] else None
 
 
 POOL_OF_TWO = ["test", "test-b"]
@@ -986,17 +1000,18 @@ def test_two_shards_serve_each_device_exactly_once(tmp_path: Path) -> None:
     store.close()
 
 
-def test_an_auto_pool_takes_over_a_failed_members_devices_and_gives_them_back(tmp_path: Path) -> None:
-    """Two ``--shard auto`` instances (the second a router connected to the first) and one
-    store file: every device is answered once, by its rendezvous owner. The second is killed
+@pytest.mark.parametrize("topology", TOPOLOGIES)
+def test_an_auto_pool_takes_over_a_failed_members_devices_and_gives_them_back(topology: str, request: pytest.FixtureRequest, tmp_path: Path) -> None:
+    """Two ``--shard auto`` instances (the second a router connected to the first, or both
+    clients of a real zenohd, as deploy/zenoh-client.json5 has it) and one store file: every device is answered once, by its rendezvous owner. The second is killed
     (SIGKILL): the first takes its devices over, with the calibration stored through the second
     and the DeviceInfo sent before the kill (estimator ``paper``), and answers their queries.
     The second comes back: it gets its devices back, and still every batch is answered once;
     stopped cleanly in the middle of a stream, it hands them over without losing a batch."""
     from service.bus import pool_owner
 
-    with _two_aligners(tmp_path, ["--shard", "auto"], ["--shard", "auto", "--instance", "test-b"]) as pair:
-        a, b, session, shared = pair.a, pair.b, pair.session, pair.store
+    with _two_aligners(tmp_path, ["--shard", "auto"], ["--shard", "auto", "--instance", "test-b"], _behind(topology, request)) as pair:
+        a, b, session = pair.a, pair.b, pair.session
 
         pool_of = _pool_of_two(session)
         names = [f"phone{i}" for i in range(8)]
@@ -1035,7 +1050,7 @@ def test_an_auto_pool_takes_over_a_failed_members_devices_and_gives_them_back(tm
         assert sorted(k for k, ok, _ in states if ok) == sorted(f"imu/{n}/state" for n in names)
         ((_, ok, cal),) = get_replies(session, f"imu/{target}/calibration")
         assert ok and cal["revision"] == 1 and cal["hard_iron_uT"] == [1.0, 2.0, 3.0]
-        b = pair.b = ServiceProcess(tmp_path / "b", store=shared, extra=b.extra).start()
+        b = pair.b = b.again().start()
         wait_for(lambda: pool_of("test") == POOL_OF_TWO and pool_of("test-b") == POOL_OF_TWO, 10, what="the pool of two again")
         # the returning member loaded its devices' calibrations at start; the other let them go
         cals = [body for key, ok, body in get_replies(session, "imu/*/calibration") if ok and key == f"imu/{target}/calibration"]
@@ -1059,8 +1074,9 @@ def test_an_auto_pool_takes_over_a_failed_members_devices_and_gives_them_back(tm
         att.close()
 
 
-def test_a_device_moved_between_pool_members_goes_on_where_it_was(tmp_path: Path) -> None:
-    """A rolling restart of a two-member ``--shard auto`` pool in the middle of a paced
+@pytest.mark.parametrize("topology", TOPOLOGIES)
+def test_a_device_moved_between_pool_members_goes_on_where_it_was(topology: str, request: pytest.FixtureRequest, tmp_path: Path) -> None:
+    """A rolling restart of a two-member ``--shard auto`` pool (either topology) in the middle of a paced
     stream: the member that owns ``mover`` stops cleanly (SIGTERM), then comes back, so the
     device moves there and back. It is never re-aligned: it stays ``aligned`` through the stop
     and never says ``initializing`` again, every batch is answered exactly once, and each one's
@@ -1070,8 +1086,8 @@ def test_a_device_moved_between_pool_members_goes_on_where_it_was(tmp_path: Path
     (``initializing`` again, ``benchmarks/failover.py``: aligned again after 0.7 s)."""
     from service.bus import pool_owner
 
-    with _two_aligners(tmp_path, ["--shard", "auto"], ["--shard", "auto", "--instance", "test-b"]) as pair:
-        a, b, session, shared = pair.a, pair.b, pair.session, pair.store
+    with _two_aligners(tmp_path, ["--shard", "auto"], ["--shard", "auto", "--instance", "test-b"], _behind(topology, request)) as pair:
+        a, session = pair.a, pair.session
 
         pool_of = _pool_of_two(session)
         names = [f"dev{i}" for i in range(40)]
@@ -1093,7 +1109,7 @@ def test_a_device_moved_between_pool_members_goes_on_where_it_was(tmp_path: Path
         def restart_b() -> None:
             pair.b.stop()
             moves.append(time.monotonic())
-            pair.b = ServiceProcess(tmp_path / "b", store=shared, extra=b.extra).start()
+            pair.b = pair.b.again().start()
             moves.append(time.monotonic())
 
         mover_at = {"start": time.monotonic()}
