@@ -146,13 +146,15 @@ class Zenohd:
     """A real zenohd router on its own loopback port: TCP only, multicast scouting off, no
     plugins; ``stop`` and ``start`` again keep the port (a router that restarts)."""
 
-    def __init__(self, binary: Path, tmp: Path) -> None:
+    def __init__(self, binary: Path, tmp: Path, config: Path | None = None, port: int | None = None) -> None:
+        """``config``: a config file of one's own (listening on ``port`` on 127.0.0.1) instead."""
         self.binary = binary
-        self.port = free_port()
+        self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        self.config = tmp / f"zenohd-{self.port}.json5"
-        cfg = {"mode": "router", "listen": {"endpoints": [self.endpoint]}, "scouting": {"multicast": {"enabled": False}}, "plugins_loading": {"enabled": False}}
-        self.config.write_text(json.dumps(cfg), encoding="utf-8")
+        self.config = config or tmp / f"zenohd-{self.port}.json5"
+        if config is None:
+            cfg = {"mode": "router", "listen": {"endpoints": [self.endpoint]}, "scouting": {"multicast": {"enabled": False}}, "plugins_loading": {"enabled": False}}
+            self.config.write_text(json.dumps(cfg), encoding="utf-8")
         self.log = tmp / f"zenohd-{self.port}.log"
         self.proc: subprocess.Popen[bytes] | None = None
 

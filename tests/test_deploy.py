@@ -181,9 +181,12 @@ def _tls_files(folder: Path) -> Path:
     return folder / "ca.pem"
 
 
-def test_the_secure_config_gives_each_identity_its_share_and_nothing_more(tmp_path: Path) -> None:
+@pytest.mark.parametrize("router", ["the aligner", "zenohd"])
+def test_the_secure_config_gives_each_identity_its_share_and_nothing_more(router: str, request: pytest.FixtureRequest, tmp_path: Path) -> None:
     """deploy/zenoh-secure.json5 as written (its /etc/imu-aligner paths moved to a temporary
-    folder, its port to a free one), an aligner serving it, and clients over TLS:
+    folder, its port to a free one), served by the aligner itself or by a real zenohd that the
+    aligner is a TLS client of as the ``aligner`` identity (a pool's secure bus), and clients
+    over TLS:
     - a sensor streams (the CLI's ``simulate``) and the aligner answers it;
     - the sensor cannot publish an AttitudeBatch for a device, nor query a calibration;
     - a viewer reads attitude, state and status (the CLI's ``query``) but its calibration
@@ -222,11 +225,16 @@ def test_the_secure_config_gives_each_identity_its_share_and_nothing_more(tmp_pa
         return subprocess.run([sys.executable, "-m", "service.cli", *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, check=False)
 
     sensor_cfg, viewer_cfg, operator_cfg = client_file("sensor", "s3nsor"), client_file("viewer", "v1ewer"), client_file("operator", "0perator")
-    svc = ServiceProcess(tmp_path, extra=["--zenoh-config", str(secure)])
+    hub = None
+    if router == "zenohd":
+        hub = Zenohd(request.getfixturevalue("zenohd_path"), tmp_path, config=secure, port=port).start()
+        svc = ServiceProcess(tmp_path, extra=["--zenoh-config", str(client_file("aligner", "change-me"))])
+    else:
+        svc = ServiceProcess(tmp_path, extra=["--zenoh-config", str(secure)])
     svc.extra_listen = False
-    svc.start()
     sessions: list[zenoh.Session] = []
     try:
+        svc.start()
         viewer = zenoh.open(zenoh.Config.from_file(str(viewer_cfg)))
         sensor = zenoh.open(zenoh.Config.from_file(str(sensor_cfg)))
         sessions += [viewer, sensor]
@@ -257,7 +265,11 @@ def test_the_secure_config_gives_each_identity_its_share_and_nothing_more(tmp_pa
             res = cli("query", "status", "--zenoh-config", str(bad), "--timeout", "2")
             assert res.returncode == 2 and "cannot open the zenoh session" in res.stderr and "Traceback" not in res.stderr, res.stderr
         assert "Traceback" not in svc.output()
+        if hub is not None:
+            assert "mode=client" in svc.output()
     finally:
         for session in sessions:
             session.close()
         svc.stop()
+        if hub is not None:
+            hub.stop()
