@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from service.core.device import AlignmentThresholds, CalibrationGates, DeviceDefaults
 from service.core.mekf import MekfParams
 from service.core.paper_filter import PaperFilterParams
+from service.zenoh_config import DEFAULT_MAX_DEVICES
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
@@ -104,7 +105,7 @@ class ServiceSettings(BaseModel):
     forget_after_s: float = Field(3600.0, ge=0)  # a device silent this long is forgotten (AlignerService._forget_silent); 0: never
     # the most devices in memory: a new one beyond makes room by forgetting those silent for
     # 10 s, else it is refused ``overloaded`` (AlignerService._room_for)
-    max_devices: int = Field(10000, ge=1)
+    max_devices: int = Field(DEFAULT_MAX_DEVICES, ge=1)
     filter: FilterSettings = Field(default_factory=FilterSettings)
     calibration: CalibrationSettings = Field(default_factory=CalibrationSettings)
 

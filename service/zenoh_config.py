@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import logging
 import re
+import resource
 from pathlib import Path
 
 import zenoh
@@ -55,8 +57,11 @@ def open_session(
     connect: list[str] | None = None,
     config_file: str | Path | None = None,
     embedded_defaults: bool = False,
+    max_devices: int | None = None,
 ) -> zenoh.Session:
     """``zenoh.open`` of ``make_config(...)`` (with ``apply_embedded_defaults`` when asked).
+    ``max_devices``: the aligner's device cap; a config that leaves zenoh's session limit at
+    its default gets ``sessions_for(max_devices)`` instead (``raise_session_limit``).
 
     Raises:
         SessionOpenError: the config or the session failed; one line, no zenoh internals.
@@ -64,7 +69,10 @@ def open_session(
     try:
         cfg = make_config(mode=mode, listen=listen, connect=connect, config_file=config_file)
         if embedded_defaults:
-            apply_embedded_defaults(cfg)
+            apply_embedded_defaults(cfg, max_devices or DEFAULT_MAX_DEVICES)
+        elif max_devices is not None and raise_session_limit(cfg, max_devices):
+            limit = sessions_for(max_devices)
+            logging.getLogger("imu_aligner").info("zenoh's session limit raised from its default %d to %d (max_devices + %d)", ZENOH_DEFAULT_MAX_SESSIONS, limit, SESSIONS_BESIDE_DEVICES)
         return zenoh.open(cfg)
     except zenoh.ZError as err:
         where = ", ".join(
@@ -80,16 +88,52 @@ def open_session(
         raise SessionOpenError(f"cannot open the zenoh session ({where or 'zenoh defaults'}): {zenoh_reason(err)}") from None
 
 
+DEFAULT_MAX_DEVICES = 10000  # the service's default --max-devices (settings.ServiceSettings)
+# sessions a router aligner accepts beyond one per device: dashboards, INS software, operators'
+# tools, the other members of a pool
+SESSIONS_BESIDE_DEVICES = 1000
+ZENOH_DEFAULT_MAX_SESSIONS = 1000  # zenoh's transport/unicast/max_sessions
+
+
+def sessions_for(max_devices: int) -> int:
+    """The zenoh session limit for an aligner holding up to ``max_devices`` devices, each
+    streaming from a session of its own (a phone), beside ``SESSIONS_BESIDE_DEVICES`` others."""
+    return max_devices + SESSIONS_BESIDE_DEVICES
+
+
+def raise_session_limit(cfg: zenoh.Config, max_devices: int) -> bool:
+    """zenoh accepts at most 1,000 sessions (``transport/unicast/max_sessions``): the 1,001st
+    phone of a building could not connect to a router aligner that holds 10,000 devices. A
+    config that leaves the limit at that default gets ``sessions_for(max_devices)``; a value a
+    config file sets is kept. True when raised."""
+    if json.loads(cfg.get_json("transport/unicast/max_sessions")) != ZENOH_DEFAULT_MAX_SESSIONS:
+        return False
+    cfg.insert_json5("transport/unicast/max_sessions", json.dumps(sessions_for(max_devices)))
+    return True
+
+
+def raise_open_files(wanted: int) -> int:
+    """Raise this process's soft limit of open files towards ``wanted`` (a socket per zenoh
+    session; the soft limit is often 1,024), as far as the hard limit allows; returns the soft
+    limit now."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != resource.RLIM_INFINITY and soft < wanted:
+        soft = wanted if hard == resource.RLIM_INFINITY else min(wanted, hard)
+        resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+    return soft if soft != resource.RLIM_INFINITY else wanted
+
+
 # zenoh's transmit queue for data, in 64 KB batches: room for a burst of AttitudeBatches (1,000
 # devices' batches of 10 are 1.6 MB) before congestion control DROP drops any; zenoh's maximum
 # (its default is 2 per priority)
 TX_DATA_BATCHES = 16
 
 
-def apply_embedded_defaults(cfg: zenoh.Config) -> None:
+def apply_embedded_defaults(cfg: zenoh.Config, max_devices: int = DEFAULT_MAX_DEVICES) -> None:
     """What the aligner's embedded default sets beyond zenoh's defaults (also written out in
-    ``deploy/zenoh-embedded.json5``):
+    ``deploy/zenoh-embedded.json5``, for the default ``max_devices``):
 
+    - the session limit: ``sessions_for(max_devices)`` (zenoh's default is 1,000);
     - the transmit queue for data: ``TX_DATA_BATCHES`` batches of 64 KB;
     - shared memory off. zenoh 1.x puts every message above 3 KB into a 16 MB shared-memory pool
       when both ends are on one host. The first such message cost an aligner 20-45 MB of
@@ -98,5 +142,6 @@ def apply_embedded_defaults(cfg: zenoh.Config) -> None:
       within the runs' spread). Phones are never on the aligner's host, and an 8 KB
       AttitudeBatch copied over loopback costs microseconds.
     """
+    cfg.insert_json5("transport/unicast/max_sessions", json.dumps(sessions_for(max_devices)))
     cfg.insert_json5("transport/link/tx/queue/size/data", json.dumps(TX_DATA_BATCHES))
     cfg.insert_json5("transport/shared_memory/enabled", "false")

@@ -18,6 +18,7 @@ import pytest
 import zenoh
 
 from schemas.codec import decode_map
+from tests.zenohd import ZENOHD_VERSION, Zenohd, zenohd_binary, zenohd_version
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
@@ -116,70 +117,16 @@ class ServiceProcess:
         return self.log.read_text(errors="replace")
 
 
-ZENOHD_VERSION = "1.10.2"  # the zenoh version of the eclipse-zenoh the project pins
-
-
-def zenohd_binary() -> Path | None:
-    """The real zenoh router, zenohd: ``$ZENOHD``, else on ``PATH``, else where ``cargo install``
-    puts it (``cargo install zenohd --version 1.10.2 --locked``; .ci/run does)."""
-    import shutil
-
-    for candidate in (os.environ.get("ZENOHD"), shutil.which("zenohd"), str(Path.home() / ".cargo" / "bin" / "zenohd")):
-        if candidate and Path(candidate).is_file() and os.access(candidate, os.X_OK):
-            return Path(candidate)
-    return None
-
-
 @pytest.fixture
 def zenohd_path() -> Path:
     """zenohd of ``ZENOHD_VERSION``; the test is skipped, saying why, when there is none."""
     binary = zenohd_binary()
     if binary is None:
         pytest.skip(f"zenohd not found ($ZENOHD, PATH, ~/.cargo/bin): cargo install zenohd --version {ZENOHD_VERSION} --locked")
-    version = subprocess.run([str(binary), "--version"], capture_output=True, text=True, timeout=30, check=False).stdout
+    version = zenohd_version(binary)
     if ZENOHD_VERSION not in version:
-        pytest.skip(f"{binary} is {version.strip()!r}, not zenohd {ZENOHD_VERSION}")
+        pytest.skip(f"{binary} is {version!r}, not zenohd {ZENOHD_VERSION}")
     return binary
-
-
-class Zenohd:
-    """A real zenohd router on its own loopback port: TCP only, multicast scouting off, no
-    plugins; ``stop`` and ``start`` again keep the port (a router that restarts)."""
-
-    def __init__(self, binary: Path, tmp: Path, config: Path | None = None, port: int | None = None) -> None:
-        """``config``: a config file of one's own (listening on ``port`` on 127.0.0.1) instead."""
-        self.binary = binary
-        self.port = port or free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        self.config = config or tmp / f"zenohd-{self.port}.json5"
-        if config is None:
-            cfg = {"mode": "router", "listen": {"endpoints": [self.endpoint]}, "scouting": {"multicast": {"enabled": False}}, "plugins_loading": {"enabled": False}}
-            self.config.write_text(json.dumps(cfg), encoding="utf-8")
-        self.log = tmp / f"zenohd-{self.port}.log"
-        self.proc: subprocess.Popen[bytes] | None = None
-
-    def start(self) -> Zenohd:
-        log = self.log.open("ab")
-        self.proc = subprocess.Popen([str(self.binary), "--config", str(self.config)], stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "RUST_LOG": "warn"})
-        log.close()
-
-        def listening() -> bool:
-            if self.proc is not None and self.proc.poll() is not None:
-                raise AssertionError(f"zenohd exited: {self.log.read_text(errors='replace')}")
-            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-                return s.connect_ex(("127.0.0.1", self.port)) == 0
-
-        wait_for(listening, 20, interval_s=0.05, what="zenohd listening")
-        return self
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
 
 
 @pytest.fixture

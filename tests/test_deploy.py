@@ -9,20 +9,37 @@ import pytest
 import zenoh
 
 from service.settings import ServiceSettings
-from service.zenoh_config import TX_DATA_BATCHES, apply_embedded_defaults, make_config
-from tests.conftest import ROOT, Zenohd
+from service.zenoh_config import DEFAULT_MAX_DEVICES, TX_DATA_BATCHES, ZENOH_DEFAULT_MAX_SESSIONS, apply_embedded_defaults, make_config, raise_session_limit, sessions_for
+from tests.conftest import ROOT
+from tests.zenohd import Zenohd
 
 
 def test_zenoh_configs_load_with_their_modes() -> None:
     """The json5 files parse in zenoh itself, with scouting off, the documented mode and the
-    embedded default's transport settings."""
-    for name, mode in (("zenoh-embedded.json5", "router"), ("zenoh-client.json5", "client"), ("zenoh-secure.json5", "router")):
+    embedded default's transport settings; a router takes a session per phone for the default
+    max_devices and 1,000 others (zenoh's default is 1,000 sessions in all)."""
+    for name, mode in (("zenoh-embedded.json5", "router"), ("zenoh-client.json5", "client"), ("zenoh-secure.json5", "router"), ("zenohd.json5", "router")):
         cfg = zenoh.Config.from_file(str(ROOT / "deploy" / name))
         assert json.loads(cfg.get_json("mode")) == mode
         assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
         # as the embedded default (service.zenoh_config.apply_embedded_defaults)
         assert json.loads(cfg.get_json("transport/link/tx/queue/size/data")) == TX_DATA_BATCHES
         assert json.loads(cfg.get_json("transport/shared_memory/enabled")) is False
+        if mode == "router":
+            assert json.loads(cfg.get_json("transport/unicast/max_sessions")) == sessions_for(DEFAULT_MAX_DEVICES) == 11000, name
+    assert json.loads(zenoh.Config().get_json("transport/unicast/max_sessions")) == ZENOH_DEFAULT_MAX_SESSIONS  # what they raise
+
+
+def test_a_config_file_that_leaves_zenohs_session_limit_gets_one_for_max_devices(tmp_path: Path) -> None:
+    """``serve --zenoh-config FILE`` with a file that does not set ``max_sessions`` gets
+    max_devices + 1,000 instead of zenoh's 1,000; a limit the file sets is kept."""
+    plain, own = tmp_path / "plain.json5", tmp_path / "own.json5"
+    plain.write_text('{ mode: "router" }', encoding="utf-8")
+    own.write_text('{ mode: "router", transport: { unicast: { max_sessions: 300 } } }', encoding="utf-8")
+    cfg = make_config(config_file=plain)
+    assert raise_session_limit(cfg, 2500) and json.loads(cfg.get_json("transport/unicast/max_sessions")) == 3500
+    cfg = make_config(config_file=own)
+    assert not raise_session_limit(cfg, 2500) and json.loads(cfg.get_json("transport/unicast/max_sessions")) == 300
 
 
 def test_the_embedded_default_is_its_file() -> None:

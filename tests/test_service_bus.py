@@ -295,6 +295,62 @@ def test_a_client_asking_every_device_in_a_loop_does_not_stall_the_batches(servi
     att.close()
 
 
+_PHONES = """
+import json, resource, sys, zenoh, msgpack
+soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))  # a socket per session
+sessions = []
+for i in range(int(sys.argv[2])):
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"client"')
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+    try:
+        sessions.append(zenoh.open(cfg))
+    except zenoh.ZError as err:
+        print(json.dumps({"opened": i, "error": str(err)[:200]}), flush=True)
+        break
+batch = msgpack.packb({"v": 1, "seq": 0, "t": [0.0, 0.01], "acc": [[0.0, 0.0, 9.81]] * 2, "gyr": [[0.0, 0.0, 0.0]] * 2})
+for i, s in enumerate(sessions):
+    s.put(f"imu/phone{i}/raw", batch, congestion_control=zenoh.CongestionControl.BLOCK)
+print(json.dumps({"opened": len(sessions)}), flush=True)
+sys.stdin.read()  # until the test is done
+for s in sessions:
+    s.close()
+"""
+
+
+@pytest.mark.parametrize("router", ["the aligner", "zenohd"])
+def test_more_phones_than_zenohs_default_session_limit_each_stream_from_its_own_session(router: str, request: pytest.FixtureRequest, tmp_path: Path) -> None:
+    """1,100 phones, each with a zenoh session of its own (as phones in a building are), connect
+    to the router, the aligner itself or zenohd serving deploy/zenohd.json5 with the aligner its
+    client, and each one's first batch is answered. zenoh accepts 1,000 sessions by default: the
+    1,001st phone could not connect to an aligner that holds 10,000 devices (its router's
+    limit is now max_devices + 1,000)."""
+    phones = 1100
+    behind = str(request.getfixturevalue("zenohd").endpoint) if router == "zenohd" else None
+    svc = ServiceProcess(tmp_path, behind=behind).start()
+    session = zenoh.open(client_config(svc.endpoint))
+    try:
+        _ready(session)
+        att = Collector(session, "imu/*/attitude")
+        with subprocess.Popen([sys.executable, "-c", _PHONES, svc.endpoint, str(phones)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) as proc:
+            try:
+                assert proc.stdout is not None
+                assert json.loads(proc.stdout.readline()) == {"opened": phones}
+                wait_for(lambda: len(att.messages) == phones, 30, what=f"{phones} phones' first attitude")
+                assert sorted(att.messages) == sorted(f"imu/phone{i}/attitude" for i in range(phones))
+                ((_, ok, status),) = get_replies(session, "aligner/test/status")
+                assert ok and status["devices"] == phones and status["batches_rejected"] == 0
+            finally:
+                proc.communicate(timeout=60)
+        att.close()
+        assert "Traceback" not in svc.output()
+    finally:
+        session.close()
+        svc.stop()
+
+
 def test_a_state_query_right_after_a_first_batch_waits_for_it_behind_a_backlog(service: ServiceProcess, client: zenoh.Session) -> None:
     """300 devices put their first batch back to back, and the last one's state is asked right
     after: the query waits for that batch, queued behind the others, and gets the device's

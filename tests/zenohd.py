@@ -1,0 +1,74 @@
+"""The real zenoh router, zenohd, as a subprocess: for the tests (``conftest``'s ``zenohd``
+fixture) and the benchmarks (``benchmarks/load.py --behind-zenohd``). No pytest here."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+ZENOHD_VERSION = "1.10.2"  # the zenoh version of the eclipse-zenoh the project pins
+DEPLOYED = Path(__file__).resolve().parents[1] / "deploy" / "zenohd.json5"  # the router of a pool, as deployed
+
+
+def zenohd_binary() -> Path | None:
+    """zenohd: ``$ZENOHD``, else on ``PATH``, else where ``cargo install`` puts it
+    (``cargo install zenohd --version 1.10.2 --locked``; .ci/run does)."""
+    for candidate in (os.environ.get("ZENOHD"), shutil.which("zenohd"), str(Path.home() / ".cargo" / "bin" / "zenohd")):
+        if candidate and Path(candidate).is_file() and os.access(candidate, os.X_OK):
+            return Path(candidate)
+    return None
+
+
+def zenohd_version(binary: Path) -> str:
+    """What ``zenohd --version`` says (``zenohd v1.10.2 built with rustc ...``; its log lines left out)."""
+    out = subprocess.run([str(binary), "--version"], capture_output=True, text=True, timeout=30, check=False).stdout
+    return next((line.strip() for line in out.splitlines() if line.startswith("zenohd v")), out.strip())
+
+
+class Zenohd:
+    """A zenohd router serving deploy/zenohd.json5 on its own loopback port; ``stop`` and
+    ``start`` again keep the port (a router that restarts)."""
+
+    def __init__(self, binary: Path, tmp: Path, config: Path | None = None, port: int | None = None) -> None:
+        """``config``: a config file of one's own (listening on ``port`` on 127.0.0.1) instead."""
+        self.binary = binary
+        if port is None:
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                s.bind(("127.0.0.1", 0))
+                port = int(s.getsockname()[1])
+        self.port = port
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.config = config or DEPLOYED
+        self.args = ["--config", str(self.config)] + (["--listen", self.endpoint] if config is None else [])
+        self.log = tmp / f"zenohd-{self.port}.log"
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self, within_s: float = 20.0) -> Zenohd:
+        """Start it and wait until it accepts connections (``RuntimeError`` if it exits or has
+        not within ``within_s``)."""
+        with self.log.open("ab") as log:
+            self.proc = subprocess.Popen([str(self.binary), *self.args], stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "RUST_LOG": "warn"})
+        deadline = time.monotonic() + within_s
+        while True:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"zenohd exited: {self.log.read_text(errors='replace')}")
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                if s.connect_ex(("127.0.0.1", self.port)) == 0:
+                    return self
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"zenohd not listening on {self.endpoint} after {within_s:.0f} s")
+            time.sleep(0.05)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
