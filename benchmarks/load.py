@@ -47,6 +47,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from tests.zenohd import ZENOHD_VERSION, Zenohd, zenohd_binary, zenohd_version  # noqa: E402
+
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
@@ -66,10 +68,12 @@ def _config(mode: str, endpoint: str, listen: bool) -> Any:
     return cfg
 
 
-def serve_cmd(endpoint: str, store: str | Path, instance: str, *extra: str) -> list[str]:
+def serve_cmd(endpoint: str, store: str | Path, instance: str, *extra: str, behind: bool = False) -> list[str]:
     """The command line of an aligner for a benchmark: ``imu-aligner serve`` listening on
-    ``endpoint`` with its own store and instance name, warnings only, ``extra`` appended."""
-    return [sys.executable, "-m", "service.cli", "--log-level", "WARNING", "serve", "--listen", endpoint, "--store", str(store), "--instance", instance, *extra]
+    ``endpoint`` (``behind``: a client of the router there, deploy/zenoh-client.json5) with its
+    own store and instance name, warnings only, ``extra`` appended."""
+    bus = ["--zenoh-config", str(ROOT / "deploy" / "zenoh-client.json5"), "--connect", endpoint] if behind else ["--listen", endpoint]
+    return [sys.executable, "-m", "service.cli", "--log-level", "WARNING", "serve", *bus, "--store", str(store), "--instance", instance, *extra]
 
 
 def open_client(endpoint: str, within_s: float) -> Any:
@@ -112,13 +116,14 @@ def compile_kernels() -> None:
         print(f"(compiled the aligner's kernels first: {took:.0f} s; later runs load them from numba's cache)", file=sys.stderr, flush=True)
 
 
-def passthrough_main(endpoint: str) -> None:
-    """The bus's ceiling: decode every RawBatch (msgpack) and re-put it as the device's attitude."""
+def passthrough_main(endpoint: str, behind: bool) -> None:
+    """The bus's ceiling: decode every RawBatch (msgpack) and re-put it as the device's attitude
+    (a router listening on ``endpoint``, or with ``behind`` a client of the router there)."""
     import zenoh
 
     from service.zenoh_config import apply_embedded_defaults
 
-    cfg = _config("router", endpoint, listen=True)
+    cfg = _config("client", endpoint, listen=False) if behind else _config("router", endpoint, listen=True)
     apply_embedded_defaults(cfg)  # the aligner's own zenoh settings, so that the ceiling is its bus's
     session = zenoh.open(cfg)
     pubs: dict[str, Any] = {}
@@ -238,25 +243,44 @@ def _paced_puts(pubs: list[Any], payloads: list[list[bytes]], first: int, count:
             pub.put(payloads[d][first + k])
 
 
-def run_load(server: str, devices: int, batch: int, rate_hz: float, duration_s: float, extra: list[str] | None = None, calm: tuple[int, float] | None = None, warmup_s: float = 0.5) -> Result:
+def run_load(
+    server: str,
+    devices: int,
+    batch: int,
+    rate_hz: float,
+    duration_s: float,
+    extra: list[str] | None = None,
+    calm: tuple[int, float] | None = None,
+    warmup_s: float = 0.5,
+    zenohd: Path | None = None,
+) -> Result:
     """One run against ``server`` ("aligner" or "passthrough"). With ``calm`` = (devices, s),
     the load then falls to that many devices for that long, and ``recovery_s`` says how soon
     after the fall every batch was answered within 10 ms again (the backlog gone). Latency
-    percentiles leave out the batches put in the first ``warmup_s`` (loss counts them)."""
+    percentiles leave out the batches put in the first ``warmup_s`` (loss counts them).
+    ``zenohd``: a zenohd binary; the run's router is then a zenohd of its own, and the server
+    and the benchmark's sessions are its clients (the server's CPU and memory are its own, not
+    the router's)."""
 
-    port = _free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
     tmp = tempfile.mkdtemp()
+    hub = Zenohd(zenohd, Path(tmp)).start() if zenohd is not None else None
+    endpoint = hub.endpoint if hub is not None else f"tcp/127.0.0.1:{_free_port()}"
+    behind = hub is not None
     if server == "aligner":
-        proc = subprocess.Popen(serve_cmd(endpoint, f"{tmp}/c.sqlite3", "load", *(extra or [])), cwd=ROOT, stdin=subprocess.PIPE)
+        proc = subprocess.Popen(serve_cmd(endpoint, f"{tmp}/c.sqlite3", "load", *(extra or []), behind=behind), cwd=ROOT, stdin=subprocess.PIPE)
     else:
-        proc = subprocess.Popen([sys.executable, __file__, "--passthrough", endpoint], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        cmd = [sys.executable, __file__, "--passthrough", endpoint, *(["--passthrough-behind"] if behind else [])]
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        assert proc.stdout is not None
+        proc.stdout.readline()  # "started": its subscriber is declared (behind a router, open_client would not wait for it)
     try:
         return _measure(proc, server, endpoint, devices, batch, rate_hz, duration_s, calm, warmup_s)
     finally:
         if proc.poll() is None:  # a run that failed leaves no server behind
             proc.kill()
             proc.wait(10)
+        if hub is not None:
+            hub.stop()
 
 
 def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices: int, batch: int, rate_hz: float, duration_s: float, calm: tuple[int, float] | None, warmup_s: float) -> Result:
@@ -400,6 +424,8 @@ HEADER = (
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--passthrough", metavar="ENDPOINT", help=argparse.SUPPRESS)
+    parser.add_argument("--passthrough-behind", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--behind-zenohd", action="store_true", help="route every run through a zenohd of its own ($ZENOHD, PATH, ~/.cargo/bin), the aligner and the pass-through its clients")
     parser.add_argument("--devices", type=int, nargs="*", default=[1, 10, 100, 1000])
     parser.add_argument("--batch", type=int, nargs="*", default=[1, 10, 50])
     parser.add_argument("--rate", type=float, default=200.0, help="per-device sample rate, Hz (default 200)")
@@ -409,29 +435,33 @@ def main() -> None:
     parser.add_argument("--overload", action="store_true", help="run the overload/recovery scenario instead of the sweep")
     args = parser.parse_args()
     if args.passthrough:
-        passthrough_main(args.passthrough)
+        passthrough_main(args.passthrough, args.passthrough_behind)
         return
+    zenohd = zenohd_binary() if args.behind_zenohd else None
+    if args.behind_zenohd and zenohd is None:
+        parser.error(f"--behind-zenohd: zenohd not found ($ZENOHD, PATH, ~/.cargo/bin); cargo install zenohd --version {ZENOHD_VERSION} --locked")
     mp.set_start_method("spawn")
     compile_kernels()
     extra = ["--default-filter", args.filter]
     if args.overload:
-        overload(args, extra)
+        overload(args, extra, zenohd)
         return
-    print(f"rate {args.rate:.0f} Hz per device, {args.duration:.0f} s per run, filter {args.filter}; cpu µs/s = server CPU µs per sample;")
+    via = f"through {zenohd_version(zenohd).split(' built')[0]} (the server and this benchmark its clients)" if zenohd is not None else "the server the router"
+    print(f"rate {args.rate:.0f} Hz per device, {args.duration:.0f} s per run, filter {args.filter}, {via}; cpu µs/s = server CPU µs per sample;")
     print(f"latency p50/p99/max after the first {args.warmup:.2f} s of each run; warm max = the worst latency in those first {args.warmup:.2f} s;")
     print("pause ms = the longest extra wake-up delay of a bystander process sleeping 5 ms at a time (this load delays it by up to ~8 ms; tens of ms is the host)")
     print(HEADER)
     for devices in args.devices:
         for batch in args.batch:
             for server in ("passthrough", "aligner"):
-                print(_row(run_load(server, devices, batch, args.rate, args.duration, extra, warmup_s=args.warmup)), flush=True)
+                print(_row(run_load(server, devices, batch, args.rate, args.duration, extra, warmup_s=args.warmup, zenohd=zenohd)), flush=True)
 
 
-def overload(args: argparse.Namespace, extra: list[str]) -> None:
+def overload(args: argparse.Namespace, extra: list[str], zenohd: Path | None) -> None:
     """Offer more than the aligner can take with a small queue; then report drops and recovery."""
     print("overload: 1000 devices × 200 Hz × batch 1 for 3 s with --queue-batches 2000 (whole batches dropped, the oldest first; a device below its share of the queue spared)")
     print(HEADER)
-    r = run_load("aligner", 1000, 1, 200.0, 3.0, [*extra, "--queue-batches", "2000"], calm=(10, 3.0), warmup_s=args.warmup)
+    r = run_load("aligner", 1000, 1, 200.0, 3.0, [*extra, "--queue-batches", "2000"], calm=(10, 3.0), warmup_s=args.warmup, zenohd=zenohd)
     print(_row(r), flush=True)
     print("then 10 devices × 200 Hz × batch 1 (under capacity) for 3 s:")
     print(f"  backlog gone (the first tick whose batches all came back within 10 ms) {r.caught_up_s:.2f} s after the overload ended")
