@@ -47,7 +47,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tests.zenohd import ZENOHD_VERSION, Zenohd, zenohd_binary, zenohd_version  # noqa: E402
+from tests.zenohd import DEPLOYED, ZENOHD_VERSION, Zenohd, zenohd_binary, zenohd_version  # noqa: E402
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
@@ -253,6 +253,7 @@ def run_load(
     calm: tuple[int, float] | None = None,
     warmup_s: float = 0.5,
     zenohd: Path | None = None,
+    zenohd_config: Path = DEPLOYED,
 ) -> Result:
     """One run against ``server`` ("aligner" or "passthrough"). With ``calm`` = (devices, s),
     the load then falls to that many devices for that long, and ``recovery_s`` says how soon
@@ -263,7 +264,7 @@ def run_load(
     the router's)."""
 
     tmp = tempfile.mkdtemp()
-    hub = Zenohd(zenohd, Path(tmp)).start() if zenohd is not None else None
+    hub = Zenohd(zenohd, Path(tmp), config=zenohd_config).start() if zenohd is not None else None
     endpoint = hub.endpoint if hub is not None else f"tcp/127.0.0.1:{_free_port()}"
     behind = hub is not None
     if server == "aligner":
@@ -425,6 +426,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--passthrough", metavar="ENDPOINT", help=argparse.SUPPRESS)
     parser.add_argument("--passthrough-behind", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--zenohd-config", type=Path, default=DEPLOYED, help="with --behind-zenohd: zenohd's config file (default deploy/zenohd.json5; its listen endpoint is replaced)")
     parser.add_argument("--behind-zenohd", action="store_true", help="route every run through a zenohd of its own ($ZENOHD, PATH, ~/.cargo/bin), the aligner and the pass-through its clients")
     parser.add_argument("--devices", type=int, nargs="*", default=[1, 10, 100, 1000])
     parser.add_argument("--batch", type=int, nargs="*", default=[1, 10, 50])
@@ -446,7 +448,7 @@ def main() -> None:
     if args.overload:
         overload(args, extra, zenohd)
         return
-    via = f"through {zenohd_version(zenohd).split(' built')[0]} (the server and this benchmark its clients)" if zenohd is not None else "the server the router"
+    via = f"through {zenohd_version(zenohd).split(' built')[0]} serving {args.zenohd_config.name} (the server and this benchmark its clients)" if zenohd is not None else "the server the router"
     print(f"rate {args.rate:.0f} Hz per device, {args.duration:.0f} s per run, filter {args.filter}, {via}; cpu µs/s = server CPU µs per sample;")
     print(f"latency p50/p99/max after the first {args.warmup:.2f} s of each run; warm max = the worst latency in those first {args.warmup:.2f} s;")
     print("pause ms = the longest extra wake-up delay of a bystander process sleeping 5 ms at a time (this load delays it by up to ~8 ms; tens of ms is the host)")
@@ -454,14 +456,14 @@ def main() -> None:
     for devices in args.devices:
         for batch in args.batch:
             for server in ("passthrough", "aligner"):
-                print(_row(run_load(server, devices, batch, args.rate, args.duration, extra, warmup_s=args.warmup, zenohd=zenohd)), flush=True)
+                print(_row(run_load(server, devices, batch, args.rate, args.duration, extra, warmup_s=args.warmup, zenohd=zenohd, zenohd_config=args.zenohd_config)), flush=True)
 
 
 def overload(args: argparse.Namespace, extra: list[str], zenohd: Path | None) -> None:
     """Offer more than the aligner can take with a small queue; then report drops and recovery."""
     print("overload: 1000 devices × 200 Hz × batch 1 for 3 s with --queue-batches 2000 (whole batches dropped, the oldest first; a device below its share of the queue spared)")
     print(HEADER)
-    r = run_load("aligner", 1000, 1, 200.0, 3.0, [*extra, "--queue-batches", "2000"], calm=(10, 3.0), warmup_s=args.warmup, zenohd=zenohd)
+    r = run_load("aligner", 1000, 1, 200.0, 3.0, [*extra, "--queue-batches", "2000"], calm=(10, 3.0), warmup_s=args.warmup, zenohd=zenohd, zenohd_config=args.zenohd_config)
     print(_row(r), flush=True)
     print("then 10 devices × 200 Hz × batch 1 (under capacity) for 3 s:")
     print(f"  backlog gone (the first tick whose batches all came back within 10 ms) {r.caught_up_s:.2f} s after the overload ended")

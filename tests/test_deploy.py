@@ -244,7 +244,7 @@ def test_the_secure_config_gives_each_identity_its_share_and_nothing_more(router
     sensor_cfg, viewer_cfg, operator_cfg = client_file("sensor", "s3nsor"), client_file("viewer", "v1ewer"), client_file("operator", "0perator")
     hub = None
     if router == "zenohd":
-        hub = Zenohd(request.getfixturevalue("zenohd_path"), tmp_path, config=secure, port=port).start()
+        hub = Zenohd(request.getfixturevalue("zenohd_path"), tmp_path, config=secure, port=port, listen=False).start()
         svc = ServiceProcess(tmp_path, extra=["--zenoh-config", str(client_file("aligner", "change-me"))])
     else:
         svc = ServiceProcess(tmp_path, extra=["--zenoh-config", str(secure)])

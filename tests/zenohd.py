@@ -34,8 +34,9 @@ class Zenohd:
     """A zenohd router serving deploy/zenohd.json5 on its own loopback port; ``stop`` and
     ``start`` again keep the port (a router that restarts)."""
 
-    def __init__(self, binary: Path, tmp: Path, config: Path | None = None, port: int | None = None) -> None:
-        """``config``: a config file of one's own (listening on ``port`` on 127.0.0.1) instead."""
+    def __init__(self, binary: Path, tmp: Path, config: Path | None = None, port: int | None = None, listen: bool = True) -> None:
+        """``config``: another config file; ``listen``: listen on ``tcp/127.0.0.1:port`` whatever
+        the file says (False: the file listens on ``port`` on 127.0.0.1 itself)."""
         self.binary = binary
         if port is None:
             with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -44,7 +45,7 @@ class Zenohd:
         self.port = port
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.config = config or DEPLOYED
-        self.args = ["--config", str(self.config)] + (["--listen", self.endpoint] if config is None else [])
+        self.args = ["--config", str(self.config)] + (["--listen", self.endpoint] if listen else [])
         self.log = tmp / f"zenohd-{self.port}.log"
         self.proc: subprocess.Popen[bytes] | None = None
 
