@@ -60,8 +60,8 @@ def open_session(
     max_devices: int | None = None,
 ) -> zenoh.Session:
     """``zenoh.open`` of ``make_config(...)`` (with ``apply_embedded_defaults`` when asked).
-    ``max_devices``: the aligner's device cap; a config that leaves zenoh's session limit at
-    its default gets ``sessions_for(max_devices)`` instead (``raise_session_limit``).
+    ``max_devices``: the aligner's device cap; a config that leaves zenoh's session limits at
+    their defaults gets ``sessions_for(max_devices)`` instead (``raise_session_limits``).
 
     Raises:
         SessionOpenError: the config or the session failed; one line, no zenoh internals.
@@ -70,9 +70,9 @@ def open_session(
         cfg = make_config(mode=mode, listen=listen, connect=connect, config_file=config_file)
         if embedded_defaults:
             apply_embedded_defaults(cfg, max_devices or DEFAULT_MAX_DEVICES)
-        elif max_devices is not None and raise_session_limit(cfg, max_devices):
+        elif max_devices is not None and (raised := raise_session_limits(cfg, max_devices, Path(config_file).read_text(encoding="utf-8") if config_file is not None else "")):
             limit = sessions_for(max_devices)
-            logging.getLogger("imu_aligner").info("zenoh's session limit raised from its default %d to %d (max_devices + %d)", ZENOH_DEFAULT_MAX_SESSIONS, limit, SESSIONS_BESIDE_DEVICES)
+            logging.getLogger("imu_aligner").info("zenoh's %s raised from its defaults to %d (max_devices + %d)", " and ".join(raised), limit, SESSIONS_BESIDE_DEVICES)
         return zenoh.open(cfg)
     except zenoh.ZError as err:
         where = ", ".join(
@@ -92,24 +92,35 @@ DEFAULT_MAX_DEVICES = 10000  # the service's default --max-devices (settings.Ser
 # sessions a router aligner accepts beyond one per device: dashboards, INS software, operators'
 # tools, the other members of a pool
 SESSIONS_BESIDE_DEVICES = 1000
-ZENOH_DEFAULT_MAX_SESSIONS = 1000  # zenoh's transport/unicast/max_sessions
+# zenoh's defaults for the two limits a router aligner raises to sessions_for(max_devices):
+# - max_sessions: sessions in all; the 1,001st phone of a building, each with a session of
+#   its own, could not connect to an aligner that holds 10,000 devices;
+# - accept_pending: handshakes in progress at once; a restarted aligner's phones all come back
+#   at once, and those refused retry with a back-off: 1,100 phones were all answered again
+#   11-21 s after a restart with 100, 3-4 s with 11,000 (``benchmarks/reconnect.py``).
+ZENOH_SESSION_LIMITS = {"transport/unicast/max_sessions": 1000, "transport/unicast/accept_pending": 100}
 
 
 def sessions_for(max_devices: int) -> int:
-    """The zenoh session limit for an aligner holding up to ``max_devices`` devices, each
+    """The zenoh session limits for an aligner holding up to ``max_devices`` devices, each
     streaming from a session of its own (a phone), beside ``SESSIONS_BESIDE_DEVICES`` others."""
     return max_devices + SESSIONS_BESIDE_DEVICES
 
 
-def raise_session_limit(cfg: zenoh.Config, max_devices: int) -> bool:
-    """zenoh accepts at most 1,000 sessions (``transport/unicast/max_sessions``): the 1,001st
-    phone of a building could not connect to a router aligner that holds 10,000 devices. A
-    config that leaves the limit at that default gets ``sessions_for(max_devices)``; a value a
-    config file sets is kept. True when raised."""
-    if json.loads(cfg.get_json("transport/unicast/max_sessions")) != ZENOH_DEFAULT_MAX_SESSIONS:
-        return False
-    cfg.insert_json5("transport/unicast/max_sessions", json.dumps(sessions_for(max_devices)))
-    return True
+def raise_session_limits(cfg: zenoh.Config, max_devices: int, config_text: str = "") -> list[str]:
+    """Each of ``ZENOH_SESSION_LIMITS`` that ``cfg`` leaves at zenoh's default becomes
+    ``sessions_for(max_devices)``, unless the config file's text (``config_text``; json5 or
+    YAML, comments aside) names it: a value a file sets is kept, zenoh's default too. Returns
+    the keys raised."""
+    text = re.sub(r"/\*.*?\*/", "", config_text, flags=re.DOTALL)
+    text = "\n".join(line.split("//", 1)[0].split("#", 1)[0] for line in text.splitlines())
+    raised = []
+    for key, default in ZENOH_SESSION_LIMITS.items():
+        named = re.search(rf"\b{key.rsplit('/', 1)[1]}\b", text) is not None
+        if not named and json.loads(cfg.get_json(key)) == default:
+            cfg.insert_json5(key, json.dumps(sessions_for(max_devices)))
+            raised.append(key)
+    return raised
 
 
 def raise_open_files(wanted: int) -> int:
@@ -133,15 +144,17 @@ def apply_embedded_defaults(cfg: zenoh.Config, max_devices: int = DEFAULT_MAX_DE
     """What the aligner's embedded default sets beyond zenoh's defaults (also written out in
     ``deploy/zenoh-embedded.json5``, for the default ``max_devices``):
 
-    - the session limit: ``sessions_for(max_devices)`` (zenoh's default is 1,000);
+    - the session limits (``ZENOH_SESSION_LIMITS``): ``sessions_for(max_devices)``;
     - the transmit queue for data: ``TX_DATA_BATCHES`` batches of 64 KB;
     - shared memory off. zenoh 1.x puts every message above 3 KB into a 16 MB shared-memory pool
-      when both ends are on one host. The first such message cost an aligner 20-45 MB of
+      when both ends are on one host. A router with it on also accepted only 351 client sessions
+      from its own host here (the 8 MB limit of locked memory: 1,100 with it off). The first such message cost an aligner 20-45 MB of
       resident memory, as much as 2,000 devices (``benchmarks/load.py``: at 1,000 devices ×
       batches of 50, 56 KB per device with it, 14-17 KB without it; latency and CPU the same
       within the runs' spread). Phones are never on the aligner's host, and an 8 KB
       AttitudeBatch copied over loopback costs microseconds.
     """
-    cfg.insert_json5("transport/unicast/max_sessions", json.dumps(sessions_for(max_devices)))
+    for key in ZENOH_SESSION_LIMITS:
+        cfg.insert_json5(key, json.dumps(sessions_for(max_devices)))
     cfg.insert_json5("transport/link/tx/queue/size/data", json.dumps(TX_DATA_BATCHES))
     cfg.insert_json5("transport/shared_memory/enabled", "false")

@@ -9,7 +9,7 @@ import pytest
 import zenoh
 
 from service.settings import ServiceSettings
-from service.zenoh_config import DEFAULT_MAX_DEVICES, TX_DATA_BATCHES, ZENOH_DEFAULT_MAX_SESSIONS, apply_embedded_defaults, make_config, raise_session_limit, sessions_for
+from service.zenoh_config import DEFAULT_MAX_DEVICES, TX_DATA_BATCHES, ZENOH_SESSION_LIMITS, apply_embedded_defaults, make_config, raise_session_limits, sessions_for
 from tests.conftest import ROOT
 from tests.zenohd import Zenohd
 
@@ -25,21 +25,30 @@ def test_zenoh_configs_load_with_their_modes() -> None:
         # as the embedded default (service.zenoh_config.apply_embedded_defaults)
         assert json.loads(cfg.get_json("transport/link/tx/queue/size/data")) == TX_DATA_BATCHES
         assert json.loads(cfg.get_json("transport/shared_memory/enabled")) is False
-        if mode == "router":
-            assert json.loads(cfg.get_json("transport/unicast/max_sessions")) == sessions_for(DEFAULT_MAX_DEVICES) == 11000, name
-    assert json.loads(zenoh.Config().get_json("transport/unicast/max_sessions")) == ZENOH_DEFAULT_MAX_SESSIONS  # what they raise
+        for key, default in ZENOH_SESSION_LIMITS.items():
+            assert json.loads(zenoh.Config().get_json(key)) == default  # what they raise
+            if mode == "router":
+                assert json.loads(cfg.get_json(key)) == sessions_for(DEFAULT_MAX_DEVICES) == 11000, (name, key)
 
 
-def test_a_config_file_that_leaves_zenohs_session_limit_gets_one_for_max_devices(tmp_path: Path) -> None:
-    """``serve --zenoh-config FILE`` with a file that does not set ``max_sessions`` gets
-    max_devices + 1,000 instead of zenoh's 1,000; a limit the file sets is kept."""
-    plain, own = tmp_path / "plain.json5", tmp_path / "own.json5"
-    plain.write_text('{ mode: "router" }', encoding="utf-8")
-    own.write_text('{ mode: "router", transport: { unicast: { max_sessions: 300 } } }', encoding="utf-8")
-    cfg = make_config(config_file=plain)
-    assert raise_session_limit(cfg, 2500) and json.loads(cfg.get_json("transport/unicast/max_sessions")) == 3500
-    cfg = make_config(config_file=own)
-    assert not raise_session_limit(cfg, 2500) and json.loads(cfg.get_json("transport/unicast/max_sessions")) == 300
+def test_a_config_file_that_leaves_zenohs_session_limits_gets_them_for_max_devices(tmp_path: Path) -> None:
+    """``serve --zenoh-config FILE`` with a file that does not set ``max_sessions`` and
+    ``accept_pending`` gets max_devices + 1,000 for each instead of zenoh's 1,000 and 100; a
+    limit the file sets is kept, also when it is zenoh's default (a comment does not set it)."""
+    texts = {
+        "plain": '{ mode: "router" } // max_sessions: not here',
+        "own": '{ mode: "router", transport: { unicast: { max_sessions: 300 } } }',
+        "zenoh's own default, written out": '{ mode: "router", /* accept_pending */ transport: { unicast: { accept_pending: 100 } } }',
+    }
+    limits: dict[str, tuple[list[str], list[int]]] = {}
+    for name, text in texts.items():
+        path = tmp_path / f"{len(limits)}.json5"
+        path.write_text(text, encoding="utf-8")
+        cfg = make_config(config_file=path)
+        raised = raise_session_limits(cfg, 2500, text)
+        limits[name] = (raised, [json.loads(cfg.get_json(key)) for key in ZENOH_SESSION_LIMITS])
+    max_sessions, accept_pending = ZENOH_SESSION_LIMITS
+    assert limits == {"plain": ([max_sessions, accept_pending], [3500, 3500]), "own": ([accept_pending], [300, 3500]), "zenoh's own default, written out": ([max_sessions], [3500, 100])}
 
 
 def test_the_embedded_default_is_its_file() -> None:
