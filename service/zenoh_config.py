@@ -72,7 +72,7 @@ def open_session(
             apply_embedded_defaults(cfg, max_devices or DEFAULT_MAX_DEVICES)
         elif max_devices is not None and (raised := raise_session_limits(cfg, max_devices, Path(config_file).read_text(encoding="utf-8") if config_file is not None else "")):
             limit = sessions_for(max_devices)
-            logging.getLogger("imu_aligner").info("zenoh's %s raised from its defaults to %d (max_devices + %d)", " and ".join(raised), limit, SESSIONS_BESIDE_DEVICES)
+            logging.getLogger("imu_aligner").info("zenoh's %s raised from zenoh's defaults to %d (max_devices + %d)", " and ".join(raised), limit, SESSIONS_BESIDE_DEVICES)
         return zenoh.open(cfg)
     except zenoh.ZError as err:
         where = ", ".join(

@@ -18,7 +18,7 @@ import pytest
 import zenoh
 
 from schemas.codec import decode_map
-from tests.zenohd import ZENOHD_VERSION, Zenohd, zenohd_binary, zenohd_version
+from tests.zenohd import ZENOHD_VERSION, Zenohd, with_open_files, zenohd_binary, zenohd_version
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
@@ -79,6 +79,7 @@ class ServiceProcess:
             self.extra = ["--zenoh-config", str(ROOT / "deploy" / "zenoh-client.json5"), "--connect", behind, *self.extra]
         self.extra_listen = behind is None  # False: the aligner listens on nothing of its own (client mode)
         self.proc: subprocess.Popen[bytes] | None = None
+        self.open_files: int | None = None  # a soft limit of open files to start the aligner with
         self._again = (tmp, store, extra, behind)
 
     def again(self) -> ServiceProcess:
@@ -89,6 +90,8 @@ class ServiceProcess:
         listen = ["--listen", self.endpoint] if self.extra_listen else []
         cmd = [sys.executable, "-m", "service.cli", "serve", *listen, "--store", str(self.store), "--instance", "test", *self.extra]
         self._log_file = self.log.open("ab")
+        if self.open_files is not None:
+            cmd = with_open_files(self.open_files, cmd)
         self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=self._log_file, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         wait_for(lambda: "started" in self.log.read_text(errors="replace") or self.proc.poll() is not None, 20, what="service start")  # type: ignore[union-attr]
         if self.proc.poll() is not None:

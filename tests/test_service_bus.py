@@ -326,10 +326,13 @@ def test_more_phones_than_zenohs_default_session_limit_each_stream_from_its_own_
     to the router, the aligner itself or zenohd serving deploy/zenohd.json5 with the aligner its
     client, and each one's first batch is answered. zenoh accepts 1,000 sessions by default: the
     1,001st phone could not connect to an aligner that holds 10,000 devices (its router's
-    limit is now max_devices + 1,000)."""
+    limit is now max_devices + 1,000). The aligner starts with a soft limit of 1,024 open
+    files, as many systems give a process, and raises it itself."""
     phones = 1100
     behind = str(request.getfixturevalue("zenohd").endpoint) if router == "zenohd" else None
-    svc = ServiceProcess(tmp_path, behind=behind).start()
+    svc = ServiceProcess(tmp_path, behind=behind)
+    svc.open_files = 1024  # a common soft limit: the aligner raises its own towards max_devices + 1,000 sessions
+    svc.start()
     session = zenoh.open(client_config(svc.endpoint))
     try:
         _ready(session)

@@ -8,11 +8,24 @@ import shutil
 import signal
 import socket
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 ZENOHD_VERSION = "1.10.2"  # the zenoh version of the eclipse-zenoh the project pins
 DEPLOYED = Path(__file__).resolve().parents[1] / "deploy" / "zenohd.json5"  # the router of a pool, as deployed
+
+
+# argv: a soft limit of open files (0: the hard limit), then a command to exec with it
+_WITH_OPEN_FILES = (
+    "import os, resource, sys; hard = resource.getrlimit(resource.RLIMIT_NOFILE)[1]; resource.setrlimit(resource.RLIMIT_NOFILE, (int(sys.argv[1]) or hard, hard)); os.execv(sys.argv[2], sys.argv[2:])"
+)
+
+
+def with_open_files(soft: int, cmd: list[str]) -> list[str]:
+    """``cmd`` exec'd with a soft limit of open files of ``soft`` (0: the hard limit; the hard
+    limit stays), by a Python process that sets it first; ``cmd[0]`` is a path."""
+    return [sys.executable, "-c", _WITH_OPEN_FILES, str(soft), *cmd]
 
 
 def zenohd_binary() -> Path | None:
@@ -53,7 +66,9 @@ class Zenohd:
         """Start it and wait until it accepts connections (``RuntimeError`` if it exits or has
         not within ``within_s``)."""
         with self.log.open("ab") as log:
-            self.proc = subprocess.Popen([str(self.binary), *self.args], stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "RUST_LOG": "warn"})
+            # zenohd does not raise its own soft limit of open files (a socket per session: with
+            # 1,024 it accepted 1,003 sessions here); an operator sets it (deploy/zenohd.json5)
+            self.proc = subprocess.Popen(with_open_files(0, [str(self.binary), *self.args]), stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "RUST_LOG": "warn"})
         deadline = time.monotonic() + within_s
         while True:
             if self.proc.poll() is not None:
