@@ -79,7 +79,7 @@ class ServiceProcess:
             self.extra = ["--zenoh-config", str(ROOT / "deploy" / "zenoh-client.json5"), "--connect", behind, *self.extra]
         self.extra_listen = behind is None  # False: the aligner listens on nothing of its own (client mode)
         self.proc: subprocess.Popen[bytes] | None = None
-        self.open_files: int | None = None  # a soft limit of open files to start the aligner with
+        self.open_files: tuple[int, int] | None = None  # (soft, hard) limits of open files to start the aligner with (0: as they are)
         self._again = (tmp, store, extra, behind)
 
     def again(self) -> ServiceProcess:
@@ -91,7 +91,7 @@ class ServiceProcess:
         cmd = [sys.executable, "-m", "service.cli", "serve", *listen, "--store", str(self.store), "--instance", "test", *self.extra]
         self._log_file = self.log.open("ab")
         if self.open_files is not None:
-            cmd = with_open_files(self.open_files, cmd)
+            cmd = with_open_files(self.open_files[0], cmd, hard=self.open_files[1])
         self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=self._log_file, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         wait_for(lambda: "started" in self.log.read_text(errors="replace") or self.proc.poll() is not None, 20, what="service start")  # type: ignore[union-attr]
         if self.proc.poll() is not None:

@@ -331,7 +331,7 @@ def test_more_phones_than_zenohs_default_session_limit_each_stream_from_its_own_
     phones = 1100
     behind = str(request.getfixturevalue("zenohd").endpoint) if router == "zenohd" else None
     svc = ServiceProcess(tmp_path, behind=behind)
-    svc.open_files = 1024  # a common soft limit: the aligner raises its own towards max_devices + 1,000 sessions
+    svc.open_files = (1024, 0)  # a common soft limit: the aligner raises its own towards max_devices + 1,000 sessions
     svc.start()
     session = zenoh.open(client_config(svc.endpoint))
     try:
@@ -349,6 +349,23 @@ def test_more_phones_than_zenohs_default_session_limit_each_stream_from_its_own_
                 proc.communicate(timeout=60)
         att.close()
         assert "Traceback" not in svc.output()
+    finally:
+        session.close()
+        svc.stop()
+
+
+def test_an_aligner_whose_hard_limit_of_open_files_is_below_its_sessions_says_so(tmp_path: Path) -> None:
+    """Started with 1,024 / 1,500 open files (soft / hard), the aligner raises its soft limit to
+    the hard one and warns, in one line naming both, that fewer than max_devices phones can
+    connect; it still starts and answers."""
+    svc = ServiceProcess(tmp_path)
+    svc.open_files = (1024, 1500)
+    svc.start()
+    session = zenoh.open(client_config(svc.endpoint))
+    try:
+        _ready(session)
+        warnings = [line for line in svc.output().splitlines() if "WARNING" in line and "open at most" in line]
+        assert len(warnings) == 1 and "1500 files" in warnings[0] and "max_devices=10000" in warnings[0], svc.output()
     finally:
         session.close()
         svc.stop()

@@ -16,16 +16,18 @@ ZENOHD_VERSION = "1.10.2"  # the zenoh version of the eclipse-zenoh the project 
 DEPLOYED = Path(__file__).resolve().parents[1] / "deploy" / "zenohd.json5"  # the router of a pool, as deployed
 
 
-# argv: a soft limit of open files (0: the hard limit), then a command to exec with it
+# argv: a soft and a hard limit of open files (0: the hard limit as it is), then a command to exec with them
 _WITH_OPEN_FILES = (
-    "import os, resource, sys; hard = resource.getrlimit(resource.RLIMIT_NOFILE)[1]; resource.setrlimit(resource.RLIMIT_NOFILE, (int(sys.argv[1]) or hard, hard)); os.execv(sys.argv[2], sys.argv[2:])"
+    "import os, resource, sys; hard = int(sys.argv[2]) or resource.getrlimit(resource.RLIMIT_NOFILE)[1]; "
+    "resource.setrlimit(resource.RLIMIT_NOFILE, (int(sys.argv[1]) or hard, hard)); os.execv(sys.argv[3], sys.argv[3:])"
 )
 
 
-def with_open_files(soft: int, cmd: list[str]) -> list[str]:
-    """``cmd`` exec'd with a soft limit of open files of ``soft`` (0: the hard limit; the hard
-    limit stays), by a Python process that sets it first; ``cmd[0]`` is a path."""
-    return [sys.executable, "-c", _WITH_OPEN_FILES, str(soft), *cmd]
+def with_open_files(soft: int, cmd: list[str], hard: int = 0) -> list[str]:
+    """``cmd`` exec'd with a soft limit of open files of ``soft`` (0: the hard limit) and a hard
+    limit of ``hard`` (0: as it is; only lower), by a Python process that sets them first;
+    ``cmd[0]`` is a path."""
+    return [sys.executable, "-c", _WITH_OPEN_FILES, str(soft), str(hard), *cmd]
 
 
 def zenohd_binary() -> Path | None:
