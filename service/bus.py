@@ -448,10 +448,11 @@ class AlignerService:
         sys.setswitchinterval(0.0005)
         s = self.settings
         if self._session is None:
-            # a socket per session: as many open files as phones may connect, and some more
-            files = raise_open_files(sessions_for(s.max_devices) + _FILES_BESIDE_SESSIONS)
-            if files < sessions_for(s.max_devices) + _FILES_BESIDE_SESSIONS:
-                log.warning("this process may open at most %d files (its hard limit): fewer than max_devices=%d phones can connect; raise it (ulimit -Hn, systemd LimitNOFILE)", files, s.max_devices)
+            if self._mode_of() != "client":  # phones connect to it: a socket per session, and some more
+                files = raise_open_files(sessions_for(s.max_devices) + _FILES_BESIDE_SESSIONS)
+                if files < sessions_for(s.max_devices) + _FILES_BESIDE_SESSIONS:
+                    why = "fewer than max_devices=%d phones can connect; raise it (ulimit -Hn, systemd LimitNOFILE)"
+                    log.warning("this process may open at most %d files (its hard limit): " + why, files, s.max_devices)
             mode = s.mode if s.mode is not None else (None if s.zenoh_config is not None else "router")
             try:  # a port in use, an endpoint that does not parse, ...: one line, no traceback
                 self._session = open_session(

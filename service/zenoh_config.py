@@ -60,17 +60,19 @@ def open_session(
     max_devices: int | None = None,
 ) -> zenoh.Session:
     """``zenoh.open`` of ``make_config(...)`` (with ``apply_embedded_defaults`` when asked).
-    ``max_devices``: the aligner's device cap; a config that leaves zenoh's session limits at
-    their defaults gets ``sessions_for(max_devices)`` instead (``raise_session_limits``).
+    ``max_devices``: the aligner's device cap; a router or peer config that leaves zenoh's
+    session limits at their defaults gets ``sessions_for(max_devices)`` instead
+    (``raise_session_limits``; a client has one session).
 
     Raises:
         SessionOpenError: the config or the session failed; one line, no zenoh internals.
     """
     try:
         cfg = make_config(mode=mode, listen=listen, connect=connect, config_file=config_file)
+        text = Path(config_file).read_text(encoding="utf-8") if config_file is not None else ""
         if embedded_defaults:
             apply_embedded_defaults(cfg, max_devices or DEFAULT_MAX_DEVICES)
-        elif max_devices is not None and (raised := raise_session_limits(cfg, max_devices, Path(config_file).read_text(encoding="utf-8") if config_file is not None else "")):
+        elif max_devices is not None and json.loads(cfg.get_json("mode")) != "client" and (raised := raise_session_limits(cfg, max_devices, text)):
             limit = sessions_for(max_devices)
             logging.getLogger("imu_aligner").info("zenoh's %s raised from zenoh's defaults to %d (max_devices + %d)", " and ".join(raised), limit, SESSIONS_BESIDE_DEVICES)
         return zenoh.open(cfg)

@@ -135,6 +135,7 @@ def test_aligner_behind_a_router_in_client_mode(kind: str, request: pytest.Fixtu
         ((_, ok, record),) = get_replies(sensor, "imu/behind/calibration", payload=command)
         assert ok and record["revision"] == 1 and record["hard_iron_uT"] == [1.0, 2.0, 3.0]
         assert "mode=client" in svc.output()
+        assert "raised from zenoh's defaults" not in svc.output()  # a client has one session: no limit of sessions to raise
         sub.undeclare()
     finally:
         if sensor is not None:
