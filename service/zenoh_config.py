@@ -153,12 +153,13 @@ def apply_embedded_defaults(cfg: zenoh.Config, max_devices: int = DEFAULT_MAX_DE
     - the session limits (``ZENOH_SESSION_LIMITS``): ``sessions_for(max_devices)``;
     - the transmit queue for data: ``TX_DATA_BATCHES`` batches of 64 KB;
     - shared memory off. zenoh 1.x puts every message above 3 KB into a 16 MB shared-memory pool
-      when both ends are on one host. A router with it on also accepted only 351 client sessions
-      from its own host here (the 8 MB limit of locked memory: 1,100 with it off). The first such message cost an aligner 20-45 MB of
+      when both ends are on one host. The first such message cost an aligner 20-45 MB of
       resident memory, as much as 2,000 devices (``benchmarks/load.py``: at 1,000 devices ×
       batches of 50, 56 KB per device with it, 14-17 KB without it; latency and CPU the same
       within the runs' spread). Phones are never on the aligner's host, and an 8 KB
-      AttitudeBatch copied over loopback costs microseconds.
+      AttitudeBatch copied over loopback costs microseconds. A router with it on also accepted
+      only 351 client sessions from its own host here (1,100 with it off; probably the 8 MB
+      limit of locked memory).
     """
     for key in ZENOH_SESSION_LIMITS:
         cfg.insert_json5(key, json.dumps(sessions_for(max_devices)))
