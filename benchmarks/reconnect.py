@@ -63,6 +63,7 @@ def run(phones: int, accept_pending: int | None) -> tuple[float, float, float]:
     sub = watcher.declare_subscriber("imu/*/attitude", lambda s: answered.__setitem__(str(s.key_expr), time.monotonic()))
     sessions = [zenoh.open(_config("client", endpoint, listen=False)) for _ in range(phones)]
     keys = [f"imu/phone{i}/raw" for i in range(phones)]
+    answers = [key[: -len("raw")] + "attitude" for key in keys]
     stop = threading.Event()
 
     def stream() -> None:  # every phone a batch every 0.5 s, as long as the run lasts
@@ -91,7 +92,7 @@ def run(phones: int, accept_pending: int | None) -> tuple[float, float, float]:
                 connected_s = now - started
             if status_s != status_s and list(watcher.get("aligner/reconnect/status", timeout=0.2)):
                 status_s = now - started
-            if sum(1 for k in keys if answered.get(k[: -len("raw")] + "attitude", 0.0) > started) == phones:
+            if all(answered.get(key, 0.0) > started for key in answers):
                 answered_s = now - started
             time.sleep(0.1)
         return connected_s, answered_s, status_s

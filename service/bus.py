@@ -67,7 +67,7 @@ from service.fair_queue import FairQueue
 from service.settings import ServiceSettings
 from service.stop import StopFlag
 from service.store import CalibrationStore
-from service.zenoh_config import SessionOpenError, open_session, raise_open_files, sessions_for
+from service.zenoh_config import SessionOpenError, open_session
 
 log = logging.getLogger("imu_aligner")
 _POLL_MIN_S, _POLL_MAX_S = 1e-4, 1e-3  # the idle worker's poll of the raw channel
@@ -81,7 +81,6 @@ _JOIN_HOLD_S = 1.5  # a member that joins a pool holds the devices it gains this
 _HELD_MAX_BATCHES = 1000  # a held device's batches beyond this: it starts afresh instead (memory stays bounded)
 _INFO_CHANNEL = 4096  # DeviceInfo samples waiting for the worker
 _QUEUED_WAIT_S = 3.0  # a state query for a device whose first batches are queued waits this long at most for them (less than the CLI query timeout, 5 s)
-_FILES_BESIDE_SESSIONS = 256  # open files the aligner needs beside its sessions' sockets: the store, logs, pipes
 _QUERIES_WAITING = 1000  # state and calibration queries waiting for the worker; more: overloaded
 _DEVICE_LINES_PER_MIN = 100  # INFO lines about single devices a minute (``_LogBudget``)
 _CROWDED_FORGET_S = 10.0  # at max_devices, devices silent this long are forgotten for new ones
@@ -448,11 +447,6 @@ class AlignerService:
         sys.setswitchinterval(0.0005)
         s = self.settings
         if self._session is None:
-            if self._mode_of() != "client":  # phones connect to it: a socket per session, and some more
-                files = raise_open_files(sessions_for(s.max_devices) + _FILES_BESIDE_SESSIONS)
-                if files < sessions_for(s.max_devices) + _FILES_BESIDE_SESSIONS:
-                    why = "fewer than max_devices=%d phones can connect; raise it (ulimit -Hn, systemd LimitNOFILE)"
-                    log.warning("this process may open at most %d files (its hard limit): " + why, files, s.max_devices)
             mode = s.mode if s.mode is not None else (None if s.zenoh_config is not None else "router")
             try:  # a port in use, an endpoint that does not parse, ...: one line, no traceback
                 self._session = open_session(

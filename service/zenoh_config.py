@@ -60,21 +60,21 @@ def open_session(
     max_devices: int | None = None,
 ) -> zenoh.Session:
     """``zenoh.open`` of ``make_config(...)`` (with ``apply_embedded_defaults`` when asked).
-    ``max_devices``: the aligner's device cap; a router or peer config that leaves zenoh's
-    session limits at their defaults gets ``sessions_for(max_devices)`` instead
-    (``raise_session_limits``; a client has one session).
+    ``max_devices``: the aligner's device cap. A router or peer session, which phones connect
+    to, then gets ``sessions_for(max_devices)`` for the zenoh session limits a config file
+    leaves at zenoh's defaults (``raise_session_limits``), and this process's soft limit of open
+    files is raised to match (``raise_open_files``; a warning when the hard limit is lower). A
+    client has one session: nothing is raised.
 
     Raises:
         SessionOpenError: the config or the session failed; one line, no zenoh internals.
     """
     try:
         cfg = make_config(mode=mode, listen=listen, connect=connect, config_file=config_file)
-        text = Path(config_file).read_text(encoding="utf-8") if config_file is not None else ""
         if embedded_defaults:
             apply_embedded_defaults(cfg, max_devices or DEFAULT_MAX_DEVICES)
-        elif max_devices is not None and json.loads(cfg.get_json("mode")) != "client" and (raised := raise_session_limits(cfg, max_devices, text)):
-            limit = sessions_for(max_devices)
-            logging.getLogger("imu_aligner").info("zenoh's %s raised from zenoh's defaults to %d (max_devices + %d)", " and ".join(raised), limit, SESSIONS_BESIDE_DEVICES)
+        if max_devices is not None and json.loads(cfg.get_json("mode")) != "client":
+            _prepare_for_phones(cfg, max_devices, Path(config_file).read_text(encoding="utf-8") if config_file is not None else "")
         return zenoh.open(cfg)
     except zenoh.ZError as err:
         where = ", ".join(
@@ -94,6 +94,7 @@ DEFAULT_MAX_DEVICES = 10000  # the service's default --max-devices (settings.Ser
 # sessions a router aligner accepts beyond one per device: dashboards, INS software, operators'
 # tools, the other members of a pool
 SESSIONS_BESIDE_DEVICES = 1000
+FILES_BESIDE_SESSIONS = 256  # open files an aligner needs beside its sessions' sockets: the store, logs, pipes
 # zenoh's defaults for the two limits a router aligner raises to sessions_for(max_devices):
 # - max_sessions: sessions in all; the 1,001st phone of a building, each with a session of
 #   its own, could not connect to an aligner that holds 10,000 devices;
@@ -123,6 +124,20 @@ def raise_session_limits(cfg: zenoh.Config, max_devices: int, config_text: str =
             cfg.insert_json5(key, json.dumps(sessions_for(max_devices)))
             raised.append(key)
     return raised
+
+
+def _prepare_for_phones(cfg: zenoh.Config, max_devices: int, config_text: str) -> None:
+    """What a session that phones connect to needs: the session limits, and as many open files
+    as sessions and ``FILES_BESIDE_SESSIONS`` more; logged."""
+    log = logging.getLogger("imu_aligner")
+    limit = sessions_for(max_devices)
+    raised = raise_session_limits(cfg, max_devices, config_text)
+    if raised:
+        log.info("zenoh's %s raised from zenoh's defaults to %d (max_devices + %d)", " and ".join(raised), limit, SESSIONS_BESIDE_DEVICES)
+    files = raise_open_files(limit + FILES_BESIDE_SESSIONS)
+    if files < limit + FILES_BESIDE_SESSIONS:
+        why = "fewer than max_devices=%d phones can connect; raise it (ulimit -Hn, systemd LimitNOFILE)"
+        log.warning("this process may open at most %d files (its hard limit): " + why, files, max_devices)
 
 
 def raise_open_files(wanted: int) -> int:

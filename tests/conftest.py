@@ -18,7 +18,7 @@ import pytest
 import zenoh
 
 from schemas.codec import decode_map
-from tests.zenohd import ZENOHD_VERSION, Zenohd, with_open_files, zenohd_binary, zenohd_version
+from tests.zenohd import ZENOHD_VERSION, Zenohd, stop_process, with_open_files, zenohd_binary, zenohd_version
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
@@ -106,13 +106,7 @@ class ServiceProcess:
     def stop(self) -> int | None:
         if self.proc is None:
             return None
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+        stop_process(self.proc, 15)
         self._log_file.close()
         return self.proc.returncode
 
@@ -120,9 +114,10 @@ class ServiceProcess:
         return self.log.read_text(errors="replace")
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def zenohd_path() -> Path:
-    """zenohd of ``ZENOHD_VERSION``; the test is skipped, saying why, when there is none."""
+    """zenohd of ``ZENOHD_VERSION``, looked up once a run; the tests that need it are skipped,
+    saying why, when there is none."""
     binary = zenohd_binary()
     if binary is None:
         pytest.skip(f"zenohd not found ($ZENOHD, PATH, ~/.cargo/bin): cargo install zenohd --version {ZENOHD_VERSION} --locked")

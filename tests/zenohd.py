@@ -30,6 +30,17 @@ def with_open_files(soft: int, cmd: list[str], hard: int = 0) -> list[str]:
     return [sys.executable, "-c", _WITH_OPEN_FILES, str(soft), str(hard), *cmd]
 
 
+def stop_process(proc: subprocess.Popen[bytes], within_s: float) -> None:
+    """SIGTERM, then SIGKILL if it has not exited within ``within_s``; waits for it."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(within_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
 def zenohd_binary() -> Path | None:
     """zenohd: ``$ZENOHD``, else on ``PATH``, else where ``cargo install`` puts it
     (``cargo install zenohd --version 1.10.2 --locked``; .ci/run does)."""
@@ -83,10 +94,5 @@ class Zenohd:
             time.sleep(0.05)
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+        if self.proc is not None:
+            stop_process(self.proc, 10)
