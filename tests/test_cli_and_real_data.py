@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+import shlex
 import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -260,6 +262,44 @@ def test_recording_readers_give_si_units_on_one_time_line(path: str, frame: str,
     assert has_mag.sum() > 100
     if path.startswith(("tyrex", "xio")):
         assert has_mag.mean() < 0.5  # the magnetometer runs slower: nil rows in between
+
+
+def test_the_readmes_calibration_example_runs_beside_the_first_commands_aligner(tmp_path: Path) -> None:
+    """The README's shell calibration, line by line, against the aligner its first command
+    starts (``serve --simulate 3``): the tumbling phone's calibration is stored, and the
+    aligner's own simulated phones lose no batch to it. (The example once calibrated ``sim0``
+    with a second ``sim0`` streaming: the two streams rejected each other's batches
+    ``out_of_order`` and the fit failed for coverage.) As written: a tumble of 20 s instead
+    of its 60 covers 0.42 of the sphere, short of the 0.60 the quality gate asks."""
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    block = next(b.split("```")[0] for b in readme.split("```bash")[1:] if "calibrate" in b.split("```")[0] and "simulate" in b.split("```")[0])
+    lines = [shlex.split(x, comments=True) for x in block.strip().splitlines()]
+    assert [x[:2] for x in lines] == [[".venv/bin/imu-aligner", "calibrate"], [".venv/bin/imu-aligner", "simulate"], [".venv/bin/imu-aligner", "calibrate"], [".venv/bin/imu-aligner", "query"]], block
+    first = readme.split("```bash")[1].split("```")[0]
+    simulated = int(first.split("--simulate", 1)[1].split()[0])
+    svc = ServiceProcess(tmp_path, extra=["--simulate", str(simulated)]).start()
+    try:
+        replies = []
+        for words in lines:
+            args = words[1:]
+            res = run_cli(*args, "--connect", svc.endpoint, timeout=120)
+            assert res.returncode == 0, (args, res.stdout, res.stderr)
+            replies.append([json.loads(x) for x in res.stdout.splitlines()] if args[0] != "simulate" else [])
+        device = lines[0][2]
+        assert replies[2][0]["device"] == device and replies[2][0]["status"] == "calibrated", replies[2]
+        stored = {r["device"]: r for r in replies[3]}
+        assert stored[device]["status"] == "calibrated" and stored[device]["revision"] == 1, stored
+        assert {f"sim{i}" for i in range(simulated)} <= set(stored), stored
+        states = {d: get_state(svc.endpoint, d) for d in [f"sim{i}" for i in range(simulated)]}
+        assert all(s["rejected"] == 0 and s["gaps"] == 0 and s["samples"] > 0 for s in states.values()), states
+    finally:
+        svc.stop()
+
+
+def get_state(endpoint: str, device: str) -> dict[str, Any]:
+    res = run_cli("query", "state", device, "--connect", endpoint)
+    assert res.returncode == 0, res.stderr
+    return json.loads(res.stdout.splitlines()[0])  # type: ignore[no-any-return]
 
 
 def test_readme_starts_with_the_two_commands() -> None:
