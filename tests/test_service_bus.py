@@ -499,6 +499,34 @@ def test_every_bad_input_gets_its_diagnostic_and_other_devices_keep_streaming(se
     att.close()
 
 
+def test_a_second_source_under_one_device_name_is_named_in_the_diagnostic(service: ServiceProcess, client: zenoh.Session) -> None:
+    """Two streams under one name (source A at t ≈ 10 s, source B started later at t ≈ 0 s):
+    B's seq 0 is a restart and A's next batch is after it, so B's next batch is behind in
+    time and in seq; its ``out_of_order`` diagnostic asks whether a second source streams as
+    the device. A batch behind in time only (a repeated time, seq ahead) is not told so."""
+    _ready(client)
+    diags = Collector(client, "imu/twin/diagnostics")
+    att = Collector(client, "imu/twin/attitude")
+
+    def put(seq: int, t: float) -> None:
+        client.put("imu/twin/raw", msgpack.packb({"v": 1, "seq": seq, "t": [t], "acc": [[0, 0, 9.8]], "gyr": [[0, 0, 0]]}), encoding=ENC, congestion_control=BLOCK)
+
+    for seq in range(5):  # A
+        put(seq, 10.0 + 0.1 * seq)
+    put(0, 0.0)  # B starts: a restart
+    put(5, 10.5)  # A goes on: after B's 0.0
+    wait_for(lambda: att.rows("imu/twin/attitude") == 7, 10, what="A's five batches, B's restart and A's next")
+    put(1, 0.1)  # B goes on: behind in time and seq
+    put(6, 10.5)  # A repeats a time: behind in time, seq ahead
+    wait_for(lambda: len(diags.messages.get("imu/twin/diagnostics", [])) == 2, 10, what="two diagnostics")
+    behind, repeated = diags.messages["imu/twin/diagnostics"]
+    assert behind["error"] == "out_of_order" and behind["seq"] == 1, behind
+    assert "seq 1 is behind too: is a second source streaming as twin? give each its own device name" in behind["message"], behind
+    assert repeated["error"] == "out_of_order" and repeated["seq"] == 6 and "second source" not in repeated["message"], repeated
+    diags.close()
+    att.close()
+
+
 def test_bad_queries_get_error_replies_not_silence(service: ServiceProcess, client: zenoh.Session) -> None:
     """Unknown device state → unknown_device; bad command payloads → their codes; unknown calibration → status none."""
     _ready(client)

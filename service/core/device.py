@@ -511,12 +511,12 @@ class Device:
         """Reject out-of-order batches before any state changes; True when it is a restart."""
         restart = seq == 0 and self.last_seq is not None
         if not restart and self.last_t is not None and t0 <= self.last_t:
-            raise ProtocolError(
-                "out_of_order",
-                f"first sample time {t0} s is not after the last accepted {self.last_t} s (seq {self.last_seq}); a device restart must send seq 0",
-                seq=seq,
-                device=self.name,
-            )
+            message = f"first sample time {t0} s is not after the last accepted {self.last_t} s (seq {self.last_seq}); a device restart must send seq 0"
+            if self.last_seq is not None and seq < self.last_seq:
+                # time and seq both behind: a device restarted without seq 0, or a second source
+                # streaming under this device's name (each restarts the other's filter with its seq 0)
+                message += f"; seq {seq} is behind too: is a second source streaming as {self.name}? give each its own device name"
+            raise ProtocolError("out_of_order", message, seq=seq, device=self.name)
         return restart
 
     def process(self, batch: RawBatch) -> dict[str, Any]:
