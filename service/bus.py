@@ -49,7 +49,6 @@ import threading
 import time
 import zlib
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -60,6 +59,7 @@ from schemas.codec import ENCODING, decode, decode_map, encode
 from schemas.errors import ProtocolError
 from schemas.messages import CalibrationCommand, DeviceInfo, valid_device
 from service import __version__
+from service.core import kernel_cache
 from service.core.batch_kernel import check_batch
 from service.core.calibration import MagCalibration
 from service.core.device import FILTERS, WIRE_BUFFER_BYTES, Device, StoredCalibration, calibration_record, decode_batch, fit_and_gate
@@ -185,14 +185,6 @@ def _trim_heap() -> None:
     runs with it. Latency and CPU per sample did not change."""
     if _LIBC is not None:
         _LIBC.malloc_trim(0)
-
-
-def _kernels_cached() -> bool:
-    """Whether numba's cache holds the hot path's kernel (it may still be stale)."""
-    from service.core import mekf_kernel
-
-    cache = Path(mekf_kernel.__file__).parent / "__pycache__"
-    return any(cache.glob("mekf_kernel.run_wire-*.nbi"))
 
 
 def _warm_up_kernels() -> None:
@@ -461,8 +453,9 @@ class AlignerService:
                 raise ServiceStartError(str(err)) from None
         sess = self._session
         # compile (first run on a machine) or load (later) the mekf kernel off the hot path
-        if not _kernels_cached():
-            log.info("first run on this machine: compiling the numerical kernels (about 35 s on 2 cores); batches wait in the queue meanwhile")
+        if not kernel_cache.kernels_cached("mekf_kernel.run_wire-*.nbi"):
+            where = kernel_cache.CACHE_DIR or "NUMBA_CACHE_DIR"
+            log.info("first run on this machine: compiling the numerical kernels into %s (about 35 s on 2 cores); batches wait in the queue meanwhile", where)
         threading.Thread(target=self._warm_up, name="kernel-warm-up", daemon=True).start()
         # the channel must not fill while the worker is inside one batch: a full channel would
         # push back on the publishers instead of letting the queue drop its oldest batches

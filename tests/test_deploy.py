@@ -70,9 +70,12 @@ def test_example_settings_are_the_defaults() -> None:
 
 
 def test_systemd_unit_runs_serve_with_a_config_file() -> None:
-    """The unit starts ``imu-aligner serve`` with a zenoh config, a store in its state directory and restart on failure."""
+    """The unit starts ``imu-aligner serve`` with a zenoh config, a store in its state directory and restart on failure;
+    its dynamic user, who cannot write the install, gets a cache directory for the compiled kernels
+    (what the aligner does with it: ``test_an_install_the_aligner_cannot_write_caches_its_kernels_where_it_can``)."""
     unit = (ROOT / "deploy" / "imu-aligner.service").read_text(encoding="utf-8")
     assert "imu-aligner serve --zenoh-config" in unit and "StateDirectory=imu-aligner" in unit and "Restart=on-failure" in unit
+    assert "DynamicUser=yes" in unit and "CacheDirectory=imu-aligner" in unit and "NUMBA_CACHE_DIR" not in unit  # the aligner's to choose and keep fresh
 
 
 class _PythonRouter:

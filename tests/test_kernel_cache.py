@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -44,3 +47,54 @@ def test_a_cache_placed_elsewhere_is_left_to_its_owner(tmp_path: Path, monkeypat
     """With NUMBA_CACHE_DIR set the cache is not beside the sources: nothing is touched."""
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
     assert ensure_fresh(tmp_path / "nowhere") is False
+
+
+def _unwritable_install(tmp_path: Path) -> tuple[Path, dict[str, str]]:
+    """A copy of the package whose kernel cache beside the sources cannot be made (its
+    ``__pycache__`` is a file: refused even to root, as a read-only install is to its user), and
+    an environment with no home to cache in (as the systemd unit's dynamic user has none)."""
+    pkg = tmp_path / "install"
+    for top in ("service", "schemas"):
+        shutil.copytree(CORE.parents[1] / top, pkg / top, ignore=shutil.ignore_patterns("__pycache__"))
+    (pkg / "service" / "core" / "__pycache__").write_text("not a directory")
+    (tmp_path / "no-home").write_text("a file: nothing can be made under it")
+    env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "IMU_ALIGNER_NUMBA_CACHE_DIR", "XDG_CACHE_HOME", "CACHE_DIRECTORY", "PYTHONPATH")}
+    env["HOME"] = str(tmp_path / "no-home" / "home")
+    env["TMPDIR"] = str(tmp_path / "tmp")
+    (tmp_path / "tmp").mkdir()
+    return pkg, env
+
+
+CHECK_ONE_BATCH = """
+import numpy as np
+from service.core import kernel_cache
+from service.core.batch_kernel import check_batch
+t = np.array([0.0, 0.01]); a = np.zeros((2, 3)); m = np.full((2, 3), np.nan)
+print(bool(check_batch(t, a, a, m)), kernel_cache.CACHE_DIR)
+"""
+
+
+def test_an_install_the_aligner_cannot_write_caches_its_kernels_where_it_can(tmp_path: Path) -> None:
+    """The systemd unit's case (a root-owned install, a dynamic user without a home): numba
+    finds no place for its cache and refused every kernel (``RuntimeError: cannot cache
+    function 'check_batch': no locator available``), so the aligner did not start. Now the
+    kernels go to systemd's ``$CACHE_DIRECTORY`` (the unit's ``CacheDirectory=``), else to a
+    private directory under the temporary one, where the next start finds them; one that
+    another user could write is passed over."""
+    pkg, env = _unwritable_install(tmp_path)
+    run = lambda e: subprocess.run([sys.executable, "-c", CHECK_ONE_BATCH], cwd=pkg, env=e, capture_output=True, text=True, timeout=120, check=False)  # noqa: E731
+    systemd = tmp_path / "var-cache-imu-aligner"
+    res = run({**env, "CACHE_DIRECTORY": str(systemd)})
+    assert res.returncode == 0, res.stderr
+    ok, where = res.stdout.split()
+    assert ok == "True" and Path(where).parent == systemd / "kernels", res.stdout
+    assert list(Path(where).rglob("batch_kernel.check_batch-*.nbi")), sorted(Path(where).rglob("*"))
+    res = run(env)  # no systemd: the temporary directory, this user's alone
+    assert res.returncode == 0, res.stderr
+    temp = Path(res.stdout.split()[1])
+    assert temp.parent == tmp_path / "tmp" and temp.stat().st_mode & 0o777 == 0o700 and list(temp.rglob("*.nbi"))
+    shutil.rmtree(temp)
+    temp.mkdir(mode=0o777)
+    temp.chmod(0o777)  # made by someone else, writable by all: numba would load what they put there
+    res = run(env)
+    assert res.returncode != 0 and "no writable place for the compiled filter kernels" in res.stderr and "NUMBA_CACHE_DIR" in res.stderr, res.stderr
