@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -76,6 +79,21 @@ def test_systemd_unit_runs_serve_with_a_config_file() -> None:
     unit = (ROOT / "deploy" / "imu-aligner.service").read_text(encoding="utf-8")
     assert "imu-aligner serve --zenoh-config" in unit and "StateDirectory=imu-aligner" in unit and "Restart=on-failure" in unit
     assert "DynamicUser=yes" in unit and "CacheDirectory=imu-aligner" in unit and "NUMBA_CACHE_DIR" not in unit  # the aligner's to choose and keep fresh
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+def test_systemd_unit_passes_systemd_analyze_verify(tmp_path: Path) -> None:
+    """systemd reads every line of the unit: no unknown key, no bad value (it ignores them, so a
+    misspelt ``CacheDirectory=`` would leave the kernels nowhere to go). ExecStart points at
+    this venv's ``imu-aligner`` instead of /opt's, which verify checks exists."""
+    unit = (ROOT / "deploy" / "imu-aligner.service").read_text(encoding="utf-8")
+    here = Path(sys.executable).parent / "imu-aligner"
+    if not here.exists():
+        pytest.skip(f"no imu-aligner script beside {sys.executable}")
+    assert "/opt/imu-aligner/.venv/bin/imu-aligner" in unit
+    (tmp_path / "imu-aligner.service").write_text(unit.replace("/opt/imu-aligner/.venv/bin/imu-aligner", str(here)), encoding="utf-8")
+    res = subprocess.run(["systemd-analyze", "verify", str(tmp_path / "imu-aligner.service")], capture_output=True, text=True, timeout=60, check=False)
+    assert res.returncode == 0 and res.stdout + res.stderr == "", res.stdout + res.stderr
 
 
 class _PythonRouter:
