@@ -329,10 +329,36 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         return _print_replies(session.get(f"{args.prefix}/{args.device}/calibration", payload=encode(command), timeout=args.timeout))
 
 
+def _version() -> str:
+    """``imu-aligner 0.1.0 (protocol v1; eclipse-zenoh 1.10.2, numba …, numpy …, Python …)``:
+    what a bug report needs."""
+    from importlib import metadata
+
+    from service import __version__
+
+    def of(dist: str) -> str:
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            return "?"
+
+    runs_on = ", ".join(f"{d} {of(d)}" for d in ("eclipse-zenoh", "numba", "numpy"))
+    return f"imu-aligner {__version__} (protocol v1; {runs_on}, Python {sys.version.split()[0]})"
+
+
+class _PrintVersion(argparse.Action):
+    """``--version`` on one line (argparse's own version action wraps it at the terminal's width)."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any, option_string: str | None = None) -> None:
+        print(_version())
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (subcommands each with --help)."""
     parser = argparse.ArgumentParser(prog="imu-aligner", description="Attitude alignment service for IMUs and phones over Eclipse Zenoh.")
     parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    parser.add_argument("--version", action=_PrintVersion, nargs=0, help="print the versions of imu-aligner, its protocol and what it runs on, and exit")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser(

@@ -35,6 +35,21 @@ def test_every_subcommand_has_help(sub: str) -> None:
     assert "--connect" in res.stdout
 
 
+def test_version_is_one_line_naming_the_package_and_what_it_runs_on() -> None:
+    """``imu-aligner --version`` (what a bug report needs): one line, the version pyproject.toml
+    gives (the one the status reply carries), the protocol and eclipse-zenoh's version."""
+    import tomllib
+    from importlib import metadata
+
+    from service import __version__
+
+    res = run_cli("--version")
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]["version"]
+    assert project == __version__
+    assert res.stdout.splitlines() == [res.stdout.strip()] and res.stdout.startswith(f"imu-aligner {project} (protocol v1; eclipse-zenoh {metadata.version('eclipse-zenoh')}, "), res.stdout
+
+
 def test_serve_on_a_port_in_use_says_so_in_one_line(tmp_path: Path) -> None:
     """A second aligner told to listen where another process already does ends at once with
     exit status 2 and zenoh's reason, without a traceback or the Rust source locations."""
