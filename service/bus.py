@@ -76,6 +76,10 @@ _POLL_QUIET_S, _QUIET_AFTER_S = 0.01, 1.0  # the poll once no batch has come for
 _RUN_BATCHES = 32  # batches handled between two looks at the raw channel, the clock and the store
 _SIGNAL_POLL_S = 0.2  # how often the main thread looks for a signal while it waits
 _HANDOVER_S = 0.2  # an auto pool member's clean stop: how long it answers after leaving the pool
+# a stop waits this long for the worker's batch in hand before it says why it waits, and this
+# long in all (a first run's kernel compilation holds the worker for up to ≈35 s)
+_STOP_QUIET_S, _STOP_WORKER_S = 0.5, 10.0
+_KERNELS_READY = threading.Event()  # the warm-up compiled or loaded the hot path's kernels (this process)
 _HANDOVER_WAIT_S = 2.0  # how long a member holds a device's batches for the state its previous owner is writing
 _JOIN_HOLD_S = 1.5  # a member that joins a pool holds the devices it gains this long for their states
 _HELD_MAX_BATCHES = 1000  # a held device's batches beyond this: it starts afresh instead (memory stays bounded)
@@ -677,6 +681,7 @@ class AlignerService:
         t0 = time.monotonic()
         _warm_up_kernels()
         took = time.monotonic() - t0
+        _KERNELS_READY.set()
         if took > 2.0:  # compiled, not loaded: say why the first batches waited
             log.info("numerical kernels compiled in %.0f s (the first run on this machine; later runs load them from numba's cache in under a second)", took)
         # numba and zenoh leave a few hundred thousand long-lived objects: moved out of the
@@ -728,7 +733,13 @@ class AlignerService:
             # not processed after stop (pending commands are). The worker is gone before the
             # raw subscriber is undeclared: zenoh refuses (RuntimeError "Already mutably
             # borrowed") an undeclare and a try_recv at the same time, in either thread
-            self._worker.join(timeout=10)
+            self._worker.join(timeout=_STOP_QUIET_S)
+            if self._worker.is_alive():  # a long batch in hand: on a first run, the kernels compiling
+                why = "" if _KERNELS_READY.is_set() else " (the numerical kernels are compiling, the first run on this machine: numba cannot be interrupted)"
+                log.info("stopping: waiting up to %.0f s for the batch in hand%s", _STOP_WORKER_S, why)
+                self._worker.join(timeout=_STOP_WORKER_S - _STOP_QUIET_S)
+                if self._worker.is_alive():
+                    log.warning("stopping without the worker: its batch did not finish within %.0f s", _STOP_WORKER_S)
         if self._waiting_queries:  # state queries waiting for a device in transit: answered as it is
             self._answer_waiting_queries(float("inf"))
         for d in reversed(self._decl):

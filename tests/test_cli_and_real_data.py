@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import shlex
+import signal
 import socket
 import subprocess
 import sys
@@ -48,6 +50,26 @@ def test_version_is_one_line_naming_the_package_and_what_it_runs_on() -> None:
     project = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]["version"]
     assert project == __version__
     assert res.stdout.splitlines() == [res.stdout.strip()] and res.stdout.startswith(f"imu-aligner {project} (protocol v1; eclipse-zenoh {metadata.version('eclipse-zenoh')}, "), res.stdout
+
+
+def test_ctrl_c_while_the_kernels_compile_says_why_the_stop_waits(tmp_path: Path) -> None:
+    """A first run (an empty kernel cache) stopped with SIGINT while numba compiles: the worker
+    is inside its first batch and cannot be interrupted, so the stop waits for it, up to 10 s;
+    the log says so at once (it said nothing for those seconds), then stops cleanly."""
+    log = tmp_path / "serve.log"
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "empty-cache"), "PYTHONUNBUFFERED": "1"}
+    cmd = [*CLI, "serve", "--listen", f"tcp/127.0.0.1:{free_port()}", "--store", str(tmp_path / "c.sqlite3"), "--simulate", "1"]
+    with log.open("wb") as out, subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, env=env) as proc:
+        try:
+            assert wait_for(lambda: "new device sim0" in log.read_text(), 30, what="the first batch")
+            proc.send_signal(signal.SIGINT)
+            assert proc.wait(timeout=30) == 0
+        finally:
+            proc.kill()
+    text = log.read_text()
+    assert "compiling the numerical kernels" in text, text
+    assert "stopping: waiting up to 10 s for the batch in hand (the numerical kernels are compiling" in text, text
+    assert "imu-aligner stopped" in text and "Traceback" not in text, text
 
 
 def test_serve_on_a_port_in_use_says_so_in_one_line(tmp_path: Path) -> None:
