@@ -62,6 +62,7 @@ def test_ctrl_c_while_the_kernels_compile_says_why_the_stop_waits(tmp_path: Path
     with log.open("wb") as out, subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, env=env) as proc:
         try:
             assert wait_for(lambda: "new device sim0" in log.read_text(), 30, what="the first batch")
+            time.sleep(1.0)  # admitted: the worker takes it within milliseconds, then compiles for far longer
             proc.send_signal(signal.SIGINT)
             assert proc.wait(timeout=30) == 0
         finally:
