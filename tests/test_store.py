@@ -3,12 +3,27 @@
 from __future__ import annotations
 
 import sqlite3
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from service.core.calibration import MagCalibration
 from service.store import CalibrationStore
+
+
+@contextmanager
+def raw_db(path: Path) -> Iterator[sqlite3.Connection]:
+    """A plain connection to the store's file: committed, then closed. (``with
+    sqlite3.connect(...)`` commits but leaves the connection open; Python 3.13 warns of it
+    when it is collected, and the warnings-as-errors run failed at its end.)"""
+    db = sqlite3.connect(path)
+    try:
+        with db:
+            yield db
+    finally:
+        db.close()
 
 
 def _cal(offset: float) -> MagCalibration:
@@ -34,7 +49,7 @@ def test_revisions_history_and_reset_survive_reopening(tmp_path: Path) -> None:
     assert [r for _, r in again.history("a")] == [2, 1]
     assert again.store("b", _cal(3.0), "command")[1] == 3
     again.close()
-    with sqlite3.connect(path) as db:
+    with raw_db(path) as db:
         assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
         assert db.execute("SELECT COUNT(*) FROM calibrations").fetchone()[0] == 5
 
@@ -118,13 +133,13 @@ def test_a_handover_is_announced_filled_taken_once_and_goes_stale(tmp_path: Path
     assert taker.take_handover("a") == ("m1", b"\x81\xa1v\x01")
     assert taker.take_handover("a") is None  # taken once
     assert taker.take_handover("b") is None  # nothing to wait for
-    with sqlite3.connect(path) as db:
+    with raw_db(path) as db:
         db.execute("UPDATE handovers SET updated_unix_s = updated_unix_s - ? WHERE device = 'c'", (HANDOVER_MAX_AGE_S + 1.0,))
     assert taker.take_handover("c") is None
-    with sqlite3.connect(path) as db:
+    with raw_db(path) as db:
         assert db.execute("SELECT COUNT(*) FROM handovers").fetchone()[0] == 0
     giver.mark_handovers("m1", ["d", "e"])
-    with sqlite3.connect(path) as db:
+    with raw_db(path) as db:
         db.execute("UPDATE handovers SET updated_unix_s = updated_unix_s - ? WHERE device = 'd'", (HANDOVER_MAX_AGE_S + 1.0,))
     assert taker.purge_handovers() == 1 and taker.take_handover("e") == ("m1", None)
     # many at once (read in parts of 500 names): the ready one taken, the announced one seen
