@@ -138,7 +138,7 @@ def run(kind: str, devices: int, duration_s: float, flood_s: float) -> str:
             latency_ms = (received[:, 1:] - sent_at[:, 1:]) * 1e3
             lost = int(np.isnan(latency_ms).sum())
             answered = latency_ms[~np.isnan(latency_ms)]
-            p50, p99, worst = (np.percentile(answered, 50), np.percentile(answered, 99), answered.max()) if answered.size else (np.nan, np.nan, np.nan)
+            p50, p99, worst = (np.percentile(answered, 50), np.percentile(answered, 99), np.max(answered)) if answered.size else (np.nan, np.nan, np.nan)
             status = next(iter(session.get("aligner/bench/status", timeout=10)), None)
             st = msgpack.unpackb(status.ok.payload.to_bytes()) if status is not None and status.ok is not None else {}
             counts = " ".join(f"{st.get(name, '-')!s:>{width}s}" for name, width in (("infos_dropped", 13), ("devices", 7), ("devices_refused", 15)))

@@ -373,12 +373,12 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
         # backlog ahead of it (caught up); a later late batch is a pause, not backlog
         on_time = np.flatnonzero(~late_tick)
         if on_time.size:
-            caught_up_s = float(calm_sent[:, on_time[0]].min() - flood_end)
+            caught_up_s = float(np.min(calm_sent[:, on_time[0]]) - flood_end)
             late_after = int(np.count_nonzero(late[:, on_time[0] :]))
         late_k = np.flatnonzero(late_tick)
         first_ok = int(late_k[-1]) + 1 if late_k.size else 0
         if first_ok < calm_n:
-            recovery_s = float(calm_sent[:, first_ok].min() - flood_end)
+            recovery_s = float(np.min(calm_sent[:, first_ok]) - flood_end)
     ok = recv_at > 0
     warm = min(int(np.ceil(warmup_s * rate_hz / batch)), per_device - 1)  # the warm-up's rounds
     lat = (recv_at - sent_at)[:, warm:][ok[:, warm:]] * 1e3
@@ -396,7 +396,7 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
         lost=int(ok.size - np.count_nonzero(ok)),
         p50_ms=float(np.percentile(lat, 50)) if lat.size else float("nan"),
         p99_ms=float(np.percentile(lat, 99)) if lat.size else float("nan"),
-        max_ms=float(lat.max()) if lat.size else float("nan"),
+        max_ms=float(np.max(lat)) if lat.size else float("nan"),
         cpu_us_per_sample=(cpu1 - cpu0) / max(samples, 1) * 1e6,
         rss_mb=rss / 1024.0,
         kb_per_device=(rss - rss_empty) / devices,
@@ -405,7 +405,7 @@ def _measure(proc: subprocess.Popen[bytes], server: str, endpoint: str, devices:
         recovery_s=recovery_s,
         caught_up_s=caught_up_s,
         late_after=late_after,
-        warmup_max_ms=float(warm_lat.max()) if warm_lat.size else float("nan"),
+        warmup_max_ms=float(np.max(warm_lat)) if warm_lat.size else float("nan"),
     )
 
 

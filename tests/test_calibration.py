@@ -41,7 +41,7 @@ def test_regions_are_equal_area() -> None:
     """Uniform directions fill the 120 regions evenly (equal area), so coverage is meaningful."""
     rng = np.random.default_rng(1)
     counts = np.bincount(region_index(_sphere(240000, rng)), minlength=COVERAGE_REGIONS)
-    assert counts.min() > 0.9 * 2000 and counts.max() < 1.1 * 2000
+    assert np.min(counts) > 0.9 * 2000 and np.max(counts) < 1.1 * 2000
 
 
 def test_half_sphere_is_a_poor_fit_and_few_samples_insufficient() -> None:
