@@ -90,9 +90,16 @@ class Trial:
 
 
 def load_trials(data: Path, quick: bool) -> list[Trial]:
-    """BROAD trials (truth at the sensor's own samples) and the tyrex texting trial."""
+    """BROAD trials (truth at the sensor's own samples) and the tyrex texting trial. Exits with
+    one line naming ``data`` when a recording is not there."""
+    broad = BROAD_TRIALS[:2] if quick else BROAD_TRIALS
+    wanted = [data / "broad" / f"{name}.npz" for name in broad] + [data / TYREX]
+    missing = [p for p in wanted if not p.exists()]
+    if missing:
+        what = f"the recordings are not in {data} ({missing[0].relative_to(data)} is missing)"
+        raise SystemExit(f"{Path(sys.argv[0]).name}: {what}: put ../shared/data beside the project, as CI has it, or pass --data DIR")
     trials = []
-    for name in BROAD_TRIALS[:2] if quick else BROAD_TRIALS:
+    for name in broad:
         path = data / "broad" / f"{name}.npz"
         d = np.load(path)
         log = load_broad(path)

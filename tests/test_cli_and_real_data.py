@@ -340,6 +340,17 @@ def get_state(endpoint: str, device: str) -> dict[str, Any]:
     return json.loads(res.stdout.splitlines()[0])  # type: ignore[no-any-return]
 
 
+@pytest.mark.parametrize("bench", ["accuracy", "consistency", "sample_rates"])
+def test_a_benchmark_without_the_recordings_says_where_it_looked_in_one_line(bench: str, tmp_path: Path) -> None:
+    """Run from a clone without ../shared/data (or given a wrong --data), a benchmark that
+    scores against the recordings ends with one line naming the directory and what to do,
+    not numpy's FileNotFoundError traceback."""
+    res = subprocess.run([sys.executable, f"benchmarks/{bench}.py", "--data", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
+    assert res.returncode == 1 and res.stdout == "", (res.stdout, res.stderr)
+    missing = f"the recordings are not in {tmp_path} (broad/01_undisturbed_slow_rotation_A.npz is missing)"
+    assert res.stderr.strip().splitlines() == [f"{bench}.py: {missing}: put ../shared/data beside the project, as CI has it, or pass --data DIR"], res.stderr
+
+
 def test_readme_starts_with_the_two_commands() -> None:
     """The README's first commands are the serve-with-simulation line and the test line that .ci/run calls."""
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
