@@ -499,6 +499,27 @@ def test_every_bad_input_gets_its_diagnostic_and_other_devices_keep_streaming(se
     att.close()
 
 
+def test_the_readmes_device_example_runs_as_written(service: ServiceProcess, client: zenoh.Session) -> None:
+    """The README's "Pointing a real device at it" snippet, in a subprocess, with only the
+    aligner's host and port put in: its DeviceInfo and RawBatch carry the protocol's encoding,
+    and the aligner answers with the device's attitude."""
+    _ready(client)
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    snippet = readme.split("## Pointing a real device at it", 1)[1].split("```python", 1)[1].split("```", 1)[0]
+    assert "tcp/ALIGNER-HOST:7447" in snippet
+    seen: list[tuple[str, str]] = []
+    sub = client.declare_subscriber("imu/phone-42/**", lambda s: seen.append((str(s.key_expr), str(s.encoding))))
+    try:
+        res = subprocess.run([sys.executable, "-c", snippet.replace("tcp/ALIGNER-HOST:7447", service.endpoint)], cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
+        assert res.returncode == 0, res.stderr
+        wait_for(lambda: any(k == "imu/phone-42/attitude" for k, _ in seen), 10, what="the example device's attitude")
+    finally:
+        sub.undeclare()
+    assert dict(seen) == {"imu/phone-42/info": "application/msgpack", "imu/phone-42/raw": "application/msgpack", "imu/phone-42/attitude": "application/msgpack"}, seen
+    ((_, ok, state),) = get_replies(client, "imu/phone-42/state")
+    assert ok and state["samples"] == 2 and state["rejected"] == 0, state
+
+
 def test_a_second_source_under_one_device_name_is_named_in_the_diagnostic(service: ServiceProcess, client: zenoh.Session) -> None:
     """Two streams under one name (source A at t ≈ 10 s, source B started later at t ≈ 0 s):
     B's seq 0 is a restart and A's next batch is after it, so B's next batch is behind in
