@@ -24,6 +24,14 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 
 
+def readme_blocks(lang: str, after: str | None = None) -> list[str]:
+    """The README's fenced ``lang`` code blocks in order, from the heading ``after`` on when given."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    if after is not None:
+        text = text.split(after, 1)[1]
+    return [b.split("```", 1)[0] for b in text.split(f"```{lang}")[1:]]
+
+
 @pytest.fixture(scope="session", autouse=True)
 def compiled_kernels() -> None:
     """Compile the numba kernels once (on a fresh machine that takes ≈15 s); the compiled code is

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from clients.recordings import android_mag_bias_uT, load_recording
-from tests.conftest import DATA, ROOT, ServiceProcess, free_port, get_replies, wait_for
+from tests.conftest import DATA, ROOT, ServiceProcess, free_port, get_replies, readme_blocks, wait_for
 
 CLI = [sys.executable, "-m", "service.cli"]
 TYREX_CALIB = DATA / "tyrex" / "calib_mag_Nexus5_d1"
@@ -309,12 +309,11 @@ def test_the_readmes_calibration_example_runs_beside_the_first_commands_aligner(
     with a second ``sim0`` streaming: the two streams rejected each other's batches
     ``out_of_order`` and the fit failed for coverage.) As written: a tumble of 20 s instead
     of its 60 covers 0.42 of the sphere, short of the 0.60 the quality gate asks."""
-    readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    block = next(b.split("```")[0] for b in readme.split("```bash")[1:] if "calibrate" in b.split("```")[0] and "simulate" in b.split("```")[0])
+    bash = readme_blocks("bash")
+    block = next(b for b in bash if "calibrate" in b and "simulate" in b)
     lines = [shlex.split(x, comments=True) for x in block.strip().splitlines()]
     assert [x[:2] for x in lines] == [[".venv/bin/imu-aligner", "calibrate"], [".venv/bin/imu-aligner", "simulate"], [".venv/bin/imu-aligner", "calibrate"], [".venv/bin/imu-aligner", "query"]], block
-    first = readme.split("```bash")[1].split("```")[0]
-    simulated = int(first.split("--simulate", 1)[1].split()[0])
+    simulated = int(bash[0].split("--simulate", 1)[1].split()[0])
     svc = ServiceProcess(tmp_path, extra=["--simulate", str(simulated)]).start()
     try:
         replies = []
@@ -353,8 +352,7 @@ def test_a_benchmark_without_the_recordings_says_where_it_looked_in_one_line(ben
 
 def test_readme_starts_with_the_two_commands() -> None:
     """The README's first commands are the serve-with-simulation line and the test line that .ci/run calls."""
-    readme = (ROOT / "README.md").read_text(encoding="utf-8")
     ci = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
-    blocks = [b.split("```")[0].strip() for b in readme.split("```bash")[1:3]]
+    blocks = [b.strip() for b in readme_blocks("bash")[:2]]
     assert "imu-aligner serve --simulate" in blocks[0]
     assert len(blocks[1].splitlines()) == 1 and ci.strip().splitlines()[-1] == blocks[1]  # .ci/run ends with it, byte for byte

@@ -24,7 +24,7 @@ from clients.simulation import simulate
 from schemas.codec import encode
 from schemas.messages import AttitudeBatch, CalibrationRecord, DeviceState, ErrorMessage, ServiceStatus
 from service.bus import _LogBudget
-from tests.conftest import ROOT, Collector, ServiceProcess, client_config, free_port, get_replies, wait_for
+from tests.conftest import ROOT, Collector, ServiceProcess, client_config, free_port, get_replies, readme_blocks, wait_for
 
 ENC = zenoh.Encoding("application/msgpack")
 BLOCK = zenoh.CongestionControl.BLOCK  # a plain put drops under load; the tests must not
@@ -504,8 +504,7 @@ def test_the_readmes_device_example_runs_as_written(service: ServiceProcess, cli
     aligner's host and port put in: its DeviceInfo and RawBatch carry the protocol's encoding,
     and the aligner answers with the device's attitude."""
     _ready(client)
-    readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    snippet = readme.split("## Pointing a real device at it", 1)[1].split("```python", 1)[1].split("```", 1)[0]
+    snippet = readme_blocks("python", after="## Pointing a real device at it")[0]
     assert "tcp/ALIGNER-HOST:7447" in snippet
     seen: list[tuple[str, str]] = []
     sub = client.declare_subscriber("imu/phone-42/**", lambda s: seen.append((str(s.key_expr), str(s.encoding))))

@@ -140,8 +140,7 @@ def ensure_fresh(core: Path | None = None) -> bool:
             return False
     except OSError:
         pass
-    try:
-        cache.mkdir(exist_ok=True)
+    try:  # ``cache_dir`` made the directory
         for pattern in ("*.nbi", "*.nbc"):
             for f in cache.rglob(pattern):  # beside the sources flat; under NUMBA_CACHE_DIR by source path
                 f.unlink(missing_ok=True)
