@@ -1097,8 +1097,11 @@ class AlignerService:
             self._reply_err(query, ProtocolError("unknown_device", f"no device {device!r} has streamed to this aligner", device=device))
             return True
         for name in names:
-            # a device known from the store only has not streamed: its state is a fresh one's
-            state = self.devices[name].state() if name in reported else Device(name, self.defaults).state()
+            if name in reported:
+                state = self.devices[name].state()
+            else:  # known from the store only, it has not streamed: a fresh device's state, with its calibration
+                state = Device(name, self.defaults).state()
+                state["flags"]["mag_calibrated"] = "model" in self._snap_calib[name]
             query.reply(f"{self.settings.imu_prefix}/{name}/state", encode(state), encoding=_ENC)
         return True
 

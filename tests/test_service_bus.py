@@ -429,6 +429,10 @@ def test_calibration_on_a_rotating_device_survives_kill_9(tmp_path: Path) -> Non
         assert ok and after["status"] == "calibrated" and after["revision"] == 1
         assert np.allclose(after["hard_iron_uT"], rec["hard_iron_uT"])
         assert {k for k, ok, _ in get_replies(session, "imu/*/calibration") if ok} == {"imu/tumbler/calibration", "imu/provisioned/calibration"}
+        # a device known from the store alone has the empty state, which says it holds a calibration
+        ((_, ok, empty),) = get_replies(session, "imu/provisioned/state")
+        assert ok and empty["t"] is None and empty["samples"] == 0 and empty["status"] == "initializing", empty
+        assert empty["flags"] == {"mag_calibrated": True, "mag_used": False, "at_rest": False, "accel_disturbed": False, "mag_disturbed": False}
         # the calibration applies to the stream after the restart
         _stream(session, "tumbler", simulate(phone, 1.0, "static", seed=9))
         wait_for(lambda: get_replies(session, "imu/tumbler/state")[0][2]["flags"]["mag_calibrated"], 10, what="calibrated stream")

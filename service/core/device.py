@@ -884,12 +884,15 @@ class Device:
         tta = None
         if self.aligned_at is not None and self.first_t is not None:
             tta = self.aligned_at - self.first_t
+        flags = self.flags
+        if self.first_t is None:  # no batch yet (provisioned, or forgotten): flags of no batch, but the calibration held
+            flags["mag_calibrated"] = self.calibration is not None
         return {
             "v": 1,
             "device": self.name,
             **latest,
             "status": self.status,
-            "flags": self.flags,
+            "flags": flags,
             "filter": self.filter_name,
             "aligned_at": self.aligned_at,
             "time_to_align_s": tta,
