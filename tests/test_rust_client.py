@@ -1,6 +1,7 @@
 """The aligner seen from a client none of its code is in: ``clients/rust-device``, a Rust program
 written from PROTOCOL.md alone, with zenoh's Rust crate and rmp-serde. It provisions a device,
-streams a static phone, sends one malformed batch and reads every reply into typed structs; a
+streams a static phone, sends one malformed batch, fits a calibration from samples it sends, asks
+the wildcard queries and the aligner's liveliness, and reads every reply into typed structs; a
 field the aligner sent with the wrong type, or left out, fails its decoding (the program exits 1
 and says which). This test builds it with cargo (``.ci/run`` builds it first; a rebuild of an
 unchanged tree takes a second) and checks what it printed against the phone it simulated."""
@@ -134,8 +135,17 @@ def test_a_typed_rust_client_provisions_streams_and_is_answered_as_the_protocol_
     assert out["after_malformed"]["rows"] == 10 and out["after_malformed"]["status"] == "aligned"
     assert (state["samples"], state["batches"], state["rejected"], state["gaps"]) == (sent["samples"], sent["batches"], 1, 0)
     assert state["t"] == pytest.approx((sent["samples"] - 1) / 100.0)
+    # a fit from samples in the command; a command refused; one reply per known device
+    fitted = out["fitted"]
+    assert fitted["revision"] == 1 and fitted["samples"] == 800 and fitted["model"] == "hard_iron" and fitted["coverage"] > 0.95
+    assert np.abs(np.array(fitted["hard_iron_uT"]) - fitted["sent_offset_uT"]).max() < 0.1 and abs(fitted["field_uT"] - cal["field_uT"]) < 0.1
+    assert 0.2 < fitted["residual_uT"] < 0.4  # the samples' 0.3 µT noise per axis
+    assert out["finish_without_start"]["error"] == "bad_request"
+    names = [device, f"{device}.fit"]
+    assert out["wildcard"] == {kind: sorted(f"imu/{n}/{kind}" for n in names) for kind in ("calibration", "state")}
     service = out["service"]
-    assert service["devices"] == 1 and service["samples_in"] == sent["samples"] and service["batches_rejected"] == 1 and service["batches_dropped"] == 0
+    assert out["liveliness"] == [f"aligner/{service['instance']}"]
+    assert service["devices"] >= 1 and service["samples_in"] == sent["samples"] and service["batches_rejected"] == 1 and service["batches_dropped"] == 0
     assert service["batches_in"] == sent["batches"] + 1 and service["version"] and service["uptime_s"] > 0
 
 

@@ -15,7 +15,10 @@
 //!    batch waits for its AttitudeBatch (`seq` echoed, one row per sample) before the next;
 //! 4. once the attitude is `aligned`, one more second, then a malformed batch (accelerometer
 //!    rows of 2), whose Diagnostic must come, and a good batch with the same `seq` after it;
-//! 5. the device's state and the aligner's status.
+//! 5. the device's state and the aligner's status;
+//! 6. a `fit` command with samples of a turned phone for a second name (`DEVICE.fit`), a
+//!    `finish` without `start` (an error reply), the wildcard calibration and state queries,
+//!    and the aligner's liveliness token.
 //!
 //! It prints one JSON line (stdout) of what it saw, for the test that runs it
 //! (`tests/test_rust_client.py`). Units: SI on the wire, as the protocol says; the summary's
@@ -72,6 +75,19 @@ struct DeviceInfo {
     mag_noise_uT: f64,
     #[serde(skip_serializing_if = "Option::is_none")]
     filter: Option<String>,
+}
+
+#[derive(Serialize)]
+struct Command {
+    v: u32,
+    action: &'static str,
+}
+
+#[derive(Serialize)]
+struct FitCalibration {
+    v: u32,
+    action: &'static str,
+    mag: Vec<[f64; 3]>,
 }
 
 #[derive(Serialize)]
@@ -305,6 +321,36 @@ impl Client {
             }
         })
     }
+
+    /// Every reply to a (wildcard) query, as (key, Ok(payload)) or ("", Err(payload)).
+    fn query_all(&self, key: &str) -> Result<Vec<(String, Result<Vec<u8>, Vec<u8>>)>, String> {
+        let replies = self.session.get(key).timeout(REPLY_TIMEOUT).wait().map_err(|e| format!("get {key}: {e}"))?;
+        let mut out = vec![];
+        while let Ok(reply) = replies.recv() {
+            out.push(match reply.result() {
+                Ok(sample) => {
+                    check_encoding(key, sample.encoding())?;
+                    (sample.key_expr().to_string(), Ok(sample.payload().to_bytes().into_owned()))
+                }
+                Err(err) => (String::new(), Err(err.payload().to_bytes().into_owned())),
+            });
+        }
+        Ok(out)
+    }
+}
+
+/// `fit` samples: the field of a phone turned through every orientation (a Fibonacci sphere of
+/// `n` directions, the field's strength in µT), plus a hard-iron offset and noise.
+fn sphere_samples(n: usize, field_uT: f64, offset_uT: [f64; 3], noise: &mut Noise) -> Vec<[f64; 3]> {
+    let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+    (0..n)
+        .map(|i| {
+            let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+            let (r, phi) = ((1.0 - z * z).sqrt(), golden * i as f64);
+            let dir = [r * phi.cos(), r * phi.sin(), z];
+            [0, 1, 2].map(|k| offset_uT[k] + field_uT * dir[k] + noise.gauss(0.3))
+        })
+        .collect()
 }
 
 struct Args {
@@ -494,6 +540,51 @@ fn run(args: Args) -> Result<serde_json::Value, String> {
         &client.query("aligner/*/status", None)?.map_err(|p| format!("status: error reply {}", String::from_utf8_lossy(&p)))?,
     )?;
 
+    // 6. a calibration fitted from samples sent in the command, for a second device name, then
+    //    the wildcard queries (one reply per device the aligner knows) and a command refused
+    let fit_device = format!("{dev}.fit");
+    let fit_offset = [-20.0, 15.0, 5.0];
+    let fit = FitCalibration {
+        v: 1,
+        action: "fit",
+        mag: sphere_samples(800, field, fit_offset, &mut Noise(7)),
+    };
+    let fitted: CalibratedRecord = decode(
+        "calibration record after fit",
+        &client
+            .query(&format!("imu/{fit_device}/calibration"), Some(msgpack(&fit)))?
+            .map_err(|p| format!("fit: error reply {}", String::from_utf8_lossy(&p)))?,
+    )?;
+    let refused: ErrorMessage = match client.query(&calibration_key, Some(msgpack(&Command { v: 1, action: "finish" })))? {
+        Err(p) => decode("finish without start: error reply", &p)?,
+        Ok(_) => return Err("finish without start: a record, expected an error reply".into()),
+    };
+    let mut wildcard = serde_json::Map::new();
+    for kind in ["calibration", "state"] {
+        let mut keys = vec![];
+        for (key, reply) in client.query_all(&format!("imu/*/{kind}"))? {
+            let payload = reply.map_err(|p| format!("imu/*/{kind}: error reply {}", String::from_utf8_lossy(&p)))?;
+            let name = if kind == "state" {
+                decode::<DeviceState>(&key, &payload)?.device
+            } else {
+                decode::<CalibrationHead>(&key, &payload)?.device
+            };
+            if key != format!("imu/{name}/{kind}") {
+                return Err(format!("reply on {key} is about {name}"));
+            }
+            keys.push(key);
+        }
+        keys.sort();
+        wildcard.insert(kind.to_string(), keys.into());
+    }
+    let tokens = client.session.liveliness().get("aligner/*").timeout(REPLY_TIMEOUT).wait().map_err(|e| format!("liveliness get: {e}"))?;
+    let mut liveliness: Vec<String> = vec![];
+    while let Ok(token) = tokens.recv() {
+        if let Ok(sample) = token.result() {
+            liveliness.push(sample.key_expr().to_string());
+        }
+    }
+
     let deg = |r: f64| r.to_degrees();
     let sigma_deg = |cov: &[f64; 9]| [0, 4, 8].map(|i| deg(cov[i].sqrt()));
     Ok(serde_json::json!({
@@ -518,6 +609,11 @@ fn run(args: Args) -> Result<serde_json::Value, String> {
                   "gyro_bias_rad_s": bias, "gyro_bias_sigma_rad_s": bias_sigma, "status": state.status, "flags": state.flags, "filter": state.filter,
                   "aligned_at": state.aligned_at, "time_to_align_s": state.time_to_align_s,
                   "samples": state.samples, "batches": state.batches, "rejected": state.rejected, "gaps": state.gaps},
+        "fitted": {"device": fit_device, "sent_offset_uT": fit_offset, "model": fitted.model, "hard_iron_uT": fitted.hard_iron_uT, "soft_iron": fitted.soft_iron,
+                   "field_uT": fitted.field_uT, "residual_uT": fitted.residual_uT, "coverage": fitted.coverage, "samples": fitted.samples, "revision": fitted.revision},
+        "finish_without_start": {"v": refused.v, "error": refused.error, "message": refused.message},
+        "wildcard": wildcard,
+        "liveliness": liveliness,
         "service": {"v": status.v, "instance": status.instance, "version": status.version, "uptime_s": status.uptime_s, "devices": status.devices,
                     "samples_in": status.samples_in, "batches_in": status.batches_in, "batches_rejected": status.batches_rejected,
                     "batches_dropped": status.batches_dropped, "samples_per_s": status.samples_per_s},
