@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import ROOT, ServiceProcess
+from tests.zenohd import Zenohd
 
 CRATE = ROOT / "clients" / "rust-device"
 BINARY = CRATE / "target" / "release" / "imu-device-rs"
@@ -89,6 +90,24 @@ def test_a_typed_rust_client_provisions_streams_and_is_answered_as_the_protocol_
         out = run_client(rust_client, svc, *args)
     finally:
         svc.stop()
+    check_run(out, device, filter_, rpy_deg, aligned_within_s)
+
+
+@pytest.mark.bus
+def test_the_rust_client_reaches_the_aligner_through_a_real_zenohd_router(rust_client: Path, zenohd: Zenohd, tmp_path: Path) -> None:
+    """As deployed in a pool (deploy/zenohd.json5, deploy/zenoh-client.json5): the client and the
+    aligner are both clients of the router; queries with payloads, the Diagnostic and the
+    liveliness token cross it."""
+    svc = ServiceProcess(tmp_path, behind=zenohd.endpoint).start()
+    try:
+        out = run_client(rust_client, svc, "--device", "rs-routed", "--yaw", "-60")
+    finally:
+        svc.stop()
+    check_run(out, "rs-routed", None, (0.0, 0.0, -60.0), 1.5)
+
+
+def check_run(out: dict[str, Any], device: str, filter_: str | None, rpy_deg: tuple[float, float, float], aligned_within_s: float) -> None:
+    """What the client printed, against the phone it simulated and the protocol."""
     sent = out["sent"]
 
     # before it streams: unknown, uncalibrated; provisioned by `set`, known, with no rows
