@@ -96,6 +96,7 @@ _BATCH_TIME_PER_COMMAND_TIME = 3.0  # while batches wait, they get this much of 
 _INFO_KEPT = 4  # a device's DeviceInfos applied per pass of the worker (older ones of the same pass: dropped)
 _HELD_POLL_S = 0.01  # how often the worker looks for the states of held devices
 _HELD_PER_PASS = 8  # held devices resumed per pass of the worker's loop: the queue's batches go between
+_OVERLAP_STATUS_WAIT_S = 2.0  # how long an instance waits for another aligner's status to tell how it shards
 _POOL_NAME_WAIT_S = 12.0  # how long a new pool member waits for an old one of its name to go
 
 
@@ -472,6 +473,7 @@ class AlignerService:
             self._join_pool(sess)  # declares the rest before its pool token
         else:
             self._declare_inputs(sess)
+            self._watch_other_aligners(sess)
         self._decl.append(sess.liveliness().declare_token(f"{s.aligner_prefix}/{s.instance}"))
         self._worker = threading.Thread(target=self._run, name="aligner-worker", daemon=True)
         self._worker.start()
@@ -537,6 +539,50 @@ class AlignerService:
         # (the tokens already known arrive again and change nothing)
         self._decl.append(sess.liveliness().declare_subscriber(pool_key, self._on_pool, history=True))
         log.info("auto pool: %d members (%s)", len(self._pool), ", ".join(self._pool))
+
+    def _watch_other_aligners(self, sess: zenoh.Session) -> None:
+        """An unsharded or ``--shard K/N`` instance warns of every other aligner on the bus that
+        answers devices it answers too (their consumers then get two AttitudeBatches per
+        RawBatch and two replies per query): one already there when it starts, and one that
+        comes later. The other instance says the same of this one. A pool checks its outsiders
+        when it joins (``_join_pool``)."""
+        s = self.settings
+        if any(r.ok is not None for r in sess.liveliness().get(f"{s.aligner_prefix}/{s.instance}", timeout=1.0)):
+            log.warning("another aligner named %r is on this bus; both answer the same keys (give each instance its own --instance)", s.instance)
+
+        def on_token(sample: zenoh.Sample) -> None:
+            other = str(sample.key_expr)[len(s.aligner_prefix) + 1 :]
+            if sample.kind == zenoh.SampleKind.PUT and other != s.instance and not self._stop.is_set():
+                threading.Thread(target=self._warn_if_overlapping, args=(sess, other), name="overlap-check", daemon=True).start()
+
+        self._decl.append(sess.liveliness().declare_subscriber(f"{s.aligner_prefix}/*", on_token, history=True))
+
+    def _warn_if_overlapping(self, sess: zenoh.Session, other: str) -> None:
+        """Ask ``other``'s status how it shares the devices and warn when it shares ours."""
+        try:
+            replies = [r.ok for r in sess.get(f"{self.settings.aligner_prefix}/{other}/status", timeout=_OVERLAP_STATUS_WAIT_S) if r.ok is not None]
+            status = msgpack.unpackb(replies[0].payload.to_bytes()) if replies else None
+        except Exception as err:  # a session closing under us, a reply that is not ours
+            log.debug("the status of aligner %r could not be read: %s", other, err)
+            return
+        if not isinstance(status, dict):
+            return  # gone already, or not an aligner of this protocol
+        mine = "unsharded" if self._shards == 1 else f"--shard {self._shard}/{self._shards}"
+        pool, shard = status.get("pool"), status.get("shard")
+        if pool is not None:
+            theirs, overlaps = f"in the auto pool {', '.join(map(str, pool))}", True
+        elif isinstance(shard, list) and len(shard) == 2:
+            theirs, overlaps = f"--shard {shard[0]}/{shard[1]}", self._shards == 1 or shard[1] != self._shards or shard[0] == self._shard
+        else:
+            theirs, overlaps = "unsharded", True
+        if overlaps:
+            log.warning(
+                "aligner %r (%s) is on this bus and answers devices this one (%s) answers: each of them gets two AttitudeBatches per RawBatch and two replies per query "
+                "(run every instance with --shard auto, or --shard K/N with one N and distinct K)",
+                other,
+                theirs,
+                mine,
+            )
 
     def _member_of(self, token_key: str) -> str:
         return token_key[len(self.settings.aligner_prefix) + 1 : -len("/pool")]

@@ -1412,3 +1412,47 @@ def test_a_store_that_cannot_be_written_gets_an_error_reply_and_changes_nothing(
         other.close()
         session.close()
         svc.stop()
+
+
+def test_aligners_that_answer_the_same_devices_say_so_and_shards_that_split_them_do_not(tmp_path: Path) -> None:
+    """An unsharded aligner, then ``--shard 0/2`` and ``--shard 1/2`` on the same bus, then a
+    second ``--shard 1/2``: every pair that answers some device twice is named in a warning by
+    both of its instances (the later one at its start, the earlier one when the later comes);
+    the two shards that split the devices between them say nothing of each other."""
+    dirs = [tmp_path / n for n in ("a", "b", "c", "d")]
+    for d in dirs:
+        d.mkdir()
+    a = ServiceProcess(dirs[0]).start()  # unsharded, instance "test"
+    started = [a]
+    try:
+        for d, instance, shard in ((dirs[1], "shard-0", "0/2"), (dirs[2], "shard-1", "1/2"), (dirs[3], "shard-1b", "1/2")):
+            started.append(ServiceProcess(d, extra=["--shard", shard, "--instance", instance, "--connect", a.endpoint]).start())
+        a_, b, c, d_ = started
+
+        def warned(svc: ServiceProcess, other: str) -> bool:
+            return f"aligner {other!r} (" in svc.output()
+
+        pairs = [(a_, "shard-0"), (a_, "shard-1"), (a_, "shard-1b"), (b, "test"), (c, "test"), (d_, "test"), (c, "shard-1b"), (d_, "shard-1")]
+        wait_for(lambda: all(warned(svc, other) for svc, other in pairs), 10, what="every overlap named")
+        time.sleep(1.0)  # a warning that should not come would have come by now
+        assert not warned(b, "shard-1") and not warned(c, "shard-0") and not warned(b, "shard-1b") and not warned(d_, "shard-0")
+        assert "aligner 'shard-1b' (--shard 1/2) is on this bus and answers devices this one (--shard 1/2) answers: each of them gets two" in c.output()
+        assert "aligner 'test' (unsharded) is on this bus and answers devices this one (--shard 0/2) answers: each of them gets two" in b.output()
+        assert "another aligner named" not in a_.output() + b.output()
+    finally:
+        for svc in reversed(started):
+            svc.stop()
+
+
+def test_a_second_aligner_of_the_same_name_is_warned_of(tmp_path: Path) -> None:
+    """Two unsharded aligners named alike on one bus (the default name is the host's, so two on
+    one host): the second says so at its start."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    a = ServiceProcess(tmp_path / "a").start()
+    b = ServiceProcess(tmp_path / "b", extra=["--connect", a.endpoint]).start()
+    try:
+        assert "another aligner named 'test' is on this bus" in b.output()
+    finally:
+        b.stop()
+        a.stop()
