@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -373,13 +374,16 @@ BROAD = DATA / "broad"
 # was written (benchmarks/accuracy.py). The RMSE must stay below 1.1 × these; the consistency
 # must not fall more than 3 points; the NEES must stay within 0.7-1.5 × (a covariance blown up
 # to pass the 2σ share fails the lower bound, an overconfident one the upper).
+# Since the magnetometer's exact repeats (29 % of BROAD's rows) are read as nil rows
+# (``batch_kernel.to_frd``); before, as new samples: 1.42, 3.69, 0.80, 1.98, 1.26, 1.81° and
+# 97.2, 93.6, 99.8, 97.8, 99.4, 99.7 %.
 REACHED = {
-    "01_undisturbed_slow_rotation_A": (1.42, 97.2, 3.32),
-    "06_undisturbed_fast_rotation_A": (3.69, 93.6, 4.51),
-    "10_undisturbed_slow_translation_A": (0.80, 99.8, 0.86),
-    "21_undisturbed_fast_combined": (1.98, 97.8, 2.34),
-    "24_disturbed_tapping_A": (1.26, 99.4, 1.21),
-    "32_disturbed_attached_magnet_1cm": (1.81, 99.7, 1.28),
+    "01_undisturbed_slow_rotation_A": (1.43, 96.7, 3.36),
+    "06_undisturbed_fast_rotation_A": (3.73, 92.9, 4.58),
+    "10_undisturbed_slow_translation_A": (0.79, 99.8, 0.84),
+    "21_undisturbed_fast_combined": (2.03, 97.8, 2.38),
+    "24_disturbed_tapping_A": (1.23, 99.4, 1.19),
+    "32_disturbed_attached_magnet_1cm": (1.76, 99.5, 1.27),
 }
 # The same trials decimated to a phone's rates, 48 Hz with the magnetometer at 24 Hz
 # (benchmarks/sample_rates.py): total RMSE (°) and share within 2σ (%) reached when written.
@@ -578,3 +582,58 @@ def test_decimated_attitude_batches_carry_the_due_rows_of_the_full_stream(batch:
         batch_ends = {float(rec.t_s[i + batch - 1]) for i in range(0, len(rec.t_s) - batch + 1, batch)}
         assert all(g or t in batch_ends for t, g in zip(times, on_grid, strict=True))
         assert not all(t in batch_ends for t in times)
+
+
+def _held(mag: np.ndarray) -> np.ndarray:
+    """A sample-and-hold magnetometer: every nil row repeats the last sample."""
+    out = mag.copy()
+    for i in range(1, len(out)):
+        if np.isnan(out[i, 0]):
+            out[i] = out[i - 1]
+    return out
+
+
+@pytest.mark.parametrize("estimator", ["mekf", "paper"])
+def test_a_sample_and_hold_magnetometer_is_read_as_its_new_samples(estimator: str) -> None:
+    """A device that repeats its last field sample in every row until the next (x-io's data:
+    new values at ≈8 Hz in 100 Hz rows) gives, to the bit, the attitude of the same stream with
+    nil rows, also where a held value spans two batches (batches of 7 rows, field at 10 Hz), and
+    (``mekf``) the truth within 0.5° on a phone tumbling at up to 60 °/s. Read as new samples, the held
+    values are fields of the past at later attitudes: 0.83° total RMSE there (0.33° with nil
+    rows), before the aligner read repeats as nil (``batch_kernel.to_frd``)."""
+    phone = replace(S5, mag_rate_hz=10.0)
+    rec = simulate(phone, 30.0, "tumble", seed=1)
+    rows = {}
+    for label, mag in (("nil", rec.mag_uT), ("held", _held(rec.mag_uT))):
+        dev = Device("d", DeviceDefaults())
+        dev.apply_info(DeviceInfo(v=1, frame="RFU", acc_noise_m_s2=phone.acc_noise_m_s2, gyr_noise_rad_s=phone.gyr_noise_rad_s, mag_noise_uT=phone.mag_noise_uT, filter=estimator))
+        dev.set_calibration(StoredCalibration(MagCalibration("hard_iron", phone.hard_iron_uT.copy(), np.eye(3), 50.0), 1, 0.0), 1)
+        out = []
+        for i, start in enumerate(range(0, len(rec.t_s), 7)):
+            sl = slice(start, start + 7)
+            att = dev.process(RawBatch(v=1, seq=i, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], mag=mag[sl], frame=rec.frame))
+            out.append(np.hstack([att["q"], att["cov"]]))
+        rows[label] = np.vstack(out)
+    assert np.array_equal(rows["held"], rows["nil"])
+    if estimator == "paper":
+        return  # its Euler-rate design does not follow a tumble (the accuracy table); the input is the point here
+    q = rows["held"][:, :4]
+    err = np.degrees(quat_angle(quat_multiply(q, quat_conjugate(rec.truth_q))))[int(5 * phone.rate_hz) :]
+    assert np.sqrt(np.mean(err**2)) < 0.5, np.sqrt(np.mean(err**2))
+
+
+def test_a_calibration_collected_from_a_sample_and_hold_stream_takes_each_sample_once() -> None:
+    """Collecting (``start``) from a held field takes the samples the estimator reads, the same
+    as from the stream with nil rows: each held value once, not once per row it is repeated in."""
+    phone = replace(S5, mag_rate_hz=10.0)
+    rec = simulate(phone, 20.0, "tumble", seed=3)
+    collected = {}
+    for label, mag in (("nil", rec.mag_uT), ("held", _held(rec.mag_uT))):
+        dev = Device("d", DeviceDefaults())
+        dev.collect, dev.collect_n = [], 0  # what the service's ``start`` does
+        for i, start in enumerate(range(0, len(rec.t_s), 7)):
+            sl = slice(start, start + 7)
+            dev.process(RawBatch(v=1, seq=i, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], mag=mag[sl], frame=rec.frame))
+        collected[label] = dev.collected_with_acc()
+    assert len(collected["nil"]) == int(np.isfinite(rec.mag_uT[:, 0]).sum()) == 200
+    assert np.array_equal(collected["held"], collected["nil"])

@@ -1456,3 +1456,30 @@ def test_a_second_aligner_of_the_same_name_is_warned_of(tmp_path: Path) -> None:
     finally:
         b.stop()
         a.stop()
+
+
+def test_a_sample_and_hold_magnetometer_over_the_bus_is_answered_as_its_nil_rows(service: ServiceProcess, client: zenoh.Session) -> None:
+    """Through the aligner's compiled path: a device that repeats its last field in every row
+    (held at 10 Hz in 100 Hz rows) gets, AttitudeBatch by AttitudeBatch, the same rows to the
+    bit as its twin that sends nil rows; its state counts the same samples."""
+    from dataclasses import replace
+
+    _ready(client)
+    phone = replace(simulated_phone(0, 100.0), mag_rate_hz=10.0)
+    rec = simulate(phone, 10.0, "tumble", seed=4)
+    held = rec.mag_uT.copy()
+    for i in range(1, len(held)):
+        if np.isnan(held[i, 0]):
+            held[i] = held[i - 1]
+    att = Collector(client, "imu/*/attitude")
+    for name, mag in (("nil-rows", rec.mag_uT), ("held-rows", held)):
+        ok, _ = _command(client, name, {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": phone.hard_iron_uT.tolist(), "field_uT": 50.0})
+        assert ok
+        for msg in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, mag, 10):
+            client.put(f"imu/{name}/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
+    wait_for(lambda: att.rows("imu/held-rows/attitude") == att.rows("imu/nil-rows/attitude") == len(rec.t_s), 20, what="both streams answered")
+    msgs = att.messages
+    for a, b in zip(msgs["imu/nil-rows/attitude"], msgs["imu/held-rows/attitude"], strict=True):
+        assert a["seq"] == b["seq"] and a["q"] == b["q"] and a["cov"] == b["cov"] and a["flags"] == b["flags"]
+    assert any(m["flags"]["mag_used"] for m in msgs["imu/held-rows/attitude"])
+    att.close()

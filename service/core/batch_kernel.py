@@ -110,6 +110,11 @@ class BatchEstimator:
         """The field was disturbed in the last batch that carried a magnetometer."""
         raise NotImplementedError
 
+    @property
+    def last_mag_uT(self) -> FloatArray:
+        """The device's last magnetometer sample as ``to_frd`` keeps it (raw µT, its axes; NaN: none)."""
+        raise NotImplementedError
+
     def run_device(self, t_s: FloatArray, acc_m_s2: FloatArray, gyr_rad_s: FloatArray, mag_uT: FloatArray | None, frame_m: FloatArray, cal: FloatArray, calibrated: bool) -> FloatArray:
         raise NotImplementedError
 
@@ -145,6 +150,19 @@ class BatchEstimator:
         return output_from_rows(rows, self.at_rest, self.mag_disturbed)
 
 
+def new_mag_samples(mag_uT: FloatArray, last_mag_uT: FloatArray) -> FloatArray:
+    """``mag_uT`` with the rows ``to_frd`` reads as no new sample set to NaN (nil rows, and rows
+    that repeat the last sample, ``last_mag_uT`` before the batch): what a calibration being
+    collected takes. ``to_frd`` is the estimators' reading; this is the same rule in numpy."""
+    present = np.flatnonzero(np.all(np.isfinite(mag_uT), axis=1))
+    rows = mag_uT[present]
+    before = np.vstack([last_mag_uT[None], rows[:-1]])
+    out = np.full_like(mag_uT, np.nan)
+    new = present[~np.all(rows == before, axis=1)]
+    out[new] = mag_uT[new]
+    return out
+
+
 def as_samples(a: FloatArray) -> FloatArray:
     """float64, C order: the one array type the kernels are compiled for."""
     return np.ascontiguousarray(a, dtype=np.float64)
@@ -176,16 +194,41 @@ def check_batch(t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, mag: np.ndarray
 
 @njit(cache=True)
 def to_frd(
-    frame_m: np.ndarray, cal: np.ndarray, calibrated: bool, acc: np.ndarray, gyr: np.ndarray, mag: np.ndarray, acc_o: np.ndarray, gyr_o: np.ndarray, mag_o: np.ndarray, has_mag: np.ndarray
+    frame_m: np.ndarray,
+    cal: np.ndarray,
+    calibrated: bool,
+    acc: np.ndarray,
+    gyr: np.ndarray,
+    mag: np.ndarray,
+    acc_o: np.ndarray,
+    gyr_o: np.ndarray,
+    mag_o: np.ndarray,
+    has_mag: np.ndarray,
+    last_mag: np.ndarray,
 ) -> None:
     """Device axes → FRD (``frame_m``, a signed permutation) and the magnetometer calibration
     (``cal`` rows: hard-iron offset µT, then the 3×3 soft-iron matrix) applied in device axes:
     ``mag_frd = M · S · (raw − V)``. A NaN row (no magnetometer sample) gives ``has_mag`` False
-    and a zero row."""
+    and a zero row.
+
+    So does a row equal in all three components to the device's last magnetometer sample
+    (``last_mag``, raw µT in device axes, NaN: none; the estimator's state, kept from batch to
+    batch and updated here): a sample-and-hold device repeats its last field in every row until
+    the next (x-io's example data: new values at ≈8 Hz in 100 Hz rows; 29 % of the BROAD rows),
+    and a repeat taken as a new sample is a field of the past read at a later attitude (a
+    phone tumbling at up to 60 °/s, its field held at 10 Hz: total RMSE 0.83° against 0.33°
+    with nil rows). A real magnetometer's noise makes an exact repeat of a new sample rare, and
+    one taken for nil costs a sample."""
     n = acc.shape[0]
     md = np.empty(3)
     for k in range(n):
         has = math.isfinite(mag[k, 0]) and math.isfinite(mag[k, 1]) and math.isfinite(mag[k, 2])
+        if has:
+            if mag[k, 0] == last_mag[0] and mag[k, 1] == last_mag[1] and mag[k, 2] == last_mag[2]:
+                has = False  # held, not new
+            else:
+                for i in range(3):
+                    last_mag[i] = mag[k, i]
         has_mag[k] = has
         if has:
             if calibrated:

@@ -34,6 +34,7 @@ from service.core.batch_kernel import (
     SUM_BIAS_IN,
     SUM_BSIG_IN,
     check_batch,
+    new_mag_samples,
 )
 from service.core.calibration import (
     COVERAGE_REGIONS,
@@ -605,11 +606,12 @@ class Device:
             self.filter.reset(keep_drift=False)
             self._restart_alignment()
         m = FRD_FROM_FRAME[frame or self.frame]
-        if mag is not None:
+        if mag is not None and (self.collect is not None or self.auto):
+            new = new_mag_samples(mag, self.filter.last_mag_uT)  # a held repeat is no new sample for a fit either
             if self.collect is not None:
-                self._collect(mag, acc)
+                self._collect(new, acc)
             if self.auto:
-                self._auto_collect(t, mag)
+                self._auto_collect(t, new)
         mag_calibrated = self.calibration is not None
         rows = self.filter.run_device(t, acc, gyr, mag, m, self._cal, mag_calibrated)
         out = np.empty(out_size(len(t)), dtype=np.uint8)

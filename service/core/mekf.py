@@ -83,7 +83,7 @@ The published covariance is the error budget ``Pb``, not the design covariance `
   g-sensitivity grow with rotation, not time) and the magnetometer's slowly varying heading
   error ``budget_mag_heading_rad``. ``Pb`` is the covariance of the estimate as computed,
   under that sensor model; it is what ``cov``, ``gyro_bias_sigma`` and the alignment state use.
-  On the BROAD trials 93.6-99.8 % of the errors lie within its 2σ and the NEES is 0.9-4.5
+  On the BROAD trials 92.9-99.8 % of the errors lie within its 2σ and the NEES is 0.8-4.6
   (ideal 3); the design ``P`` had 52-98 %. ``budget_gyr_scale_error`` went from 0.6 % to
   0.55 % when the accelerometer's half-step timing error, which the budget had covered, was
   removed (trial 21 would otherwise sit at 98.4 %, just above the 90-98 % band).
@@ -224,6 +224,10 @@ class Mekf(BatchEstimator):
         for i in kernel.KEPT_ON_RESET:
             fresh.sc[i] = s.sc[i]
         self.state = fresh
+
+    @property
+    def last_mag_uT(self) -> FloatArray:
+        return self.state.sc[kernel.LAST_MAG : kernel.LAST_MAG + 3]
 
     @property
     def mag_delay_s(self) -> float:

@@ -36,7 +36,10 @@ MAG_DELAY, MAG_HP_Y, MAG_HP_G, MAG_SGG, MAG_SGY = 18, 19, 20, 21, 22
 # the device's sample period (a running median of its steps: DT_NOM_STEP up or down per step)
 # and the raw gyro of the previous row, for a step that spans rows the device dropped
 DT_NOM, W_PREV = 23, 24  # W_PREV .. W_PREV + 2
-N_SCALARS = 27
+# the device's last magnetometer sample, raw µT in its own axes (``batch_kernel.to_frd``: a row
+# that repeats it is no new sample)
+LAST_MAG = 27  # LAST_MAG .. LAST_MAG + 2
+N_SCALARS = 30
 # the device's, not the attitude's: kept through a restart (``_reset``, ``Mekf.reset``)
 KEPT_ON_RESET = (MAG_REF_NORM, MAG_REF_DIP, MAG_REF_N, FIXED_REF, MAG_DELAY, MAG_SGG, MAG_SGY, DT_NOM)
 # one odd step (a stamp 10 µs after the last, a gap) moves the median by 2 %, and a device that
@@ -45,7 +48,7 @@ DT_NOM_STEP = 0.02
 DROPPED_STEP = 1.75  # a step longer than this many sample periods spans dropped rows
 _KEPT_MASK = np.array([i in KEPT_ON_RESET for i in range(N_SCALARS)])
 # "none" (NaN) in a fresh block; the others start at 0 (``new_scalars``, ``_reset``)
-NONE_WHEN_FRESH = (LAST_T, REST_SINCE, MAG_CAND_SINCE, MAG_LAST_T, STILL_SINCE, MAG_DELAY, MAG_HP_Y, DT_NOM, W_PREV, W_PREV + 1, W_PREV + 2)
+NONE_WHEN_FRESH = (LAST_T, REST_SINCE, MAG_CAND_SINCE, MAG_LAST_T, STILL_SINCE, MAG_DELAY, MAG_HP_Y, DT_NOM, W_PREV, W_PREV + 1, W_PREV + 2, LAST_MAG, LAST_MAG + 1, LAST_MAG + 2)
 _NONE_MASK = np.array([i in NONE_WHEN_FRESH for i in range(N_SCALARS)])
 MAG_DELAY_HP_S = 1.0  # the high-pass that keeps slowly varying field errors out of the delay's estimate, s
 MAG_DELAY_MEMORY_S = 120.0  # the estimate's memory (a sensor's delay is a property of the part), s
@@ -808,7 +811,7 @@ def run_device(
     n = t_s.shape[0]
     acc_f, gyr_f, mag_f = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
     has_mag = np.empty(n, dtype=np.bool_)
-    to_frd(frame_m, cal, calibrated, acc, gyr, mag, acc_f, gyr_f, mag_f, has_mag)
+    to_frd(frame_m, cal, calibrated, acc, gyr, mag, acc_f, gyr_f, mag_f, has_mag, sc[LAST_MAG : LAST_MAG + 3])
     out_q, out_rpy, out_cov = np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 3, 3))
     out_bias, out_bsig = np.empty((n, 3)), np.empty((n, 3))
     flags = np.zeros((n, 4), dtype=np.bool_)

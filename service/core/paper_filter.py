@@ -112,6 +112,7 @@ class PaperFilterState:
 def _fresh_vector() -> FloatArray:
     x = np.zeros(kernel.N_STATE)
     x[kernel.LAST_T] = math.nan
+    x[kernel.LAST_MAG : kernel.LAST_MAG + 3] = math.nan
     return x
 
 
@@ -161,6 +162,10 @@ class PaperFilter(BatchEstimator):
         """``paper_kernel.run_wire``: RawBatch bytes to AttitudeBatch arrays, one compiled call."""
         s = self.state
         return kernel.run_wire(self._par, self._mpar, s.x, s.ref, cal, calibrated, frame, buf, has_last, last_seq, last_t, thr, align, summary, last, out, s.status)  # type: ignore[no-any-return]
+
+    @property
+    def last_mag_uT(self) -> FloatArray:
+        return self.state.x[kernel.LAST_MAG : kernel.LAST_MAG + 3]
 
     @property
     def at_rest(self) -> bool:

@@ -7,7 +7,7 @@ holds the settings and the state and documents the design.
 State vector ``st`` (float64[27]); axis order (roll, pitch, yaw):
     0-2 angle, 3-5 drift, 6-8 P00, 9-11 P01, 12-14 P11, 15-17 Σω, 18-20 Σω² (init window),
     21 tilt initialised, 22 yaw initialised, 23 init done, 24 init start t, 25 init n,
-    26 last t (NaN: none)
+    26 last t (NaN: none), 27-29 the last magnetometer sample (raw µT, device axes; NaN: none)
 Params ``par``: gyr_noise_rad_s, bias_random_walk_rad_s2, bias_prior_rad_s, init_window_s,
     rest_gyro_std_rad_s, max_gap_s.
 """
@@ -24,7 +24,8 @@ from service.core.wire_kernel import OK, close_batch, no_batch, open_batch
 
 ANGLE, DRIFT, P00, P01, P11, SUM, SUMSQ = 0, 3, 6, 9, 12, 15, 18
 TILT_INIT, YAW_INIT, INIT_DONE, INIT_START, INIT_N, LAST_T = 21, 22, 23, 24, 25, 26
-N_STATE = 27
+LAST_MAG = 27  # .. 29: the device's last magnetometer sample (raw, its axes; ``batch_kernel.to_frd``)
+N_STATE = 30
 # prepare(): parameters ``mpar`` and the per-sample measurement columns of ``meas``
 M_ACC_NOISE, M_MAG_NOISE, M_ACC_DIST, M_MAG_NORM, M_MAG_DIP = range(5)
 C_ROLL, C_PITCH, C_YAW, C_VROLL, C_VPITCH, C_VYAW, C_DIST, C_USE_MAG = range(8)
@@ -103,6 +104,7 @@ def reset(st: np.ndarray, keep_drift: bool) -> None:
     p11 = st[P11 : P11 + 3].copy()
     st[:] = 0.0
     st[LAST_T] = math.nan
+    st[LAST_MAG : LAST_MAG + 3] = math.nan
     if keep:
         st[DRIFT : DRIFT + 3] = drift
         st[P11 : P11 + 3] = p11
@@ -276,7 +278,7 @@ def run_device(
     n = t_s.shape[0]
     acc_f, gyr_f, mag_f = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
     has_mag = np.empty(n, dtype=np.bool_)
-    to_frd(frame_m, cal, calibrated, acc, gyr, mag, acc_f, gyr_f, mag_f, has_mag)
+    to_frd(frame_m, cal, calibrated, acc, gyr, mag, acc_f, gyr_f, mag_f, has_mag, st[LAST_MAG : LAST_MAG + 3])
     meas = np.empty((n, N_MEAS))
     bad = prepare(mpar, ref, acc_f, mag_f, has_mag, mag_present, meas)
     out_rpy, out_var, out_bias, out_bvar = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
