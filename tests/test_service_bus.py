@@ -224,7 +224,10 @@ def test_a_device_flooding_device_info_neither_stalls_the_others_nor_loses_their
     calm = att.messages["imu/calm/attitude"]
     assert [m["seq"] for m in calm] == list(range(len(msgs)))
     assert [m["filter"] for m in calm] == ["paper"] * switch + ["mekf"] * (len(msgs) - switch)
-    wait_for(lambda: att.rows("imu/flooder/attitude") == 10, 10, what="the flooder's batch answered")
+    try:
+        wait_for(lambda: att.rows("imu/flooder/attitude") == 10, 10, what="the flooder's batch answered")
+    except AssertionError as err:  # did its batch reach the aligner at all (batches_in: the calm one's 30 and its 1)?
+        raise AssertionError(f"{err}; the aligner's status: {get_replies(client, 'aligner/test/status')}") from None
     assert att.messages["imu/flooder/attitude"][0]["filter"] == "paper"  # its last DeviceInfo before it
     ((_, _, status),) = get_replies(client, "aligner/test/status")
     assert 0 < status["infos_dropped"] < sent, status
