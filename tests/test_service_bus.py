@@ -174,6 +174,8 @@ _FLOODER = (
     _CLIENT_SCRIPT
     + """
 pub = s.declare_publisher("imu/flooder/info")
+answered = threading.Event()
+answer = s.declare_subscriber("imu/flooder/attitude", lambda sample: answered.set())
 infos = [msgpack.packb({"v": 1, "filter": f}) for f in ("mekf", "paper")] + [msgpack.packb({"v": 1, "filter": "none such"})]
 print("flooding", flush=True)
 n, end = 0, time.monotonic() + float(sys.argv[2])
@@ -186,6 +188,9 @@ s.put("imu/flooder/info", infos[1], congestion_control=zenoh.CongestionControl.B
 # the aligner rightly applies a DeviceInfo only to the batches that came after it
 s.put("imu/flooder/raw", bytes.fromhex(sys.argv[3]), encoding=zenoh.Encoding("application/msgpack"), congestion_control=zenoh.CongestionControl.BLOCK)
 print(n, flush=True)
+# closed only once its batch is answered (or 15 s on): a session closed right after a put
+# behind a flood in its transmit queue may not have sent it yet
+answered.wait(15.0)
 s.close()
 """
 )
@@ -216,7 +221,7 @@ def test_a_device_flooding_device_info_neither_stalls_the_others_nor_loses_their
                 time.sleep(max(0.0, start + 0.1 * k - time.monotonic()))
                 client.put("imu/calm/raw", msg, encoding=ENC, congestion_control=BLOCK)
             sent = int(flooder.stdout.readline())
-            assert flooder.wait(10) == 0
+            assert flooder.wait(20) == 0
         finally:
             flooder.kill()
     assert sent > 20_000, f"the flooder put only {sent} DeviceInfos"
