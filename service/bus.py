@@ -1726,7 +1726,9 @@ class AlignerService:
             cal = MagCalibration(model=str(cmd.model), hard_iron_uT=np.asarray(cmd.hard_iron_uT), soft_iron=np.asarray(cmd.soft_iron), field_uT=float(cmd.field_uT or 0.0))
             self._store(dev, cal, "set")
         elif cmd.action == "fit":
-            cal = fit_and_gate(np.asarray(cmd.mag), gates, cmd.fit, location=dev.location())  # "fit" always carries mag (validator)
+            mag = np.asarray(cmd.mag)  # "fit" always carries mag (validator)
+            mag = mag[np.r_[True, np.any(mag[1:] != mag[:-1], axis=1)]]  # a row repeating the one before is no new sample (a held stream)
+            cal = fit_and_gate(mag, gates, cmd.fit, location=dev.location())
             if cmd.store:
                 self._store(dev, cal, "fit")
             else:

@@ -584,6 +584,9 @@ def test_bad_queries_get_error_replies_not_silence(service: ServiceProcess, clie
     mag = 10.0 + 47.0 * d / np.linalg.norm(d, axis=1, keepdims=True)
     ((_, ok, body),) = get_replies(client, "imu/nobody/calibration", payload=msgpack.packb({"v": 1, "action": "fit", "mag": mag.tolist(), "store": False}))
     assert ok and body["stored"] is False and np.allclose(body["hard_iron_uT"], 10.0, atol=0.1)
+    # the same samples from a sample-and-hold stream (each repeated in 3 rows): each taken once
+    ((_, ok, held),) = get_replies(client, "imu/nobody/calibration", payload=msgpack.packb({"v": 1, "action": "fit", "mag": np.repeat(mag, 3, axis=0).tolist(), "store": False}))
+    assert ok and held["samples"] == body["samples"] == 300 and held["hard_iron_uT"] == body["hard_iron_uT"] and held["residual_uT"] == body["residual_uT"]
     ((_, ok, body),) = get_replies(client, "imu/nobody/calibration")
     assert body["status"] == "none"
     ((_, ok, body),) = get_replies(client, "imu/nobody/calibration", payload=msgpack.packb({"v": 1, "action": "fit", "mag": mag.tolist()}))
