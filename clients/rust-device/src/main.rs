@@ -280,6 +280,9 @@ struct Client {
     device: String,
 }
 
+/// A query's answer: Ok(payload) for a reply, Err(payload) for an error reply.
+type Reply = Result<Vec<u8>, Vec<u8>>;
+
 fn msgpack<T: Serialize>(value: &T) -> Vec<u8> {
     rmp_serde::to_vec_named(value).expect("every message here serializes")
 }
@@ -303,7 +306,7 @@ impl Client {
     }
 
     /// One reply to a query: Ok(payload) for a reply, Err(payload) for an error reply.
-    fn query(&self, key: &str, payload: Option<Vec<u8>>) -> Result<Result<Vec<u8>, Vec<u8>>, String> {
+    fn query(&self, key: &str, payload: Option<Vec<u8>>) -> Result<Reply, String> {
         let mut get = self.session.get(key).timeout(REPLY_TIMEOUT);
         if let Some(p) = payload {
             get = get.payload(p).encoding(msgpack_encoding());
@@ -323,7 +326,7 @@ impl Client {
     }
 
     /// Every reply to a (wildcard) query, as (key, Ok(payload)) or ("", Err(payload)).
-    fn query_all(&self, key: &str) -> Result<Vec<(String, Result<Vec<u8>, Vec<u8>>)>, String> {
+    fn query_all(&self, key: &str) -> Result<Vec<(String, Reply)>, String> {
         let replies = self.session.get(key).timeout(REPLY_TIMEOUT).wait().map_err(|e| format!("get {key}: {e}"))?;
         let mut out = vec![];
         while let Ok(reply) = replies.recv() {
