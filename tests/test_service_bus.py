@@ -401,6 +401,7 @@ def test_calibration_on_a_rotating_device_survives_kill_9(tmp_path: Path) -> Non
     imu/*/calibration answers for every device the aligner knows."""
     svc = ServiceProcess(tmp_path).start()
     session = zenoh.open(client_config(svc.endpoint))
+    svc2: ServiceProcess | None = None  # the restarted aligner, stopped in finally (an assertion after its start left it running)
     try:
         _ready(session)
         phone = simulated_phone(5, 100.0)
@@ -429,8 +430,7 @@ def test_calibration_on_a_rotating_device_survives_kill_9(tmp_path: Path) -> Non
 
         svc.kill9()
         session.close()
-        svc2 = ServiceProcess(tmp_path, store=svc.store)
-        svc2.start()
+        svc2 = ServiceProcess(tmp_path, store=svc.store).start()
         session = zenoh.open(client_config(svc2.endpoint))
         _ready(session)
         ((_, ok, after),) = get_replies(session, "imu/tumbler/calibration")
@@ -444,9 +444,10 @@ def test_calibration_on_a_rotating_device_survives_kill_9(tmp_path: Path) -> Non
         # the calibration applies to the stream after the restart
         _stream(session, "tumbler", simulate(phone, 1.0, "static", seed=9))
         wait_for(lambda: get_replies(session, "imu/tumbler/state")[0][2]["flags"]["mag_calibrated"], 10, what="calibrated stream")
-        svc2.stop()
     finally:
         session.close()
+        if svc2 is not None:
+            svc2.stop()
         svc.stop()
 
 
@@ -600,6 +601,7 @@ def test_history_rollback_and_refusal_survive_kill_9(tmp_path: Path) -> None:
     calibration; rollback re-applies an old revision as a new one; all of it survives kill -9."""
     svc = ServiceProcess(tmp_path).start()
     session = zenoh.open(client_config(svc.endpoint))
+    svc2: ServiceProcess | None = None  # the restarted aligner, stopped in finally (an assertion after its start left it running)
     try:
         _ready(session)
         rng = np.random.default_rng(8)
@@ -628,9 +630,10 @@ def test_history_rollback_and_refusal_survive_kill_9(tmp_path: Path) -> None:
         assert ok and rec["revision"] == 3
         assert [h["revision"] for h in rec["history"]] == [3, 2, 1]
         assert [h["source"] for h in rec["history"]] == ["rollback", "set", "fit"]
-        svc2.stop()
     finally:
         session.close()
+        if svc2 is not None:
+            svc2.stop()
         svc.stop()
 
 
@@ -668,6 +671,7 @@ def test_a_learned_gyro_bias_survives_kill_9_and_starts_the_next_run(tmp_path: P
     session = zenoh.open(client_config(svc.endpoint))
     phone = simulated_phone(3, 100.0)
     assert np.degrees(np.abs(phone.gyro_bias_rad_s)).max() > 0.5  # a bias a cold start cannot have learned in 0.1 s
+    svc2: ServiceProcess | None = None  # the restarted aligner, stopped in finally (an assertion after its start left it running)
     try:
         _ready(session)
         _stream(session, "steady", simulate(phone, 6.0, "static", seed=31))
@@ -691,9 +695,10 @@ def test_a_learned_gyro_bias_survives_kill_9_and_starts_the_next_run(tmp_path: P
         stranger = att.messages["imu/stranger/attitude"][0]
         assert np.degrees(np.abs(stranger["gyro_bias"])).max() < 0.05 and np.degrees(min(stranger["gyro_bias_sigma"])) > 0.6
         att.close()
-        svc2.stop()
     finally:
         session.close()
+        if svc2 is not None:
+            svc2.stop()
         svc.stop()
 
 
