@@ -64,10 +64,14 @@ def matrix_of_quaternion(q: list[float]) -> np.ndarray:
 
 
 def run_client(binary: Path, service: ServiceProcess, *args: str) -> dict[str, Any]:
+    """The client's JSON line, with ``ran_unix_s``: the wall clock before and after the run
+    (what a record's ``updated_unix_s`` must lie between)."""
+    before = time.time()
     done = subprocess.run([str(binary), "--connect", service.endpoint, *args], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, f"the Rust client failed: {done.stderr}\naligner log:\n{service.output()[-3000:]}"
     assert done.stderr == ""
     summary: dict[str, Any] = json.loads(done.stdout)
+    summary["ran_unix_s"] = (before, time.time())
     return summary
 
 
@@ -117,7 +121,7 @@ def check_run(out: dict[str, Any], device: str, filter_: str | None, rpy_deg: tu
     assert cal["status"] == "calibrated" and cal["model"] == "hard_iron" and cal["revision"] == 1 and cal["device"] == device
     assert cal["hard_iron_uT"] == sent["hard_iron_uT"] and cal["soft_iron"] == np.eye(3).tolist()
     assert cal["field_uT"] == pytest.approx(math.hypot(20.0, 45.0))
-    assert abs(cal["updated_unix_s"] - time.time()) < 120
+    assert out["ran_unix_s"][0] <= cal["updated_unix_s"] <= out["ran_unix_s"][1]  # stored during the run, stamped by the wall clock
     prov = out["provisioned_state"]
     assert prov["samples"] == prov["batches"] == prov["rejected"] == prov["gaps"] == 0 and prov["status"] == "initializing"
     assert all(prov[k] is None for k in ("t", "q", "rpy", "cov", "gyro_bias", "gyro_bias_sigma", "aligned_at", "time_to_align_s")), prov
