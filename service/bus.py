@@ -60,7 +60,7 @@ from schemas.errors import ProtocolError
 from schemas.messages import CalibrationCommand, DeviceInfo, valid_device
 from service import __version__
 from service.core import kernel_cache
-from service.core.batch_kernel import check_batch
+from service.core.batch_kernel import check_batch, new_mag_samples
 from service.core.calibration import MagCalibration
 from service.core.device import FILTERS, WIRE_BUFFER_BYTES, Device, StoredCalibration, calibration_record, decode_batch, fit_and_gate
 from service.fair_queue import FairQueue
@@ -1143,11 +1143,8 @@ class AlignerService:
             self._reply_err(query, ProtocolError("unknown_device", f"no device {device!r} has streamed to this aligner", device=device))
             return True
         for name in names:
-            if name in reported:
-                state = self.devices[name].state()
-            else:  # known from the store only, it has not streamed: a fresh device's state, with its calibration
-                state = Device(name, self.defaults).state()
-                state["flags"]["mag_calibrated"] = "model" in self._snap_calib[name]
+            # a device known from the store only has not streamed: a fresh device's state, with its calibration
+            state = self.devices[name].state() if name in reported else Device(name, self.defaults).state(holds_calibration="model" in self._snap_calib[name])
             query.reply(f"{self.settings.imu_prefix}/{name}/state", encode(state), encoding=_ENC)
         return True
 
@@ -1726,9 +1723,8 @@ class AlignerService:
             cal = MagCalibration(model=str(cmd.model), hard_iron_uT=np.asarray(cmd.hard_iron_uT), soft_iron=np.asarray(cmd.soft_iron), field_uT=float(cmd.field_uT or 0.0))
             self._store(dev, cal, "set")
         elif cmd.action == "fit":
-            mag = np.asarray(cmd.mag)  # "fit" always carries mag (validator)
-            mag = mag[np.r_[True, np.any(mag[1:] != mag[:-1], axis=1)]]  # a row repeating the one before is no new sample (a held stream)
-            cal = fit_and_gate(mag, gates, cmd.fit, location=dev.location())
+            new = new_mag_samples(np.asarray(cmd.mag), np.full(3, np.nan))  # "fit" always carries mag (validator); a held repeat is no new sample
+            cal = fit_and_gate(new[np.isfinite(new[:, 0])], gates, cmd.fit, location=dev.location())
             if cmd.store:
                 self._store(dev, cal, "fit")
             else:

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from benchmarks.accuracy import held_mag  # a sample-and-hold magnetometer: every nil row repeats the last sample
 from clients.simulation import SimulatedPhone, simulate
 from schemas.messages import DeviceInfo, RawBatch
 from service.core.calibration import MagCalibration
@@ -584,15 +585,6 @@ def test_decimated_attitude_batches_carry_the_due_rows_of_the_full_stream(batch:
         assert not all(t in batch_ends for t in times)
 
 
-def _held(mag: np.ndarray) -> np.ndarray:
-    """A sample-and-hold magnetometer: every nil row repeats the last sample."""
-    out = mag.copy()
-    for i in range(1, len(out)):
-        if np.isnan(out[i, 0]):
-            out[i] = out[i - 1]
-    return out
-
-
 @pytest.mark.parametrize("estimator", ["mekf", "paper"])
 def test_a_sample_and_hold_magnetometer_is_read_as_its_new_samples(estimator: str) -> None:
     """A device that repeats its last field sample in every row until the next (x-io's data:
@@ -604,7 +596,7 @@ def test_a_sample_and_hold_magnetometer_is_read_as_its_new_samples(estimator: st
     phone = replace(S5, mag_rate_hz=10.0)
     rec = simulate(phone, 30.0, "tumble", seed=1)
     rows = {}
-    for label, mag in (("nil", rec.mag_uT), ("held", _held(rec.mag_uT))):
+    for label, mag in (("nil", rec.mag_uT), ("held", held_mag(rec.mag_uT))):
         dev = Device("d", DeviceDefaults())
         dev.apply_info(DeviceInfo(v=1, frame="RFU", acc_noise_m_s2=phone.acc_noise_m_s2, gyr_noise_rad_s=phone.gyr_noise_rad_s, mag_noise_uT=phone.mag_noise_uT, filter=estimator))
         dev.set_calibration(StoredCalibration(MagCalibration("hard_iron", phone.hard_iron_uT.copy(), np.eye(3), 50.0), 1, 0.0), 1)
@@ -628,7 +620,7 @@ def test_a_calibration_collected_from_a_sample_and_hold_stream_takes_each_sample
     phone = replace(S5, mag_rate_hz=10.0)
     rec = simulate(phone, 20.0, "tumble", seed=3)
     collected = {}
-    for label, mag in (("nil", rec.mag_uT), ("held", _held(rec.mag_uT))):
+    for label, mag in (("nil", rec.mag_uT), ("held", held_mag(rec.mag_uT))):
         dev = Device("d", DeviceDefaults())
         dev.collect, dev.collect_n = [], 0  # what the service's ``start`` does
         for i, start in enumerate(range(0, len(rec.t_s), 7)):

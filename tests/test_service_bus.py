@@ -1480,13 +1480,12 @@ def test_a_sample_and_hold_magnetometer_over_the_bus_is_answered_as_its_nil_rows
     bit as its twin that sends nil rows; its state counts the same samples."""
     from dataclasses import replace
 
+    from benchmarks.accuracy import held_mag
+
     _ready(client)
     phone = replace(simulated_phone(0, 100.0), mag_rate_hz=10.0)
     rec = simulate(phone, 10.0, "tumble", seed=4)
-    held = rec.mag_uT.copy()
-    for i in range(1, len(held)):
-        if np.isnan(held[i, 0]):
-            held[i] = held[i - 1]
+    held = held_mag(rec.mag_uT)
     att = Collector(client, "imu/*/attitude")
     for name, mag in (("nil-rows", rec.mag_uT), ("held-rows", held)):
         ok, _ = _command(client, name, {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": phone.hard_iron_uT.tolist(), "field_uT": 50.0})

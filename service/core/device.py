@@ -870,8 +870,9 @@ class Device:
         """The CalibrationRecord map."""
         return calibration_record(self.name, self.calibration, self.revision, self.collecting_progress())
 
-    def state(self) -> dict[str, Any]:
-        """The DeviceState map."""
+    def state(self, holds_calibration: bool | None = None) -> dict[str, Any]:
+        """The DeviceState map. ``holds_calibration``: whether the aligner holds a calibration for
+        the device, when this object does not carry it (a device known from the store only)."""
         latest: dict[str, Any] = {"t": None, "q": None, "rpy": None, "cov": None, "gyro_bias": None, "gyro_bias_sigma": None}
         if self.first_t is not None:
             summary, last = self._summary, self._last_row
@@ -888,7 +889,7 @@ class Device:
             tta = self.aligned_at - self.first_t
         flags = self.flags
         if self.first_t is None:  # no batch yet (provisioned, or forgotten): flags of no batch, but the calibration held
-            flags["mag_calibrated"] = self.calibration is not None
+            flags["mag_calibrated"] = self.calibration is not None if holds_calibration is None else holds_calibration
         return {
             "v": 1,
             "device": self.name,

@@ -111,8 +111,7 @@ class PaperFilterState:
 
 def _fresh_vector() -> FloatArray:
     x = np.zeros(kernel.N_STATE)
-    x[kernel.LAST_T] = math.nan
-    x[kernel.LAST_MAG : kernel.LAST_MAG + 3] = math.nan
+    kernel.reset(x, False)  # the one place that says what a fresh state holds
     return x
 
 

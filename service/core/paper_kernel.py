@@ -4,7 +4,7 @@ The only implementation of the filter's steps: the measurements (``prepare``), t
 (``run_batch``) and a whole batch in a device's axes (``run_device``). ``service.core.paper_filter``
 holds the settings and the state and documents the design.
 
-State vector ``st`` (float64[27]); axis order (roll, pitch, yaw):
+State vector ``st`` (float64[30]); axis order (roll, pitch, yaw):
     0-2 angle, 3-5 drift, 6-8 P00, 9-11 P01, 12-14 P11, 15-17 Σω, 18-20 Σω² (init window),
     21 tilt initialised, 22 yaw initialised, 23 init done, 24 init start t, 25 init n,
     26 last t (NaN: none), 27-29 the last magnetometer sample (raw µT, device axes; NaN: none)

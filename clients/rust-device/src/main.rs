@@ -305,29 +305,20 @@ impl Client {
         self.session.put(&key, payload).encoding(msgpack_encoding()).wait().map_err(|e| format!("put {key}: {e}"))
     }
 
-    /// One reply to a query: Ok(payload) for a reply, Err(payload) for an error reply.
+    /// The first reply to a query (a payload makes it a command).
     fn query(&self, key: &str, payload: Option<Vec<u8>>) -> Result<Reply, String> {
+        let first = self.query_all(key, payload)?.into_iter().next();
+        first.map(|(_, reply)| reply).ok_or(format!("get {key}: no reply within {REPLY_TIMEOUT:?}"))
+    }
+
+    /// Every reply to a (wildcard) query, as (key, Ok(payload)) or ("", Err(payload)), each in
+    /// the protocol's encoding.
+    fn query_all(&self, key: &str, payload: Option<Vec<u8>>) -> Result<Vec<(String, Reply)>, String> {
         let mut get = self.session.get(key).timeout(REPLY_TIMEOUT);
         if let Some(p) = payload {
             get = get.payload(p).encoding(msgpack_encoding());
         }
         let replies = get.wait().map_err(|e| format!("get {key}: {e}"))?;
-        let reply = replies.recv().map_err(|_| format!("get {key}: no reply within {REPLY_TIMEOUT:?}"))?;
-        Ok(match reply.result() {
-            Ok(sample) => {
-                check_encoding(key, sample.encoding())?;
-                Ok(sample.payload().to_bytes().into_owned())
-            }
-            Err(err) => {
-                check_encoding(key, err.encoding())?;
-                Err(err.payload().to_bytes().into_owned())
-            }
-        })
-    }
-
-    /// Every reply to a (wildcard) query, as (key, Ok(payload)) or ("", Err(payload)).
-    fn query_all(&self, key: &str) -> Result<Vec<(String, Reply)>, String> {
-        let replies = self.session.get(key).timeout(REPLY_TIMEOUT).wait().map_err(|e| format!("get {key}: {e}"))?;
         let mut out = vec![];
         while let Ok(reply) = replies.recv() {
             out.push(match reply.result() {
@@ -335,7 +326,10 @@ impl Client {
                     check_encoding(key, sample.encoding())?;
                     (sample.key_expr().to_string(), Ok(sample.payload().to_bytes().into_owned()))
                 }
-                Err(err) => (String::new(), Err(err.payload().to_bytes().into_owned())),
+                Err(err) => {
+                    check_encoding(key, err.encoding())?;
+                    (String::new(), Err(err.payload().to_bytes().into_owned()))
+                }
             });
         }
         Ok(out)
@@ -565,7 +559,7 @@ fn run(args: Args) -> Result<serde_json::Value, String> {
     let mut wildcard = serde_json::Map::new();
     for kind in ["calibration", "state"] {
         let mut keys = vec![];
-        for (key, reply) in client.query_all(&format!("imu/*/{kind}"))? {
+        for (key, reply) in client.query_all(&format!("imu/*/{kind}"), None)? {
             let payload = reply.map_err(|p| format!("imu/*/{kind}: error reply {}", String::from_utf8_lossy(&p)))?;
             let name = if kind == "state" {
                 decode::<DeviceState>(&key, &payload)?.device
