@@ -130,7 +130,15 @@ class ServiceSettings(BaseModel):
     def device_defaults(self) -> DeviceDefaults:
         """The core's per-device defaults from these settings."""
         f, c = self.filter, self.calibration
-        sensor = {"acc_noise_m_s2": f.acc_noise_m_s2, "gyr_noise_rad_s": f.gyr_noise_rad_s, "mag_noise_uT": f.mag_noise_uT, "max_gap_s": f.max_gap_s}
+        # a plausible Earth field is one definition, for the calibration gate and the estimators
+        sensor = {
+            "acc_noise_m_s2": f.acc_noise_m_s2,
+            "gyr_noise_rad_s": f.gyr_noise_rad_s,
+            "mag_noise_uT": f.mag_noise_uT,
+            "max_gap_s": f.max_gap_s,
+            "earth_field_min_uT": c.min_field_uT,
+            "earth_field_max_uT": c.max_field_uT,
+        }
         return DeviceDefaults(
             filter_params=PaperFilterParams(
                 **sensor,

@@ -94,6 +94,42 @@ def test_without_a_calibration_the_published_yaw_is_not_known(estimator: str) ->
     assert sigma_yaw["none"] > 100.0 and sigma_yaw["calibrated"] < 2.0, sigma_yaw
 
 
+@pytest.mark.parametrize("estimator", ["mekf", "paper"])
+def test_a_field_no_earth_could_have_is_not_used(estimator: str) -> None:
+    """A phone's raw magnetometer with a hard-iron offset like the tyrex Nexus 5's (the first
+    bias row Android gives: 58/-74/411 µT, so the field reads about 420 µT) streams without a
+    calibration while the phone waves, its gyro 3 °/s off about z. No Earth field is stronger
+    than 67 µT: the field is flagged disturbed and never used, and with a calibration of the
+    same offset it is used. Before, ``mekf`` took its nearly fixed heading for a heading
+    and learned a false bias from it: tilt RMS 1.13°, z bias 0.58 °/s off at a published σ of
+    0.04 °/s; now 0.44° and 0.04 °/s at σ 0.14 °/s."""
+    phone = replace(S5, hard_iron_uT=np.array([57.8, -73.7, 411.0]), gyro_bias_rad_s=np.radians([0.5, -0.3, 3.0]))
+    rec = simulate(phone, 60.0, "wave", seed=3)
+    for label in ("none", "calibrated"):
+        dev = Device("d", DeviceDefaults())
+        dev.apply_info(DeviceInfo(v=1, frame="RFU", filter=estimator))
+        if label == "calibrated":
+            dev.set_calibration(StoredCalibration(MagCalibration("hard_iron", phone.hard_iron_uT.copy(), np.eye(3), 50.0), 1, 0.0), 1)
+        used, disturbed, q = [], [], []
+        for i, start in enumerate(range(0, len(rec.t_s), 10)):
+            sl = slice(start, start + 10)
+            att = dev.process(RawBatch(v=1, seq=i, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], mag=rec.mag_uT[sl], frame=rec.frame))
+            used.append(att["flags"]["mag_used"])
+            disturbed.append(att["flags"]["mag_disturbed"])
+            q.extend(att["q"])
+        if label == "none":
+            assert not any(used) and all(disturbed[1:]), (sum(used), sum(disturbed))
+        else:
+            assert all(used[1:]) and not any(disturbed), (sum(used), sum(disturbed))
+        if estimator == "mekf" and label == "none":
+            err = quat_multiply(np.asarray(q), quat_conjugate(rec.truth_q))
+            tilt = np.degrees(2.0 * np.arccos(np.clip(np.hypot(err[:, 0], err[:, 3]), 0.0, 1.0)))[rec.t_s > 5.0]
+            bias_err = np.degrees(np.asarray(att["gyro_bias"]) - phone.gyro_bias_rad_s)  # both in the device's axes
+            bias_sigma = np.degrees(np.asarray(att["gyro_bias_sigma"]))
+            assert math.sqrt(np.mean(tilt**2)) < 0.6, math.sqrt(np.mean(tilt**2))
+            assert np.all(np.abs(bias_err) < 3.0 * bias_sigma + 0.05), (bias_err, bias_sigma)
+
+
 def test_a_disturbed_field_never_tilts_roll_and_pitch() -> None:
     """A strong field disturbance (a magnet): roll and pitch stay as accurate as without any magnetometer."""
     rec = simulate(S5, 30.0, "wave", seed=23)

@@ -67,7 +67,12 @@ Noise by evidence, not by fixed thresholds alone:
 - Magnetic disturbance: field strength and dip angle are compared with a reference (the
   calibrated strength, or learned from the first undisturbed samples); beyond the limits the
   magnetometer is not used (``mag_disturbed``), and the yaw covariance grows by the gyro model
-  meanwhile. A new field that stays steady for ``mag_new_field_s`` becomes the reference.
+  meanwhile. A new field that stays steady for ``mag_new_field_s`` becomes the reference. A
+  field whose strength no Earth field has (``SensorParams.earth_field_min_uT`` / ``_max_uT``)
+  is never used nor learned as the reference: a raw phone magnetometer's hard-iron offset can
+  be hundreds of µT, and its field, turning with the phone, would read as a heading that
+  hardly moves and teach the gyro bias that (a simulated phone with the tyrex Nexus 5's
+  420 µT: tilt RMS 1.13° → 0.44°, z bias error 0.58 °/s at σ 0.04 °/s → 0.04 °/s).
 - Rest: the gyro deviates from its own low-pass by less than ``rest_gyr_rad_s`` and the
   accelerometer from its low-pass by less than ``rest_acc_m_s2`` for ``rest_min_s``.
 

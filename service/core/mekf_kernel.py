@@ -82,6 +82,8 @@ PARAMS = (
     "mag_delay_s",
     "mag_delay_sigma_s",
     "gyr_scale_white_s",
+    "earth_field_min_uT",
+    "earth_field_max_uT",
 )
 (
     P_ACC,
@@ -111,6 +113,8 @@ PARAMS = (
     P_MAGDELAY,
     P_MAGDELAYSIG,
     P_KSFWHITE,
+    P_EARTHMIN,
+    P_EARTHMAX,
 ) = range(len(PARAMS))
 
 
@@ -385,6 +389,7 @@ def _initialise(
     roll = math.atan2(-f[1], -f[2])  # paper eq. 2, corrected (measurements.tilt_from_accel)
     pitch = math.atan2(f[0], math.sqrt(f[1] * f[1] + f[2] * f[2]))  # paper eq. 1, corrected
     yaw, var_yaw = 0.0, math.pi**2
+    has_m = has_m and _earth_field(par, math.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]))
     if has_m:
         sr, cr, spt, cpt = math.sin(roll), math.cos(roll), math.sin(pitch), math.cos(pitch)
         x_h = m[0] * cpt + m[1] * spt * sr + m[2] * spt * cr
@@ -473,6 +478,12 @@ def _mag_delay(par: np.ndarray, sc: np.ndarray, y0: float, g: float, dt_mag: flo
 
 
 @njit(cache=True)
+def _earth_field(par: np.ndarray, norm: float) -> bool:
+    """Whether a field of this strength (µT) can be the Earth's (``SensorParams``)."""
+    return par[P_EARTHMIN] <= norm <= par[P_EARTHMAX]
+
+
+@njit(cache=True)
 def _mag(
     par: np.ndarray,
     sc: np.ndarray,
@@ -524,6 +535,11 @@ def _mag(
     horiz = math.hypot(mn[0], mn[1])
     dip = math.atan2(mn[2], horiz)
     sc[MAG_LAST_T] = t
+    if not _earth_field(par, norm):
+        # not the Earth's field (an uncalibrated offset, a magnet): neither used nor learned as
+        # the reference; its false heading would also teach the gyro bias, and tilt through it
+        sc[MAG_DISTURBED] = 1.0
+        return False
     if sc[MAG_REF_N] == 0 and sc[FIXED_REF] > 0:
         sc[MAG_REF_NORM], sc[MAG_REF_DIP], sc[MAG_REF_N] = sc[FIXED_REF], dip, 1.0
     if sc[MAG_REF_N] < 50:

@@ -27,7 +27,7 @@ TILT_INIT, YAW_INIT, INIT_DONE, INIT_START, INIT_N, LAST_T = 21, 22, 23, 24, 25,
 LAST_MAG = 27  # .. 29: the device's last magnetometer sample (raw, its axes; ``batch_kernel.to_frd``)
 N_STATE = 30
 # prepare(): parameters ``mpar`` and the per-sample measurement columns of ``meas``
-M_ACC_NOISE, M_MAG_NOISE, M_ACC_DIST, M_MAG_NORM, M_MAG_DIP = range(5)
+M_ACC_NOISE, M_MAG_NOISE, M_ACC_DIST, M_MAG_NORM, M_MAG_DIP, M_EARTH_MIN, M_EARTH_MAX = range(7)
 C_ROLL, C_PITCH, C_YAW, C_VROLL, C_VPITCH, C_VYAW, C_DIST, C_USE_MAG = range(8)
 N_MEAS = 8
 TWO_PI = 2.0 * math.pi
@@ -199,7 +199,7 @@ def prepare(mpar: np.ndarray, ref: np.ndarray, acc: np.ndarray, mag: np.ndarray,
     """The measurements of a batch (eq. 1, 2, 10, corrected as in ``measurements``, whose
     vectorised functions they equal, and their variances), the accelerometer disturbance and
     the magnetic disturbance against ``ref`` (field strength µT, dip rad; NaN: learned here
-    as the median of this batch's usable samples). Returns whether any field sample was
+    as the median of this batch's usable samples) and the Earth's possible strengths. Returns whether any field sample was
     disturbed. ``meas`` (N × N_MEAS) gets the C_* columns."""
     n = acc.shape[0]
     norm_m = np.empty(n)
@@ -233,7 +233,7 @@ def prepare(mpar: np.ndarray, ref: np.ndarray, acc: np.ndarray, mag: np.ndarray,
             na = max(norm_a, 1e-9)
             up_dot_m = -(fx * m0 + fy * m1 + fz * m2) / na
             dip_m[k] = math.asin(max(-1.0, min(1.0, -up_dot_m / max(norm_m[k], 1e-9))))
-            learn[k] = has_mag[k] and not disturbed
+            learn[k] = has_mag[k] and not disturbed and mpar[M_EARTH_MIN] <= norm_m[k] <= mpar[M_EARTH_MAX]
     if not mag_present:
         return False
     if learn.any():
@@ -243,8 +243,8 @@ def prepare(mpar: np.ndarray, ref: np.ndarray, acc: np.ndarray, mag: np.ndarray,
             ref[1] = np.median(dip_m[learn])
     any_bad = False
     for k in range(n):
-        bad = False
-        if not (math.isnan(ref[0]) or math.isnan(ref[1])):
+        bad = not mpar[M_EARTH_MIN] <= norm_m[k] <= mpar[M_EARTH_MAX]  # not the Earth's field (SensorParams)
+        if not bad and not (math.isnan(ref[0]) or math.isnan(ref[1])):
             bad = abs(norm_m[k] - ref[0]) > mpar[M_MAG_NORM] * ref[0] or abs(dip_m[k] - ref[1]) > mpar[M_MAG_DIP]
         if bad and has_mag[k]:
             any_bad = True

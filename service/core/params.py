@@ -17,6 +17,12 @@ class SensorParams:
         max_gap_s: a gap between samples longer than this re-initialises the attitude, s.
         mag_norm_limit, mag_dip_limit_rad: magnetic disturbance limits: field strength (share
             of the reference: the calibrated strength, else learned) and dip angle (learned).
+        earth_field_min_uT, earth_field_max_uT: the field strengths the Earth's can have (it is
+            22-67 µT everywhere; the margin is the calibration gate's, settings
+            ``[calibration]`` ``min_field_uT`` / ``max_field_uT``). A field outside is not the
+            Earth's: an uncalibrated hard-iron offset (a phone's raw magnetometer can read
+            hundreds of µT) or a magnet. It is then not used (``mag_disturbed``), nor learned
+            as the reference, µT.
     """
 
     acc_noise_m_s2: float = 0.02
@@ -25,3 +31,5 @@ class SensorParams:
     max_gap_s: float = 0.5
     mag_norm_limit: float = 0.12
     mag_dip_limit_rad: float = math.radians(8.0)
+    earth_field_min_uT: float = 15.0
+    earth_field_max_uT: float = 100.0
