@@ -136,11 +136,14 @@ def simulate(
     t0_s: float = 0.0,
     attitude: Callable[[FloatArray], FloatArray] | None = None,
     step_time_s: float | None = None,
+    acceleration_ned: Callable[[FloatArray], FloatArray] | None = None,
 ) -> Recording:
     """Generate ``duration_s`` seconds from ``t0_s`` (see the module docstring).
 
     The script is evaluated at absolute time, so consecutive calls with increasing ``t0_s``
     continue one trajectory; steps happen at ``step_time_s`` (default: half the duration).
+    ``acceleration_ned``: the device's linear acceleration in NED at given times, m/s², (N, 3)
+    (``walking``); without it the device does not translate.
     """
     rng = np.random.default_rng(seed)
     dt = 1.0 / phone.rate_hz
@@ -157,7 +160,11 @@ def simulate(
     rate_frd = axis * (angle / dt)[:, None]
 
     body_from_ned = np.transpose(quat_to_matrix(q), (0, 2, 1))
-    f_frd = np.transpose(quat_to_matrix(att(t - 0.5 * dt)), (0, 2, 1)) @ np.array([0.0, 0.0, -GRAVITY_M_S2])
+    # specific force f = Cᵀ (a - g), g = (0, 0, g) in NED, in the attitude of the step's middle
+    f_ned = np.broadcast_to(np.array([0.0, 0.0, -GRAVITY_M_S2]), (n, 3))
+    if acceleration_ned is not None:
+        f_ned = f_ned + acceleration_ned(t - 0.5 * dt)
+    f_frd = np.einsum("nji,nj->ni", quat_to_matrix(att(t - 0.5 * dt)), f_ned)
     mag_body_from_ned = body_from_ned if phone.mag_delay_s == 0.0 else np.transpose(quat_to_matrix(att(t - phone.mag_delay_s)), (0, 2, 1))
     m_frd = mag_body_from_ned @ phone.field_ned_uT
 
@@ -179,3 +186,49 @@ def simulate(
         truth_rpy_rad=quat_to_euler(q),
         frame=phone.frame,
     )
+
+
+def walking(speed_m_s: float = 1.4, step_hz: float = 1.9, pitch_deg: float = 20.0, heading_deg: float = 25.0) -> tuple[Callable[[FloatArray], FloatArray], Callable[[FloatArray], FloatArray]]:
+    """A phone held in front of a walker who texts: (attitude ``q_ned_from_body(t)``, linear
+    acceleration in NED ``a(t)``, m/s²), for ``simulate``.
+
+    The walker goes at ``speed_m_s`` and turns every 6 s, by +90°, +90°, -90°, +180°, -90° in
+    turn (1.5 s per 90°, peak rate 90 °/s), as along a building's corridors; the phone points
+    where the walker goes, pitched up by ``pitch_deg``. Each step (``step_hz``) bounces it by
+    ±2 m/s² vertically and ±0.1 m/s along the way, and sways it by ±2° in pitch; each stride
+    (two steps) by ±2° in roll. Through a turn at ψ̇ the walker accelerates by ``speed_m_s ψ̇``
+    toward the turn's centre, for as long as the turn lasts."""
+    turns = np.radians([90.0, 90.0, -90.0, 180.0, -90.0])
+    period_s, w_step = 6.0, 2.0 * math.pi * step_hz
+
+    def heading_and_rate(t: FloatArray) -> tuple[FloatArray, FloatArray]:
+        psi = np.full_like(t, math.radians(heading_deg))
+        rate = np.zeros_like(t)
+        last = int(np.max(t) // period_s) + 1 if t.size else 0
+        for i in range(last):
+            turn = turns[i % len(turns)]
+            length = 1.5 * abs(turn) / (0.5 * math.pi)
+            x = (t - (i + 1) * period_s + length) / length  # each turn ends on a multiple of 6 s
+            inside = (x > 0.0) & (x < 1.0)
+            psi = psi + turn * _smoothstep(x)
+            rate = rate + np.where(inside, turn * 6.0 * x * (1.0 - x) / length, 0.0)
+        return psi, rate
+
+    def attitude(t: FloatArray) -> FloatArray:
+        t = np.asarray(t, dtype=np.float64)
+        psi, _ = heading_and_rate(t)
+        roll = math.radians(2.0) * np.sin(0.5 * w_step * t)
+        pitch = math.radians(pitch_deg) + math.radians(2.0) * np.sin(w_step * t + 0.5)
+        return euler_to_quat(roll, pitch, psi)
+
+    def acceleration(t: FloatArray) -> FloatArray:
+        t = np.asarray(t, dtype=np.float64)
+        psi, rate = heading_and_rate(t)
+        along = 0.1 * w_step * np.cos(w_step * t)  # d/dt of the ±0.1 m/s surge
+        a = np.empty((t.size, 3))
+        a[:, 0] = along * np.cos(psi) - speed_m_s * rate * np.sin(psi)
+        a[:, 1] = along * np.sin(psi) + speed_m_s * rate * np.cos(psi)
+        a[:, 2] = 2.0 * np.sin(w_step * t)
+        return a
+
+    return attitude, acceleration

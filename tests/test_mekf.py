@@ -130,6 +130,32 @@ def test_a_field_no_earth_could_have_is_not_used(estimator: str) -> None:
             assert np.all(np.abs(bias_err) < 3.0 * bias_sigma + 0.05), (bias_err, bias_sigma)
 
 
+def test_a_walkers_phone_regression() -> None:
+    """A phone carried by a walker who texts (``clients.simulation.walking``: 1.4 m/s, a turn of
+    90-180° every 6 s at up to 90 °/s, step bounce and sway), from a cold start with its gyro
+    3 °/s off about z: the hard case of carried devices. Through a turn the walker accelerates
+    by v ψ̇ toward its centre (2.2 m/s², 13° of apparent tilt at the peak), and the low-passed
+    accelerometer, bounded by a hand-held device's velocity, reads part of it as tilt; at the
+    field's 68° dip a tilt error is 2.5 times as large a heading error. Reached when written:
+    tilt RMS 1.83° and heading RMS 3.44° with the field, tilt 2.15° without (docs/CONSISTENCY.md,
+    "Checked in session 18", for what was tried); the thresholds are 1.1 × these."""
+    from clients.simulation import walking
+
+    phone = replace(S5, acc_noise_m_s2=0.03, gyr_noise_rad_s=0.002, gyro_bias_rad_s=np.radians([0.5, -0.3, 3.0]))
+    attitude, acceleration = walking()
+    rec = simulate(phone, 90.0, attitude=attitude, acceleration_ned=acceleration, seed=1)
+    later = rec.t_s > 10.0
+    for label, mag, tilt_max, heading_max in (("field", to_frd(rec.mag_uT - phone.hard_iron_uT, rec.frame), 1.1 * 1.83, 1.1 * 3.44), ("no field", None, 1.1 * 2.15, None)):
+        out = Mekf().process(rec.t_s, to_frd(rec.acc_m_s2, rec.frame), to_frd(rec.gyr_rad_s, rec.frame), mag)
+        err = quat_multiply(out.q, quat_conjugate(rec.truth_q))[later]
+        tilt = np.degrees(2.0 * np.arccos(np.clip(np.hypot(err[:, 0], err[:, 3]), 0.0, 1.0)))
+        heading = np.degrees(2.0 * np.arctan2(np.abs(err[:, 3]), np.abs(err[:, 0])))
+        rms = (math.sqrt(np.mean(tilt**2)), math.sqrt(np.mean(heading**2)))
+        assert rms[0] < tilt_max, (label, rms)
+        if heading_max is not None:
+            assert rms[1] < heading_max, (label, rms)
+
+
 def test_a_disturbed_field_never_tilts_roll_and_pitch() -> None:
     """A strong field disturbance (a magnet): roll and pitch stay as accurate as without any magnetometer."""
     rec = simulate(S5, 30.0, "wave", seed=23)
