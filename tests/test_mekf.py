@@ -147,6 +147,7 @@ def test_a_walkers_phone_regression() -> None:
     later = rec.t_s > 10.0
     for label, mag, tilt_max, heading_max in (("field", to_frd(rec.mag_uT - phone.hard_iron_uT, rec.frame), 1.1 * 1.83, 1.1 * 3.44), ("no field", None, 1.1 * 2.15, None)):
         out = Mekf().process(rec.t_s, to_frd(rec.acc_m_s2, rec.frame), to_frd(rec.gyr_rad_s, rec.frame), mag)
+        assert out.q is not None
         err = quat_multiply(out.q, quat_conjugate(rec.truth_q))[later]
         tilt = np.degrees(2.0 * np.arccos(np.clip(np.hypot(err[:, 0], err[:, 3]), 0.0, 1.0)))
         heading = np.degrees(2.0 * np.arctan2(np.abs(err[:, 3]), np.abs(err[:, 0])))
