@@ -95,6 +95,45 @@ def test_without_a_calibration_the_published_yaw_is_not_known(estimator: str) ->
 
 
 @pytest.mark.parametrize("estimator", ["mekf", "paper"])
+def test_a_calibration_that_arrives_while_the_device_streams_is_used_from_the_next_batch(estimator: str) -> None:
+    """A phone streams its raw field (hard-iron offset 32/-18/41 µT) while it waves, and its
+    calibration arrives after 10 s, as a ``finish``, ``fit``, ``set`` or automatic one does: the
+    field is used in every batch from then on, and the heading follows at once. Before, the
+    disturbance detector kept the reference it had learned from the raw field, so the
+    calibrated field looked disturbed: ``mekf`` used it only after 20 s (when a steady new field
+    becomes the reference) and ``paper`` not at all in 30 s, and their heading error was 141°
+    and 99° RMS over 12-40 s. Now ``mekf`` takes the first calibrated heading as it is and
+    learns its gyro bias afresh (0.94° RMS; 0.27° calibrated from the start), and ``paper``'s
+    heading is that of the same phone calibrated from the start (4.44° against 4.46°)."""
+    rec = simulate(S5, 40.0, "wave", seed=5)
+
+    def run(t_cal: float) -> tuple[np.ndarray, list[bool]]:
+        dev = Device("d", DeviceDefaults())
+        dev.apply_info(DeviceInfo(v=1, frame="RFU", filter=estimator))
+        q, used = [], []
+        for i, start in enumerate(range(0, len(rec.t_s), 10)):
+            if rec.t_s[start] >= t_cal and dev.calibration is None:
+                dev.set_calibration(StoredCalibration(MagCalibration("hard_iron", S5.hard_iron_uT.copy(), np.eye(3), 50.0), 1, 0.0), 1)
+            sl = slice(start, start + 10)
+            att = dev.process(RawBatch(v=1, seq=i, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], mag=rec.mag_uT[sl], frame=rec.frame))
+            q.extend(att["q"])
+            if rec.t_s[start] >= t_cal:
+                used.append(att["flags"]["mag_used"])
+        err = quat_multiply(np.asarray(q), quat_conjugate(rec.truth_q))
+        heading = np.degrees(2.0 * np.arctan2(np.abs(err[:, 3]), np.abs(err[:, 0])))
+        return heading[(rec.t_s >= 12.0) & (rec.t_s < 40.0)], used
+
+    heading, used = run(10.0)
+    assert all(used), f"field used in {sum(used)} of {len(used)} batches after the calibration"
+    rms = math.sqrt(np.mean(heading**2))
+    if estimator == "mekf":
+        assert rms < 1.5, rms
+    else:
+        from_start = math.sqrt(np.mean(run(0.0)[0] ** 2))
+        assert abs(rms - from_start) < 0.5, (rms, from_start)
+
+
+@pytest.mark.parametrize("estimator", ["mekf", "paper"])
 def test_a_field_no_earth_could_have_is_not_used(estimator: str) -> None:
     """A phone's raw magnetometer with a hard-iron offset like the tyrex Nexus 5's (the first
     bias row Android gives: 58/-74/411 µT, so the field reads about 420 µT) streams without a

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import subprocess
 import sys
 import threading
@@ -1498,3 +1499,34 @@ def test_a_sample_and_hold_magnetometer_over_the_bus_is_answered_as_its_nil_rows
         assert a["seq"] == b["seq"] and a["q"] == b["q"] and a["cov"] == b["cov"] and a["flags"] == b["flags"]
     assert any(m["flags"]["mag_used"] for m in msgs["imu/held-rows/attitude"])
     att.close()
+
+
+def test_a_calibration_set_while_a_device_streams_is_used_from_its_next_batch(service: ServiceProcess, client: zenoh.Session) -> None:
+    """Over the bus: a phone streams its raw field for 10 s, a ``set`` command gives it its
+    calibration, and it streams 20 s more. Every AttitudeBatch after the command uses the field
+    and says the device is calibrated, and the heading is right within 1.5° RMS from 2 s after
+    it. (Before, the disturbance detector judged the calibrated field against the raw one's
+    strength and dip: the field went unused for 20 s, the heading 170° off meanwhile.)"""
+    _ready(client)
+    phone = simulated_phone(3, 100.0)
+    rec = simulate(phone, 30.0, "wave", seed=6)
+    att = Collector(client, "imu/calibrated-late/attitude")
+    client.put("imu/calibrated-late/info", encode(device_info(phone)), encoding=ENC)
+    msgs = list(raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10))
+    for msg in msgs[:100]:
+        client.put("imu/calibrated-late/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
+    wait_for(lambda: att.rows("imu/calibrated-late/attitude") == 1000, 20, what="the first 10 s answered")
+    ok, body = _command(client, "calibrated-late", {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": phone.hard_iron_uT.tolist(), "field_uT": 50.0})
+    assert ok, body
+    for msg in msgs[100:]:
+        client.put("imu/calibrated-late/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
+    wait_for(lambda: att.rows("imu/calibrated-late/attitude") == len(rec.t_s), 20, what="the rest answered")
+    after = sorted(att.messages["imu/calibrated-late/attitude"], key=lambda m: m["seq"])[100:]
+    att.close()
+    assert all(m["flags"]["mag_used"] and m["flags"]["mag_calibrated"] for m in after), [m["seq"] for m in after if not m["flags"]["mag_used"]]
+    q = np.concatenate([np.asarray(m["q"]) for m in after])
+    from service.core.rotations import quat_conjugate, quat_multiply
+
+    err = quat_multiply(q, quat_conjugate(rec.truth_q[1000:]))
+    heading = np.degrees(2.0 * np.arctan2(np.abs(err[:, 3]), np.abs(err[:, 0])))[rec.t_s[1000:] >= 12.0]
+    assert math.sqrt(np.mean(heading**2)) < 1.5, math.sqrt(np.mean(heading**2))

@@ -115,6 +115,11 @@ class BatchEstimator:
         """The device's last magnetometer sample as ``to_frd`` keeps it (raw µT, its axes; NaN: none)."""
         raise NotImplementedError
 
+    def forget_mag_reference(self, heading: bool) -> None:
+        """The field the device reports changed (its calibration): learn the disturbance
+        reference afresh; ``heading``: the heading read through the old field too."""
+        raise NotImplementedError
+
     def run_device(self, t_s: FloatArray, acc_m_s2: FloatArray, gyr_rad_s: FloatArray, mag_uT: FloatArray | None, frame_m: FloatArray, cal: FloatArray, calibrated: bool) -> FloatArray:
         raise NotImplementedError
 

@@ -487,11 +487,18 @@ class Device:
             self._restart_alignment()
 
     def set_calibration(self, stored: StoredCalibration | None, revision: int) -> None:
-        """Apply a stored calibration (None: forget it)."""
+        """Apply a stored calibration (None: forget it). The field the estimator reads changes
+        with it, so what it learned through the old one goes: the disturbance detector's
+        reference (else the calibrated field would be judged against the raw one's strength
+        and dip, and not used for 20 s by ``mekf``, never by ``paper``), ``mekf``'s delay, and,
+        when there was no calibration, the heading and the gyro bias (``paper``: the yaw drift)
+        learned from it (the estimators' ``forget_mag_reference``)."""
+        was_calibrated = self.calibration is not None
         self.calibration = stored
         self.revision = revision
         self.auto_live_residual, self.auto_misfit_since, self.auto_flushed = None, None, False
         self._apply_reference()
+        self.filter.forget_mag_reference(heading=not was_calibrated)
         if isinstance(self.filter, Mekf):
             self.filter.forget_mag_delay()
 

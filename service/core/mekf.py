@@ -248,6 +248,25 @@ class Mekf(BatchEstimator):
         sc[kernel.MAG_DELAY] = sc[kernel.MAG_HP_Y] = math.nan
         sc[kernel.MAG_SGG] = sc[kernel.MAG_SGY] = 0.0
 
+    def forget_mag_reference(self, heading: bool) -> None:
+        """The field the device reports changed (a new calibration, or none any more): the
+        disturbance detector learns its reference afresh from the next samples (the strength is
+        the calibration's, ``mag_ref_norm_uT``, when there is one), and with ``heading`` the next
+        field's heading is taken as it is, with the variance of one measurement (a heading read
+        through no calibration can be off by anything, however certain the filter was of it),
+        and the bias variance reopens to the cold prior: the bias learned from that heading is
+        as wrong, and the accelerometer, the field and rest teach it again."""
+        s = self.state
+        s.sc[kernel.MAG_REF_N] = s.sc[kernel.MAG_REF_NORM] = s.sc[kernel.MAG_REF_DIP] = 0.0
+        s.sc[kernel.MAG_CAND_SINCE] = math.nan
+        s.sc[kernel.MAG_DISTURBED] = 0.0
+        if heading and s.initialised:
+            s.sc[kernel.YAW_KNOWN] = 0.0
+            v = self.params.bias_prior_rad_s**2
+            for cv in (s.p, s.pb):
+                for i in range(3, 6):
+                    cv[i, i] = max(cv[i, i], v)  # P + a diagonal ≥ 0: still a covariance
+
     def known_bias(self) -> tuple[FloatArray, FloatArray] | None:
         """(bias, 1-σ), rad/s, FRD, when the estimate is good enough to start the device's next
         run from (every axis' σ of the published budget below ``bias_known_rad_s``)."""

@@ -129,6 +129,18 @@ class PaperFilter(BatchEstimator):
         self._par = np.array([p.gyr_noise_rad_s, p.bias_random_walk_rad_s2, p.bias_prior_rad_s, p.init_window_s, p.rest_gyro_std_rad_s, p.max_gap_s])
         self._mpar = np.array([p.acc_noise_m_s2, p.mag_noise_uT, p.accel_disturbance_m_s2, p.mag_norm_limit, p.mag_dip_limit_rad, p.earth_field_min_uT, p.earth_field_max_uT])
 
+    def forget_mag_reference(self, heading: bool) -> None:
+        """The field the device reports changed (a new calibration, or none any more): the dip
+        of the disturbance detector is learned afresh from the next batch (its strength is the
+        calibration's, ``mag_ref_norm``, or learned too), and with ``heading`` the next field's
+        yaw is taken as it is, as at the start (eq. 11), and the yaw drift's variance reopens to
+        its prior (the drift learned from the old yaw is as wrong)."""
+        self.state.ref[1] = math.nan
+        if heading:
+            x = self.state.x
+            x[kernel.YAW_INIT] = 0.0
+            x[kernel.P11 + 2] = max(x[kernel.P11 + 2], self.params.bias_prior_rad_s**2)
+
     def reset(self, keep_drift: bool = False) -> None:
         """Forget the attitude; with ``keep_drift`` keep the drift estimate and its variance."""
         kernel.reset(self.state.x, keep_drift)
