@@ -134,6 +134,30 @@ def test_a_calibration_that_arrives_while_the_device_streams_is_used_from_the_ne
 
 
 @pytest.mark.parametrize("estimator", ["mekf", "paper"])
+def test_a_device_that_restarts_elsewhere_uses_the_field_there_at_once(estimator: str) -> None:
+    """A calibrated phone streams 10 s where the field dips 68° (Poland), then restarts (seq 0)
+    where it dips 58°, 10° more than the disturbance limit of 8°: the field there is used from
+    the restart on, since a restarted device may be anywhere. Before, the dip learned at the
+    first place was kept through the restart, and the new field was taken for a disturbance:
+    ``mekf`` used it only after 20 s (a steady new field becoming the reference), ``paper``
+    never."""
+    here = replace(S5, field_ned_uT=50.0 * np.array([math.cos(math.radians(68.0)), 0.0, math.sin(math.radians(68.0))]))
+    there = replace(S5, field_ned_uT=50.0 * np.array([math.cos(math.radians(58.0)), 0.0, math.sin(math.radians(58.0))]))
+    dev = Device("d", DeviceDefaults())
+    dev.apply_info(DeviceInfo(v=1, frame="RFU", filter=estimator))
+    dev.set_calibration(StoredCalibration(MagCalibration("hard_iron", S5.hard_iron_uT.copy(), np.eye(3), 50.0), 1, 0.0), 1)
+    used: dict[str, list[bool]] = {}
+    for label, phone, seconds in (("here", here, 10.0), ("there", there, 10.0)):
+        rec = simulate(phone, seconds, "wave", seed=7)
+        used[label] = []
+        for i, start in enumerate(range(0, len(rec.t_s), 10)):
+            sl = slice(start, start + 10)
+            att = dev.process(RawBatch(v=1, seq=i, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], mag=rec.mag_uT[sl], frame=rec.frame))
+            used[label].append(att["flags"]["mag_used"])
+    assert all(used["here"][1:]) and all(used["there"][1:]), {k: sum(v) for k, v in used.items()}
+
+
+@pytest.mark.parametrize("estimator", ["mekf", "paper"])
 def test_a_field_no_earth_could_have_is_not_used(estimator: str) -> None:
     """A phone's raw magnetometer with a hard-iron offset like the tyrex Nexus 5's (the first
     bias row Android gives: 58/-74/411 µT, so the field reads about 420 µT) streams without a

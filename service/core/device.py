@@ -497,10 +497,18 @@ class Device:
         self.calibration = stored
         self.revision = revision
         self.auto_live_residual, self.auto_misfit_since, self.auto_flushed = None, None, False
-        self._apply_reference()
-        self.filter.forget_mag_reference(heading=not was_calibrated)
+        self._field_afresh(heading=not was_calibrated)
         if isinstance(self.filter, Mekf):
             self.filter.forget_mag_delay()
+
+    def _field_afresh(self, heading: bool) -> None:
+        """The estimator's disturbance detector takes the calibration's strength, or none, and
+        learns the rest of its reference from the next samples (``forget_mag_reference``):
+        after a new calibration, and after a restart (a device that restarts may be somewhere
+        else, under another local field). ``heading``: the heading read through the old field
+        goes too."""
+        self._apply_reference()
+        self.filter.forget_mag_reference(heading)
 
     def _apply_reference(self) -> None:
         cal = self.calibration.calibration if self.calibration else None
@@ -611,6 +619,7 @@ class Device:
         if restart:
             self.remember_bias()
             self.filter.reset(keep_drift=False)
+            self._field_afresh(heading=False)  # a restarted device may be somewhere else
             self._restart_alignment()
         m = FRD_FROM_FRAME[frame or self.frame]
         if mag is not None and (self.collect is not None or self.auto):
