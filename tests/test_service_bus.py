@@ -1530,3 +1530,28 @@ def test_a_calibration_set_while_a_device_streams_is_used_from_its_next_batch(se
     err = quat_multiply(q, quat_conjugate(rec.truth_q[1000:]))
     heading = np.degrees(2.0 * np.arctan2(np.abs(err[:, 3]), np.abs(err[:, 0])))[rec.t_s[1000:] >= 12.0]
     assert math.sqrt(np.mean(heading**2)) < 1.5, math.sqrt(np.mean(heading**2))
+
+
+def test_an_automatic_calibration_is_stored_answered_and_used(service: ServiceProcess, client: zenoh.Session) -> None:
+    """A phone with DeviceInfo ``auto_calibration`` streams its raw field while it tumbles: the
+    aligner fits and stores a calibration on its own (source ``auto``), a calibration query
+    answers it (before, it answered the snapshot from before the fit, status ``none``, until
+    some command refreshed it), its history lists it, and the AttitudeBatches after it say the
+    device is calibrated and use the field."""
+    _ready(client)
+    phone = simulated_phone(5, 100.0)
+    rec = simulate(phone, 60.0, "tumble", seed=8)
+    att = Collector(client, "imu/self-calibrating/attitude")
+    client.put("imu/self-calibrating/info", encode({**device_info(phone), "auto_calibration": True}), encoding=ENC)
+    for msg in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10):
+        client.put("imu/self-calibrating/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
+    wait_for(lambda: att.rows("imu/self-calibrating/attitude") == len(rec.t_s), 20, what="the tumble answered")
+    msgs = sorted(att.messages["imu/self-calibrating/attitude"], key=lambda m: m["seq"])
+    att.close()
+    ((_, ok, record),) = get_replies(client, "imu/self-calibrating/calibration?history=true")
+    assert ok and record["status"] == "calibrated" and record["source"] == "auto", record
+    CalibrationRecord.model_validate(record)
+    assert np.max(np.abs(np.asarray(record["hard_iron_uT"]) - phone.hard_iron_uT)) < 1.0, (record["hard_iron_uT"], phone.hard_iron_uT)
+    assert [h["source"] for h in record["history"]] == ["auto"] * len(record["history"]) and record["history"], record["history"]
+    first = next(i for i, m in enumerate(msgs) if m["flags"]["mag_calibrated"])
+    assert all(m["flags"]["mag_calibrated"] and m["flags"]["mag_used"] for m in msgs[first + 1 :]), [m["seq"] for m in msgs[first + 1 :] if not m["flags"]["mag_used"]]
