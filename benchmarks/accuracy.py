@@ -26,6 +26,10 @@ texting trial, turned through all orientations), with the fit's field strength a
 disturbance reference, instead of Android's starting offset. Issue #4's goal is the
 ``mekf`` row (Android's offset); this row is what a user who calibrates with the service gets.
 ``vqf·cal``, ``imufusion·cal`` and ``madgwick·cal`` are the peers fed that same field.
+Through the running aligner (the last section), ``mekf·auto`` is what a user gets with no
+command at all: DeviceInfo ``auto_calibration`` on, the phone's calibration recording streamed
+raw (the service calibrates the phone from it on its own), then the texting trial, its raw
+field; only the texting trial is scored, and it has no offline twin.
 After the table, for tyrex: the error after the fit's 10 s, per axis, as its mean (what the
 fitted rotation left in: one offset for every later sample, which no per-sample covariance can
 cover) apart from its spread, beside the published σ.
@@ -347,6 +351,9 @@ def main() -> None:
             tyrex, q_own, cal_samples = own
             raw = replace(tyrex.log, mag_uT=tyrex.log.mag_uT + android_mag_bias_uT(args.data / TYREX)[0])
             replays.append(Replay(f"{tyrex.name} {OWN_CAL}", tyrex, raw, q_own, cal_samples))
+            # no command at all: automatic calibration on, the phone's calibration tumble streamed
+            # raw first (the service fits and stores it on its own), then the texting trial
+            replays.append(Replay(f"{tyrex.name} mekf·auto", tyrex, raw, None, before=load_tyrex(args.data / TYREX_CALIBRATION), auto_calibration=True))
         compare_service_offline(replays, score)
 
 

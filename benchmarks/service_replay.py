@@ -6,7 +6,9 @@ subprocess on a free loopback port; a recording that comes with calibration samp
 sent first as a ``fit`` command (the service fits, stores and applies the calibration, and the
 raw field is streamed); the recording is published in batches of 10 samples,
 as fast as the aligner takes them (congestion control BLOCK), and every AttitudeBatch is
-collected until the last ``seq`` arrives.
+collected until the last ``seq`` arrives. A recording may come after another that the same
+device streams first (its calibration tumble, say, with automatic calibration on): that one
+is a run of its own, and only the second is scored.
 """
 
 from __future__ import annotations
@@ -40,13 +42,16 @@ class Replay:
     label: str
     trial: Any
     log: Any
-    offline_q: np.ndarray
+    offline_q: np.ndarray | None
     fit_mag_uT: np.ndarray | None = None
+    before: Any = None  # a recording the device streams first, as a run of its own (seq from 0)
+    auto_calibration: bool = False  # DeviceInfo auto_calibration: the service calibrates the device itself
 
 
 def replay_through_service(replays: list[Replay], filter_name: str = "mekf", batch: int = 10) -> dict[str, np.ndarray]:
-    """Publish each log to a fresh aligner, each under its own device name; returns label →
-    published q (N, 4), NED ← FRD."""
+    """Publish each log to a fresh aligner, each under its own device name (after its
+    ``before`` recording, when it has one); returns label → published q (N, 4), NED ← FRD, of
+    ``log``."""
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     out: dict[str, np.ndarray] = {}
@@ -62,29 +67,44 @@ def replay_through_service(replays: list[Replay], filter_name: str = "mekf", bat
                     record = _fit(session, device, replay.fit_mag_uT)
                     fitted = f"model {record['model']}, revision {record['revision']}, residual {record['residual_uT']:.2f} µT, coverage {record['coverage']:.2f}"
                     print(f"  {replay.label}: calibration stored through the bus by a fit command: {fitted}")
-                rows: dict[int, np.ndarray] = {}
-                done = threading.Event()
-                n_batches = (len(log.t_s) + batch - 1) // batch
-
-                def on_att(sample: zenoh.Sample, rows: dict[int, np.ndarray] = rows, done: threading.Event = done, n: int = n_batches) -> None:
-                    msg = decode_map(sample.payload.to_bytes())
-                    rows[msg["seq"]] = np.asarray(msg["q"])
-                    if len(rows) == n:
-                        done.set()
-
-                sub = session.declare_subscriber(f"imu/{device}/attitude", on_att)
-                session.put(f"imu/{device}/info", encode({"v": 1, "model": replay.label, "frame": log.frame, "filter": filter_name}))
+                info = {"v": 1, "model": replay.label, "frame": log.frame, "filter": filter_name}
+                if replay.auto_calibration:
+                    info["auto_calibration"] = True
+                session.put(f"imu/{device}/info", encode(info))
                 time.sleep(0.2)
-                publish_log(session, f"imu/{device}/raw", log.t_s, log.acc_m_s2, log.gyr_rad_s, log.mag_uT, batch, None, frame=log.frame)
-                if not done.wait(600):
-                    raise RuntimeError(f"{replay.label}: {len(rows)} of {n_batches} attitude batches arrived")
-                sub.undeclare()
-                out[replay.label] = np.concatenate([rows[i] for i in range(n_batches)])
+                if replay.before is not None:
+                    _stream(session, device, replay.before, batch, replay.label)
+                    if replay.auto_calibration:
+                        record = decode_map(next(iter(session.get(f"imu/{device}/calibration", timeout=10.0))).ok.payload.to_bytes())
+                        fitted = f"model {record.get('model')}, source {record.get('source')}, revision {record['revision']}, residual {record.get('residual_uT', 0.0):.2f} µT"
+                        print(f"  {replay.label}: after the recording streamed first, calibration {record['status']}: {fitted}")
+                out[replay.label] = _stream(session, device, log, batch, replay.label)
             session.close()
         finally:
             proc.terminate()
             proc.wait(20)
     return out
+
+
+def _stream(session: Any, device: str, log: Any, batch: int, label: str) -> np.ndarray:
+    """Publish ``log`` as one run of the device (seq from 0) and collect its AttitudeBatches:
+    published q (N, 4), NED ← FRD."""
+    rows: dict[int, np.ndarray] = {}
+    done = threading.Event()
+    n_batches = (len(log.t_s) + batch - 1) // batch
+
+    def on_att(sample: zenoh.Sample) -> None:
+        msg = decode_map(sample.payload.to_bytes())
+        rows[msg["seq"]] = np.asarray(msg["q"])
+        if len(rows) == n_batches:
+            done.set()
+
+    sub = session.declare_subscriber(f"imu/{device}/attitude", on_att)
+    publish_log(session, f"imu/{device}/raw", log.t_s, log.acc_m_s2, log.gyr_rad_s, log.mag_uT, batch, None, frame=log.frame)
+    if not done.wait(600):
+        raise RuntimeError(f"{label}: {len(rows)} of {n_batches} attitude batches arrived")
+    sub.undeclare()
+    return np.concatenate([rows[i] for i in range(n_batches)])
 
 
 def _fit(session: Any, device: str, mag_uT: np.ndarray) -> dict[str, Any]:
@@ -103,6 +123,9 @@ def compare_service_offline(replays: list[Replay], score: Callable[..., dict[str
     print(f"\nthrough a running aligner over zenoh ({filter_name}, batches of 10):")
     published = replay_through_service(replays, filter_name)
     for replay in replays:
-        off = score(replay.trial, replay.offline_q)["total"]
         svc = score(replay.trial, to_enu_sensor(published[replay.label], replay.log.frame))["total"]
+        if replay.offline_q is None:
+            print(f"  {replay.label:24s} service {svc:.3f}° (no offline twin: the service's own calibration)")
+            continue
+        off = score(replay.trial, replay.offline_q)["total"]
         print(f"  {replay.label:24s} offline {off:.3f}°  service {svc:.3f}°  difference {abs(off - svc):.4f}°")
