@@ -199,8 +199,9 @@ def prepare(mpar: np.ndarray, ref: np.ndarray, acc: np.ndarray, mag: np.ndarray,
     """The measurements of a batch (eq. 1, 2, 10, corrected as in ``measurements``, whose
     vectorised functions they equal, and their variances), the accelerometer disturbance and
     the magnetic disturbance against ``ref`` (field strength µT, dip rad; NaN: learned here
-    as the median of this batch's usable samples) and the Earth's possible strengths. Returns whether any field sample was
-    disturbed. ``meas`` (N × N_MEAS) gets the C_* columns."""
+    as the median of this batch's usable samples) and against the strengths the Earth's field
+    can have (``SensorParams``). Returns whether any field sample was disturbed. ``meas``
+    (N × N_MEAS) gets the C_* columns."""
     n = acc.shape[0]
     norm_m = np.empty(n)
     dip_m = np.empty(n)
