@@ -393,7 +393,7 @@ class Device:
     __slots__ = (
         "_align", "_cal", "_flag_bits", "_last_row", "_summary", "_thr", "_wire_head",
         "auto", "auto_buffer", "auto_centre", "auto_flushed", "auto_last_t", "auto_live_residual", "auto_misfit_since", "auto_new",
-        "batches", "calibration", "collect", "collect_n", "defaults", "filter", "filter_name", "first_t",
+        "batches", "calibration", "collect", "collect_n", "defaults", "field_note", "field_told", "filter", "filter_name", "first_t",
         "frame", "gaps", "info", "last_seq", "last_t", "name", "pending_auto", "rejected",
         "remembered_bias", "revision", "samples", "status", "streamed",
     )  # fmt: skip
@@ -425,6 +425,9 @@ class Device:
         self.auto_misfit_since: float | None = None
         self.auto_flushed = False
         self.pending_auto: MagCalibration | None = None
+        # a field no Earth has, once per calibration: its strength (µT) for the service to log
+        self.field_note: float | None = None
+        self.field_told = False
         # the last gyro bias known well for this device (FRD, rad/s: bias, 1-σ), from this run or
         # the store: every start of a ``mekf`` filter begins from it (``Mekf.start_from_bias``)
         self.remembered_bias: tuple[FloatArray, FloatArray] | None = None
@@ -496,6 +499,7 @@ class Device:
         was_calibrated = self.calibration is not None
         self.calibration = stored
         self.revision = revision
+        self.field_told = False
         self.auto_live_residual, self.auto_misfit_since, self.auto_flushed = None, None, False
         self._field_afresh(heading=not was_calibrated)
         if isinstance(self.filter, Mekf):
@@ -649,6 +653,23 @@ class Device:
         self.status = STATUS_NAMES[status]
         summary = self._summary
         self._flag_bits = (mag_calibrated, bool(summary[SUM_ANY_MAGU]), self.filter.at_rest, bool(summary[SUM_ANY_ACCD]), self.filter.mag_disturbed)
+        if self._flag_bits[4] and not self.field_told:
+            self._note_field()
+
+    def _note_field(self) -> None:
+        """The first disturbed batch since the device's calibration changed: when its last field
+        sample, as the estimator reads it, has a strength no Earth field has, ``field_note`` gets
+        it (µT) for the service to say so once (a field in gauss, or a raw phone field with a
+        hard-iron offset of hundreds of µT, is otherwise only ``mag_disturbed``)."""
+        last = self.filter.last_mag_uT
+        if not np.isfinite(last[0]):
+            return
+        self.field_told = True
+        m = apply_calibration(last[None], self.calibration.calibration)[0] if self.calibration else last
+        strength = float(np.linalg.norm(m))
+        p = self.filter.params
+        if not p.earth_field_min_uT <= strength <= p.earth_field_max_uT:
+            self.field_note = strength
 
     def reject(self) -> None:
         """Count a rejected batch (it changes nothing else)."""
