@@ -1590,8 +1590,8 @@ class AlignerService:
                 self.counters["samples_in"] += done[1]
                 self._count_rate(done[1])
                 outgoing.append((self._publisher(key, route) if type(pub) is _Put else pub, done[0]))
-                if known.field_note is not None:
-                    self._tell_field(known)
+                if known.notes:
+                    self._tell(known)
                 return
         # the full path: a new device, or a batch the hot path declined (it changed nothing)
         name = self._device_of(key)
@@ -1628,8 +1628,8 @@ class AlignerService:
             pub = self._publishers.get(name) or _Put(self._session, f"{self.settings.imu_prefix}/{name}/attitude")  # type: ignore[arg-type]
             route = self._routes[key] = (dev, pub)
         outgoing.append((self._publisher(key, route) if type(route[1]) is _Put else route[1], wire))
-        if dev.field_note is not None:
-            self._tell_field(dev)
+        if dev.notes:
+            self._tell(dev)
         if dev.pending_auto is not None:
             cal, dev.pending_auto = dev.pending_auto, None
             self._store(dev, cal, "auto")
@@ -1642,17 +1642,12 @@ class AlignerService:
             if now - self._snap_calib_t.get(name, 0.0) >= 0.5:
                 self._refresh_calib(name)
 
-    def _tell_field(self, dev: Device) -> None:
-        """One line, once per calibration of the device, when its field has a strength no Earth
-        field has (``Device.field_note``): it is then never used for heading."""
-        strength, dev.field_note = dev.field_note, None
-        lo, hi = self.defaults.mekf_params.earth_field_min_uT, self.defaults.mekf_params.earth_field_max_uT
-        if dev.calibration:
-            why = "is the device's magnetometer in µT, and is this calibration its own?"
-        else:
-            why = "is it in µT? a raw phone field carries a hard-iron offset of up to hundreds of µT until the device is calibrated"
-        line = "device %s: its magnetic field reads %.1f µT, which no Earth field has (%.0f-%.0f µT): it is not used for heading (flags.mag_disturbed); %s"
-        self._device_log.info(line, dev.name, strength, lo, hi, why)
+    def _tell(self, dev: Device) -> None:
+        """What a device's data says of its units, once (``Device.notes``), within the budget of
+        lines about single devices."""
+        for line in dev.notes:
+            self._device_log.info("device %s: %s", dev.name, line)
+        dev.notes.clear()
 
     def _publisher(self, key: str, route: tuple[Device, Any]) -> Any:
         """The publisher for a device's batch: ``_Put`` for its first one, declared at its

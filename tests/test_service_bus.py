@@ -1557,17 +1557,19 @@ def test_an_automatic_calibration_is_stored_answered_and_used(service: ServicePr
     assert all(m["flags"]["mag_calibrated"] and m["flags"]["mag_used"] for m in msgs[first + 1 :]), [m["seq"] for m in msgs[first + 1 :] if not m["flags"]["mag_used"]]
 
 
-def test_a_field_in_the_wrong_unit_is_named_once_in_the_log(service: ServiceProcess, client: zenoh.Session) -> None:
-    """A device that sends its calibrated field in gauss (0.5 for 50 µT): no Earth field is that
-    weak, so the field is flagged disturbed and never used, and the aligner says why in one log
-    line (not one per batch), with the strength it read."""
+def test_data_in_the_wrong_units_is_named_once_in_the_log(service: ServiceProcess, client: zenoh.Session) -> None:
+    """A device that sends its calibrated field in gauss (0.5 for 50 µT) and its accelerometer
+    in g (as iOS Core Motion reports it): no Earth field is that weak, so the field is flagged
+    disturbed and never used, and the aligner says so in one log line (not one per batch), with
+    the strength it read; and one line for the accelerometer, whose median magnitude is 1.0
+    where gravity alone is 9.81 m/s²."""
     _ready(client)
     phone = simulated_phone(6, 100.0)
     rec = simulate(phone, 3.0, "wave", seed=9)
     gauss = (rec.mag_uT - phone.hard_iron_uT) / 100.0
     att = Collector(client, "imu/in-gauss/attitude")
     client.put("imu/in-gauss/info", encode(device_info(phone)), encoding=ENC)
-    for msg in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, gauss, 10):
+    for msg in raw_batches(rec.t_s, rec.acc_m_s2 / 9.80665, rec.gyr_rad_s, gauss, 10):
         client.put("imu/in-gauss/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
     wait_for(lambda: att.rows("imu/in-gauss/attitude") == len(rec.t_s), 20, what="the stream answered")
     msgs = att.messages["imu/in-gauss/attitude"]
@@ -1578,3 +1580,5 @@ def test_a_field_in_the_wrong_unit_is_named_once_in_the_log(service: ServiceProc
     assert len(lines) == 1 and "which no Earth field has (15-100 µT)" in lines[0] and "is it in µT?" in lines[0], lines
     strength = float(lines[0].split("reads ")[1].split(" µT")[0])
     assert 0.3 < strength < 0.8, lines[0]
+    acc_lines = [line for line in service.output().splitlines() if "device in-gauss: its accelerometer reads" in line]
+    assert len(acc_lines) == 1 and "reads 1.00 m/s² (median over its first batch), where gravity alone is 9.81 m/s²" in acc_lines[0], acc_lines

@@ -49,7 +49,7 @@ from service.core.calibration import (
     fit_model_name,
     region_index,
 )
-from service.core.mekf import Mekf, MekfParams
+from service.core.mekf import GRAVITY_M_S2, Mekf, MekfParams
 from service.core.paper_filter import PaperFilter, PaperFilterParams
 from service.core.rotations import FRD_FROM_FRAME
 from service.core.wire_kernel import ATT_COLS, FRAME_CODES, MAX_SAMPLES, close_batch, decode_raw, out_size
@@ -391,10 +391,10 @@ class Device:
 
     # slots: a thousand devices without a thousand attribute dicts (1.6 KB each)
     __slots__ = (
-        "_align", "_cal", "_flag_bits", "_last_row", "_summary", "_thr", "_wire_head",
+        "_align", "_cal", "_flag_bits", "_last_row", "_summary", "_thr", "_wire_head", "acc_told",
         "auto", "auto_buffer", "auto_centre", "auto_flushed", "auto_last_t", "auto_live_residual", "auto_misfit_since", "auto_new",
-        "batches", "calibration", "collect", "collect_n", "defaults", "field_note", "field_told", "filter", "filter_name", "first_t",
-        "frame", "gaps", "info", "last_seq", "last_t", "name", "pending_auto", "rejected",
+        "batches", "calibration", "collect", "collect_n", "defaults", "field_told", "filter", "filter_name", "first_t",
+        "frame", "gaps", "info", "last_seq", "last_t", "name", "notes", "pending_auto", "rejected",
         "remembered_bias", "revision", "samples", "status", "streamed",
     )  # fmt: skip
 
@@ -425,8 +425,10 @@ class Device:
         self.auto_misfit_since: float | None = None
         self.auto_flushed = False
         self.pending_auto: MagCalibration | None = None
-        # a field no Earth has, once per calibration: its strength (µT) for the service to log
-        self.field_note: float | None = None
+        # what the service should log about the device's data, once: an accelerometer that does
+        # not read gravity in m/s² (its first batch), a field no Earth has (once per calibration)
+        self.notes: list[str] = []
+        self.acc_told = False
         self.field_told = False
         # the last gyro bias known well for this device (FRD, rad/s: bias, 1-σ), from this run or
         # the store: every start of a ``mekf`` filter begins from it (``Mekf.start_from_bias``)
@@ -620,6 +622,8 @@ class Device:
         """Order, collection, the estimator, thresholds, status and the AttitudeBatch's float
         arrays (``wire_kernel.close_batch``): (rows, bytes buffer, byte count)."""
         restart = self.check_order(seq, float(t[0]))
+        if not self.acc_told:
+            self._note_acc(acc)
         if restart:
             self.remember_bias()
             self.filter.reset(keep_drift=False)
@@ -658,9 +662,9 @@ class Device:
 
     def _note_field(self) -> None:
         """The first disturbed batch since the device's calibration changed: when its last field
-        sample, as the estimator reads it, has a strength no Earth field has, ``field_note`` gets
-        it (µT) for the service to say so once (a field in gauss, or a raw phone field with a
-        hard-iron offset of hundreds of µT, is otherwise only ``mag_disturbed``)."""
+        sample, as the estimator reads it, has a strength no Earth field has, ``notes`` says so
+        for the service's log (a field in gauss, or a raw phone field with a hard-iron offset of
+        hundreds of µT, is otherwise only ``mag_disturbed``)."""
         last = self.filter.last_mag_uT
         if not np.isfinite(last[0]):
             return
@@ -668,8 +672,27 @@ class Device:
         m = apply_calibration(last[None], self.calibration.calibration)[0] if self.calibration else last
         strength = float(np.linalg.norm(m))
         p = self.filter.params
-        if not p.earth_field_min_uT <= strength <= p.earth_field_max_uT:
-            self.field_note = strength
+        if p.earth_field_min_uT <= strength <= p.earth_field_max_uT:
+            return
+        if self.calibration:
+            why = "is the device's magnetometer in µT, and is this calibration its own?"
+        else:
+            why = "is it in µT? a raw phone field carries a hard-iron offset of up to hundreds of µT until the device is calibrated"
+        lo, hi = p.earth_field_min_uT, p.earth_field_max_uT
+        self.notes.append(f"its magnetic field reads {strength:.1f} µT, which no Earth field has ({lo:.0f}-{hi:.0f} µT): it is not used for heading (flags.mag_disturbed); {why}")
+
+    def _note_acc(self, acc: FloatArray) -> None:
+        """The device's first batch: when its specific force's median magnitude is not within
+        a factor 2 of gravity, ``notes`` says so for the service's log. An accelerometer in g
+        (iOS Core Motion reports g) reads 1.0 where the protocol's m/s² read 9.81. ``mekf``
+        reads its direction and copes (a simulated phone sending g: tilt RMS 0.01° still, 0.20°
+        waving, its batches flagged accel_disturbed); ``paper`` takes the magnitude for linear
+        acceleration and never aligns (0.55° still, 18.75° waving)."""
+        self.acc_told = True
+        g = float(np.median(np.linalg.norm(acc, axis=1)))
+        if 0.5 * GRAVITY_M_S2 <= g <= 2.0 * GRAVITY_M_S2:
+            return
+        self.notes.append(f"its accelerometer reads {g:.2f} m/s² (median over its first batch), where gravity alone is {GRAVITY_M_S2:.2f} m/s²: is it in m/s² (iOS Core Motion reports g)?")
 
     def reject(self) -> None:
         """Count a rejected batch (it changes nothing else)."""
