@@ -280,6 +280,30 @@ def test_tyrex_calibration_through_the_stream_matches_android(service: ServicePr
 
 
 @needs_data
+def test_tyrex_phone_calibrated_by_the_aligner_on_its_own_beats_android() -> None:
+    """Real Nexus 5 data, no command at all, through a running aligner: DeviceInfo
+    ``auto_calibration`` on, the phone's calibration recording streamed raw (its field reads
+    about 400 µT: a hard-iron offset no Earth field has), then the texting trial, raw too. The
+    aligner fits and stores a calibration on its own, and the texting trial, scored against
+    motion capture as ``benchmarks/accuracy.py`` does, stays below 1.1 × the 4.46° reached and
+    below Android's own fusion (6.77°). Before this was possible the same flow scored 116°: the
+    disturbance reference learned from the raw field outlived the calibration and the restart,
+    and the texting trial never used its field."""
+    from dataclasses import replace
+
+    from benchmarks.accuracy import TYREX, load_trials, score, to_enu_sensor
+    from benchmarks.service_replay import Replay, replay_through_service
+    from clients.recordings import load_tyrex
+
+    (trial,) = [t for t in load_trials(DATA, quick=True) if t.name == "tyrex_texting"]
+    raw = replace(trial.log, mag_uT=trial.log.mag_uT + android_mag_bias_uT(DATA / TYREX)[0])
+    replay = Replay("tyrex auto", trial, raw, None, before=load_tyrex(TYREX_CALIB), auto_calibration=True)
+    q = replay_through_service([replay])["tyrex auto"]
+    total = score(trial, to_enu_sensor(q, raw.frame))["total"]
+    assert total < 1.1 * 4.46 and total < 6.77, total
+
+
+@needs_data
 @pytest.mark.parametrize(
     ("path", "frame", "rate_hz"),
     [
