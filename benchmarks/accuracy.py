@@ -56,7 +56,9 @@ from service.core.mekf import Mekf  # noqa: E402
 from service.core.rotations import (  # noqa: E402
     FRD_FROM_FRAME,
     euler_to_quat,
+    heading_and_tilt,
     matrix_to_quat,
+    quat_angle,
     quat_conjugate,
     quat_multiply,
     quat_to_euler,
@@ -261,10 +263,8 @@ def score(trial: Trial, q_est_enu: np.ndarray, cov: np.ndarray | None = None) ->
     truth = trial.truth_q
     err = quat_multiply(q, quat_conjugate(truth))
     ok = trial.mask & np.all(np.isfinite(err), axis=1)
-    w, z = np.abs(err[:, 0]), err[:, 3]
-    total = 2.0 * np.arccos(np.clip(w, 0.0, 1.0))
-    heading = 2.0 * np.arctan2(np.abs(z), w)
-    incl = 2.0 * np.arccos(np.clip(np.sqrt(err[:, 0] ** 2 + z**2), 0.0, 1.0))
+    total = quat_angle(err)
+    heading, incl = heading_and_tilt(err)
     rms = lambda a: float(np.degrees(np.sqrt(np.mean(a[ok] ** 2))))  # noqa: E731
     result = {"total": rms(total), "heading": rms(heading), "incl": rms(incl)}
     if cov is not None:

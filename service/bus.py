@@ -1633,7 +1633,6 @@ class AlignerService:
         if dev.pending_auto is not None:
             cal, dev.pending_auto = dev.pending_auto, None
             self._store(dev, cal, "auto")
-            self._refresh_calib(name)  # what a calibration query answers
             log.info("device %s: automatic calibration stored as revision %d (residual %.2f µT, coverage %.2f)", name, dev.revision, cal.residual_uT, cal.coverage)
         if dev.collect is not None:
             # collecting progress needs a provisional fit of everything collected: refreshed at
@@ -1753,5 +1752,7 @@ class AlignerService:
         return rec
 
     def _store(self, dev: Device, cal: MagCalibration | None, source: str) -> None:
+        """Store and apply a calibration; what a calibration query answers follows it."""
         stored, revision = self.store.store(dev.name, cal, source)  # committed before the reply
         dev.set_calibration(stored, revision)
+        self._refresh_calib(dev.name)

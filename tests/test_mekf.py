@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -12,15 +13,27 @@ import numpy as np
 import pytest
 
 from benchmarks.accuracy import held_mag  # a sample-and-hold magnetometer: every nil row repeats the last sample
-from clients.simulation import SimulatedPhone, simulate
+from clients.simulation import Recording, SimulatedPhone, simulate
 from schemas.messages import DeviceInfo, RawBatch
 from service.core.calibration import MagCalibration
 from service.core.device import Device, DeviceDefaults, StoredCalibration
 from service.core.mekf import Mekf, MekfParams
-from service.core.rotations import euler_to_quat, quat_angle, quat_conjugate, quat_multiply, quat_to_matrix, to_frd
+from service.core.rotations import euler_to_quat, heading_and_tilt, quat_angle, quat_conjugate, quat_multiply, quat_to_matrix, to_frd
 from tests.conftest import DATA
 
 S5 = SimulatedPhone()
+
+
+def _raw_batches(rec: Recording, size: int = 10) -> Iterator[tuple[int, RawBatch]]:
+    """``rec`` as a device streams it: (first sample's index, RawBatch), ``size`` samples each, ``seq`` from 0."""
+    for i, start in enumerate(range(0, len(rec.t_s), size)):
+        sl = slice(start, start + size)
+        yield start, RawBatch(v=1, seq=i, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], mag=rec.mag_uT[sl], frame=rec.frame)
+
+
+def _calibrate_s5(dev: Device) -> None:
+    """Give ``dev`` the simulated S5's own calibration (its hard-iron offset, revision 1)."""
+    dev.set_calibration(StoredCalibration(MagCalibration("hard_iron", S5.hard_iron_uT.copy(), np.eye(3), 50.0), 1, 0.0), 1)
 
 
 def _hinted(phone: SimulatedPhone) -> MekfParams:
@@ -57,10 +70,9 @@ def test_static_alignment_under_1_s_with_honest_covariance() -> None:
     rec = simulate(S5, 4.0, "static", seed=22)
     dev = Device("d", DeviceDefaults())
     dev.apply_info(DeviceInfo(v=1, frame="RFU", acc_noise_m_s2=S5.acc_noise_m_s2, gyr_noise_rad_s=S5.gyr_noise_rad_s, mag_noise_uT=S5.mag_noise_uT, filter="mekf"))
-    dev.set_calibration(StoredCalibration(MagCalibration("hard_iron", S5.hard_iron_uT.copy(), np.eye(3), 50.0), 1, 0.0), 1)
-    for i, start in enumerate(range(0, len(rec.t_s), 10)):
-        sl = slice(start, start + 10)
-        att = dev.process(RawBatch(v=1, seq=i, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], mag=rec.mag_uT[sl], frame=rec.frame))
+    _calibrate_s5(dev)
+    for _, batch in _raw_batches(rec):
+        att = dev.process(batch)
     state = dev.state()
     assert att["filter"] == "mekf" and state["status"] == "aligned"
     assert state["time_to_align_s"] is not None and state["time_to_align_s"] < 1.0
@@ -82,10 +94,9 @@ def test_without_a_calibration_the_published_yaw_is_not_known(estimator: str) ->
         dev = Device("d", DeviceDefaults())
         dev.apply_info(DeviceInfo(v=1, frame="RFU", acc_noise_m_s2=S5.acc_noise_m_s2, gyr_noise_rad_s=S5.gyr_noise_rad_s, mag_noise_uT=S5.mag_noise_uT, filter=estimator))
         if label == "calibrated":
-            dev.set_calibration(StoredCalibration(MagCalibration("hard_iron", S5.hard_iron_uT.copy(), np.eye(3), 50.0), 1, 0.0), 1)
-        for i, start in enumerate(range(0, len(rec.t_s), 10)):
-            sl = slice(start, start + 10)
-            att = dev.process(RawBatch(v=1, seq=i, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], mag=rec.mag_uT[sl], frame=rec.frame))
+            _calibrate_s5(dev)
+        for _, batch in _raw_batches(rec):
+            att = dev.process(batch)
         assert dev.state()["status"] == "aligned", label
         cov = np.array(att["cov"][-1]).reshape(3, 3)
         assert np.all(np.linalg.eigvalsh(cov) > 0)
@@ -111,16 +122,15 @@ def test_a_calibration_that_arrives_while_the_device_streams_is_used_from_the_ne
         dev = Device("d", DeviceDefaults())
         dev.apply_info(DeviceInfo(v=1, frame="RFU", filter=estimator))
         q, used = [], []
-        for i, start in enumerate(range(0, len(rec.t_s), 10)):
+        for start, batch in _raw_batches(rec):
             if rec.t_s[start] >= t_cal and dev.calibration is None:
-                dev.set_calibration(StoredCalibration(MagCalibration("hard_iron", S5.hard_iron_uT.copy(), np.eye(3), 50.0), 1, 0.0), 1)
-            sl = slice(start, start + 10)
-            att = dev.process(RawBatch(v=1, seq=i, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], mag=rec.mag_uT[sl], frame=rec.frame))
+                _calibrate_s5(dev)
+            att = dev.process(batch)
             q.extend(att["q"])
             if rec.t_s[start] >= t_cal:
                 used.append(att["flags"]["mag_used"])
         err = quat_multiply(np.asarray(q), quat_conjugate(rec.truth_q))
-        heading = np.degrees(2.0 * np.arctan2(np.abs(err[:, 3]), np.abs(err[:, 0])))
+        heading = np.degrees(heading_and_tilt(err)[0])
         return heading[(rec.t_s >= 12.0) & (rec.t_s < 40.0)], used
 
     heading, used = run(10.0)
@@ -145,14 +155,13 @@ def test_a_device_that_restarts_elsewhere_uses_the_field_there_at_once(estimator
     there = replace(S5, field_ned_uT=50.0 * np.array([math.cos(math.radians(58.0)), 0.0, math.sin(math.radians(58.0))]))
     dev = Device("d", DeviceDefaults())
     dev.apply_info(DeviceInfo(v=1, frame="RFU", filter=estimator))
-    dev.set_calibration(StoredCalibration(MagCalibration("hard_iron", S5.hard_iron_uT.copy(), np.eye(3), 50.0), 1, 0.0), 1)
+    _calibrate_s5(dev)
     used: dict[str, list[bool]] = {}
     for label, phone, seconds in (("here", here, 10.0), ("there", there, 10.0)):
         rec = simulate(phone, seconds, "wave", seed=7)
         used[label] = []
-        for i, start in enumerate(range(0, len(rec.t_s), 10)):
-            sl = slice(start, start + 10)
-            att = dev.process(RawBatch(v=1, seq=i, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], mag=rec.mag_uT[sl], frame=rec.frame))
+        for _, batch in _raw_batches(rec):
+            att = dev.process(batch)
             used[label].append(att["flags"]["mag_used"])
     assert all(used["here"][1:]) and all(used["there"][1:]), {k: sum(v) for k, v in used.items()}
 
@@ -174,9 +183,8 @@ def test_a_field_no_earth_could_have_is_not_used(estimator: str) -> None:
         if label == "calibrated":
             dev.set_calibration(StoredCalibration(MagCalibration("hard_iron", phone.hard_iron_uT.copy(), np.eye(3), 50.0), 1, 0.0), 1)
         used, disturbed, q = [], [], []
-        for i, start in enumerate(range(0, len(rec.t_s), 10)):
-            sl = slice(start, start + 10)
-            att = dev.process(RawBatch(v=1, seq=i, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], mag=rec.mag_uT[sl], frame=rec.frame))
+        for _, batch in _raw_batches(rec):
+            att = dev.process(batch)
             used.append(att["flags"]["mag_used"])
             disturbed.append(att["flags"]["mag_disturbed"])
             q.extend(att["q"])
@@ -186,7 +194,7 @@ def test_a_field_no_earth_could_have_is_not_used(estimator: str) -> None:
             assert all(used[1:]) and not any(disturbed), (sum(used), sum(disturbed))
         if estimator == "mekf" and label == "none":
             err = quat_multiply(np.asarray(q), quat_conjugate(rec.truth_q))
-            tilt = np.degrees(2.0 * np.arccos(np.clip(np.hypot(err[:, 0], err[:, 3]), 0.0, 1.0)))[rec.t_s > 5.0]
+            tilt = np.degrees(heading_and_tilt(err)[1])[rec.t_s > 5.0]
             bias_err = np.degrees(np.asarray(att["gyro_bias"]) - phone.gyro_bias_rad_s)  # both in the device's axes
             bias_sigma = np.degrees(np.asarray(att["gyro_bias_sigma"]))
             assert math.sqrt(np.mean(tilt**2)) < 0.6, math.sqrt(np.mean(tilt**2))
@@ -212,8 +220,7 @@ def test_a_walkers_phone_regression() -> None:
         out = Mekf().process(rec.t_s, to_frd(rec.acc_m_s2, rec.frame), to_frd(rec.gyr_rad_s, rec.frame), mag)
         assert out.q is not None
         err = quat_multiply(out.q, quat_conjugate(rec.truth_q))[later]
-        tilt = np.degrees(2.0 * np.arccos(np.clip(np.hypot(err[:, 0], err[:, 3]), 0.0, 1.0)))
-        heading = np.degrees(2.0 * np.arctan2(np.abs(err[:, 3]), np.abs(err[:, 0])))
+        heading, tilt = np.degrees(heading_and_tilt(err))
         rms = (math.sqrt(np.mean(tilt**2)), math.sqrt(np.mean(heading**2)))
         assert rms[0] < tilt_max, (label, rms)
         if heading_max is not None:
@@ -616,7 +623,7 @@ def test_broad_32_magnet_is_flagged_and_handling_lowers_the_heading_error() -> N
                 dev.set_calibration(StoredCalibration(dev.pending_auto, dev.revision + 1, 0.0, "auto"), dev.revision + 1)
                 dev.pending_auto = None
         e = quat_multiply(to_enu_sensor(np.concatenate(qs), log.frame), quat_conjugate(t.truth_q))
-        heading[label] = np.degrees(2 * np.arctan2(np.abs(e[:, 3]), np.abs(e[:, 0])))
+        heading[label] = np.degrees(heading_and_tilt(e)[0])
     use = flagged & np.isfinite(heading["on"])
     assert use.mean() > 0.2
     rms = {k: float(np.sqrt(np.mean(v[use] ** 2))) for k, v in heading.items()}

@@ -1525,10 +1525,9 @@ def test_a_calibration_set_while_a_device_streams_is_used_from_its_next_batch(se
     att.close()
     assert all(m["flags"]["mag_used"] and m["flags"]["mag_calibrated"] for m in after), [m["seq"] for m in after if not m["flags"]["mag_used"]]
     q = np.concatenate([np.asarray(m["q"]) for m in after])
-    from service.core.rotations import quat_conjugate, quat_multiply
+    from service.core.rotations import heading_and_tilt, quat_conjugate, quat_multiply
 
-    err = quat_multiply(q, quat_conjugate(rec.truth_q[1000:]))
-    heading = np.degrees(2.0 * np.arctan2(np.abs(err[:, 3]), np.abs(err[:, 0])))[rec.t_s[1000:] >= 12.0]
+    heading = np.degrees(heading_and_tilt(quat_multiply(q, quat_conjugate(rec.truth_q[1000:])))[0])[rec.t_s[1000:] >= 12.0]
     assert math.sqrt(np.mean(heading**2)) < 1.5, math.sqrt(np.mean(heading**2))
 
 

@@ -51,6 +51,7 @@ from service.core.calibration import (
 )
 from service.core.mekf import GRAVITY_M_S2, Mekf, MekfParams
 from service.core.paper_filter import PaperFilter, PaperFilterParams
+from service.core.params import SensorParams
 from service.core.rotations import FRD_FROM_FRAME
 from service.core.wire_kernel import ATT_COLS, FRAME_CODES, MAX_SAMPLES, close_batch, decode_raw, out_size
 from service.core.wire_kernel import FRAME_NAMES as WIRE_FRAMES
@@ -126,7 +127,7 @@ class CalibrationGates:
     min_accuracy: int = 2
     max_wmm_field_error: float = 0.25
     max_wmm_inclination_error_deg: float = 10.0
-    field_range_uT: tuple[float, float] = (15.0, 100.0)
+    field_range_uT: tuple[float, float] = (SensorParams.earth_field_min_uT, SensorParams.earth_field_max_uT)  # the estimators' too
     max_collect_samples: int = 60000
     auto: bool = False
     auto_per_region: int = 4
@@ -671,14 +672,13 @@ class Device:
         self.field_told = True
         m = apply_calibration(last[None], self.calibration.calibration)[0] if self.calibration else last
         strength = float(np.linalg.norm(m))
-        p = self.filter.params
-        if p.earth_field_min_uT <= strength <= p.earth_field_max_uT:
+        lo, hi = self.filter.params.earth_field_min_uT, self.filter.params.earth_field_max_uT
+        if lo <= strength <= hi:
             return
         if self.calibration:
             why = "is the device's magnetometer in µT, and is this calibration its own?"
         else:
             why = "is it in µT? a raw phone field carries a hard-iron offset of up to hundreds of µT until the device is calibrated"
-        lo, hi = p.earth_field_min_uT, p.earth_field_max_uT
         self.notes.append(f"its magnetic field reads {strength:.1f} µT, which no Earth field has ({lo:.0f}-{hi:.0f} µT): it is not used for heading (flags.mag_disturbed); {why}")
 
     def _note_acc(self, acc: FloatArray) -> None:

@@ -170,3 +170,12 @@ def quat_angle(q: FloatArray) -> FloatArray:
     """Rotation angle 2·acos(|w|) of unit quaternion(s), rad."""
     w = np.abs(np.asarray(q, dtype=np.float64)[..., 0])
     return 2.0 * np.arccos(np.clip(w, 0.0, 1.0))
+
+
+def heading_and_tilt(q_err: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """An attitude error ``q_est ⊗ q_true*`` in a frame whose z is vertical (NED, ENU) split
+    into its rotation about the vertical (heading) and the rest (tilt, BROAD's inclination),
+    rad: 2·atan2(|z|, |w|) and 2·acos(√(w² + z²))."""
+    q = np.asarray(q_err, dtype=np.float64)
+    w, z = q[..., 0], q[..., 3]
+    return 2.0 * np.arctan2(np.abs(z), np.abs(w)), 2.0 * np.arccos(np.clip(np.sqrt(w**2 + z**2), 0.0, 1.0))
