@@ -115,7 +115,7 @@ def _device_with_calibration() -> Device:
     from service.core.calibration import MagCalibration
     from service.core.device import StoredCalibration
 
-    dev = Device("d", DeviceDefaults())
+    dev = Device("d", DeviceDefaults(filter="paper"))
     p = dev.filter.params
     p.acc_noise_m_s2, p.gyr_noise_rad_s, p.mag_noise_uT = S5.acc_noise_m_s2, S5.gyr_noise_rad_s, S5.mag_noise_uT
     cal = MagCalibration("hard_iron", S5.hard_iron_uT.copy(), np.eye(3), 50.0)

@@ -146,7 +146,7 @@ class DeviceDefaults:
     thresholds: AlignmentThresholds = field(default_factory=AlignmentThresholds)
     gates: CalibrationGates = field(default_factory=CalibrationGates)
     frame: str = "RFU"
-    filter: str = "paper"
+    filter: str = "mekf"  # the service's default estimator (ServiceSettings.filter.default_filter says the same)
     publish_rate_hz: float = 0.0  # rows per second an AttitudeBatch stream carries at most (0: every row)
 
     @functools.cached_property
