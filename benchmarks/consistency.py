@@ -1,6 +1,6 @@
 """Covariance consistency of ``mekf`` per axis, and what the magnetometer says against the truth.
 
-    python benchmarks/consistency.py [--data ../shared/data] [--set NAME=VALUE ...] [--field]
+    python benchmarks/consistency.py [--data ../shared/data] [--set NAME=VALUE ...] [--field] [--aligned]
 
 Per recording (the BROAD trials and tyrex, scored as ``benchmarks/accuracy.py`` scores them):
 the share of samples whose roll, pitch and yaw error lies within 2σ of the published covariance
@@ -21,6 +21,14 @@ heading per second over the first 12 s and its mean over the scoring fit's first
 later: what a cold start has to learn the gyro bias from (docs/CONSISTENCY.md); once with the
 field as the accuracy benchmark feeds ``mekf`` (Android's starting offset), once as it feeds
 ``mekf·cal`` (the service's own fit of the phone's calibration recording).
+
+``--aligned`` adds, per BROAD trial, what ``aligned`` means against the truth: the samples whose
+published covariance and bias σ meet the default alignment thresholds (``AlignmentThresholds``,
+the protocol's 0.1° / 2° / 0.05 °/s), their share of the rest and of the motion phases, and
+their true error (median and 95th percentile, roll / pitch / yaw, °) beside their RMS published
+σ. Then, for each rest phase, the tilt of the specific force itself against the true vertical
+(its mean over the rest, less 0.5 s at either end): a bound no filter that levels on this
+accelerometer can do better than, since a tilt and an accelerometer bias look the same at rest.
 """
 
 from __future__ import annotations
@@ -46,11 +54,12 @@ from benchmarks.accuracy import (  # noqa: E402
     own_calibration,
     rpy_errors,
     run_ours,
+    to_enu_sensor,
     truth_index,
     with_own_calibration,
 )
 from clients.recordings import android_gyro_bias_rad_s  # noqa: E402
-from service.core.device import DeviceDefaults  # noqa: E402
+from service.core.device import AlignmentThresholds, DeviceDefaults, make_filter  # noqa: E402
 from service.core.mekf import Mekf, MekfParams  # noqa: E402
 from service.core.rotations import FRD_FROM_FRAME, matrix_to_quat, quat_conjugate, quat_multiply, quat_to_matrix  # noqa: E402
 
@@ -126,11 +135,50 @@ def tyrex_field_rows(trial: Trial, start_bias_rad_s: np.ndarray) -> list[str]:
     return [f"{trial.name:24s} median per second over the first 12 s: {per_s}", f"{'':24s} mean over the first {fit_s:.0f} s {first:+5.2f}, after {after:+5.2f}, sd {heading.std():4.2f}°"]
 
 
+def aligned_rows(trial: Trial, defaults: DeviceDefaults) -> list[str]:
+    """What the default alignment thresholds mean on ``trial`` against its truth (``--aligned``),
+    and the share of the rest's errors within 2σ."""
+    m = FRD_FROM_FRAME[trial.log.frame]
+    log = trial.log
+    out = make_filter("mekf", defaults).process(log.t_s, log.acc_m_s2 @ m.T, log.gyr_rad_s @ m.T, log.mag_uT @ m.T)
+    assert out.q is not None and out.cov_rad2 is not None
+    q_t, idx = at_truth(trial, to_enu_sensor(out.q, log.frame))
+    e, sig, _ = rpy_errors(trial, q_t, out.cov_rad2[idx])
+    thr = AlignmentThresholds()
+    limits = np.radians([thr.roll_pitch_sigma_deg, thr.roll_pitch_sigma_deg, thr.yaw_sigma_deg])
+    ok = np.all(np.isfinite(e), axis=1)
+    aligned = ok & np.all(sig < limits, axis=1) & np.all(out.bias_sigma_rad_s[idx] < np.radians(thr.gyro_bias_sigma_deg_s), axis=1)
+    rest, moving = ok & ~trial.mask, ok & trial.mask
+    at_rest = f"at rest {100.0 * np.mean(np.abs(e[rest]) <= 2.0 * sig[rest]):5.1f} % in 2σ"
+    share = f"{at_rest}; aligned on {100.0 * aligned[rest].mean():5.1f} % of the rest, {100.0 * aligned[moving].mean():4.1f} % of the motion"
+    if not aligned.any():
+        return [f"{trial.name:24s} {share}"]
+    err, s = np.degrees(np.abs(e[aligned])), np.degrees(sig[aligned])
+    pct = " / ".join(f"{np.percentile(err[:, i], 50):.2f} {np.percentile(err[:, i], 95):.2f}" for i in range(3))
+    sigma = " / ".join(f"{v:.3f}" for v in np.sqrt(np.mean(s**2, axis=0)))
+    rows = [f"{trial.name:24s} {share}; error p50 p95 {pct}; RMS σ {sigma}; in 2σ {100.0 * np.mean(err <= 2.0 * s):4.1f} %"]
+    # the specific force's own tilt against the true vertical, per rest phase
+    k = truth_index(trial)
+    still = ~trial.mask & np.all(np.isfinite(trial.truth_q), axis=1)
+    edges = np.flatnonzero(np.diff(still.astype(np.int8))) + 1
+    for seg in np.split(np.arange(len(still)), edges):
+        t = log.t_s[k[seg]]
+        seg = seg[(t > t[0] + 0.5) & (t < t[-1] - 0.5)]
+        if len(seg) == 0 or not still[seg].all() or log.t_s[k[seg[-1]]] - log.t_s[k[seg[0]]] < 5.0:
+            continue
+        up = np.einsum("nji,j->ni", quat_to_matrix(trial.truth_q[seg]), np.array([0.0, 0.0, 1.0])).mean(axis=0)  # true up in sensor axes (ENU truth)
+        f = log.acc_m_s2[k[seg]].mean(axis=0)
+        tilt = np.degrees(np.arctan2(np.linalg.norm(np.cross(up, f)), float(up @ f)))
+        rows.append(f"{'':24s} rest {log.t_s[k[seg[0]]] - log.t_s[0]:5.1f}-{log.t_s[k[seg[-1]]] - log.t_s[0]:5.1f} s: the specific force's mean is {tilt:.2f}° off the true vertical")
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="a MekfParams setting for this run (repeatable)")
     parser.add_argument("--field", action="store_true", help="also the field's heading in the true NED frame per trial")
+    parser.add_argument("--aligned", action="store_true", help="also what the default alignment thresholds mean against the truth per BROAD trial")
     args = parser.parse_args()
     defaults = DeviceDefaults(mekf_params=parse_sets(args.set))
     trials = load_trials(args.data, quick=False)
@@ -150,6 +198,11 @@ def main() -> None:
                 # the same field calibrated by the service's own fit of the phone (accuracy.py's mekf·cal)
                 own = replace(with_own_calibration(args.data, trial, own_calibration(args.data)[0]), name="tyrex_texting·cal")
                 print("\n".join(tyrex_field_rows(own, bias)), flush=True)
+    if args.aligned:
+        print("where the published covariance meets the default alignment thresholds, against the truth (roll / pitch / yaw, °)")
+        for trial in trials:
+            if trial.fit_first_s is None:
+                print("\n".join(aligned_rows(trial, defaults)), flush=True)
 
 
 if __name__ == "__main__":

@@ -49,6 +49,7 @@ class SimulatedPhone:
         gyr_noise_rad_s: 1-σ gyro noise per sample, rad/s.
         mag_noise_uT: 1-σ magnetometer noise per axis, µT.
         gyro_bias_rad_s: constant gyro bias in the device frame, rad/s, (3,).
+        acc_bias_m_s2: constant accelerometer bias in the device frame, m/s², (3,) (default none).
         hard_iron_uT: hard-iron offset in the device frame, µT, (3,).
         soft_iron: distortion applied before the offset: raw = S⁻¹·true + V (identity: none).
         field_ned_uT: Earth field in NED, µT (default 50 µT, inclination 68°, as in Poland).
@@ -63,6 +64,7 @@ class SimulatedPhone:
     mag_noise_uT: float = 0.3
     gyro_bias_rad_s: FloatArray = field(default_factory=lambda: np.array([0.012, -0.018, 0.009]))
     hard_iron_uT: FloatArray = field(default_factory=lambda: np.array([32.0, -18.5, 41.0]))
+    acc_bias_m_s2: FloatArray = field(default_factory=lambda: np.zeros(3))
     soft_iron_distortion: FloatArray = field(default_factory=lambda: np.eye(3))
     field_ned_uT: FloatArray = field(default_factory=lambda: 50.0 * np.array([math.cos(math.radians(68.0)), 0.0, math.sin(math.radians(68.0))]))
     mag_delay_s: float = 0.0
@@ -168,7 +170,7 @@ def simulate(
     mag_body_from_ned = body_from_ned if phone.mag_delay_s == 0.0 else np.transpose(quat_to_matrix(att(t - phone.mag_delay_s)), (0, 2, 1))
     m_frd = mag_body_from_ned @ phone.field_ned_uT
 
-    acc = from_frd(f_frd, phone.frame) + rng.normal(0.0, phone.acc_noise_m_s2, (n, 3))
+    acc = from_frd(f_frd, phone.frame) + phone.acc_bias_m_s2 + rng.normal(0.0, phone.acc_noise_m_s2, (n, 3))
     gyr = from_frd(rate_frd, phone.frame) + phone.gyro_bias_rad_s + rng.normal(0.0, phone.gyr_noise_rad_s, (n, 3))
     mag_dev = from_frd(m_frd, phone.frame) @ np.linalg.inv(phone.soft_iron_distortion).T
     mag = mag_dev + phone.hard_iron_uT + rng.normal(0.0, phone.mag_noise_uT, (n, 3))

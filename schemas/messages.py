@@ -179,6 +179,8 @@ class DeviceInfo(Message):
     acc_noise_m_s2: Annotated[float, Field(gt=0, le=SAMPLE_LIMITS["acc"][0], allow_inf_nan=False)] | None = None
     gyr_noise_rad_s: Annotated[float, Field(gt=0, le=SAMPLE_LIMITS["gyr"][0], allow_inf_nan=False)] | None = None
     mag_noise_uT: Annotated[float, Field(gt=0, le=SAMPLE_LIMITS["mag"][0], allow_inf_nan=False)] | None = None
+    # a project extension (docs/PROTOCOL_NOTES.md): the accelerometer's bias, 1-σ per axis, m/s²
+    acc_bias_m_s2: Annotated[float, Field(ge=0, le=SAMPLE_LIMITS["acc"][0], allow_inf_nan=False)] | None = None
     filter: str | None = None
     auto_calibration: bool | None = None
     lat_deg: Annotated[float, Field(ge=-90, le=90)] | None = None

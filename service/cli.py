@@ -75,7 +75,7 @@ def _settings_from_args(args: argparse.Namespace) -> ServiceSettings:
         value = getattr(args, name)
         if value is not None:
             data[name] = value
-    for name in ("acc_noise_m_s2", "gyr_noise_rad_s", "mag_noise_uT", "default_filter", "default_frame", "max_gap_s", "init_window_s", "publish_rate_hz"):
+    for name in ("acc_noise_m_s2", "gyr_noise_rad_s", "mag_noise_uT", "acc_bias_m_s2", "default_filter", "default_frame", "max_gap_s", "init_window_s", "publish_rate_hz"):
         value = getattr(args, name)
         if value is not None:
             data["filter"][name] = value
@@ -390,6 +390,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--acc-noise-m-s2", dest="acc_noise_m_s2", type=float, default=None, help="default accelerometer noise, 1-σ per sample, m/s²")
     p.add_argument("--gyr-noise-rad-s", dest="gyr_noise_rad_s", type=float, default=None, help="default gyroscope noise, 1-σ per sample, rad/s")
     p.add_argument("--mag-noise-uT", dest="mag_noise_uT", type=float, default=None, help="default magnetometer noise, 1-σ per sample, µT")
+    p.add_argument(
+        "--acc-bias-m-s2",
+        dest="acc_bias_m_s2",
+        type=float,
+        default=None,
+        help="default accelerometer bias left after calibration, 1-σ per axis, m/s²: the tilt it leaves (σ/g) enters the published covariance; 0 (default) leaves it out",
+    )
     p.add_argument(
         "--default-filter", default=None, choices=["paper", "mekf"], help="estimator for devices that do not choose (default mekf, the quaternion error-state filter; paper: the paper's filter)"
     )

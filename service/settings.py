@@ -33,10 +33,12 @@ def default_instance() -> str:
 
 
 class FilterSettings(BaseModel):
-    """Filter defaults (DeviceInfo noise hints override the three noise values per device).
+    """Filter defaults (DeviceInfo hints override the three noise values and ``acc_bias_m_s2``
+    per device).
 
-    The noise values and ``max_gap_s`` apply to every estimator; the others are the ``paper``
-    estimator's (``mekf`` keeps the defaults of ``MekfParams``).
+    The noise values, ``acc_bias_m_s2`` (``SensorParams``) and ``max_gap_s`` apply to every
+    estimator; the others are the ``paper`` estimator's (``mekf`` keeps the defaults of
+    ``MekfParams``).
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -45,6 +47,7 @@ class FilterSettings(BaseModel):
     acc_noise_m_s2: float = Field(0.02, gt=0)
     gyr_noise_rad_s: float = Field(0.005, gt=0)
     mag_noise_uT: float = Field(0.5, gt=0)
+    acc_bias_m_s2: float = Field(0.0, ge=0)
     bias_prior_deg_s: float = Field(1.0, gt=0)
     bias_random_walk_rad_s2: float = Field(1e-4, gt=0)
     init_window_s: float = Field(0.5, ge=0)
@@ -135,6 +138,7 @@ class ServiceSettings(BaseModel):
             "acc_noise_m_s2": f.acc_noise_m_s2,
             "gyr_noise_rad_s": f.gyr_noise_rad_s,
             "mag_noise_uT": f.mag_noise_uT,
+            "acc_bias_m_s2": f.acc_bias_m_s2,
             "max_gap_s": f.max_gap_s,
             "earth_field_min_uT": c.min_field_uT,
             "earth_field_max_uT": c.max_field_uT,

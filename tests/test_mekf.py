@@ -83,6 +83,37 @@ def test_static_alignment_under_1_s_with_honest_covariance() -> None:
 
 
 @pytest.mark.parametrize("estimator", ["mekf", "paper"])
+def test_an_accelerometer_bias_the_device_declares_is_in_the_published_tilt(estimator: str) -> None:
+    """A static phone whose accelerometer is 0.03 / -0.02 / 0.01 m/s² off (RFU; a few mg, a
+    calibrated phone's): no estimator can level it better than that bias over g, since at rest
+    a tilt and a bias look the same, so roll and pitch are 0.18° and 0.12° off whatever the
+    filter does. The covariance of the sensors' noise alone claims 0.01° and `aligned`; with
+    DeviceInfo `acc_bias_m_s2` 0.03 the published tilt σ is 0.03 m/s² / g = 0.175°, every
+    error lies within its 2σ, and the device never reads `aligned` at the default 0.1°."""
+    phone = replace(S5, acc_bias_m_s2=np.array([0.03, -0.02, 0.01]))
+    rec = simulate(phone, 20.0, "static", seed=31)
+    later = rec.t_s > 10.0
+    runs = {}
+    for hint in (None, 0.03):
+        dev = Device("d", DeviceDefaults())
+        dev.apply_info(DeviceInfo(v=1, frame="RFU", acc_noise_m_s2=phone.acc_noise_m_s2, gyr_noise_rad_s=phone.gyr_noise_rad_s, mag_noise_uT=phone.mag_noise_uT, filter=estimator, acc_bias_m_s2=hint))
+        _calibrate_s5(dev)
+        rows = [(dev.process(batch), start) for start, batch in _raw_batches(rec)]
+        err = np.concatenate([np.array(a["rpy"]) - rec.truth_rpy_rad[start : start + len(a["t"])] for a, start in rows])[later]
+        sig = np.sqrt(np.concatenate([np.array(a["cov"])[:, [0, 4, 8]] for a, _ in rows]))[later]
+        runs[hint] = (np.degrees(np.abs(err[:, :2])), np.degrees(sig[:, :2]), {a["status"] for a, _ in rows})
+    # the bias' tilt for a phone lying face up, within 10 %: roll (about FRD x, the top edge) is
+    # RFU x's bias over g, pitch RFU y's
+    tilt_true = np.degrees(np.array([0.03, 0.02]) / 9.80665)
+    for hint, (err, _, _) in runs.items():
+        assert np.allclose(np.median(err, axis=0), tilt_true, rtol=0.1), (hint, np.median(err, axis=0))
+    err, sig, statuses = runs[None]
+    assert np.all(sig < 0.05) and np.mean(err <= 2.0 * sig) < 0.05 and "aligned" in statuses  # the noise alone: overconfident
+    err, sig, statuses = runs[0.03]
+    assert np.allclose(sig, np.degrees(0.03 / 9.80665), rtol=0.05) and np.all(err <= 2.0 * sig) and "aligned" not in statuses
+
+
+@pytest.mark.parametrize("estimator", ["mekf", "paper"])
 def test_without_a_calibration_the_published_yaw_is_not_known(estimator: str) -> None:
     """RawBatch mag is uncalibrated (PROTOCOL.md): until the device has a calibration, the heading
     carries its unknown hard-iron offset (here 32/-18/41 µT against a 19 µT horizontal field),

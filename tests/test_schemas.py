@@ -236,7 +236,9 @@ def test_missing_key_and_undecodable_payloads() -> None:
         assert err2.value.code == "decode_error"
 
 
-@pytest.mark.parametrize("hint", [{"acc_noise_m_s2": 1e300}, {"gyr_noise_rad_s": 2e4}, {"mag_noise_uT": 0.0}, {"rate_hz": float("inf")}, {"alt_m": float("nan")}])
+@pytest.mark.parametrize(
+    "hint", [{"acc_noise_m_s2": 1e300}, {"gyr_noise_rad_s": 2e4}, {"mag_noise_uT": 0.0}, {"acc_bias_m_s2": -0.01}, {"acc_bias_m_s2": float("nan")}, {"rate_hz": float("inf")}, {"alt_m": float("nan")}]
+)
 def test_device_info_refuses_hints_no_sensor_has(hint: dict[str, float]) -> None:
     """Noise hints beyond the sensor's range (they overflowed the filters: every attitude NaN),
     non-positive ones and non-finite rates or altitudes are bad_request naming the field; the
@@ -244,7 +246,7 @@ def test_device_info_refuses_hints_no_sensor_has(hint: dict[str, float]) -> None
     with pytest.raises(ProtocolError) as err:
         decode(DeviceInfo, msgpack.packb({"v": 1, "model": "x", **hint}))
     assert err.value.code == "bad_request" and next(iter(hint)) in err.value.message
-    DeviceInfo.model_validate({"v": 1, "acc_noise_m_s2": 1e5, "gyr_noise_rad_s": 1e4, "mag_noise_uT": 1e5, "alt_m": -400.0})
+    DeviceInfo.model_validate({"v": 1, "acc_noise_m_s2": 1e5, "gyr_noise_rad_s": 1e4, "mag_noise_uT": 1e5, "acc_bias_m_s2": 0.0, "alt_m": -400.0})
 
 
 def test_calibration_command_validation() -> None:

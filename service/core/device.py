@@ -363,7 +363,7 @@ def make_filter(name: str, defaults: DeviceDefaults | None = None, info: DeviceI
         raise ProtocolError("bad_request", f"filter {name!r} is not offered; choose one of {list(FILTERS)}", field="filter")
     # without hints every device shares the defaults' settings (nothing writes to them); hints
     # get a copy of their own
-    if info is not None and (info.acc_noise_m_s2 is not None or info.gyr_noise_rad_s is not None or info.mag_noise_uT is not None):
+    if info is not None and any(v is not None for v in (info.acc_noise_m_s2, info.gyr_noise_rad_s, info.mag_noise_uT, info.acc_bias_m_s2)):
         params = replace(params)
         if info.acc_noise_m_s2 is not None:
             params.acc_noise_m_s2 = info.acc_noise_m_s2
@@ -371,6 +371,8 @@ def make_filter(name: str, defaults: DeviceDefaults | None = None, info: DeviceI
             params.gyr_noise_rad_s = info.gyr_noise_rad_s
         if info.mag_noise_uT is not None:
             params.mag_noise_uT = info.mag_noise_uT
+        if info.acc_bias_m_s2 is not None:
+            params.acc_bias_m_s2 = info.acc_bias_m_s2
     if isinstance(params, PaperFilterParams):
         return PaperFilter(params)
     return Mekf(params)

@@ -84,6 +84,7 @@ PARAMS = (
     "gyr_scale_white_s",
     "earth_field_min_uT",
     "earth_field_max_uT",
+    "acc_bias_m_s2",
 )
 (
     P_ACC,
@@ -115,6 +116,7 @@ PARAMS = (
     P_KSFWHITE,
     P_EARTHMIN,
     P_EARTHMAX,
+    P_ACCBIAS,
 ) = range(len(PARAMS))
 
 
@@ -591,6 +593,26 @@ def _mag(
 
 
 @njit(cache=True)
+def _acc_bias_floor(par: np.ndarray, sc: np.ndarray, fl: np.ndarray) -> None:
+    """The attitude error (NED, rad²) an accelerometer bias of 1-σ ``acc_bias_m_s2`` per axis
+    leaves, into ``fl`` (3×3); the filter does not estimate the bias (``SensorParams``).
+
+    A bias b (body) turns the measured vertical by δθ = ĝ × C b / g, whose covariance for
+    b ~ N(0, σ² I) is (σ/g)² (I - ĝĝᵀ) whatever the attitude C: σ/g about North and about
+    East. A heading taken from the field through that tilt is off too: the field m = (m_N, 0,
+    m_D) seen through δθ reads east by -δθ_N m_D, and the yaw update turns it back, δθ_D =
+    tan(dip) δθ_N (the field's H in ``_mag``). So the tilt about North and the yaw share one
+    error once the heading is the field's. Exact at rest, where this is all the accelerometer
+    cannot tell; an upper bound in motion, where the filter's tilt follows a bias that turns
+    with the body and so averages part of it away."""
+    f2 = (par[P_ACCBIAS] / GRAVITY_M_S2) ** 2
+    k = math.tan(sc[MAG_REF_DIP]) if sc[YAW_KNOWN] > 0 and sc[MAG_REF_N] > 0 and abs(sc[MAG_REF_DIP]) < 1.5 else 0.0
+    fl[0, 0], fl[0, 1], fl[0, 2] = f2, 0.0, k * f2
+    fl[1, 0], fl[1, 1], fl[1, 2] = 0.0, f2, 0.0
+    fl[2, 0], fl[2, 1], fl[2, 2] = k * f2, 0.0, k * k * f2
+
+
+@njit(cache=True)
 def run_batch(
     par: np.ndarray,
     sc: np.ndarray,
@@ -626,6 +648,7 @@ def run_batch(
     hm = np.zeros((3, 6))
     c = np.empty((3, 3))
     jm = np.empty((3, 3))
+    fl = np.zeros((3, 3))
     gdd = np.empty((3, 3))
     ptb = np.empty((3, 3))
     vec = np.empty(3)
@@ -772,12 +795,13 @@ def run_batch(
             if has_mag[k]:
                 flags[k, 3] = _mag(par, sc, q, bias, p, tk, mag[k], w_raw, c, hm, wk, dth, pb)
         _euler_j_into(q, jm)
-        for i in range(3):  # cov = J Pθθ Jᵀ
+        _acc_bias_floor(par, sc, fl)
+        for i in range(3):  # cov = J (Pθθ + the accelerometer bias' tilt) Jᵀ
             for j in range(3):
                 acc_ = 0.0
                 for l_ in range(3):
                     for m_ in range(3):
-                        acc_ += jm[i, l_] * pb[l_, m_] * jm[j, m_]
+                        acc_ += jm[i, l_] * (pb[l_, m_] + fl[l_, m_]) * jm[j, m_]
                 out_cov[k, i, j] = acc_
         sign = -1.0 if q[0] < 0.0 else 1.0  # w >= 0 on the wire
         for i in range(4):

@@ -126,7 +126,7 @@ class PaperFilter(BatchEstimator):
         self.params = params or PaperFilterParams()
         self.state = PaperFilterState()
         p = self.params  # read once, here
-        self._par = np.array([p.gyr_noise_rad_s, p.bias_random_walk_rad_s2, p.bias_prior_rad_s, p.init_window_s, p.rest_gyro_std_rad_s, p.max_gap_s])
+        self._par = np.array([p.gyr_noise_rad_s, p.bias_random_walk_rad_s2, p.bias_prior_rad_s, p.init_window_s, p.rest_gyro_std_rad_s, p.max_gap_s, p.acc_bias_m_s2])
         self._mpar = np.array([p.acc_noise_m_s2, p.mag_noise_uT, p.accel_disturbance_m_s2, p.mag_norm_limit, p.mag_dip_limit_rad, p.earth_field_min_uT, p.earth_field_max_uT])
 
     def forget_mag_reference(self, heading: bool) -> None:

@@ -22,6 +22,7 @@ from numba import njit
 from service.core.batch_kernel import N_ROW, ROW_ACCD, ROW_BIAS, ROW_BSIG, ROW_COV, ROW_INIT, ROW_MAGU, ROW_Q, ROW_RESTART, ROW_RPY, to_frd
 from service.core.wire_kernel import OK, close_batch, no_batch, open_batch
 
+GRAVITY_M_S2 = 9.80665
 ANGLE, DRIFT, P00, P01, P11, SUM, SUMSQ = 0, 3, 6, 9, 12, 15, 18
 TILT_INIT, YAW_INIT, INIT_DONE, INIT_START, INIT_N, LAST_T = 21, 22, 23, 24, 25, 26
 LAST_MAG = 27  # .. 29: the device's last magnetometer sample (raw, its axes; ``batch_kernel.to_frd``)
@@ -128,6 +129,7 @@ def run_batch(
     bool: initializing, restarted."""
     q_ang = par[0] ** 2  # gyro noise: angle variance per dt²
     q_b = par[1] ** 2  # drift random walk: variance per s
+    acc_bias_var = (par[6] / GRAVITY_M_S2) ** 2  # the tilt an accelerometer bias leaves (SensorParams.acc_bias_m_s2), rad²
     for k in range(t_s.shape[0]):
         tk = t_s[k]
         dt = 0.0 if math.isnan(st[LAST_T]) else tk - st[LAST_T]
@@ -181,7 +183,7 @@ def run_batch(
             flags[k, 0] = st[INIT_DONE] == 0
         for i in range(3):
             out_rpy[k, i] = st[ANGLE + i]
-            out_var[k, i] = st[P00 + i]
+            out_var[k, i] = st[P00 + i] + (acc_bias_var if i < 2 else 0.0)
             out_bias[k, i] = st[DRIFT + i]
             out_bvar[k, i] = st[P11 + i]
         if not (math.isfinite(st[ANGLE] + st[ANGLE + 1] + st[ANGLE + 2]) and math.isfinite(st[P00] + st[P00 + 1] + st[P00 + 2])):
@@ -189,9 +191,6 @@ def run_batch(
             reset(st, False)
             st[LAST_T] = tk
             flags[k, 1] = True
-
-
-GRAVITY_M_S2 = 9.80665
 
 
 @njit(cache=True)

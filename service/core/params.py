@@ -23,6 +23,15 @@ class SensorParams:
             Earth's: an uncalibrated hard-iron offset (a phone's raw magnetometer can read
             hundreds of µT) or a magnet. It is then not used (``mag_disturbed``), nor learned
             as the reference, µT.
+        acc_bias_m_s2: 1-σ per axis of the accelerometer's bias (the zero-g offset left after
+            any calibration, and its drift), m/s². No estimator here estimates it: at rest a
+            tilt δθ and a bias b look the same (the specific force reads g + b, so the vertical
+            is off by b/g), so it bounds what leveling can reach. It enters only the published
+            covariance (``mekf``: the tilt and, through the field's dip, the heading it pulls;
+            ``paper``: roll and pitch). 0 (the default) leaves it out, so the covariance covers
+            the sensors' noise alone; on the BROAD sensor at rest the specific force is
+            0.06-0.27° off the true vertical, against a published 1-σ of 0.013-0.016°
+            (``benchmarks/consistency.py --aligned``; docs/CONSISTENCY.md, "At rest").
     """
 
     acc_noise_m_s2: float = 0.02
@@ -33,3 +42,4 @@ class SensorParams:
     mag_dip_limit_rad: float = math.radians(8.0)
     earth_field_min_uT: float = 15.0
     earth_field_max_uT: float = 100.0
+    acc_bias_m_s2: float = 0.0
