@@ -92,6 +92,11 @@ The published covariance is the error budget ``Pb``, not the design covariance `
   (ideal 3); the design ``P`` had 52-98 %. ``budget_gyr_scale_error`` went from 0.6 % to
   0.55 % when the accelerometer's half-step timing error, which the budget had covered, was
   removed (trial 21 would otherwise sit at 98.4 %, just above the 90-98 % band).
+- The accelerometer's bias, which neither ``P`` nor ``Pb`` models (at rest a tilt and a bias
+  look the same), is added to the published covariance when the device declares it
+  (``SensorParams.acc_bias_m_s2``; ``mekf_kernel._acc_bias_floor``): its tilt about North and
+  East, and the heading that tilt pulls through the field's dip. Without it the tilt σ at rest
+  is the noise averaged away (0.013-0.016° on BROAD, where the true tilt error is 0.06-0.27°).
 """
 
 from __future__ import annotations
