@@ -62,7 +62,7 @@ from service import __version__
 from service.core import kernel_cache
 from service.core.batch_kernel import check_batch, new_mag_samples
 from service.core.calibration import MagCalibration
-from service.core.device import FILTERS, WIRE_BUFFER_BYTES, Device, StoredCalibration, calibration_record, decode_batch, fit_and_gate
+from service.core.device import FILTERS, WIRE_BUFFER_BYTES, Device, StoredCalibration, bias_above_alignment, calibration_record, decode_batch, fit_and_gate
 from service.fair_queue import FairQueue
 from service.settings import ServiceSettings
 from service.stop import StopFlag
@@ -487,6 +487,9 @@ class AlignerService:
             s.store,
             len(self.devices),
         )
+        why = bias_above_alignment(self.defaults.filter_params.acc_bias_m_s2, self.defaults.thresholds)
+        if why is not None:
+            log.warning("every device without a DeviceInfo acc_bias_m_s2 of its own: %s", why)
 
     def _declare_inputs(self, sess: zenoh.Session) -> None:
         """The DeviceInfo subscriber and the queryables."""

@@ -89,7 +89,8 @@ def test_an_accelerometer_bias_the_device_declares_is_in_the_published_tilt(esti
     a tilt and a bias look the same, so roll and pitch are 0.18° and 0.12° off whatever the
     filter does. The covariance of the sensors' noise alone claims 0.01° and `aligned`; with
     DeviceInfo `acc_bias_m_s2` 0.03 the published tilt σ is 0.03 m/s² / g = 0.175°, every
-    error lies within its 2σ, and the device never reads `aligned` at the default 0.1°."""
+    error lies within its 2σ, and the device never reads `aligned` at the default 0.1°, for which
+    it gets a note (the service's log says it once)."""
     phone = replace(S5, acc_bias_m_s2=np.array([0.03, -0.02, 0.01]))
     rec = simulate(phone, 20.0, "static", seed=31)
     later = rec.t_s > 10.0
@@ -102,6 +103,8 @@ def test_an_accelerometer_bias_the_device_declares_is_in_the_published_tilt(esti
         err = np.concatenate([np.array(a["rpy"]) - rec.truth_rpy_rad[start : start + len(a["t"])] for a, start in rows])[later]
         sig = np.sqrt(np.concatenate([np.array(a["cov"])[:, [0, 4, 8]] for a, _ in rows]))[later]
         runs[hint] = (np.degrees(np.abs(err[:, :2])), np.degrees(sig[:, :2]), {a["status"] for a, _ in rows})
+        # the device is told why it will not align (the service logs its notes)
+        assert any("never aligned" in note for note in dev.notes) == (hint is not None), dev.notes
     # the bias' tilt for a phone lying face up, within 10 %: roll (about FRD x, the top edge) is
     # RFU x's bias over g, pitch RFU y's
     tilt_true = np.degrees(np.array([0.03, 0.02]) / 9.80665)

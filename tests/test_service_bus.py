@@ -1583,26 +1583,44 @@ def test_data_in_the_wrong_units_is_named_once_in_the_log(service: ServiceProces
     assert len(acc_lines) == 1 and "reads 1.00 m/s² (median over its first batch), where gravity alone is 9.81 m/s²" in acc_lines[0], acc_lines
 
 
-def test_an_accelerometer_bias_declared_in_device_info_is_in_the_published_tilt(service: ServiceProcess, client: zenoh.Session) -> None:
-    """Two static phones streaming the same samples, one of which declares its accelerometer's
-    bias (DeviceInfo ``acc_bias_m_s2`` 0.03 m/s², a project addition): its published roll and
-    pitch σ carry that bias' tilt, 0.03 / g = 0.175°, and it never reads ``aligned`` at the
-    default 0.1°; the other's covariance is the noise averaged away, and it aligns."""
-    _ready(client)
-    att = Collector(client, "imu/*/attitude")
-    rec = simulate(simulated_phone(0, 100.0), 4.0, "static", seed=4)
-    msgs = list(raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10))
-    for name, extra in (("declares", {"acc_bias_m_s2": 0.03}), ("silent", {})):
-        client.put(f"imu/{name}/info", encode({**device_info(simulated_phone(0, 100.0)), "filter": "mekf", **extra}), encoding=ENC, congestion_control=BLOCK)
-        for msg in msgs:
-            client.put(f"imu/{name}/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
-    wait_for(lambda: all(att.rows(f"imu/{name}/attitude") == len(rec.t_s) for name in ("declares", "silent")), 15, what="every batch of both")
-    sigma = {}
-    for name in ("declares", "silent"):
-        batches = att.messages[f"imu/{name}/attitude"]
-        AttitudeBatch.model_validate(batches[-1])
-        cov = np.array(batches[-1]["cov"][-1]).reshape(3, 3)
-        sigma[name] = (np.degrees(np.sqrt(np.diag(cov)[:2])), {b["status"] for b in batches})
-    assert np.allclose(sigma["declares"][0], np.degrees(0.03 / 9.80665), rtol=0.05) and "aligned" not in sigma["declares"][1], sigma
-    assert np.all(sigma["silent"][0] < 0.05) and "aligned" in sigma["silent"][1], sigma
-    att.close()
+def test_an_accelerometer_bias_declared_in_device_info_is_in_the_published_tilt(tmp_path: Path) -> None:
+    """``serve --acc-bias-m-s2 0.03`` and three static phones streaming the same samples: one
+    without a hint of its own, one declaring 0.05 m/s² (DeviceInfo ``acc_bias_m_s2``, a project
+    addition), one declaring 0. The published roll and pitch σ carry each one's bias' tilt
+    (0.03 / g = 0.175°, 0.05 / g = 0.292°), and the first two never read ``aligned`` at the
+    default 0.1°, which the log says once for the service's default and once for the device
+    that declared it; the third's covariance is the noise averaged away, and it aligns."""
+    svc = ServiceProcess(tmp_path, extra=["--acc-bias-m-s2", "0.03"]).start()
+    session = zenoh.open(client_config(svc.endpoint))
+    try:
+        _ready(session)
+        att = Collector(session, "imu/*/attitude")
+        rec = simulate(simulated_phone(0, 100.0), 4.0, "static", seed=4)
+        msgs = list(raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10))
+        devices = {"by-default": ({}, 0.03), "declares": ({"acc_bias_m_s2": 0.05}, 0.05), "exempt": ({"acc_bias_m_s2": 0.0}, 0.0)}
+        for name, (extra, _) in devices.items():
+            session.put(f"imu/{name}/info", encode({**device_info(simulated_phone(0, 100.0)), "filter": "mekf", **extra}), encoding=ENC, congestion_control=BLOCK)
+            for msg in msgs:
+                session.put(f"imu/{name}/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
+        wait_for(lambda: all(att.rows(f"imu/{name}/attitude") == len(rec.t_s) for name in devices), 15, what="every batch of the three")
+        seen = {}
+        for name in devices:
+            batches = att.messages[f"imu/{name}/attitude"]
+            AttitudeBatch.model_validate(batches[-1])
+            cov = np.array(batches[-1]["cov"][-1]).reshape(3, 3)
+            seen[name] = (np.degrees(np.sqrt(np.diag(cov)[:2])), {b["status"] for b in batches})
+        att.close()
+        for name, (_, bias) in devices.items():
+            sigma, statuses = seen[name]
+            if bias > 0.0:
+                assert np.allclose(sigma, np.degrees(bias / 9.80665), rtol=0.05) and "aligned" not in statuses, (name, seen[name])
+            else:
+                assert np.all(sigma < 0.05) and "aligned" in statuses, (name, seen[name])
+        wait_for(lambda: "device declares: its DeviceInfo declares" in svc.output(), 5, what="the device's log line")
+        lines = [line for line in svc.output().splitlines() if "never aligned" in line]
+        assert len(lines) == 2, lines
+        assert "every device without a DeviceInfo acc_bias_m_s2 of its own: an accelerometer bias of 0.03 m/s² (1-σ) leaves a tilt of 0.18°, above the 0.1°" in lines[0], lines
+        assert "device declares: its DeviceInfo declares an accelerometer bias of 0.05 m/s² (1-σ) leaves a tilt of 0.29°" in lines[1], lines
+    finally:
+        session.close()
+        svc.stop()

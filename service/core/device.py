@@ -159,6 +159,19 @@ class DeviceDefaults:
         return np.array([*np.radians([thr.roll_pitch_sigma_deg, thr.yaw_sigma_deg, thr.gyro_bias_sigma_deg_s, thr.pitch_guard_deg]), period])
 
 
+def bias_above_alignment(acc_bias_m_s2: float, thresholds: AlignmentThresholds) -> str | None:
+    """Why a device will never read ``aligned``, when the tilt of its declared accelerometer
+    bias (``SensorParams.acc_bias_m_s2``) alone is above the roll / pitch threshold; else None.
+    The published tilt σ never falls below that tilt, however long the device keeps still."""
+    tilt_deg = math.degrees(math.atan2(acc_bias_m_s2, GRAVITY_M_S2))
+    if tilt_deg < thresholds.roll_pitch_sigma_deg:
+        return None
+    return (
+        f"an accelerometer bias of {acc_bias_m_s2:g} m/s² (1-σ) leaves a tilt of {tilt_deg:.2f}°, above the {thresholds.roll_pitch_sigma_deg:g}° roll and pitch 1-σ"
+        " that aligned needs: it will read aligning, never aligned, unless [filter] aligned_roll_pitch_sigma_deg is raised to what the sensor can do"
+    )
+
+
 @dataclass
 class StoredCalibration:
     """A calibration as stored: the model plus revision bookkeeping."""
@@ -491,6 +504,9 @@ class Device:
             self.remember_bias()
             self.filter_name = name
             self.filter = make_filter(name, self.defaults, info)
+            why = None if info.acc_bias_m_s2 is None else bias_above_alignment(info.acc_bias_m_s2, self.defaults.thresholds)
+            if why is not None:
+                self.notes.append(f"its DeviceInfo declares {why}")
             self._apply_reference()
             self._restart_alignment()
 
