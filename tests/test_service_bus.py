@@ -1619,8 +1619,8 @@ def test_an_accelerometer_bias_declared_in_device_info_is_in_the_published_tilt(
         wait_for(lambda: "device declares: its DeviceInfo declares" in svc.output(), 5, what="the device's log line")
         lines = [line for line in svc.output().splitlines() if "never aligned" in line]
         assert len(lines) == 2, lines
-        assert "every device without a DeviceInfo acc_bias_m_s2 of its own: an accelerometer bias of 0.03 m/s² (1-σ) leaves a tilt of 0.18°, above the 0.1°" in lines[0], lines
-        assert "device declares: its DeviceInfo declares an accelerometer bias of 0.05 m/s² (1-σ) leaves a tilt of 0.29°" in lines[1], lines
+        assert "every device without a DeviceInfo acc_bias_m_s2 of its own: an accelerometer bias of 0.03 m/s² (1-σ), whose tilt of 0.18° is above the 0.1°" in lines[0], lines
+        assert "device declares: its DeviceInfo declares an accelerometer bias of 0.05 m/s² (1-σ), whose tilt of 0.29° is above" in lines[1], lines
     finally:
         session.close()
         svc.stop()

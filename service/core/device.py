@@ -167,7 +167,7 @@ def bias_above_alignment(acc_bias_m_s2: float, thresholds: AlignmentThresholds) 
     if tilt_deg < thresholds.roll_pitch_sigma_deg:
         return None
     return (
-        f"an accelerometer bias of {acc_bias_m_s2:g} m/s² (1-σ) leaves a tilt of {tilt_deg:.2f}°, above the {thresholds.roll_pitch_sigma_deg:g}° roll and pitch 1-σ"
+        f"an accelerometer bias of {acc_bias_m_s2:g} m/s² (1-σ), whose tilt of {tilt_deg:.2f}° is above the {thresholds.roll_pitch_sigma_deg:g}° roll and pitch 1-σ"
         " that aligned needs: it will read aligning, never aligned, unless [filter] aligned_roll_pitch_sigma_deg is raised to what the sensor can do"
     )
 
