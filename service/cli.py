@@ -222,8 +222,9 @@ def cmd_wait(args: argparse.Namespace) -> int:
 
     Exit 0 once each has published an AttitudeBatch with ``status == "aligned"`` after this
     command started (a device that is not streaming is not aligned, whatever its last state
-    said); 1 at the timeout, naming each device still waiting and the status it last had;
-    2 for a name that is not a device name."""
+    said); 1 at the timeout, naming each device still waiting, the status it last had and the
+    1-σ its last row published (what the aligner's thresholds are compared with); 2 for a name
+    that is not a device name."""
     from schemas.errors import ProtocolError
     from schemas.messages import valid_device
 
@@ -235,6 +236,7 @@ def cmd_wait(args: argparse.Namespace) -> int:
     stop = _stop_on_signals()
     lock = threading.Lock()
     last_status: dict[str, str] = {}
+    last_sigma: dict[str, str] = {}
     newly_aligned: list[dict[str, Any]] = []
     waiting = set(args.devices)
 
@@ -244,8 +246,11 @@ def cmd_wait(args: argparse.Namespace) -> int:
             name, status = str(att["device"]), str(att["status"])
         except (ProtocolError, KeyError, TypeError):  # a message we cannot read is not alignment
             return
+        sigma = _sigma_words(att)
         with lock:
             last_status[name] = status
+            if sigma:
+                last_sigma[name] = sigma
             if status == "aligned" and name in waiting:
                 waiting.discard(name)
                 newly_aligned.append(att)
@@ -273,8 +278,23 @@ def cmd_wait(args: argparse.Namespace) -> int:
     with lock:
         still = sorted(waiting)
     for name in still:
-        print(f"{name} not aligned after {args.timeout:g} s: {'last status ' + last_status[name] if name in last_status else 'no attitude heard'}", file=sys.stderr)
+        heard = f"last status {last_status[name]}" + (f", {last_sigma[name]}" if name in last_sigma else "") if name in last_status else "no attitude heard"
+        print(f"{name} not aligned after {args.timeout:g} s: {heard}", file=sys.stderr)
     return 0 if not still else 1
+
+
+def _sigma_words(att: dict[str, Any]) -> str:
+    """The 1-σ of an AttitudeBatch's last row, for a person: roll, pitch, yaw (°; yaw without a
+    calibrated magnetometer is not compared with a threshold) and the gyro bias (°/s); "" for a
+    batch that does not carry them."""
+    try:
+        cov = att["cov"][-1]
+        roll, pitch, yaw = (math.degrees(math.sqrt(max(float(cov[i]), 0.0))) for i in (0, 4, 8))
+        bias = ", ".join(f"{math.degrees(float(b)):.3f}" for b in att["gyro_bias_sigma"])
+        calibrated = bool(att["flags"]["mag_calibrated"])
+    except (KeyError, IndexError, TypeError, ValueError):
+        return ""
+    return f"1-σ roll {roll:.3f}°, pitch {pitch:.3f}°, yaw {yaw:.2f}°{'' if calibrated else ' (no calibrated magnetometer)'}, gyro bias {bias} °/s"
 
 
 def _print_replies(replies: Any) -> int:

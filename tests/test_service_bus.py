@@ -1589,11 +1589,17 @@ def test_an_accelerometer_bias_declared_in_device_info_is_in_the_published_tilt(
     addition), one declaring 0. The published roll and pitch σ carry each one's bias' tilt
     (0.03 / g = 0.175°, 0.05 / g = 0.292°), and the first two never read ``aligned`` at the
     default 0.1°, which the log says once for the service's default and once for the device
-    that declared it; the third's covariance is the noise averaged away, and it aligns."""
+    that declared it; ``imu-aligner wait`` for the first times out naming the 1-σ that keeps it
+    waiting. The third's covariance is the noise averaged away, and it aligns."""
     svc = ServiceProcess(tmp_path, extra=["--acc-bias-m-s2", "0.03"]).start()
     session = zenoh.open(client_config(svc.endpoint))
+    waiter = None
     try:
         _ready(session)
+        waiter = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "wait", "by-default", "--timeout", "4", "--connect", svc.endpoint], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        time.sleep(1.0)  # its subscriber is declared before the phones stream
         att = Collector(session, "imu/*/attitude")
         rec = simulate(simulated_phone(0, 100.0), 4.0, "static", seed=4)
         msgs = list(raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10))
@@ -1621,6 +1627,13 @@ def test_an_accelerometer_bias_declared_in_device_info_is_in_the_published_tilt(
         assert len(lines) == 2, lines
         assert "every device without a DeviceInfo acc_bias_m_s2 of its own: an accelerometer bias of 0.03 m/s² (1-σ), whose tilt of 0.18° is above the 0.1°" in lines[0], lines
         assert "device declares: its DeviceInfo declares an accelerometer bias of 0.05 m/s² (1-σ), whose tilt of 0.29° is above" in lines[1], lines
+        _, err = waiter.communicate(timeout=30)
+        assert waiter.returncode == 1, err
+        assert "by-default not aligned after 4 s: last status aligning, 1-σ roll " in err and "(no calibrated magnetometer), gyro bias" in err, err
+        roll_sigma = float(err.split("1-σ roll ")[1].split("°")[0])
+        assert abs(roll_sigma - np.degrees(0.03 / 9.80665)) < 0.01, err  # the bias' tilt is what keeps it waiting
     finally:
+        if waiter is not None:
+            waiter.kill()
         session.close()
         svc.stop()
