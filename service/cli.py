@@ -287,9 +287,10 @@ def _sigma_words(att: dict[str, Any]) -> str:
     """The 1-σ of an AttitudeBatch's last row, for a person: roll, pitch, yaw (°; yaw without a
     calibrated magnetometer is not compared with a threshold) and the gyro bias (°/s); "" for a
     batch that does not carry them."""
+    from clients.publish import last_attitude_deg
+
     try:
-        cov = att["cov"][-1]
-        roll, pitch, yaw = (math.degrees(math.sqrt(max(float(cov[i]), 0.0))) for i in (0, 4, 8))
+        _, (roll, pitch, yaw) = last_attitude_deg(att)
         bias = ", ".join(f"{math.degrees(float(b)):.3f}" for b in att["gyro_bias_sigma"])
         calibrated = bool(att["flags"]["mag_calibrated"])
     except (KeyError, IndexError, TypeError, ValueError):

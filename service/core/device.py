@@ -49,9 +49,9 @@ from service.core.calibration import (
     fit_model_name,
     region_index,
 )
-from service.core.mekf import GRAVITY_M_S2, Mekf, MekfParams
+from service.core.mekf import Mekf, MekfParams
 from service.core.paper_filter import PaperFilter, PaperFilterParams
-from service.core.params import SensorParams
+from service.core.params import GRAVITY_M_S2, SensorParams
 from service.core.rotations import FRD_FROM_FRAME
 from service.core.wire_kernel import ATT_COLS, FRAME_CODES, MAX_SAMPLES, close_batch, decode_raw, out_size
 from service.core.wire_kernel import FRAME_NAMES as WIRE_FRAMES
@@ -236,7 +236,7 @@ def field_checks(cal: MagCalibration, acc_m_s2: FloatArray | None, mag_raw_uT: F
     if acc_m_s2 is not None and len(acc_m_s2) == len(mag_raw_uT):
         m = apply_calibration(mag_raw_uT, cal)
         an = np.linalg.norm(acc_m_s2, axis=1)
-        still = np.abs(an - 9.80665) < 0.5
+        still = np.abs(an - GRAVITY_M_S2) < 0.5
         if still.sum() >= 10:
             up = acc_m_s2[still] / an[still][:, None]
             mm = m[still] / np.linalg.norm(m[still], axis=1)[:, None]
@@ -364,6 +364,10 @@ def raw_arrays(obj: dict[str, Any]) -> RawArrays:
     return b.seq, b.frame, b.t, b.acc, b.gyr, b.mag
 
 
+# the DeviceInfo hints that replace ``SensorParams`` settings of the same name
+SENSOR_HINTS = ("acc_noise_m_s2", "gyr_noise_rad_s", "mag_noise_uT", "acc_bias_m_s2")
+
+
 def make_filter(name: str, defaults: DeviceDefaults | None = None, info: DeviceInfo | None = None) -> Estimator:
     """A fresh estimator by name, with the defaults and a DeviceInfo's noise hints applied."""
     d = defaults or DeviceDefaults()
@@ -376,16 +380,9 @@ def make_filter(name: str, defaults: DeviceDefaults | None = None, info: DeviceI
         raise ProtocolError("bad_request", f"filter {name!r} is not offered; choose one of {list(FILTERS)}", field="filter")
     # without hints every device shares the defaults' settings (nothing writes to them); hints
     # get a copy of their own
-    if info is not None and any(v is not None for v in (info.acc_noise_m_s2, info.gyr_noise_rad_s, info.mag_noise_uT, info.acc_bias_m_s2)):
-        params = replace(params)
-        if info.acc_noise_m_s2 is not None:
-            params.acc_noise_m_s2 = info.acc_noise_m_s2
-        if info.gyr_noise_rad_s is not None:
-            params.gyr_noise_rad_s = info.gyr_noise_rad_s
-        if info.mag_noise_uT is not None:
-            params.mag_noise_uT = info.mag_noise_uT
-        if info.acc_bias_m_s2 is not None:
-            params.acc_bias_m_s2 = info.acc_bias_m_s2
+    hints = {} if info is None else {name: getattr(info, name) for name in SENSOR_HINTS if getattr(info, name) is not None}
+    if hints:
+        params = replace(params, **hints)
     if isinstance(params, PaperFilterParams):
         return PaperFilter(params)
     return Mekf(params)

@@ -109,10 +109,9 @@ from numpy.typing import NDArray
 
 from service.core import mekf_kernel as kernel
 from service.core.batch_kernel import N_ROW, BatchEstimator, WireResult
-from service.core.params import SensorParams
+from service.core.params import GRAVITY_M_S2, SensorParams
 
 FloatArray = NDArray[np.float64]
-GRAVITY_M_S2 = 9.80665
 _NAN_ROWS: dict[int, FloatArray] = {}
 _PARAM_ARRAYS: dict[tuple[float, ...], FloatArray] = {}
 

@@ -22,9 +22,8 @@ import numpy as np
 from numba import njit
 
 from service.core.batch_kernel import N_ROW, ROW_ACCD, ROW_BIAS, ROW_BSIG, ROW_COV, ROW_INIT, ROW_MAGU, ROW_Q, ROW_RESTART, ROW_RPY, to_frd
+from service.core.params import GRAVITY_M_S2
 from service.core.wire_kernel import OK, close_batch, no_batch, open_batch
-
-GRAVITY_M_S2 = 9.80665
 
 # scalar slots of the state
 INITIALISED, YAW_KNOWN, KEEP_BIAS, LAST_T, ACC_VAR, REST_SINCE, AT_REST, MAG_DISTURBED = range(8)
@@ -648,7 +647,8 @@ def run_batch(
     hm = np.zeros((3, 6))
     c = np.empty((3, 3))
     jm = np.empty((3, 3))
-    fl = np.zeros((3, 3))
+    fl = np.zeros((3, 3))  # stays 0 unless the device declares an accelerometer bias
+    bias_floor = par[P_ACCBIAS] > 0.0
     gdd = np.empty((3, 3))
     ptb = np.empty((3, 3))
     vec = np.empty(3)
@@ -795,7 +795,8 @@ def run_batch(
             if has_mag[k]:
                 flags[k, 3] = _mag(par, sc, q, bias, p, tk, mag[k], w_raw, c, hm, wk, dth, pb)
         _euler_j_into(q, jm)
-        _acc_bias_floor(par, sc, fl)
+        if bias_floor:
+            _acc_bias_floor(par, sc, fl)
         for i in range(3):  # cov = J (Pθθ + the accelerometer bias' tilt) Jᵀ
             for j in range(3):
                 acc_ = 0.0

@@ -53,7 +53,6 @@ from service.core.batch_kernel import N_ROW, BatchEstimator, WireResult
 from service.core.params import SensorParams
 
 FloatArray = NDArray[np.float64]
-GRAVITY_M_S2 = 9.80665
 
 
 @dataclass

@@ -20,9 +20,9 @@ import numpy as np
 from numba import njit
 
 from service.core.batch_kernel import N_ROW, ROW_ACCD, ROW_BIAS, ROW_BSIG, ROW_COV, ROW_INIT, ROW_MAGU, ROW_Q, ROW_RESTART, ROW_RPY, to_frd
+from service.core.params import GRAVITY_M_S2
 from service.core.wire_kernel import OK, close_batch, no_batch, open_batch
 
-GRAVITY_M_S2 = 9.80665
 ANGLE, DRIFT, P00, P01, P11, SUM, SUMSQ = 0, 3, 6, 9, 12, 15, 18
 TILT_INIT, YAW_INIT, INIT_DONE, INIT_START, INIT_N, LAST_T = 21, 22, 23, 24, 25, 26
 LAST_MAG = 27  # .. 29: the device's last magnetometer sample (raw, its axes; ``batch_kernel.to_frd``)

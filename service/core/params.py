@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+GRAVITY_M_S2 = 9.80665  # standard gravity, m/s², every estimator's and check's
+
 
 @dataclass
 class SensorParams:
