@@ -11,10 +11,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from benchmarks.accuracy import held_mag  # a sample-and-hold magnetometer: every nil row repeats the last sample
 from clients.simulation import Recording, SimulatedPhone, simulate
 from schemas.messages import DeviceInfo, RawBatch
+from service.core import mekf_kernel
 from service.core.calibration import MagCalibration
 from service.core.device import Device, DeviceDefaults, StoredCalibration
 from service.core.mekf import Mekf, MekfParams
@@ -22,6 +24,7 @@ from service.core.rotations import euler_to_quat, heading_and_tilt, quat_angle, 
 from tests.conftest import DATA
 
 S5 = SimulatedPhone()
+FloatArray = NDArray[np.float64]
 
 
 def _raw_batches(rec: Recording, size: int = 10) -> Iterator[tuple[int, RawBatch]]:
@@ -477,6 +480,94 @@ def test_an_undetected_heading_error_tilts_roll_and_pitch_by_little() -> None:
         if label == "turned":
             assert not out.mag_disturbed and err.max() < 1.2, err.max(axis=0)
     assert np.all(rms["turned"] < 0.5) and np.all(rms["none"] < 0.2), rms
+
+
+def _stream(dev: Device, rec: Recording) -> tuple[FloatArray, FloatArray, FloatArray, list[str], list[dict[str, bool]]]:
+    """``rec`` through ``dev`` in batches of 10: each row's time, q, covariance (N, 3, 3), and
+    each row's batch status and flags."""
+    t, q, cov, status, flags = [], [], [], [], []
+    for _, batch in _raw_batches(rec):
+        att = dev.process(batch)
+        t.append(np.asarray(att["t"]))
+        q.append(np.asarray(att["q"]))
+        cov.append(np.asarray(att["cov"]).reshape(-1, 3, 3))
+        status += [att["status"]] * len(att["t"])
+        flags += [att["flags"]] * len(att["t"])
+    return np.concatenate(t), np.concatenate(q), np.concatenate(cov), status, flags
+
+
+def _glitched(rec: Recording, at_s: float) -> Recording:
+    """``rec`` with the gyro reading 30 rad/s too much on every axis for 20 ms from ``at_s``
+    (a knock beyond the gyro's range, a rate glitch): the phone itself never turned."""
+    gyr = rec.gyr_rad_s.copy()
+    gyr[(rec.t_s - rec.t_s[0] >= at_s) & (rec.t_s - rec.t_s[0] < at_s + 0.02)] += 30.0
+    return replace(rec, gyr_rad_s=gyr)
+
+
+def test_a_heading_the_gyro_carried_wrong_is_taken_from_the_field_again() -> None:
+    """A static, calibrated phone whose gyro glitches at 15 s turns its estimate by ≈ 60°. The
+    accelerometer levels it again once the phone reads at rest, but the heading only the field
+    can correct. Without the heading check the field pulls it back at its τ while the published
+    σ calls it right (36° off at 1.4°, reading aligned); with it, the field's heading is taken
+    again once it has disagreed beyond the gate for ``mag_fault_s`` (0.9° off 1.2 s later when
+    written). The same phone without the glitch never trips the check."""
+    rec = simulate(S5, 30.0, "static", seed=8)
+    glitched = _glitched(rec, 15.0)
+    runs = {}
+    for label, r, params in (("check", glitched, MekfParams()), ("no check", glitched, MekfParams(mag_fault_s=0.0)), ("clean", rec, MekfParams())):
+        dev = Device("d", DeviceDefaults(mekf_params=params))
+        _calibrate_s5(dev)
+        t, q, cov, status, _ = _stream(dev, r)
+        heading, _ = heading_and_tilt(quat_multiply(q, quat_conjugate(r.truth_q)))
+        assert isinstance(dev.filter, Mekf)
+        runs[label] = (t - t[0], np.degrees(np.abs(heading)), np.degrees(np.sqrt(cov[:, 2, 2])), status, dev.filter.state.sc[mekf_kernel.HEAD_FAULTS])
+    t, err, _, status, faults = runs["check"]
+    assert err[(t > 15.1) & (t < 16.0)].max() > 20.0  # the glitch did turn the estimate
+    assert faults == 1 and runs["clean"][4] == 0 and runs["no check"][4] == 0
+    later = t > 20.0
+    assert err[later].max() < 2.0, err[later].max()
+    assert status[-1] == "aligned"
+    t_n, err_n, sig_n, status_n, _ = runs["no check"]
+    wrong = (t_n > 20.0) & (err_n > 10.0)  # what the check is there for: far off, calling itself right
+    assert wrong.mean() > 0.9 * later.mean() and np.all(sig_n[wrong] < 2.0) and status_n[-1] == "aligned"
+    assert runs["clean"][1][runs["clean"][0] > 5.0].max() < 2.0
+
+
+@pytest.mark.parametrize("estimator", ["mekf", "paper"])
+def test_a_sensors_extremes_never_break_the_stream(estimator: str) -> None:
+    """A static, calibrated phone (it never turns) whose sensors read their extremes in turn:
+    free fall (no specific force), shaking at the 16 g range, a magnet (1,500 µT more), a field
+    that reads 0 and a field that stops reporting. Every row stays a rotation with a symmetric,
+    positive semi-definite covariance, the status one of the protocol's, the disturbances are
+    flagged (``mekf``), and 8 s after the last one the tilt is back within 0.1° (``mekf``; the
+    paper's filter 0.3°) and ``mekf`` reads aligned."""
+    rec = simulate(S5, 30.0, "static", seed=9)
+    rng = np.random.default_rng(9)
+    t = rec.t_s - rec.t_s[0]
+    acc, mag = rec.acc_m_s2.copy(), rec.mag_uT.copy()
+    fall, shake, magnet, zero, silent = ((t >= a) & (t < b) for a, b in ((6, 7), (9, 11), (13, 15), (17, 18), (19, 22)))
+    acc[fall] = rng.normal(0.0, 0.05, (int(fall.sum()), 3))
+    acc[shake] = np.clip(acc[shake] + rng.uniform(-150.0, 150.0, (int(shake.sum()), 3)), -156.9, 156.9)
+    mag[magnet] += [1500.0, -800.0, 300.0]
+    mag[zero] = 0.0
+    mag[silent] = np.nan
+    hostile = replace(rec, acc_m_s2=acc, mag_uT=mag)
+    dev = Device("d", DeviceDefaults(filter=estimator))
+    _calibrate_s5(dev)
+    tt, q, cov, status, flags = _stream(dev, hostile)
+    tt = tt - tt[0]
+    assert np.all(np.isfinite(q)) and np.all(np.isfinite(cov))
+    assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
+    assert np.allclose(cov, cov.transpose(0, 2, 1), atol=1e-15)
+    assert np.linalg.eigvalsh(cov).min() > -1e-12
+    assert set(status) <= {"initializing", "aligning", "aligned", "degraded"}
+    _, tilt = heading_and_tilt(quat_multiply(q, quat_conjugate(rec.truth_q)))
+    end = tt > 30.0 - 0.5
+    assert np.degrees(np.abs(tilt[end])).max() < (0.1 if estimator == "mekf" else 0.3)
+    if estimator == "mekf":
+        assert status[-1] == "aligned"
+        assert any(f["accel_disturbed"] for f, s in zip(flags, shake, strict=True) if s)
+        assert any(f["mag_disturbed"] for f, s in zip(flags, magnet, strict=True) if s)
 
 
 def test_a_remembered_gyro_bias_shortens_the_heading_transient() -> None:

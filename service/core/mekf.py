@@ -73,6 +73,20 @@ Noise by evidence, not by fixed thresholds alone:
   be hundreds of µT, and its field, turning with the phone, would read as a heading that
   hardly moves and teach the gyro bias that (a simulated phone with the tyrex Nexus 5's
   420 µT: tilt RMS 1.13° → 0.44°, z bias error 0.58 °/s at σ 0.04 °/s → 0.04 °/s).
+- A heading the gyro carried wrong: a knock or a drop beyond the gyro's range, or a rate
+  glitch, turns the estimate by an angle no covariance foresaw, and a field that then agrees
+  with the reference in strength and dip would pull the heading back only at the field's τ,
+  while the published σ calls it right (a static phone whose gyro read 30 rad/s on three axes
+  for 20 ms: yaw 36.4° off at σ 1.42°, reading ``aligned``, still 16° off 16 s later). So the
+  field's heading against the filter's, low-passed over 0.5 s, is compared with what the
+  published covariance and ``budget_mag_heading_rad`` allow: beyond ``mag_fault_sigmas`` times
+  that and beyond ``mag_fault_min_rad`` for ``mag_fault_s`` on end, the filter takes the
+  field's heading again as it takes the first one (that phone: 0.88° off 1.2 s after the field
+  is used again). The 25° floor is above what the field itself does wrong, with a margin: with
+  10° or 12.5° the check fires on the tyrex walk with Android's hard-iron offset (10°: cold start
+  9.73° → 11.11°, warm 5.42° → 7.54°), with 15° on no recording; at 3σ and 5° it fires on BROAD
+  32 (the magnet) too. At the defaults it fires on no recording, so the estimates there are bit
+  for bit what they were without the check.
 - Rest: the gyro deviates from its own low-pass by less than ``rest_gyr_rad_s`` and the
   accelerometer from its low-pass by less than ``rest_acc_m_s2`` for ``rest_min_s``.
 
@@ -149,6 +163,10 @@ class MekfParams(SensorParams):
         gyr_scale_white_s: correlation time of the scale error as the design Q models it (a
             white rate noise of variance ``(gyr_scale_error |ω|)² · gyr_scale_white_s / dt``,
             the same per second at any sample rate), s.
+        mag_fault_sigmas, mag_fault_min_rad, mag_fault_s: the heading check (module
+            docstring): an undisturbed field whose heading, low-passed, disagrees with the
+            filter's by more than this many σ and by at least this angle (rad) for this long
+            (s) has its heading taken again; ``mag_fault_s`` 0 turns the check off.
     """
 
     gyr_scale_error: float = 0.03
@@ -174,6 +192,9 @@ class MekfParams(SensorParams):
     bias_known_rad_s: float = math.radians(0.25)
     bias_repeatability_rad_s: float = math.radians(0.5)
     gyr_scale_white_s: float = 0.0035
+    mag_fault_sigmas: float = 6.0
+    mag_fault_min_rad: float = math.radians(25.0)
+    mag_fault_s: float = 1.0
 
 
 @dataclass(slots=True)

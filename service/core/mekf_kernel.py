@@ -38,7 +38,12 @@ DT_NOM, W_PREV = 23, 24  # W_PREV .. W_PREV + 2
 # the device's last magnetometer sample, raw µT in its own axes (``batch_kernel.to_frd``: a row
 # that repeats it is no new sample)
 LAST_MAG = 27  # LAST_MAG .. LAST_MAG + 2
-N_SCALARS = 30
+# the heading check (``_mag``): the field's heading against the filter's, low-passed as a unit
+# vector (cos, sin), since when it has disagreed beyond the gate, and how often the filter has
+# taken the field's heading again because of it
+HEAD_C, HEAD_S, HEAD_SINCE, HEAD_FAULTS = 30, 31, 32, 33
+N_SCALARS = 34
+MAG_FAULT_LP_S = 0.5  # the low-pass of the heading disagreement, s
 # the device's, not the attitude's: kept through a restart (``_reset``, ``Mekf.reset``)
 KEPT_ON_RESET = (MAG_REF_NORM, MAG_REF_DIP, MAG_REF_N, FIXED_REF, MAG_DELAY, MAG_SGG, MAG_SGY, DT_NOM)
 # one odd step (a stamp 10 µs after the last, a gap) moves the median by 2 %, and a device that
@@ -47,7 +52,7 @@ DT_NOM_STEP = 0.02
 DROPPED_STEP = 1.75  # a step longer than this many sample periods spans dropped rows
 _KEPT_MASK = np.array([i in KEPT_ON_RESET for i in range(N_SCALARS)])
 # "none" (NaN) in a fresh block; the others start at 0 (``new_scalars``, ``_reset``)
-NONE_WHEN_FRESH = (LAST_T, REST_SINCE, MAG_CAND_SINCE, MAG_LAST_T, STILL_SINCE, MAG_DELAY, MAG_HP_Y, DT_NOM, W_PREV, W_PREV + 1, W_PREV + 2, LAST_MAG, LAST_MAG + 1, LAST_MAG + 2)
+NONE_WHEN_FRESH = (HEAD_SINCE, LAST_T, REST_SINCE, MAG_CAND_SINCE, MAG_LAST_T, STILL_SINCE, MAG_DELAY, MAG_HP_Y, DT_NOM, W_PREV, W_PREV + 1, W_PREV + 2, LAST_MAG, LAST_MAG + 1, LAST_MAG + 2)
 _NONE_MASK = np.array([i in NONE_WHEN_FRESH for i in range(N_SCALARS)])
 MAG_DELAY_HP_S = 1.0  # the high-pass that keeps slowly varying field errors out of the delay's estimate, s
 MAG_DELAY_MEMORY_S = 120.0  # the estimate's memory (a sensor's delay is a property of the part), s
@@ -84,6 +89,9 @@ PARAMS = (
     "earth_field_min_uT",
     "earth_field_max_uT",
     "acc_bias_m_s2",
+    "mag_fault_sigmas",
+    "mag_fault_min_rad",
+    "mag_fault_s",
 )
 (
     P_ACC,
@@ -116,6 +124,9 @@ PARAMS = (
     P_EARTHMIN,
     P_EARTHMAX,
     P_ACCBIAS,
+    P_FAULTSIG,
+    P_FAULTMIN,
+    P_FAULTS,
 ) = range(len(PARAMS))
 
 
@@ -485,6 +496,35 @@ def _earth_field(par: np.ndarray, norm: float) -> bool:
 
 
 @njit(cache=True)
+def _heading_check(par: np.ndarray, sc: np.ndarray, pb: np.ndarray, t: float, y: float, mn: tuple[float, float, float], horiz: float, dt_mag: float) -> None:
+    """Whether the filter's heading is what is wrong: an undisturbed field (strength and dip
+    as the reference's) whose heading disagrees with the filter's, low-passed over
+    ``MAG_FAULT_LP_S``, by more than ``mag_fault_sigmas`` times what the published covariance and
+    the field's own slowly varying error allow, and by at least ``mag_fault_min_rad``, for
+    ``mag_fault_s`` on end. A heading the gyro carried wrong (a knock or a drop beyond the
+    gyro's range, a rate glitch) is then taken from the field again, as the first heading is
+    (``YAW_KNOWN`` 0), instead of being followed at the field's τ while the published σ claims
+    it is right."""
+    a = min(dt_mag / MAG_FAULT_LP_S, 1.0)
+    if sc[HEAD_C] == 0.0 and sc[HEAD_S] == 0.0:
+        sc[HEAD_C], sc[HEAD_S] = math.cos(y), math.sin(y)
+    else:
+        sc[HEAD_C] += a * (math.cos(y) - sc[HEAD_C])
+        sc[HEAD_S] += a * (math.sin(y) - sc[HEAD_S])
+    dis = abs(math.atan2(sc[HEAD_S], sc[HEAD_C]))
+    h2 = horiz * horiz
+    hx, hy_ = -mn[0] * mn[2] / h2, -mn[1] * mn[2] / h2
+    v = hx * (hx * pb[0, 0] + 2.0 * hy_ * pb[0, 1] + 2.0 * pb[0, 2]) + hy_ * (hy_ * pb[1, 1] + 2.0 * pb[1, 2]) + pb[2, 2] + par[P_BMAG] ** 2
+    if dis <= max(par[P_FAULTSIG] * math.sqrt(max(v, 0.0)), par[P_FAULTMIN]):
+        sc[HEAD_SINCE] = math.nan
+    elif math.isnan(sc[HEAD_SINCE]):
+        sc[HEAD_SINCE] = t
+    elif t - sc[HEAD_SINCE] >= par[P_FAULTS]:
+        sc[YAW_KNOWN] = 0.0  # the caller takes this sample's heading as the first one
+        sc[HEAD_FAULTS] += 1.0
+
+
+@njit(cache=True)
 def _mag(
     par: np.ndarray,
     sc: np.ndarray,
@@ -569,6 +609,8 @@ def _mag(
     white = 2.0 * par[P_MAGTAU] / max(dt_mag, 1e-3)  # the slowly varying heading error as white noise per sample
     r = (par[P_MAG] / horiz) ** 2 + par[P_MAGSYS] ** 2 * white
     rb = (par[P_MAG] / horiz) ** 2 + par[P_BMAG] ** 2 * white
+    if sc[YAW_KNOWN] > 0 and par[P_FAULTS] > 0.0:
+        _heading_check(par, sc, pb, t, y[0], mn, horiz, dt_mag)
     if sc[YAW_KNOWN] == 0:
         # first heading: take it as it is, with the variance of one measurement
         _mul_exp(q, 0.0, 0.0, y[0], True)
@@ -577,6 +619,7 @@ def _mag(
             cv[:, 2] = 0.0
             cv[2, 2] = v
         sc[YAW_KNOWN] = 1.0
+        sc[HEAD_C], sc[HEAD_S], sc[HEAD_SINCE] = 0.0, 0.0, math.nan  # the check starts afresh from this heading
         return True
     # dψ = δθ_z - (m_N δθ_x + m_E δθ_y) m_D / h²: the tilt uncertainty enters S, but the gain
     # on tilt is frozen: a field never tilts roll and pitch
