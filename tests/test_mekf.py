@@ -16,7 +16,6 @@ from numpy.typing import NDArray
 from benchmarks.accuracy import held_mag  # a sample-and-hold magnetometer: every nil row repeats the last sample
 from clients.simulation import Recording, SimulatedPhone, simulate
 from schemas.messages import DeviceInfo, RawBatch
-from service.core import mekf_kernel
 from service.core.calibration import MagCalibration
 from service.core.device import Device, DeviceDefaults, StoredCalibration
 from service.core.mekf import Mekf, MekfParams
@@ -513,17 +512,22 @@ def test_a_heading_the_gyro_carried_wrong_is_taken_from_the_field_again() -> Non
     written). The same phone without the glitch never trips the check."""
     rec = simulate(S5, 30.0, "static", seed=8)
     glitched = _glitched(rec, 15.0)
-    runs = {}
+    runs, notes = {}, {}
     for label, r, params in (("check", glitched, MekfParams()), ("no check", glitched, MekfParams(mag_fault_s=0.0)), ("clean", rec, MekfParams())):
         dev = Device("d", DeviceDefaults(mekf_params=params))
         _calibrate_s5(dev)
         t, q, cov, status, _ = _stream(dev, r)
         heading, _ = heading_and_tilt(quat_multiply(q, quat_conjugate(r.truth_q)))
         assert isinstance(dev.filter, Mekf)
-        runs[label] = (t - t[0], np.degrees(np.abs(heading)), np.degrees(np.sqrt(cov[:, 2, 2])), status, dev.filter.state.sc[mekf_kernel.HEAD_FAULTS])
+        runs[label] = (t - t[0], np.degrees(np.abs(heading)), np.degrees(np.sqrt(cov[:, 2, 2])), status, dev.filter.heading_resets[0])
+        notes[label] = list(dev.notes)  # what the service would log about the device
     t, err, _, status, faults = runs["check"]
     assert err[(t > 15.1) & (t < 16.0)].max() > 20.0  # the glitch did turn the estimate
     assert faults == 1 and runs["clean"][4] == 0 and runs["no check"][4] == 0
+    told = [n for n in notes["check"] if "heading was taken from the magnetometer again" in n]
+    assert len(told) == 1 and not any("heading" in n for n in notes["clean"] + notes["no check"]), notes
+    jump = float(told[0].split(" by ")[1].split("°")[0])
+    assert 25.0 < jump < 60.0, told
     later = t > 20.0
     assert err[later].max() < 2.0, err[later].max()
     assert status[-1] == "aligned"

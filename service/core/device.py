@@ -407,7 +407,7 @@ class Device:
         "_align", "_cal", "_flag_bits", "_last_row", "_summary", "_thr", "_wire_head", "acc_told",
         "auto", "auto_buffer", "auto_centre", "auto_flushed", "auto_last_t", "auto_live_residual", "auto_misfit_since", "auto_new",
         "batches", "calibration", "collect", "collect_n", "defaults", "field_told", "filter", "filter_name", "first_t",
-        "frame", "gaps", "info", "last_seq", "last_t", "name", "notes", "pending_auto", "rejected",
+        "frame", "gaps", "heading_resets", "info", "last_seq", "last_t", "name", "notes", "pending_auto", "rejected",
         "remembered_bias", "revision", "samples", "status", "streamed",
     )  # fmt: skip
 
@@ -443,6 +443,7 @@ class Device:
         self.notes: list[str] = []
         self.acc_told = False
         self.field_told = False
+        self.heading_resets = 0  # the estimator's count of headings taken from the field again, as last seen
         # the last gyro bias known well for this device (FRD, rad/s: bias, 1-σ), from this run or
         # the store: every start of a ``mekf`` filter begins from it (``Mekf.start_from_bias``)
         self.remembered_bias: tuple[FloatArray, FloatArray] | None = None
@@ -675,6 +676,15 @@ class Device:
         self._flag_bits = (mag_calibrated, bool(summary[SUM_ANY_MAGU]), self.filter.at_rest, bool(summary[SUM_ANY_ACCD]), self.filter.mag_disturbed)
         if self._flag_bits[4] and not self.field_told:
             self._note_field()
+        if isinstance(self.filter, Mekf):
+            resets, jump = self.filter.heading_resets
+            if resets > self.heading_resets:
+                self.notes.append(
+                    f"its heading was taken from the magnetometer again at t={t1:.3f} s: the field, steady in strength and dip,"
+                    f" disagreed with the heading the gyro carried by {math.degrees(jump):.1f}° for {self.filter.params.mag_fault_s:g} s"
+                    " (a knock or a drop beyond the gyro's range, or a rate glitch); the published yaw jumps by about that much"
+                )
+            self.heading_resets = resets
 
     def _note_field(self) -> None:
         """The first disturbed batch since the device's calibration changed: when its last field
@@ -790,6 +800,8 @@ class Device:
         for name, value in arrays.items():
             setattr(fresh, name, value)
         self.filter.state = fresh
+        if isinstance(self.filter, Mekf):
+            self.heading_resets = self.filter.heading_resets[0]  # what the other aligner has told already
         self._apply_reference()  # the field reference of this device's calibration
         self._align, self._summary, self._last_row = align, summary, last_row
         self.status, self._flag_bits = status, flag_bits

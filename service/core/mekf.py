@@ -260,6 +260,13 @@ class Mekf(BatchEstimator):
         return self.state.sc[kernel.LAST_MAG : kernel.LAST_MAG + 3]
 
     @property
+    def heading_resets(self) -> tuple[int, float]:
+        """How often since the last (re)start the heading check has taken the field's heading
+        again (module docstring), and the disagreement that made it do so the last time, rad."""
+        sc = self.state.sc
+        return int(sc[kernel.HEAD_FAULTS]), float(sc[kernel.HEAD_JUMP])
+
+    @property
     def mag_delay_s(self) -> float:
         """The magnetometer's delay behind the gyro the filter works with (learned, or
         ``mag_delay_s`` until it has evidence), s."""

@@ -39,10 +39,10 @@ DT_NOM, W_PREV = 23, 24  # W_PREV .. W_PREV + 2
 # that repeats it is no new sample)
 LAST_MAG = 27  # LAST_MAG .. LAST_MAG + 2
 # the heading check (``_mag``): the field's heading against the filter's, low-passed as a unit
-# vector (cos, sin), since when it has disagreed beyond the gate, and how often the filter has
-# taken the field's heading again because of it
-HEAD_C, HEAD_S, HEAD_SINCE, HEAD_FAULTS = 30, 31, 32, 33
-N_SCALARS = 34
+# vector (cos, sin), since when it has disagreed beyond the gate, how often the filter has
+# taken the field's heading again because of it, and by how much the last time (rad)
+HEAD_C, HEAD_S, HEAD_SINCE, HEAD_FAULTS, HEAD_JUMP = 30, 31, 32, 33, 34
+N_SCALARS = 35
 MAG_FAULT_LP_S = 0.5  # the low-pass of the heading disagreement, s
 # the device's, not the attitude's: kept through a restart (``_reset``, ``Mekf.reset``)
 KEPT_ON_RESET = (MAG_REF_NORM, MAG_REF_DIP, MAG_REF_N, FIXED_REF, MAG_DELAY, MAG_SGG, MAG_SGY, DT_NOM)
@@ -522,6 +522,7 @@ def _heading_check(par: np.ndarray, sc: np.ndarray, pb: np.ndarray, t: float, y:
     elif t - sc[HEAD_SINCE] >= par[P_FAULTS]:
         sc[YAW_KNOWN] = 0.0  # the caller takes this sample's heading as the first one
         sc[HEAD_FAULTS] += 1.0
+        sc[HEAD_JUMP] = dis
 
 
 @njit(cache=True)
