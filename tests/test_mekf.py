@@ -508,8 +508,9 @@ def test_a_heading_the_gyro_carried_wrong_is_taken_from_the_field_again() -> Non
     accelerometer levels it again once the phone reads at rest, but the heading only the field
     can correct. Without the heading check the field pulls it back at its τ while the published
     σ calls it right (36° off at 1.4°, reading aligned); with it, the field's heading is taken
-    again once it has disagreed beyond the gate for ``mag_fault_s`` (0.9° off 1.2 s later when
-    written). The same phone without the glitch never trips the check."""
+    again once it has disagreed beyond the gate for ``mag_fault_s`` (0.8° off 5 s after the
+    glitch when written, against 29.0° without). The same phone without the glitch never trips
+    the check."""
     rec = simulate(S5, 30.0, "static", seed=8)
     glitched = _glitched(rec, 15.0)
     runs, notes = {}, {}
@@ -535,6 +536,41 @@ def test_a_heading_the_gyro_carried_wrong_is_taken_from_the_field_again() -> Non
     wrong = (t_n > 20.0) & (err_n > 10.0)  # what the check is there for: far off, calling itself right
     assert wrong.mean() > 0.9 * later.mean() and np.all(sig_n[wrong] < 2.0) and status_n[-1] == "aligned"
     assert runs["clean"][1][runs["clean"][0] > 5.0].max() < 2.0
+
+
+def test_a_vertical_the_gyro_carried_wrong_in_motion_is_leveled_again() -> None:
+    """The same glitch on a waving phone, at 15 s: at rest a sample levels the filter at once,
+    in motion only the low-passed specific force can. Without the level check the tilt is
+    still 10° off 7 s later and up to 6.1° off 10-25 s later, at a σ of 0.4° (2 % of the errors
+    after 10 s within 2σ when written); with it, the attitude is leveled to the specific force
+    once it has disagreed beyond the gate for ``level_fault_s`` and the bias variance reopens:
+    2.3° off 3 s after the glitch, within 1.6° from 5 s on, and every error after 10 s within
+    2σ. The clean phone never trips it, and the service's log is told once."""
+    rec = simulate(S5, 40.0, "wave", seed=4)
+    glitched = _glitched(rec, 15.0)
+    runs, notes = {}, {}
+    for label, r, params in (("check", glitched, MekfParams()), ("no check", glitched, MekfParams(level_fault_s=0.0)), ("clean", rec, MekfParams())):
+        dev = Device("d", DeviceDefaults(mekf_params=params))
+        _calibrate_s5(dev)
+        t, q, cov, _, _ = _stream(dev, r)
+        _, tilt = heading_and_tilt(quat_multiply(q, quat_conjugate(r.truth_q)))
+        assert isinstance(dev.filter, Mekf)
+        runs[label] = (t - t[0], np.degrees(np.abs(tilt)), np.degrees(np.sqrt(cov[:, 0, 0])), dev.filter.level_resets[0])
+        notes[label] = list(dev.notes)
+    t, err, _, levels = runs["check"]
+    assert err[(t > 15.1) & (t < 16.0)].max() > 30.0  # the glitch did tilt the estimate
+    assert levels == 1 and runs["clean"][3] == 0 and runs["no check"][3] == 0
+    _, _, sig, _ = runs["check"]
+    assert err[t > 20.0].max() < 2.0, err[t > 20.0].max()
+    later = t > 25.0
+    assert np.mean(err[later] <= 2.0 * sig[later]) > 0.95  # and it says how well it knows that
+    t_n, err_n, sig_n, _ = runs["no check"]
+    late = (t_n > 21.0) & (t_n < 22.5)
+    assert err_n[late].min() > 8.0 and sig_n[late].max() < 0.6  # far off, calling itself right
+    assert np.mean(err_n[t_n > 25.0] <= 2.0 * sig_n[t_n > 25.0]) < 0.1
+    assert runs["clean"][1][runs["clean"][0] > 5.0].max() < 0.5
+    told = [n for n in notes["check"] if "leveled to the accelerometer again" in n]
+    assert len(told) == 1 and not any("leveled" in n for n in notes["clean"] + notes["no check"]), notes
 
 
 @pytest.mark.parametrize("estimator", ["mekf", "paper"])

@@ -407,8 +407,8 @@ class Device:
         "_align", "_cal", "_flag_bits", "_last_row", "_summary", "_thr", "_wire_head", "acc_told",
         "auto", "auto_buffer", "auto_centre", "auto_flushed", "auto_last_t", "auto_live_residual", "auto_misfit_since", "auto_new",
         "batches", "calibration", "collect", "collect_n", "defaults", "field_told", "filter", "filter_name", "first_t",
-        "frame", "gaps", "heading_resets", "info", "last_seq", "last_t", "name", "notes", "pending_auto", "rejected",
-        "remembered_bias", "revision", "samples", "status", "streamed",
+        "frame", "gaps", "info", "last_seq", "last_t", "name", "notes", "pending_auto", "rejected",
+        "remembered_bias", "resets_told", "revision", "samples", "status", "streamed",
     )  # fmt: skip
 
     def __init__(self, name: str, defaults: DeviceDefaults) -> None:
@@ -443,7 +443,9 @@ class Device:
         self.notes: list[str] = []
         self.acc_told = False
         self.field_told = False
-        self.heading_resets = 0  # the estimator's count of headings taken from the field again, as last seen
+        # the estimator's counts of headings taken from the field again and of levelings to the
+        # accelerometer (``Mekf.heading_resets``, ``level_resets``), as last told
+        self.resets_told = (0, 0)
         # the last gyro bias known well for this device (FRD, rad/s: bias, 1-σ), from this run or
         # the store: every start of a ``mekf`` filter begins from it (``Mekf.start_from_bias``)
         self.remembered_bias: tuple[FloatArray, FloatArray] | None = None
@@ -677,14 +679,7 @@ class Device:
         if self._flag_bits[4] and not self.field_told:
             self._note_field()
         if isinstance(self.filter, Mekf):
-            resets, jump = self.filter.heading_resets
-            if resets > self.heading_resets:
-                self.notes.append(
-                    f"its heading was taken from the magnetometer again at t={t1:.3f} s: the field, steady in strength and dip,"
-                    f" disagreed with the heading the gyro carried by {math.degrees(jump):.1f}° for {self.filter.params.mag_fault_s:g} s"
-                    " (a knock or a drop beyond the gyro's range, or a rate glitch); the published yaw jumps by about that much"
-                )
-            self.heading_resets = resets
+            self._note_resets(self.filter, t1)
 
     def _note_field(self) -> None:
         """The first disturbed batch since the device's calibration changed: when its last field
@@ -705,6 +700,24 @@ class Device:
         else:
             why = "is it in µT? a raw phone field carries a hard-iron offset of up to hundreds of µT until the device is calibrated"
         self.notes.append(f"its magnetic field reads {strength:.1f} µT, which no Earth field has ({lo:.0f}-{hi:.0f} µT): it is not used for heading (flags.mag_disturbed); {why}")
+
+    def _note_resets(self, est: Mekf, t: float) -> None:
+        """When ``est`` has leveled its attitude to the accelerometer or taken its heading from
+        the field again since the last batch (its fault checks, ``service.core.mekf``),
+        ``notes`` says so for the service's log: the published attitude jumps."""
+        (heading, heading_rad), (level, level_rad) = est.heading_resets, est.level_resets
+        why = "(a knock or a drop beyond the gyro's range, or a rate glitch)"
+        if level > self.resets_told[1]:
+            self.notes.append(
+                f"its attitude was leveled to the accelerometer again at t={t:.3f} s: the low-passed specific force, as strong as gravity alone,"
+                f" disagreed with the vertical the gyro carried by {math.degrees(level_rad):.1f}° for {est.params.level_fault_s:g} s {why}; the published roll and pitch jump by about that much"
+            )
+        if heading > self.resets_told[0]:
+            self.notes.append(
+                f"its heading was taken from the magnetometer again at t={t:.3f} s: the field, steady in strength and dip,"
+                f" disagreed with the heading the gyro carried by {math.degrees(heading_rad):.1f}° for {est.params.mag_fault_s:g} s {why}; the published yaw jumps by about that much"
+            )
+        self.resets_told = (heading, level)
 
     def _note_acc(self, acc: FloatArray) -> None:
         """The device's first batch: when its specific force's median magnitude is not within
@@ -801,7 +814,7 @@ class Device:
             setattr(fresh, name, value)
         self.filter.state = fresh
         if isinstance(self.filter, Mekf):
-            self.heading_resets = self.filter.heading_resets[0]  # what the other aligner has told already
+            self.resets_told = (self.filter.heading_resets[0], self.filter.level_resets[0])  # what the other aligner has told already
         self._apply_reference()  # the field reference of this device's calibration
         self._align, self._summary, self._last_row = align, summary, last_row
         self.status, self._flag_bits = status, flag_bits

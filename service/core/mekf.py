@@ -81,12 +81,28 @@ Noise by evidence, not by fixed thresholds alone:
   field's heading against the filter's, low-passed over 0.5 s, is compared with what the
   published covariance and ``budget_mag_heading_rad`` allow: beyond ``mag_fault_sigmas`` times
   that and beyond ``mag_fault_min_rad`` for ``mag_fault_s`` on end, the filter takes the
-  field's heading again as it takes the first one (that phone: 0.88° off 1.2 s after the field
-  is used again). The 25° floor is above what the field itself does wrong, with a margin: with
+  field's heading again as it takes the first one, and the bias variance reopens to
+  ``bias_repeatability_rad_s`` (the bias learned while the attitude was wrong is as suspect:
+  on a waving phone the glitch moved it by 0.26 / 0.57 °/s at σ 0.05 / 0.15 °/s); rest or the
+  field teach it again. That phone: yaw 0.8° off at σ 0.78° 5 s after the glitch, 0.5° after
+  15 s (without the check 29.0° and 17.4° at σ 1.25° and 0.88°, reading aligned). The 25° floor is above what the field itself does wrong, with a margin: with
   10° or 12.5° the check fires on the tyrex walk with Android's hard-iron offset (10°: cold start
   9.73° → 11.11°, warm 5.42° → 7.54°), with 15° on no recording; at 3σ and 5° it fires on BROAD
   32 (the magnet) too. At the defaults it fires on no recording, so the estimates there are bit
   for bit what they were without the check.
+- The same for the vertical, in motion (at rest each sample levels the filter at once): the
+  same glitch on a waving phone left its tilt 46.6° off at a published σ of 0.98°, 10.1° off
+  7 s later and 2.7-4.5° off after 15-24 s at σ 0.39°. The low-passed specific force (NED) as
+  strong as gravity alone, within ``level_fault_norm``, but turned from the filter's vertical
+  by more than ``level_fault_sigmas`` times the published tilt σ and at least
+  ``level_fault_min_rad``, for ``level_fault_s`` on end, has the attitude leveled to it about a
+  horizontal axis, with the tilt variance of one sample as at the start, and the bias variance
+  reopens as above. What tells this from a linear acceleration is the strength: a horizontal
+  one that tilts the specific force by d makes it g / cos d (3.5 % at 15°, 10 % at 25°), a
+  vertical the gyro carried wrong leaves it g. That phone: tilt 2.3° off 3 s after the glitch;
+  from 10 s after it, tilt and yaw at most 1.05° and 1.29°, every error within 2σ (without the
+  two checks 5.1° and 11.6°, none of the tilt errors within 2σ). It fires on no recording; at
+  half its angle and twice its strength tolerance (7.5°, 10 %) on none either.
 - Rest: the gyro deviates from its own low-pass by less than ``rest_gyr_rad_s`` and the
   accelerometer from its low-pass by less than ``rest_acc_m_s2`` for ``rest_min_s``.
 
@@ -167,6 +183,11 @@ class MekfParams(SensorParams):
             docstring): an undisturbed field whose heading, low-passed, disagrees with the
             filter's by more than this many σ and by at least this angle (rad) for this long
             (s) has its heading taken again; ``mag_fault_s`` 0 turns the check off.
+        level_fault_sigmas, level_fault_min_rad, level_fault_s, level_fault_norm: the level
+            check (module docstring): a low-passed specific force within this fraction of
+            gravity's strength whose direction disagrees with the filter's vertical by more
+            than this many σ and at least this angle (rad) for this long (s) has the attitude
+            leveled to it; ``level_fault_s`` 0 turns the check off.
     """
 
     gyr_scale_error: float = 0.03
@@ -195,6 +216,10 @@ class MekfParams(SensorParams):
     mag_fault_sigmas: float = 6.0
     mag_fault_min_rad: float = math.radians(25.0)
     mag_fault_s: float = 1.0
+    level_fault_sigmas: float = 6.0
+    level_fault_min_rad: float = math.radians(15.0)
+    level_fault_s: float = 1.0
+    level_fault_norm: float = 0.05
 
 
 @dataclass(slots=True)
@@ -265,6 +290,13 @@ class Mekf(BatchEstimator):
         again (module docstring), and the disagreement that made it do so the last time, rad."""
         sc = self.state.sc
         return int(sc[kernel.HEAD_FAULTS]), float(sc[kernel.HEAD_JUMP])
+
+    @property
+    def level_resets(self) -> tuple[int, float]:
+        """How often since the last (re)start the level check has leveled the attitude to the
+        specific force (module docstring), and by how much the last time, rad."""
+        sc = self.state.sc
+        return int(sc[kernel.LEVEL_FAULTS]), float(sc[kernel.LEVEL_JUMP])
 
     @property
     def mag_delay_s(self) -> float:

@@ -42,7 +42,10 @@ LAST_MAG = 27  # LAST_MAG .. LAST_MAG + 2
 # vector (cos, sin), since when it has disagreed beyond the gate, how often the filter has
 # taken the field's heading again because of it, and by how much the last time (rad)
 HEAD_C, HEAD_S, HEAD_SINCE, HEAD_FAULTS, HEAD_JUMP = 30, 31, 32, 33, 34
-N_SCALARS = 35
+# the level check (``_level_check``): since when the low-passed specific force has disagreed with
+# the filter's vertical beyond the gate, how often the filter has been leveled again, and by how much
+LEVEL_SINCE, LEVEL_FAULTS, LEVEL_JUMP = 35, 36, 37
+N_SCALARS = 38
 MAG_FAULT_LP_S = 0.5  # the low-pass of the heading disagreement, s
 # the device's, not the attitude's: kept through a restart (``_reset``, ``Mekf.reset``)
 KEPT_ON_RESET = (MAG_REF_NORM, MAG_REF_DIP, MAG_REF_N, FIXED_REF, MAG_DELAY, MAG_SGG, MAG_SGY, DT_NOM)
@@ -52,7 +55,24 @@ DT_NOM_STEP = 0.02
 DROPPED_STEP = 1.75  # a step longer than this many sample periods spans dropped rows
 _KEPT_MASK = np.array([i in KEPT_ON_RESET for i in range(N_SCALARS)])
 # "none" (NaN) in a fresh block; the others start at 0 (``new_scalars``, ``_reset``)
-NONE_WHEN_FRESH = (HEAD_SINCE, LAST_T, REST_SINCE, MAG_CAND_SINCE, MAG_LAST_T, STILL_SINCE, MAG_DELAY, MAG_HP_Y, DT_NOM, W_PREV, W_PREV + 1, W_PREV + 2, LAST_MAG, LAST_MAG + 1, LAST_MAG + 2)
+NONE_WHEN_FRESH = (
+    LEVEL_SINCE,
+    HEAD_SINCE,
+    LAST_T,
+    REST_SINCE,
+    MAG_CAND_SINCE,
+    MAG_LAST_T,
+    STILL_SINCE,
+    MAG_DELAY,
+    MAG_HP_Y,
+    DT_NOM,
+    W_PREV,
+    W_PREV + 1,
+    W_PREV + 2,
+    LAST_MAG,
+    LAST_MAG + 1,
+    LAST_MAG + 2,
+)
 _NONE_MASK = np.array([i in NONE_WHEN_FRESH for i in range(N_SCALARS)])
 MAG_DELAY_HP_S = 1.0  # the high-pass that keeps slowly varying field errors out of the delay's estimate, s
 MAG_DELAY_MEMORY_S = 120.0  # the estimate's memory (a sensor's delay is a property of the part), s
@@ -92,6 +112,11 @@ PARAMS = (
     "mag_fault_sigmas",
     "mag_fault_min_rad",
     "mag_fault_s",
+    "level_fault_sigmas",
+    "level_fault_min_rad",
+    "level_fault_s",
+    "level_fault_norm",
+    "bias_repeatability_rad_s",
 )
 (
     P_ACC,
@@ -127,6 +152,11 @@ PARAMS = (
     P_FAULTSIG,
     P_FAULTMIN,
     P_FAULTS,
+    P_LFSIG,
+    P_LFMIN,
+    P_LFS,
+    P_LFNORM,
+    P_BREPEAT,
 ) = range(len(PARAMS))
 
 
@@ -496,7 +526,64 @@ def _earth_field(par: np.ndarray, norm: float) -> bool:
 
 
 @njit(cache=True)
-def _heading_check(par: np.ndarray, sc: np.ndarray, pb: np.ndarray, t: float, y: float, mn: tuple[float, float, float], horiz: float, dt_mag: float) -> None:
+def _reopen_bias(par: np.ndarray, p: np.ndarray, pb: np.ndarray) -> None:
+    """After a fault check acted: the bias the filter learned while its attitude was wrong is
+    as suspect (a glitch on a waving phone moved it by 0.26 / 0.57 °/s on two axes at a σ of
+    0.05 / 0.15 °/s), so its variance reopens to the run-to-run repeatability at least, and
+    rest or the field teach it again (P + a diagonal ≥ 0: still a covariance)."""
+    v = par[P_BREPEAT] ** 2
+    for cv in (p, pb):
+        for i in range(3, 6):
+            cv[i, i] = max(cv[i, i], v)
+
+
+@njit(cache=True)
+def _level_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray, pb: np.ndarray, acc_lp_n: np.ndarray, ln: float, t: float) -> bool:
+    """Whether the filter's vertical is what is wrong, in motion: the low-passed specific force
+    (NED, ``acc_lp_n``, of magnitude ``ln``) as strong as gravity alone (within
+    ``level_fault_norm``) but turned from the filter's vertical by more than
+    ``level_fault_sigmas`` times the published tilt σ and by at least ``level_fault_min_rad``,
+    for ``level_fault_s`` on end. A linear acceleration that tilts the specific force by d makes
+    it stronger (g / cos d for a horizontal one: 10 % at 25°); a vertical the gyro carried wrong
+    (a knock, a drop beyond its range, a rate glitch) leaves it as strong as gravity. Then the
+    attitude is leveled to the specific force about a horizontal axis (the heading stays), with
+    the tilt variance of one sample allowing 0.5 m/s² of motion, as at the start; returns
+    whether it was."""
+    cos_d = max(-1.0, min(1.0, -acc_lp_n[2] / ln))
+    d = math.acos(cos_d)
+    sigma = math.sqrt(max(max(pb[0, 0], pb[1, 1]), 0.0))
+    if abs(ln - GRAVITY_M_S2) > par[P_LFNORM] * GRAVITY_M_S2 or d <= max(par[P_LFSIG] * sigma, par[P_LFMIN]):
+        sc[LEVEL_SINCE] = math.nan
+        return False
+    if math.isnan(sc[LEVEL_SINCE]):
+        sc[LEVEL_SINCE] = t
+        return False
+    if t - sc[LEVEL_SINCE] < par[P_LFS]:
+        return False
+    # the correction δθ with C(exp(δθ)) v = e for v = acc_lp_n / ln and e = (0, 0, -1) (the
+    # specific force of gravity alone, NED): axis v × e = (-v1, v0, 0) / sin d, angle d
+    v0, v1 = acc_lp_n[0] / ln, acc_lp_n[1] / ln
+    sd = math.sqrt(v0 * v0 + v1 * v1)
+    k = d / sd if sd > 1e-12 else 0.0
+    d0, d1 = -v1 * k, v0 * k
+    _mul_exp(q, d0, d1, 0.0, True)
+    _rotate_by(acc_lp_n, d0, d1, 0.0)
+    var_tilt = (par[P_ACC] ** 2 + 0.25) / GRAVITY_M_S2**2
+    for cv in (p, pb):
+        for i in range(2):
+            for j in range(cv.shape[1]):
+                cv[i, j] = 0.0
+                cv[j, i] = 0.0
+            cv[i, i] = var_tilt
+    _reopen_bias(par, p, pb)
+    sc[LEVEL_SINCE] = math.nan
+    sc[LEVEL_FAULTS] += 1.0
+    sc[LEVEL_JUMP] = d
+    return True
+
+
+@njit(cache=True)
+def _heading_check(par: np.ndarray, sc: np.ndarray, p: np.ndarray, pb: np.ndarray, t: float, y: float, mn: tuple[float, float, float], horiz: float, dt_mag: float) -> None:
     """Whether the filter's heading is what is wrong: an undisturbed field (strength and dip
     as the reference's) whose heading disagrees with the filter's, low-passed over
     ``MAG_FAULT_LP_S``, by more than ``mag_fault_sigmas`` times what the published covariance and
@@ -521,6 +608,7 @@ def _heading_check(par: np.ndarray, sc: np.ndarray, pb: np.ndarray, t: float, y:
         sc[HEAD_SINCE] = t
     elif t - sc[HEAD_SINCE] >= par[P_FAULTS]:
         sc[YAW_KNOWN] = 0.0  # the caller takes this sample's heading as the first one
+        _reopen_bias(par, p, pb)
         sc[HEAD_FAULTS] += 1.0
         sc[HEAD_JUMP] = dis
 
@@ -611,7 +699,7 @@ def _mag(
     r = (par[P_MAG] / horiz) ** 2 + par[P_MAGSYS] ** 2 * white
     rb = (par[P_MAG] / horiz) ** 2 + par[P_BMAG] ** 2 * white
     if sc[YAW_KNOWN] > 0 and par[P_FAULTS] > 0.0:
-        _heading_check(par, sc, pb, t, y[0], mn, horiz, dt_mag)
+        _heading_check(par, sc, p, pb, t, y[0], mn, horiz, dt_mag)
     if sc[YAW_KNOWN] == 0:
         # first heading: take it as it is, with the variance of one measurement
         _mul_exp(q, 0.0, 0.0, y[0], True)
@@ -821,7 +909,9 @@ def run_batch(
                 for i in range(3):
                     acc_lp_n[i] += a * (c[i, 0] * f[0] + c[i, 1] * f[1] + c[i, 2] * f[2] - acc_lp_n[i])
                 ln = math.sqrt(acc_lp_n[0] ** 2 + acc_lp_n[1] ** 2 + acc_lp_n[2] ** 2)
-                if ln > 1e-3:
+                if ln > 1e-3 and par[P_LFS] > 0.0 and _level_check(par, sc, q, p, pb, acc_lp_n, ln, tk):
+                    pass  # leveled again to the low-passed specific force: no update from it this sample
+                elif ln > 1e-3:
                     lp_var = par[P_ACC] ** 2 * dt / (2.0 * tau) + min(lin_var, (par[P_LPVEL] / tau) ** 2)
                     r = lp_var / g2 * (2.0 * tau / max(dt, 1e-4))  # coloured → white per sample
                     for i in range(3):
