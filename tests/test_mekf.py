@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from numpy.typing import NDArray
 
 from benchmarks.accuracy import held_mag  # a sample-and-hold magnetometer: every nil row repeats the last sample
+from benchmarks.faults import glitched, stream
 from clients.simulation import Recording, SimulatedPhone, simulate
 from schemas.messages import DeviceInfo, RawBatch
 from service.core.calibration import MagCalibration
@@ -23,7 +23,6 @@ from service.core.rotations import euler_to_quat, heading_and_tilt, quat_angle, 
 from tests.conftest import DATA
 
 S5 = SimulatedPhone()
-FloatArray = NDArray[np.float64]
 
 
 def _raw_batches(rec: Recording, size: int = 10) -> Iterator[tuple[int, RawBatch]]:
@@ -481,28 +480,6 @@ def test_an_undetected_heading_error_tilts_roll_and_pitch_by_little() -> None:
     assert np.all(rms["turned"] < 0.5) and np.all(rms["none"] < 0.2), rms
 
 
-def _stream(dev: Device, rec: Recording) -> tuple[FloatArray, FloatArray, FloatArray, list[str], list[dict[str, bool]]]:
-    """``rec`` through ``dev`` in batches of 10: each row's time, q, covariance (N, 3, 3), and
-    each row's batch status and flags."""
-    t, q, cov, status, flags = [], [], [], [], []
-    for _, batch in _raw_batches(rec):
-        att = dev.process(batch)
-        t.append(np.asarray(att["t"]))
-        q.append(np.asarray(att["q"]))
-        cov.append(np.asarray(att["cov"]).reshape(-1, 3, 3))
-        status += [att["status"]] * len(att["t"])
-        flags += [att["flags"]] * len(att["t"])
-    return np.concatenate(t), np.concatenate(q), np.concatenate(cov), status, flags
-
-
-def _glitched(rec: Recording, at_s: float) -> Recording:
-    """``rec`` with the gyro reading 30 rad/s too much on every axis for 20 ms from ``at_s``
-    (a knock beyond the gyro's range, a rate glitch): the phone itself never turned."""
-    gyr = rec.gyr_rad_s.copy()
-    gyr[(rec.t_s - rec.t_s[0] >= at_s) & (rec.t_s - rec.t_s[0] < at_s + 0.02)] += 30.0
-    return replace(rec, gyr_rad_s=gyr)
-
-
 def test_a_heading_the_gyro_carried_wrong_is_taken_from_the_field_again() -> None:
     """A static, calibrated phone whose gyro glitches at 15 s turns its estimate by ≈ 60°. The
     accelerometer levels it again once the phone reads at rest, but the heading only the field
@@ -512,12 +489,12 @@ def test_a_heading_the_gyro_carried_wrong_is_taken_from_the_field_again() -> Non
     glitch when written, against 29.0° without). The same phone without the glitch never trips
     the check."""
     rec = simulate(S5, 30.0, "static", seed=8)
-    glitched = _glitched(rec, 15.0)
+    knocked = glitched(rec, 15.0)
     runs, notes = {}, {}
-    for label, r, params in (("check", glitched, MekfParams()), ("no check", glitched, MekfParams(mag_fault_s=0.0)), ("clean", rec, MekfParams())):
+    for label, r, params in (("check", knocked, MekfParams()), ("no check", knocked, MekfParams(mag_fault_s=0.0)), ("clean", rec, MekfParams())):
         dev = Device("d", DeviceDefaults(mekf_params=params))
         _calibrate_s5(dev)
-        t, q, cov, status, _ = _stream(dev, r)
+        t, q, cov, status, _ = stream(dev, r)
         heading, _ = heading_and_tilt(quat_multiply(q, quat_conjugate(r.truth_q)))
         assert isinstance(dev.filter, Mekf)
         runs[label] = (t - t[0], np.degrees(np.abs(heading)), np.degrees(np.sqrt(cov[:, 2, 2])), status, dev.filter.heading_resets[0])
@@ -547,12 +524,12 @@ def test_a_vertical_the_gyro_carried_wrong_in_motion_is_leveled_again() -> None:
     2.3° off 3 s after the glitch, within 1.6° from 5 s on, and every error after 10 s within
     2σ. The clean phone never trips it, and the service's log is told once."""
     rec = simulate(S5, 40.0, "wave", seed=4)
-    glitched = _glitched(rec, 15.0)
+    knocked = glitched(rec, 15.0)
     runs, notes = {}, {}
-    for label, r, params in (("check", glitched, MekfParams()), ("no check", glitched, MekfParams(level_fault_s=0.0)), ("clean", rec, MekfParams())):
+    for label, r, params in (("check", knocked, MekfParams()), ("no check", knocked, MekfParams(level_fault_s=0.0)), ("clean", rec, MekfParams())):
         dev = Device("d", DeviceDefaults(mekf_params=params))
         _calibrate_s5(dev)
-        t, q, cov, _, _ = _stream(dev, r)
+        t, q, cov, _, _ = stream(dev, r)
         _, tilt = heading_and_tilt(quat_multiply(q, quat_conjugate(r.truth_q)))
         assert isinstance(dev.filter, Mekf)
         runs[label] = (t - t[0], np.degrees(np.abs(tilt)), np.degrees(np.sqrt(cov[:, 0, 0])), dev.filter.level_resets[0])
@@ -594,7 +571,7 @@ def test_a_sensors_extremes_never_break_the_stream(estimator: str) -> None:
     hostile = replace(rec, acc_m_s2=acc, mag_uT=mag)
     dev = Device("d", DeviceDefaults(filter=estimator))
     _calibrate_s5(dev)
-    tt, q, cov, status, flags = _stream(dev, hostile)
+    tt, q, cov, status, flags = stream(dev, hostile)
     tt = tt - tt[0]
     assert np.all(np.isfinite(q)) and np.all(np.isfinite(cov))
     assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from benchmarks.faults import glitched
 from clients.publish import device_info, raw_batches, simulated_phone
 from clients.simulation import simulate
 from schemas.codec import encode
@@ -1637,3 +1638,32 @@ def test_an_accelerometer_bias_declared_in_device_info_is_in_the_published_tilt(
             waiter.kill()
         session.close()
         svc.stop()
+
+
+def test_a_knocked_phone_is_leveled_and_headed_again_and_the_log_says_so(service: ServiceProcess, client: zenoh.Session) -> None:
+    """A phone provisioned with its own calibration (``set``) streams still, but its gyro reads
+    30 rad/s too much on every axis for 20 ms at 15 s (``benchmarks/faults.py``'s glitch).
+    Through the running aligner, the published yaw is back within 2° of the truth by 20 s,
+    which without the heading check would still be 29° off (``mekf``'s test of the same
+    glitch), and the service's log names the device and the heading taken from the field."""
+    _ready(client)
+    phone = simulated_phone(0, 100.0)
+    rec = glitched(simulate(phone, 25.0, "static", seed=8), 15.0)
+    field = float(np.linalg.norm(phone.field_ned_uT))
+    ok, body = _command(client, "knocked", {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": phone.hard_iron_uT.tolist(), "field_uT": field})
+    assert ok and body["status"] == "calibrated", body
+    att = Collector(client, "imu/knocked/attitude")
+    client.put("imu/knocked/info", encode({**device_info(phone), "filter": "mekf"}), encoding=ENC, congestion_control=BLOCK)
+    for msg in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10):
+        client.put("imu/knocked/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
+    wait_for(lambda: att.rows("imu/knocked/attitude") == len(rec.t_s), 20, what="every batch of the knocked phone")
+    batches = att.messages["imu/knocked/attitude"]
+    att.close()
+    t = np.concatenate([b["t"] for b in batches]) - rec.t_s[0]
+    rpy = np.concatenate([b["rpy"] for b in batches])
+    true_yaw = rec.truth_rpy_rad[:, 2]
+    yaw_err = np.degrees(np.abs(np.angle(np.exp(1j * (rpy[:, 2] - true_yaw)))))
+    assert yaw_err[(t > 15.1) & (t < 16.0)].min() > 20.0  # the glitch turned the published heading
+    assert yaw_err[t > 20.0].max() < 2.0, yaw_err[t > 20.0].max()
+    assert batches[-1]["status"] == "aligned"
+    wait_for(lambda: "device knocked: its heading was taken from the magnetometer again" in service.output(), 5, what="the log line")
