@@ -10,7 +10,8 @@ then. Part 1 runs a simulated S5-like phone, calibrated, static and waving, whos
 ``--glitch-rad-s`` too much on every axis for ``--glitch-ms`` from 15 s, through a ``Device``
 as the service runs it, with the checks and without them (``level_fault_s`` and
 ``mag_fault_s`` 0): the true tilt and yaw error against the published 1-σ and the status at a
-few times, and from 10 s after the glitch on the largest errors and the share within 2σ. Part
+few times, from 10 s after the glitch on the largest errors and the share within 2σ, and the
+rows that read ``aligned`` with the tilt more than 1° or the yaw more than 5° off. Part
 2 counts how often each check fires on every recording (BROAD, tyrex with Android's starting
 offset and with the service's own calibration), at the defaults and at half their angles (and
 twice the level check's strength tolerance): a check that fired there would change the
@@ -87,14 +88,15 @@ def glitch_rows(rate_rad_s: float, duration_s: float) -> list[str]:
             e_t, e_y = np.degrees(np.abs(tilt)), np.degrees(np.abs(heading))
             s_t, s_y = np.degrees(np.sqrt(np.maximum(cov[:, 0, 0], cov[:, 1, 1]))), np.degrees(np.sqrt(cov[:, 2, 2]))
             at = [int(np.searchsorted(t, x)) for x in (GLITCH_AT_S + 0.1, GLITCH_AT_S + 1, GLITCH_AT_S + 3, GLITCH_AT_S + 5, GLITCH_AT_S + 10, length - 0.1)]
-            cells = "  ".join(f"{t[i]:4.1f} s {e_t[i]:5.1f}/{s_t[i]:4.2f} {e_y[i]:5.1f}/{s_y[i]:4.2f} {status[i][:7]:7s}" for i in at)
+            cells = "  ".join(f"{t[i]:4.1f} s {e_t[i]:5.1f}/{s_t[i]:4.2f} {e_y[i]:5.1f}/{s_y[i]:4.2f} {status[i]:8s}" for i in at)
             w = t > GLITCH_AT_S + 10
             assert isinstance(dev.filter, Mekf)
             rows.append(f"{script:6s} {label:9s} {cells}")
             within = f"{100 * np.mean(e_t[w] <= 2 * s_t[w]):5.1f} / {100 * np.mean(e_y[w] <= 2 * s_y[w]):5.1f} %"
+            off = np.array([s == "aligned" for s in status]) & ((e_t > 1.0) | (e_y > 5.0))
             rows.append(
                 f"{'':16s} from {GLITCH_AT_S + 10:.0f} s: tilt max {e_t[w].max():5.2f}°, yaw max {e_y[w].max():5.2f}°, within 2σ {within};"
-                f" leveled {dev.filter.level_resets[0]}, heading taken {dev.filter.heading_resets[0]}"
+                f" leveled {dev.filter.level_resets[0]}, heading taken {dev.filter.heading_resets[0]}; read aligned while tilt > 1° or yaw > 5° off: {int(off.sum())} rows"
             )
     return rows
 

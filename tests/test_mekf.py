@@ -485,9 +485,10 @@ def test_a_heading_the_gyro_carried_wrong_is_taken_from_the_field_again() -> Non
     accelerometer levels it again once the phone reads at rest, but the heading only the field
     can correct. Without the heading check the field pulls it back at its τ while the published
     σ calls it right (36° off at 1.4°, reading aligned); with it, the field's heading is taken
-    again once it has disagreed beyond the gate for ``mag_fault_s`` (0.8° off 5 s after the
-    glitch when written, against 29.0° without). The same phone without the glitch never trips
-    the check."""
+    again once it has disagreed beyond the gate for ``mag_fault_s`` (1.2° off 5 s after the
+    glitch when written, against 29.0° without), and while it waits the covariance carries the
+    disagreement, so no row reads aligned far off. The same phone without the glitch never
+    trips the check."""
     rec = simulate(S5, 30.0, "static", seed=8)
     knocked = glitched(rec, 15.0)
     runs, notes = {}, {}
@@ -499,6 +500,9 @@ def test_a_heading_the_gyro_carried_wrong_is_taken_from_the_field_again() -> Non
         assert isinstance(dev.filter, Mekf)
         runs[label] = (t - t[0], np.degrees(np.abs(heading)), np.degrees(np.sqrt(cov[:, 2, 2])), status, dev.filter.heading_resets[0])
         notes[label] = list(dev.notes)  # what the service would log about the device
+        off = np.array([s == "aligned" for s in status]) & (np.degrees(np.abs(heading)) > 5.0)
+        # while the check waits its second the covariance carries the disagreement: never aligned far off
+        assert (off.sum() == 0) if label != "no check" else (off.sum() > 5 * S5.rate_hz), (label, off.sum())
     t, err, _, status, faults = runs["check"]
     assert err[(t > 15.1) & (t < 16.0)].max() > 20.0  # the glitch did turn the estimate
     assert faults == 1 and runs["clean"][4] == 0 and runs["no check"][4] == 0
@@ -521,7 +525,7 @@ def test_a_vertical_the_gyro_carried_wrong_in_motion_is_leveled_again() -> None:
     still 10° off 7 s later and up to 6.1° off 10-25 s later, at a σ of 0.4° (2 % of the errors
     after 10 s within 2σ when written); with it, the attitude is leveled to the specific force
     once it has disagreed beyond the gate for ``level_fault_s`` and the bias variance reopens:
-    2.3° off 3 s after the glitch, within 1.6° from 5 s on, and every error after 10 s within
+    2.3° off 3 s after the glitch, within 2° from 5 s on, and every error after 10 s within
     2σ. The clean phone never trips it, and the service's log is told once."""
     rec = simulate(S5, 40.0, "wave", seed=4)
     knocked = glitched(rec, 15.0)

@@ -81,15 +81,17 @@ Noise by evidence, not by fixed thresholds alone:
   field's heading against the filter's, low-passed over 0.5 s, is compared with what the
   published covariance and ``budget_mag_heading_rad`` allow: beyond ``mag_fault_sigmas`` times
   that and beyond ``mag_fault_min_rad`` for ``mag_fault_s`` on end, the filter takes the
-  field's heading again as it takes the first one, and the bias variance reopens to
-  ``bias_repeatability_rad_s`` (the bias learned while the attitude was wrong is as suspect:
-  on a waving phone the glitch moved it by 0.26 / 0.57 °/s at σ 0.05 / 0.15 °/s); rest or the
-  field teach it again. That phone: yaw 0.8° off at σ 0.78° 5 s after the glitch, 0.5° after
-  15 s (without the check 29.0° and 17.4° at σ 1.25° and 0.88°, reading aligned). The 25° floor is above what the field itself does wrong, with a margin: with
-  10° or 12.5° the check fires on the tyrex walk with Android's hard-iron offset (10°: cold start
-  9.73° → 11.11°, warm 5.42° → 7.54°), with 15° on no recording; at 3σ and 5° it fires on BROAD
-  32 (the magnet) too. At the defaults it fires on no recording, so the estimates there are bit
-  for bit what they were without the check.
+  field's heading again: the low-passed one (its noise averaged), whose error is the field's
+  own and what the tilt's error makes of it through the dip, with the covariances that
+  follow. The bias variance reopens to ``bias_repeatability_rad_s`` (the bias learned while
+  the attitude was wrong is as suspect: on a waving phone the glitch moved it by 0.26 / 0.57
+  °/s at σ 0.05 / 0.15 °/s); rest or the field teach it again. That phone: yaw 1.2° off at σ
+  0.79° 5 s after the glitch, 0.8° after 15 s (without the check 29.0° and 17.4° at σ 1.25°
+  and 0.88°, reading aligned). The 25° floor is above what the field itself does wrong, with
+  a margin: at 7.5° the check fires once on the tyrex walk with Android's hard-iron offset, at
+  10° on no recording (a first version, which did not start afresh after a disturbed field,
+  fired there at 12.5° and took the cold start from 9.73° to 11.11°). At the defaults it fires
+  on no recording, so the estimates there are bit for bit what they were without the check.
 - The same for the vertical, in motion (at rest each sample levels the filter at once): the
   same glitch on a waving phone left its tilt 46.6° off at a published σ of 0.98°, 10.1° off
   7 s later and 2.7-4.5° off after 15-24 s at σ 0.39°. The low-passed specific force (NED) as
@@ -100,9 +102,17 @@ Noise by evidence, not by fixed thresholds alone:
   reopens as above. What tells this from a linear acceleration is the strength: a horizontal
   one that tilts the specific force by d makes it g / cos d (3.5 % at 15°, 10 % at 25°), a
   vertical the gyro carried wrong leaves it g. That phone: tilt 2.3° off 3 s after the glitch;
-  from 10 s after it, tilt and yaw at most 1.05° and 1.29°, every error within 2σ (without the
-  two checks 5.1° and 11.6°, none of the tilt errors within 2σ). It fires on no recording; at
-  half its angle and twice its strength tolerance (7.5°, 10 %) on none either.
+  from 10 s after it, tilt and yaw at most 0.96° and 2.60°, every error within 2σ (without the
+  two checks 5.1° and 11.6°, none of the tilt errors within 2σ). It fires on no recording, at
+  half its angle and twice its strength tolerance (7.5°, 10 %) on none either; at 3.75° it
+  fires on BROAD 10 (the slow translation), at 5° nowhere.
+- While either check's gate is exceeded and it has not yet acted, the published covariance
+  carries the disagreement as a 1-σ of its own (about North and East for the level check,
+  about down for the heading check), so the device reads ``aligning`` for that second instead
+  of ``aligned`` with a heading 33.5° off at σ 1.38° (the static phone above); a disagreement
+  that ends before ``*_fault_s`` takes it away again. A disturbed field, or rest (which levels
+  at once), ends a check's wait. On every recording the gates are never exceeded: the
+  published covariance there is as before, to the bit (``benchmarks/consistency.py``).
 - Rest: the gyro deviates from its own low-pass by less than ``rest_gyr_rad_s`` and the
   accelerometer from its low-pass by less than ``rest_acc_m_s2`` for ``rest_min_s``.
 

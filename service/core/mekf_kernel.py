@@ -45,7 +45,10 @@ HEAD_C, HEAD_S, HEAD_SINCE, HEAD_FAULTS, HEAD_JUMP = 30, 31, 32, 33, 34
 # the level check (``_level_check``): since when the low-passed specific force has disagreed with
 # the filter's vertical beyond the gate, how often the filter has been leveled again, and by how much
 LEVEL_SINCE, LEVEL_FAULTS, LEVEL_JUMP = 35, 36, 37
-N_SCALARS = 38
+# while a check's gate is exceeded and it has not yet acted: the disagreement squared (rad²),
+# which the published covariance carries meanwhile (0 otherwise)
+HEAD_PEND, LEVEL_PEND = 38, 39
+N_SCALARS = 40
 MAG_FAULT_LP_S = 0.5  # the low-pass of the heading disagreement, s
 # the device's, not the attitude's: kept through a restart (``_reset``, ``Mekf.reset``)
 KEPT_ON_RESET = (MAG_REF_NORM, MAG_REF_DIP, MAG_REF_N, FIXED_REF, MAG_DELAY, MAG_SGG, MAG_SGY, DT_NOM)
@@ -549,17 +552,19 @@ def _level_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray, 
     attitude is leveled to the specific force about a horizontal axis (the heading stays), with
     the tilt variance of one sample allowing 0.5 m/s² of motion, as at the start; returns
     whether it was."""
-    cos_d = max(-1.0, min(1.0, -acc_lp_n[2] / ln))
-    d = math.acos(cos_d)
+    d = math.acos(max(-1.0, min(1.0, -acc_lp_n[2] / ln))) if ln > 1e-3 else 0.0
     sigma = math.sqrt(max(max(pb[0, 0], pb[1, 1]), 0.0))
     if abs(ln - GRAVITY_M_S2) > par[P_LFNORM] * GRAVITY_M_S2 or d <= max(par[P_LFSIG] * sigma, par[P_LFMIN]):
         sc[LEVEL_SINCE] = math.nan
+        sc[LEVEL_PEND] = 0.0
         return False
+    sc[LEVEL_PEND] = d * d  # meanwhile the published tilt says it may be off by that much
     if math.isnan(sc[LEVEL_SINCE]):
         sc[LEVEL_SINCE] = t
         return False
     if t - sc[LEVEL_SINCE] < par[P_LFS]:
         return False
+    sc[LEVEL_PEND] = 0.0
     # the correction δθ with C(exp(δθ)) v = e for v = acc_lp_n / ln and e = (0, 0, -1) (the
     # specific force of gravity alone, NED): axis v × e = (-v1, v0, 0) / sin d, angle d
     v0, v1 = acc_lp_n[0] / ln, acc_lp_n[1] / ln
@@ -583,15 +588,16 @@ def _level_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray, 
 
 
 @njit(cache=True)
-def _heading_check(par: np.ndarray, sc: np.ndarray, p: np.ndarray, pb: np.ndarray, t: float, y: float, mn: tuple[float, float, float], horiz: float, dt_mag: float) -> None:
+def _heading_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray, pb: np.ndarray, t: float, y: float, mn: tuple[float, float, float], horiz: float, dt_mag: float) -> bool:
     """Whether the filter's heading is what is wrong: an undisturbed field (strength and dip
     as the reference's) whose heading disagrees with the filter's, low-passed over
     ``MAG_FAULT_LP_S``, by more than ``mag_fault_sigmas`` times what the published covariance and
     the field's own slowly varying error allow, and by at least ``mag_fault_min_rad``, for
     ``mag_fault_s`` on end. A heading the gyro carried wrong (a knock or a drop beyond the
-    gyro's range, a rate glitch) is then taken from the field again, as the first heading is
-    (``YAW_KNOWN`` 0), instead of being followed at the field's τ while the published σ claims
-    it is right."""
+    gyro's range, a rate glitch) is then taken from the field again (the low-passed heading,
+    whose variance is the field's slowly varying error and the average's noise), instead of
+    being followed at the field's τ while the published σ claims it is right; returns whether
+    it was. While the gate is exceeded, ``HEAD_PEND`` holds the disagreement squared."""
     a = min(dt_mag / MAG_FAULT_LP_S, 1.0)
     if sc[HEAD_C] == 0.0 and sc[HEAD_S] == 0.0:
         sc[HEAD_C], sc[HEAD_S] = math.cos(y), math.sin(y)
@@ -604,13 +610,36 @@ def _heading_check(par: np.ndarray, sc: np.ndarray, p: np.ndarray, pb: np.ndarra
     v = hx * (hx * pb[0, 0] + 2.0 * hy_ * pb[0, 1] + 2.0 * pb[0, 2]) + hy_ * (hy_ * pb[1, 1] + 2.0 * pb[1, 2]) + pb[2, 2] + par[P_BMAG] ** 2
     if dis <= max(par[P_FAULTSIG] * math.sqrt(max(v, 0.0)), par[P_FAULTMIN]):
         sc[HEAD_SINCE] = math.nan
-    elif math.isnan(sc[HEAD_SINCE]):
+        sc[HEAD_PEND] = 0.0
+        return False
+    sc[HEAD_PEND] = dis * dis  # meanwhile the published yaw says it may be off by that much
+    if math.isnan(sc[HEAD_SINCE]):
         sc[HEAD_SINCE] = t
     elif t - sc[HEAD_SINCE] >= par[P_FAULTS]:
-        sc[YAW_KNOWN] = 0.0  # the caller takes this sample's heading as the first one
+        # the heading taken from the field again: the low-passed disagreement (its noise averaged
+        # over ``MAG_FAULT_LP_S``, where one sample's would be the first heading's). The heading
+        # read from the field through the filter's tilt: the innovation is H δx + v with
+        # H = (hx, hy, 1, 0, 0, 0) as in ``_mag``, so the yaw error after it is
+        # -(hx δθ_N + hy δθ_E) - v: its variance and its covariances follow from the tilt's
+        # (after a leveling, 2.9° of tilt is 7° of heading through a 68° dip), plus the field's
+        # slowly varying error and the average's noise for v
+        jump = math.atan2(sc[HEAD_S], sc[HEAD_C])
+        _mul_exp(q, 0.0, 0.0, jump, True)
+        noise = (par[P_MAG] / horiz) ** 2 * min(dt_mag / (2.0 * MAG_FAULT_LP_S), 1.0)
+        for cv, sys in ((p, par[P_MAGSYS]), (pb, par[P_BMAG])):
+            for j in range(6):
+                if j != 2:
+                    cv[2, j] = -(hx * cv[0, j] + hy_ * cv[1, j])
+                    cv[j, 2] = cv[2, j]
+            cv[2, 2] = hx * hx * cv[0, 0] + 2.0 * hx * hy_ * cv[0, 1] + hy_ * hy_ * cv[1, 1] + sys * sys + noise
         _reopen_bias(par, p, pb)
+        sc[HEAD_PEND] = 0.0
+        sc[HEAD_SINCE] = math.nan
+        sc[HEAD_C], sc[HEAD_S] = 0.0, 0.0
         sc[HEAD_FAULTS] += 1.0
         sc[HEAD_JUMP] = dis
+        return True
+    return False
 
 
 @njit(cache=True)
@@ -669,6 +698,7 @@ def _mag(
         # not the Earth's field (an uncalibrated offset, a magnet): neither used nor learned as
         # the reference; its false heading would also teach the gyro bias, and tilt through it
         sc[MAG_DISTURBED] = 1.0
+        sc[HEAD_SINCE], sc[HEAD_PEND], sc[HEAD_C], sc[HEAD_S] = math.nan, 0.0, 0.0, 0.0  # it says nothing of the heading
         return False
     if sc[MAG_REF_N] == 0 and sc[FIXED_REF] > 0:
         sc[MAG_REF_NORM], sc[MAG_REF_DIP], sc[MAG_REF_N] = sc[FIXED_REF], dip, 1.0
@@ -692,14 +722,15 @@ def _mag(
         sc[MAG_CAND_SINCE] = math.nan
     sc[MAG_DISTURBED] = 1.0 if disturbed else 0.0
     if disturbed or horiz < 1e-6:
+        sc[HEAD_SINCE], sc[HEAD_PEND], sc[HEAD_C], sc[HEAD_S] = math.nan, 0.0, 0.0, 0.0  # the check starts afresh after it
         return False
     y = hm[1, 0:1]
     y[0] = -math.atan2(mn[1], mn[0])  # heading of the field in NED is -δθ_z
     white = 2.0 * par[P_MAGTAU] / max(dt_mag, 1e-3)  # the slowly varying heading error as white noise per sample
     r = (par[P_MAG] / horiz) ** 2 + par[P_MAGSYS] ** 2 * white
     rb = (par[P_MAG] / horiz) ** 2 + par[P_BMAG] ** 2 * white
-    if sc[YAW_KNOWN] > 0 and par[P_FAULTS] > 0.0:
-        _heading_check(par, sc, p, pb, t, y[0], mn, horiz, dt_mag)
+    if sc[YAW_KNOWN] > 0 and par[P_FAULTS] > 0.0 and _heading_check(par, sc, q, p, pb, t, y[0], mn, horiz, dt_mag):
+        return True  # this sample's innovation was against the heading before
     if sc[YAW_KNOWN] == 0:
         # first heading: take it as it is, with the variance of one measurement
         _mul_exp(q, 0.0, 0.0, y[0], True)
@@ -781,6 +812,7 @@ def run_batch(
     jm = np.empty((3, 3))
     fl = np.zeros((3, 3))  # stays 0 unless the device declares an accelerometer bias
     bias_floor = par[P_ACCBIAS] > 0.0
+    fl_dirty = False  # ``fl`` holds a pending fault's variance of the last sample
     gdd = np.empty((3, 3))
     ptb = np.empty((3, 3))
     vec = np.empty(3)
@@ -909,7 +941,7 @@ def run_batch(
                 for i in range(3):
                     acc_lp_n[i] += a * (c[i, 0] * f[0] + c[i, 1] * f[1] + c[i, 2] * f[2] - acc_lp_n[i])
                 ln = math.sqrt(acc_lp_n[0] ** 2 + acc_lp_n[1] ** 2 + acc_lp_n[2] ** 2)
-                if ln > 1e-3 and par[P_LFS] > 0.0 and _level_check(par, sc, q, p, pb, acc_lp_n, ln, tk):
+                if par[P_LFS] > 0.0 and _level_check(par, sc, q, p, pb, acc_lp_n, ln, tk):
                     pass  # leveled again to the low-passed specific force: no update from it this sample
                 elif ln > 1e-3:
                     lp_var = par[P_ACC] ** 2 * dt / (2.0 * tau) + min(lin_var, (par[P_LPVEL] / tau) ** 2)
@@ -921,6 +953,9 @@ def run_batch(
                     _update(q, bias, p, h_acc, vec, r3, False, wk, dth, pb, r3)
                     _rotate_by(acc_lp_n, dth[0], dth[1], dth[2])  # the low-pass lives in the corrected frame
             flags[k, 2] = lin_var > 0.25  # more than 0.5 m/s² of linear acceleration
+            if at_rest:  # each sample levels the filter: the level check has nothing to wait for
+                sc[LEVEL_SINCE] = math.nan
+                sc[LEVEL_PEND] = 0.0
             if at_rest:
                 for i in range(3):
                     vec[i] = w_raw[i] - bias[i]
@@ -931,7 +966,16 @@ def run_batch(
         _euler_j_into(q, jm)
         if bias_floor:
             _acc_bias_floor(par, sc, fl)
-        for i in range(3):  # cov = J (Pθθ + the accelerometer bias' tilt) Jᵀ
+        elif fl_dirty:
+            fl[:, :] = 0.0
+            fl_dirty = False
+        if sc[HEAD_PEND] > 0.0 or sc[LEVEL_PEND] > 0.0:
+            # a fault check's gate exceeded, not yet acted on: the disagreement as a 1-σ of its own
+            fl[0, 0] += sc[LEVEL_PEND]
+            fl[1, 1] += sc[LEVEL_PEND]
+            fl[2, 2] += sc[HEAD_PEND]
+            fl_dirty = True
+        for i in range(3):  # cov = J (Pθθ + the accelerometer bias' tilt + a pending fault) Jᵀ
             for j in range(3):
                 acc_ = 0.0
                 for l_ in range(3):
