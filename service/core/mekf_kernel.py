@@ -541,7 +541,7 @@ def _reopen_bias(par: np.ndarray, p: np.ndarray, pb: np.ndarray) -> None:
 
 
 @njit(cache=True)
-def _level_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray, pb: np.ndarray, acc_lp_n: np.ndarray, ln: float, t: float) -> bool:
+def _level_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray, pb: np.ndarray, acc_lp_n: np.ndarray, ln: float, t: float, cos_min: float) -> bool:
     """Whether the filter's vertical is what is wrong, in motion: the low-passed specific force
     (NED, ``acc_lp_n``, of magnitude ``ln``) as strong as gravity alone (within
     ``level_fault_norm``) but turned from the filter's vertical by more than
@@ -552,9 +552,15 @@ def _level_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray, 
     attitude is leveled to the specific force about a horizontal axis (the heading stays), with
     the tilt variance of one sample allowing 0.5 m/s² of motion, as at the start; returns
     whether it was."""
-    d = math.acos(max(-1.0, min(1.0, -acc_lp_n[2] / ln))) if ln > 1e-3 else 0.0
-    sigma = math.sqrt(max(max(pb[0, 0], pb[1, 1]), 0.0))
-    if abs(ln - GRAVITY_M_S2) > par[P_LFNORM] * GRAVITY_M_S2 or d <= max(par[P_LFSIG] * sigma, par[P_LFMIN]):
+    # the cheap tests first (every sample in motion runs this): the strength, then the floor as
+    # a cosine (``cos_min``, once per batch), the arc cosine and the σ gate only beyond it
+    cos_d = -acc_lp_n[2] / ln if ln > 1e-3 else 1.0
+    if abs(ln - GRAVITY_M_S2) > par[P_LFNORM] * GRAVITY_M_S2 or cos_d >= cos_min:
+        sc[LEVEL_SINCE] = math.nan
+        sc[LEVEL_PEND] = 0.0
+        return False
+    d = math.acos(max(-1.0, cos_d))
+    if d <= par[P_LFSIG] * math.sqrt(max(max(pb[0, 0], pb[1, 1]), 0.0)):
         sc[LEVEL_SINCE] = math.nan
         sc[LEVEL_PEND] = 0.0
         return False
@@ -813,6 +819,7 @@ def run_batch(
     fl = np.zeros((3, 3))  # stays 0 unless the device declares an accelerometer bias
     bias_floor = par[P_ACCBIAS] > 0.0
     fl_dirty = False  # ``fl`` holds a pending fault's variance of the last sample
+    cos_level_min = math.cos(par[P_LFMIN])
     gdd = np.empty((3, 3))
     ptb = np.empty((3, 3))
     vec = np.empty(3)
@@ -941,7 +948,7 @@ def run_batch(
                 for i in range(3):
                     acc_lp_n[i] += a * (c[i, 0] * f[0] + c[i, 1] * f[1] + c[i, 2] * f[2] - acc_lp_n[i])
                 ln = math.sqrt(acc_lp_n[0] ** 2 + acc_lp_n[1] ** 2 + acc_lp_n[2] ** 2)
-                if par[P_LFS] > 0.0 and _level_check(par, sc, q, p, pb, acc_lp_n, ln, tk):
+                if par[P_LFS] > 0.0 and _level_check(par, sc, q, p, pb, acc_lp_n, ln, tk, cos_level_min):
                     pass  # leveled again to the low-passed specific force: no update from it this sample
                 elif ln > 1e-3:
                     lp_var = par[P_ACC] ** 2 * dt / (2.0 * tau) + min(lin_var, (par[P_LPVEL] / tau) ** 2)
