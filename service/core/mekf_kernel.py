@@ -529,6 +529,26 @@ def _earth_field(par: np.ndarray, norm: float) -> bool:
 
 
 @njit(cache=True)
+def _fault_wait(sc: np.ndarray, since: int, pend: int, beyond: bool, d: float, t: float, wait_s: float) -> bool:
+    """A fault check's gate (``_level_check``, ``_heading_check``): whether a disagreement ``d``
+    (rad) beyond it (``beyond``) has been so for ``wait_s`` on end, so that the check acts now.
+    Meanwhile ``sc[pend]`` holds d², which the published covariance carries, and ``sc[since]``
+    when it began; a sample within the gate clears both."""
+    if not beyond:
+        sc[since] = math.nan
+        sc[pend] = 0.0
+        return False
+    if math.isnan(sc[since]):
+        sc[since] = t
+    if t - sc[since] < wait_s:
+        sc[pend] = d * d
+        return False
+    sc[since] = math.nan
+    sc[pend] = 0.0
+    return True
+
+
+@njit(cache=True)
 def _reopen_bias(par: np.ndarray, p: np.ndarray, pb: np.ndarray) -> None:
     """After a fault check acted: the bias the filter learned while its attitude was wrong is
     as suspect (a glitch on a waving phone moved it by 0.26 / 0.57 °/s on two axes at a σ of
@@ -555,20 +575,12 @@ def _level_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray, 
     # the cheap tests first (every sample in motion runs this): the strength, then the floor as
     # a cosine (``cos_min``, once per batch), the arc cosine and the σ gate only beyond it
     cos_d = -acc_lp_n[2] / ln if ln > 1e-3 else 1.0
-    if abs(ln - GRAVITY_M_S2) > par[P_LFNORM] * GRAVITY_M_S2 or cos_d >= cos_min:
-        sc[LEVEL_SINCE] = math.nan
-        sc[LEVEL_PEND] = 0.0
-        return False
-    d = math.acos(max(-1.0, cos_d))
-    if d <= par[P_LFSIG] * math.sqrt(max(max(pb[0, 0], pb[1, 1]), 0.0)):
-        sc[LEVEL_SINCE] = math.nan
-        sc[LEVEL_PEND] = 0.0
-        return False
-    sc[LEVEL_PEND] = d * d  # meanwhile the published tilt says it may be off by that much
-    if math.isnan(sc[LEVEL_SINCE]):
-        sc[LEVEL_SINCE] = t
-        return False
-    if t - sc[LEVEL_SINCE] < par[P_LFS]:
+    beyond = abs(ln - GRAVITY_M_S2) <= par[P_LFNORM] * GRAVITY_M_S2 and cos_d < cos_min
+    d = 0.0
+    if beyond:
+        d = math.acos(max(-1.0, cos_d))
+        beyond = d > par[P_LFSIG] * math.sqrt(max(max(pb[0, 0], pb[1, 1]), 0.0))
+    if not _fault_wait(sc, LEVEL_SINCE, LEVEL_PEND, beyond, d, t, par[P_LFS]):
         return False
     sc[LEVEL_PEND] = 0.0
     # the correction δθ with C(exp(δθ)) v = e for v = acc_lp_n / ln and e = (0, 0, -1) (the
@@ -587,7 +599,6 @@ def _level_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray, 
                 cv[j, i] = 0.0
             cv[i, i] = var_tilt
     _reopen_bias(par, p, pb)
-    sc[LEVEL_SINCE] = math.nan
     sc[LEVEL_FAULTS] += 1.0
     sc[LEVEL_JUMP] = d
     return True
@@ -614,38 +625,29 @@ def _heading_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray
     h2 = horiz * horiz
     hx, hy_ = -mn[0] * mn[2] / h2, -mn[1] * mn[2] / h2
     v = hx * (hx * pb[0, 0] + 2.0 * hy_ * pb[0, 1] + 2.0 * pb[0, 2]) + hy_ * (hy_ * pb[1, 1] + 2.0 * pb[1, 2]) + pb[2, 2] + par[P_BMAG] ** 2
-    if dis <= max(par[P_FAULTSIG] * math.sqrt(max(v, 0.0)), par[P_FAULTMIN]):
-        sc[HEAD_SINCE] = math.nan
-        sc[HEAD_PEND] = 0.0
+    if not _fault_wait(sc, HEAD_SINCE, HEAD_PEND, dis > max(par[P_FAULTSIG] * math.sqrt(max(v, 0.0)), par[P_FAULTMIN]), dis, t, par[P_FAULTS]):
         return False
-    sc[HEAD_PEND] = dis * dis  # meanwhile the published yaw says it may be off by that much
-    if math.isnan(sc[HEAD_SINCE]):
-        sc[HEAD_SINCE] = t
-    elif t - sc[HEAD_SINCE] >= par[P_FAULTS]:
-        # the heading taken from the field again: the low-passed disagreement (its noise averaged
-        # over ``MAG_FAULT_LP_S``, where one sample's would be the first heading's). The heading
-        # read from the field through the filter's tilt: the innovation is H δx + v with
-        # H = (hx, hy, 1, 0, 0, 0) as in ``_mag``, so the yaw error after it is
-        # -(hx δθ_N + hy δθ_E) - v: its variance and its covariances follow from the tilt's
-        # (after a leveling, 2.9° of tilt is 7° of heading through a 68° dip), plus the field's
-        # slowly varying error and the average's noise for v
-        jump = math.atan2(sc[HEAD_S], sc[HEAD_C])
-        _mul_exp(q, 0.0, 0.0, jump, True)
-        noise = (par[P_MAG] / horiz) ** 2 * min(dt_mag / (2.0 * MAG_FAULT_LP_S), 1.0)
-        for cv, sys in ((p, par[P_MAGSYS]), (pb, par[P_BMAG])):
-            for j in range(6):
-                if j != 2:
-                    cv[2, j] = -(hx * cv[0, j] + hy_ * cv[1, j])
-                    cv[j, 2] = cv[2, j]
-            cv[2, 2] = hx * hx * cv[0, 0] + 2.0 * hx * hy_ * cv[0, 1] + hy_ * hy_ * cv[1, 1] + sys * sys + noise
-        _reopen_bias(par, p, pb)
-        sc[HEAD_PEND] = 0.0
-        sc[HEAD_SINCE] = math.nan
-        sc[HEAD_C], sc[HEAD_S] = 0.0, 0.0
-        sc[HEAD_FAULTS] += 1.0
-        sc[HEAD_JUMP] = dis
-        return True
-    return False
+    # the heading taken from the field again: the low-passed disagreement (its noise averaged
+    # over ``MAG_FAULT_LP_S``, where one sample's would be the first heading's). The heading
+    # read from the field through the filter's tilt: the innovation is H δx + v with
+    # H = (hx, hy, 1, 0, 0, 0) as in ``_mag``, so the yaw error after it is
+    # -(hx δθ_N + hy δθ_E) - v: its variance and its covariances follow from the tilt's
+    # (after a leveling, 2.9° of tilt is 7° of heading through a 68° dip), plus the field's
+    # slowly varying error and the average's noise for v
+    jump = math.atan2(sc[HEAD_S], sc[HEAD_C])
+    _mul_exp(q, 0.0, 0.0, jump, True)
+    noise = (par[P_MAG] / horiz) ** 2 * min(dt_mag / (2.0 * MAG_FAULT_LP_S), 1.0)
+    for cv, sys in ((p, par[P_MAGSYS]), (pb, par[P_BMAG])):
+        for j in range(6):
+            if j != 2:
+                cv[2, j] = -(hx * cv[0, j] + hy_ * cv[1, j])
+                cv[j, 2] = cv[2, j]
+        cv[2, 2] = hx * hx * cv[0, 0] + 2.0 * hx * hy_ * cv[0, 1] + hy_ * hy_ * cv[1, 1] + sys * sys + noise
+    _reopen_bias(par, p, pb)
+    sc[HEAD_C], sc[HEAD_S] = 0.0, 0.0
+    sc[HEAD_FAULTS] += 1.0
+    sc[HEAD_JUMP] = dis
+    return True
 
 
 @njit(cache=True)
