@@ -6,14 +6,14 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Iterator
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from benchmarks.accuracy import held_mag  # a sample-and-hold magnetometer: every nil row repeats the last sample
-from benchmarks.faults import glitched, stream
+from benchmarks.faults import calibrated_device, glitched, stream
 from clients.simulation import Recording, SimulatedPhone, simulate
 from schemas.messages import DeviceInfo, RawBatch
 from service.core.calibration import MagCalibration
@@ -480,6 +480,34 @@ def test_an_undetected_heading_error_tilts_roll_and_pitch_by_little() -> None:
     assert np.all(rms["turned"] < 0.5) and np.all(rms["none"] < 0.2), rms
 
 
+@dataclass
+class _Run:
+    """One stream of ``_glitch_runs``: row times from the start (s), true heading and tilt error
+    (°), published covariance, statuses, and the device (its estimator's counts and its notes)."""
+
+    t: np.ndarray
+    heading_deg: np.ndarray
+    tilt_deg: np.ndarray
+    cov: np.ndarray
+    status: list[str]
+    dev: Device
+
+
+def _glitch_runs(script: str, seed: int, length_s: float, without: MekfParams) -> dict[str, _Run]:
+    """A calibrated S5 phone running ``script``, with ``benchmarks/faults.py``'s glitch at 15 s
+    ("check": the defaults; "no check": ``without``) and without it ("clean")."""
+    rec = simulate(S5, length_s, script, seed=seed)
+    knocked = glitched(rec, 15.0)
+    runs = {}
+    for label, r, params in (("check", knocked, MekfParams()), ("no check", knocked, without), ("clean", rec, MekfParams())):
+        dev = calibrated_device(S5, params)
+        t, q, cov, status, _ = stream(dev, r)
+        heading, tilt = heading_and_tilt(quat_multiply(q, quat_conjugate(r.truth_q)))
+        assert isinstance(dev.filter, Mekf)
+        runs[label] = _Run(t - t[0], np.degrees(np.abs(heading)), np.degrees(np.abs(tilt)), cov, status, dev)
+    return runs
+
+
 def test_a_heading_the_gyro_carried_wrong_is_taken_from_the_field_again() -> None:
     """A static, calibrated phone whose gyro glitches at 15 s turns its estimate by ≈ 60°. The
     accelerometer levels it again once the phone reads at rest, but the heading only the field
@@ -489,18 +517,13 @@ def test_a_heading_the_gyro_carried_wrong_is_taken_from_the_field_again() -> Non
     glitch when written, against 29.0° without), and while it waits the covariance carries the
     disagreement, so no row reads aligned far off. The same phone without the glitch never
     trips the check."""
-    rec = simulate(S5, 30.0, "static", seed=8)
-    knocked = glitched(rec, 15.0)
+    raw = _glitch_runs("static", 8, 30.0, MekfParams(mag_fault_s=0.0))
     runs, notes = {}, {}
-    for label, r, params in (("check", knocked, MekfParams()), ("no check", knocked, MekfParams(mag_fault_s=0.0)), ("clean", rec, MekfParams())):
-        dev = Device("d", DeviceDefaults(mekf_params=params))
-        _calibrate_s5(dev)
-        t, q, cov, status, _ = stream(dev, r)
-        heading, _ = heading_and_tilt(quat_multiply(q, quat_conjugate(r.truth_q)))
-        assert isinstance(dev.filter, Mekf)
-        runs[label] = (t - t[0], np.degrees(np.abs(heading)), np.degrees(np.sqrt(cov[:, 2, 2])), status, dev.filter.heading_resets[0])
-        notes[label] = list(dev.notes)  # what the service would log about the device
-        off = np.array([s == "aligned" for s in status]) & (np.degrees(np.abs(heading)) > 5.0)
+    for label, run in raw.items():
+        assert isinstance(run.dev.filter, Mekf)
+        runs[label] = (run.t, run.heading_deg, np.degrees(np.sqrt(run.cov[:, 2, 2])), run.status, run.dev.filter.heading_resets[0])
+        notes[label] = list(run.dev.notes)  # what the service would log about the device
+        off = np.array([s == "aligned" for s in run.status]) & (run.heading_deg > 5.0)
         # while the check waits its second the covariance carries the disagreement: never aligned far off
         assert (off.sum() == 0) if label != "no check" else (off.sum() > 5 * S5.rate_hz), (label, off.sum())
     t, err, _, status, faults = runs["check"]
@@ -527,17 +550,12 @@ def test_a_vertical_the_gyro_carried_wrong_in_motion_is_leveled_again() -> None:
     once it has disagreed beyond the gate for ``level_fault_s`` and the bias variance reopens:
     2.3° off 3 s after the glitch, within 2° from 5 s on, and every error after 10 s within
     2σ. The clean phone never trips it, and the service's log is told once."""
-    rec = simulate(S5, 40.0, "wave", seed=4)
-    knocked = glitched(rec, 15.0)
+    raw = _glitch_runs("wave", 4, 40.0, MekfParams(level_fault_s=0.0))
     runs, notes = {}, {}
-    for label, r, params in (("check", knocked, MekfParams()), ("no check", knocked, MekfParams(level_fault_s=0.0)), ("clean", rec, MekfParams())):
-        dev = Device("d", DeviceDefaults(mekf_params=params))
-        _calibrate_s5(dev)
-        t, q, cov, _, _ = stream(dev, r)
-        _, tilt = heading_and_tilt(quat_multiply(q, quat_conjugate(r.truth_q)))
-        assert isinstance(dev.filter, Mekf)
-        runs[label] = (t - t[0], np.degrees(np.abs(tilt)), np.degrees(np.sqrt(cov[:, 0, 0])), dev.filter.level_resets[0])
-        notes[label] = list(dev.notes)
+    for label, run in raw.items():
+        assert isinstance(run.dev.filter, Mekf)
+        runs[label] = (run.t, run.tilt_deg, np.degrees(np.sqrt(run.cov[:, 0, 0])), run.dev.filter.level_resets[0])
+        notes[label] = list(run.dev.notes)
     t, err, _, levels = runs["check"]
     assert err[(t > 15.1) & (t < 16.0)].max() > 30.0  # the glitch did tilt the estimate
     assert levels == 1 and runs["clean"][3] == 0 and runs["no check"][3] == 0

@@ -533,19 +533,32 @@ def _fault_wait(sc: np.ndarray, since: int, pend: int, beyond: bool, d: float, t
     """A fault check's gate (``_level_check``, ``_heading_check``): whether a disagreement ``d``
     (rad) beyond it (``beyond``) has been so for ``wait_s`` on end, so that the check acts now.
     Meanwhile ``sc[pend]`` holds d², which the published covariance carries, and ``sc[since]``
-    when it began; a sample within the gate clears both."""
+    when it began; a sample within the gate clears both (``_fault_clear``)."""
     if not beyond:
-        sc[since] = math.nan
-        sc[pend] = 0.0
+        _fault_clear(sc, since, pend)
         return False
     if math.isnan(sc[since]):
         sc[since] = t
     if t - sc[since] < wait_s:
         sc[pend] = d * d
         return False
+    _fault_clear(sc, since, pend)
+    return True
+
+
+@njit(cache=True)
+def _fault_clear(sc: np.ndarray, since: int, pend: int) -> None:
+    """A fault check's wait ends: no disagreement beyond its gate, nothing pending."""
     sc[since] = math.nan
     sc[pend] = 0.0
-    return True
+
+
+@njit(cache=True)
+def _heading_afresh(sc: np.ndarray) -> None:
+    """The heading check starts afresh: its wait ends and its low-pass forgets (the next
+    undisturbed sample starts it), after a disturbed field, a first heading or its own act."""
+    _fault_clear(sc, HEAD_SINCE, HEAD_PEND)
+    sc[HEAD_C], sc[HEAD_S] = 0.0, 0.0
 
 
 @njit(cache=True)
@@ -582,7 +595,6 @@ def _level_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray, 
         beyond = d > par[P_LFSIG] * math.sqrt(max(max(pb[0, 0], pb[1, 1]), 0.0))
     if not _fault_wait(sc, LEVEL_SINCE, LEVEL_PEND, beyond, d, t, par[P_LFS]):
         return False
-    sc[LEVEL_PEND] = 0.0
     # the correction δθ with C(exp(δθ)) v = e for v = acc_lp_n / ln and e = (0, 0, -1) (the
     # specific force of gravity alone, NED): axis v × e = (-v1, v0, 0) / sin d, angle d
     v0, v1 = acc_lp_n[0] / ln, acc_lp_n[1] / ln
@@ -621,7 +633,8 @@ def _heading_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray
     else:
         sc[HEAD_C] += a * (math.cos(y) - sc[HEAD_C])
         sc[HEAD_S] += a * (math.sin(y) - sc[HEAD_S])
-    dis = abs(math.atan2(sc[HEAD_S], sc[HEAD_C]))
+    jump = math.atan2(sc[HEAD_S], sc[HEAD_C])  # the low-passed disagreement, signed as y
+    dis = abs(jump)
     h2 = horiz * horiz
     hx, hy_ = -mn[0] * mn[2] / h2, -mn[1] * mn[2] / h2
     v = hx * (hx * pb[0, 0] + 2.0 * hy_ * pb[0, 1] + 2.0 * pb[0, 2]) + hy_ * (hy_ * pb[1, 1] + 2.0 * pb[1, 2]) + pb[2, 2] + par[P_BMAG] ** 2
@@ -634,7 +647,6 @@ def _heading_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray
     # -(hx δθ_N + hy δθ_E) - v: its variance and its covariances follow from the tilt's
     # (after a leveling, 2.9° of tilt is 7° of heading through a 68° dip), plus the field's
     # slowly varying error and the average's noise for v
-    jump = math.atan2(sc[HEAD_S], sc[HEAD_C])
     _mul_exp(q, 0.0, 0.0, jump, True)
     noise = (par[P_MAG] / horiz) ** 2 * min(dt_mag / (2.0 * MAG_FAULT_LP_S), 1.0)
     for cv, sys in ((p, par[P_MAGSYS]), (pb, par[P_BMAG])):
@@ -644,7 +656,7 @@ def _heading_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray
                 cv[j, 2] = cv[2, j]
         cv[2, 2] = hx * hx * cv[0, 0] + 2.0 * hx * hy_ * cv[0, 1] + hy_ * hy_ * cv[1, 1] + sys * sys + noise
     _reopen_bias(par, p, pb)
-    sc[HEAD_C], sc[HEAD_S] = 0.0, 0.0
+    _heading_afresh(sc)
     sc[HEAD_FAULTS] += 1.0
     sc[HEAD_JUMP] = dis
     return True
@@ -706,7 +718,7 @@ def _mag(
         # not the Earth's field (an uncalibrated offset, a magnet): neither used nor learned as
         # the reference; its false heading would also teach the gyro bias, and tilt through it
         sc[MAG_DISTURBED] = 1.0
-        sc[HEAD_SINCE], sc[HEAD_PEND], sc[HEAD_C], sc[HEAD_S] = math.nan, 0.0, 0.0, 0.0  # it says nothing of the heading
+        _heading_afresh(sc)  # it says nothing of the heading
         return False
     if sc[MAG_REF_N] == 0 and sc[FIXED_REF] > 0:
         sc[MAG_REF_NORM], sc[MAG_REF_DIP], sc[MAG_REF_N] = sc[FIXED_REF], dip, 1.0
@@ -730,7 +742,7 @@ def _mag(
         sc[MAG_CAND_SINCE] = math.nan
     sc[MAG_DISTURBED] = 1.0 if disturbed else 0.0
     if disturbed or horiz < 1e-6:
-        sc[HEAD_SINCE], sc[HEAD_PEND], sc[HEAD_C], sc[HEAD_S] = math.nan, 0.0, 0.0, 0.0  # the check starts afresh after it
+        _heading_afresh(sc)
         return False
     y = hm[1, 0:1]
     y[0] = -math.atan2(mn[1], mn[0])  # heading of the field in NED is -δθ_z
@@ -747,7 +759,7 @@ def _mag(
             cv[:, 2] = 0.0
             cv[2, 2] = v
         sc[YAW_KNOWN] = 1.0
-        sc[HEAD_C], sc[HEAD_S], sc[HEAD_SINCE] = 0.0, 0.0, math.nan  # the check starts afresh from this heading
+        _heading_afresh(sc)
         return True
     # dψ = δθ_z - (m_N δθ_x + m_E δθ_y) m_D / h²: the tilt uncertainty enters S, but the gain
     # on tilt is frozen: a field never tilts roll and pitch
@@ -963,8 +975,7 @@ def run_batch(
                     _rotate_by(acc_lp_n, dth[0], dth[1], dth[2])  # the low-pass lives in the corrected frame
             flags[k, 2] = lin_var > 0.25  # more than 0.5 m/s² of linear acceleration
             if at_rest:  # each sample levels the filter: the level check has nothing to wait for
-                sc[LEVEL_SINCE] = math.nan
-                sc[LEVEL_PEND] = 0.0
+                _fault_clear(sc, LEVEL_SINCE, LEVEL_PEND)
             if at_rest:
                 for i in range(3):
                     vec[i] = w_raw[i] - bias[i]
