@@ -572,6 +572,34 @@ def test_a_vertical_the_gyro_carried_wrong_in_motion_is_leveled_again() -> None:
     assert len(told) == 1 and not any("leveled" in n for n in notes["clean"] + notes["no check"]), notes
 
 
+@pytest.mark.parametrize("first_field_row", [0, 4], ids=["field on the first row", "field from the fifth row"])
+def test_a_first_heading_read_through_a_pushed_tilt_is_corrected_as_the_tilt_is(first_field_row: int) -> None:
+    """A static, calibrated phone pushed by 0.4 m/s² along one axis for its first 3 samples (a
+    hand putting it down): its first tilt is 2.2-2.5° off, and the field's heading read through
+    that tilt 4-6° off (through the 68° dip). The first heading's variance and its covariance
+    with the tilt come from the tilt's (``mekf_kernel._heading_taken``), so the accelerometer,
+    as it levels the tilt within a second, corrects the heading too: at 2 s the yaw is where
+    the same phone's is without the push, to 1°, and within 2σ. Before (a first heading with
+    one measurement's variance, uncorrelated) it stayed 4.5-5° off at σ 0.77°, reading
+    ``aligned``, and came back only at the field's τ (10 s)."""
+    for seed in (3, 5):
+        yaw_at_2s = {}
+        for push in (0.0, 0.4, -0.4):
+            rec = simulate(S5, 3.0, "static", seed=seed)
+            rec.acc_m_s2[:3, 0] += push  # device x, m/s²
+            rec.mag_uT[:first_field_row] = np.nan
+            dev = calibrated_device(S5)
+            t, q, cov, status, _ = stream(dev, rec)
+            heading, tilt = heading_and_tilt(quat_multiply(q, quat_conjugate(rec.truth_q)))
+            i = int(np.searchsorted(t - t[0], 2.0))
+            if push:
+                assert np.degrees(abs(tilt[2])) > 2.0 and np.degrees(abs(heading[first_field_row + 1])) > 3.0  # pushed
+                assert abs(heading[i]) < 2.0 * math.sqrt(cov[i, 2, 2]), (seed, push, np.degrees(heading[i]), np.degrees(math.sqrt(cov[i, 2, 2])))
+            assert np.degrees(abs(tilt[i])) < 0.05 and status[-1] == "aligned"
+            yaw_at_2s[push] = np.degrees(heading[i])
+        assert abs(yaw_at_2s[0.4] - yaw_at_2s[0.0]) < 1.0 and abs(yaw_at_2s[-0.4] - yaw_at_2s[0.0]) < 1.0, (seed, yaw_at_2s)
+
+
 @pytest.mark.parametrize("estimator", ["mekf", "paper"])
 def test_a_sensors_extremes_never_break_the_stream(estimator: str) -> None:
     """A static, calibrated phone (it never turns) whose sensors read their extremes in turn:
@@ -741,22 +769,23 @@ TYREX = DATA / "tyrex" / "Thibaud_Nexus5_NoDist_Texting"
 def test_tyrex_texting_regression_cold_and_from_a_remembered_bias() -> None:
     """The tyrex texting trial scored as benchmarks/accuracy.py does (raw gyro, one phone → marker
     rotation fitted on the first 10 s): the total RMSE stays below 1.1 × what we reached, from a
-    cold start (9.70° when written, 9.73° since the half-step accelerometer) and from the gyro bias Android started from (5.42°, below
-    Android's own fusion at 6.77°); and from a cold start with the field calibrated by the
-    service's own fit of the same phone's calibration recording instead of Android's starting
-    offset (4.83°, 4.84° since; the fit the evidence picks there is the ellipsoid)."""
+    cold start (8.98° since the first heading's variance carries the tilt's, session 21; 9.73°
+    before) and from the gyro bias Android started from (6.00°, 5.42° before; below Android's
+    own fusion at 6.77°); and from a cold start with the field calibrated by the service's own
+    fit of the same phone's calibration recording instead of Android's starting offset (4.37°,
+    4.84° before; the fit the evidence picks there is the ellipsoid)."""
     from benchmarks.accuracy import load_trials, own_calibration, run_ours, score, with_own_calibration
     from clients.recordings import android_gyro_bias_rad_s
 
     (t,) = [x for x in load_trials(Path(DATA), quick=True) if x.name == "tyrex_texting"]
     cold = score(t, *run_ours("mekf", t.log)[:2])
     warm = score(t, *run_ours("mekf", t.log, android_gyro_bias_rad_s(TYREX)[0])[:2])
-    assert cold["total"] < 1.1 * 9.70, cold
-    assert warm["total"] < 1.1 * 5.42 and warm["total"] < 6.77, warm
+    assert cold["total"] < 1.1 * 8.98, cold
+    assert warm["total"] < 1.1 * 6.00 and warm["total"] < 6.77, warm
     cal, _ = own_calibration(Path(DATA))
     assert cal.model == "ellipsoid", cal
     own = score(t, *run_ours("mekf", with_own_calibration(Path(DATA), t, cal).log, mag_ref_norm_uT=cal.field_uT)[:2])
-    assert own["total"] < 1.1 * 4.83 and own["total"] < 6.77, own
+    assert own["total"] < 1.1 * 4.37 and own["total"] < 6.77, own
 
 
 @pytest.mark.skipif(not BROAD.exists(), reason="../shared/data is not beside the project")

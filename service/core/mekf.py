@@ -73,6 +73,21 @@ Noise by evidence, not by fixed thresholds alone:
   be hundreds of µT, and its field, turning with the phone, would read as a heading that
   hardly moves and teach the gyro bias that (a simulated phone with the tyrex Nexus 5's
   420 µT: tilt RMS 1.13° → 0.44°, z bias error 0.58 °/s at σ 0.04 °/s → 0.04 °/s).
+- The first heading: the field's heading read through the tilt as it stands then, which on
+  the first sample is one accelerometer sample's (σ 2.9°, allowing 0.5 m/s² of motion). So
+  its variance is the field's own error plus what the tilt's error makes of it through the
+  dip, ``tan²(dip) σ_N²`` (7° at 68°), and it is correlated with the tilt (and through it with
+  the bias) accordingly (``mekf_kernel._heading_taken``); the accelerometer, as it levels the
+  tilt, then corrects that heading too. Until session 21 the first heading had one
+  measurement's variance and no correlation: a static phone pushed by 0.4 m/s² for its first
+  3 samples kept a heading 5° off at σ 0.77°, reading ``aligned``, and lost it only at the
+  field's τ; now it is within 1° of the unpushed phone's at 2 s
+  (``test_a_first_heading_read_through_a_pushed_tilt_is_corrected_as_the_tilt_is``). Phones
+  in a hand from the first sample (60 simulated, 0.1-0.5 m/s² of hand motion): 83 % of the
+  first heading's errors within 2σ before, 100 % now. Tyrex from a cold start 9.73° → 8.98°,
+  with the service's calibration 4.84° → 4.37°, from Android's gyro bias 5.42° → 6.00°
+  (its heading 0.6-1.1° different over the first 2 s, which the 10 s fit carries); the BROAD
+  mean 1.83° → 1.84°.
 - A heading the gyro carried wrong: a knock or a drop beyond the gyro's range, or a rate
   glitch, turns the estimate by an angle no covariance foresaw, and a field that then agrees
   with the reference in strength and dip would pull the heading back only at the field's τ,

@@ -433,25 +433,14 @@ def _initialise(
 ) -> None:
     roll = math.atan2(-f[1], -f[2])  # paper eq. 2, corrected (measurements.tilt_from_accel)
     pitch = math.atan2(f[0], math.sqrt(f[1] * f[1] + f[2] * f[2]))  # paper eq. 1, corrected
-    yaw, var_yaw = 0.0, math.pi**2
     has_m = has_m and _earth_field(par, math.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]))
-    if has_m:
-        sr, cr, spt, cpt = math.sin(roll), math.cos(roll), math.sin(pitch), math.cos(pitch)
-        x_h = m[0] * cpt + m[1] * spt * sr + m[2] * spt * cr
-        y_h = m[1] * cr - m[2] * sr
-        yaw = math.atan2(-y_h, x_h)  # paper eq. 10, corrected (AN4248)
-        var_yaw = 4.0 * par[P_MAGSYS] ** 2 + (par[P_MAG] / 20.0) ** 2
     cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
     cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
-    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
-    q[0] = cr * cp * cy + sr * sp * sy
-    q[1] = sr * cp * cy - cr * sp * sy
-    q[2] = cr * sp * cy + sr * cp * sy
-    q[3] = cr * cp * sy - sr * sp * cy
+    q[0], q[1], q[2], q[3] = cr * cp, sr * cp, cr * sp, -sr * sp  # yaw 0: ZYX with ψ = 0
     var_tilt = (par[P_ACC] ** 2 + 0.25) / GRAVITY_M_S2**2  # one sample, allowing 0.5 m/s² of motion
     e = euler_e(q)
     d = np.zeros((3, 3))
-    d[0, 0], d[1, 1], d[2, 2] = var_tilt, var_tilt, var_yaw
+    d[0, 0], d[1, 1], d[2, 2] = var_tilt, var_tilt, math.pi**2
     pbb = p[3:, 3:].copy()
     p[:, :] = 0.0
     p[:3, :3] = _mm(_mm(e, d), e.T.copy())
@@ -462,6 +451,15 @@ def _initialise(
             p[3 + i, 3 + i] = par[P_BPRIOR] ** 2
     sc[KEEP_BIAS] = 0.0
     pb[:, :] = p  # the budget starts from the same uncertainty
+    if has_m:
+        # the heading of the tilt-compensated field (paper eq. 10, corrected as in AN4248:
+        # ψ = atan2(-y_h, x_h)) is the field's heading in the leveled frame, -atan2(n_E, n_N)
+        mn = _mv(_dcm(q), m)
+        horiz = math.hypot(mn[0], mn[1])
+        if horiz > 1e-6:
+            _heading_taken(par, q, p, pb, -math.atan2(mn[1], mn[0]), mn, horiz, (par[P_MAG] / horiz) ** 2)
+        else:
+            has_m = False
     sc[ACC_VAR] = 0.25
     acc_lp[:] = f
     acc_lp_n[:] = _mv(_dcm(q), f)
@@ -617,6 +615,39 @@ def _level_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray, 
 
 
 @njit(cache=True)
+def _heading_taken(par: np.ndarray, q: np.ndarray, p: np.ndarray, pb: np.ndarray, jump: float, mn: tuple[float, float, float] | np.ndarray, horiz: float, noise: float) -> None:
+    """The heading taken from the field as it is (a first heading, or the heading check's act):
+    ``q`` turned by ``jump`` (rad, the field's heading less the filter's) about the vertical;
+    ``mn`` is the field in NED before the turn, ``horiz`` its horizontal strength (µT) and
+    ``noise`` the variance of the heading's own noise (rad²).
+
+    The heading is read through the filter's tilt: the innovation is ``H δx + v`` with
+    ``H = (hx, hy, 1, 0, 0, 0)`` as in ``_mag`` (the field turned onto north, ``hx = -tan(dip)``,
+    ``hy = 0``), so the yaw error afterwards is ``-(hx δθ_N + hy δθ_E) - v``: its variance and
+    its covariances with the tilt and the bias follow from the tilt's, plus the field's slowly
+    varying error and ``noise`` for ``v``. Through a 68° dip, 2.9° of tilt (one accelerometer
+    sample that allows 0.5 m/s² of motion) is 7° of heading; with these covariances the
+    accelerometer's next samples, as they level the tilt, correct that heading too. The turn
+    moves the tilt's error with the estimate: the error's horizontal components, and their
+    covariances, turn by ``jump`` as well."""
+    _mul_exp(q, 0.0, 0.0, jump, True)
+    cj, sj = math.cos(jump), math.sin(jump)
+    hx = -mn[2] / horiz  # the field after the turn points north, (horiz, 0, mn[2]): -tan(dip)
+    for cv, sys in ((p, par[P_MAGSYS]), (pb, par[P_BMAG])):
+        for j in range(6):  # rows 0, 1 turned by jump (T P with T = R_z(jump) on the tilt)
+            a0, a1 = cv[0, j], cv[1, j]
+            cv[0, j], cv[1, j] = cj * a0 - sj * a1, sj * a0 + cj * a1
+        for i in range(6):  # columns too (T P Tᵀ)
+            a0, a1 = cv[i, 0], cv[i, 1]
+            cv[i, 0], cv[i, 1] = cj * a0 - sj * a1, sj * a0 + cj * a1
+        for j in range(6):
+            if j != 2:
+                cv[2, j] = -hx * cv[0, j]
+                cv[j, 2] = cv[2, j]
+        cv[2, 2] = hx * hx * cv[0, 0] + sys * sys + noise
+
+
+@njit(cache=True)
 def _heading_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray, pb: np.ndarray, t: float, y: float, mn: tuple[float, float, float], horiz: float, dt_mag: float) -> bool:
     """Whether the filter's heading is what is wrong: an undisturbed field (strength and dip
     as the reference's) whose heading disagrees with the filter's, low-passed over
@@ -640,21 +671,11 @@ def _heading_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray
     v = hx * (hx * pb[0, 0] + 2.0 * hy_ * pb[0, 1] + 2.0 * pb[0, 2]) + hy_ * (hy_ * pb[1, 1] + 2.0 * pb[1, 2]) + pb[2, 2] + par[P_BMAG] ** 2
     if not _fault_wait(sc, HEAD_SINCE, HEAD_PEND, dis > max(par[P_FAULTSIG] * math.sqrt(max(v, 0.0)), par[P_FAULTMIN]), dis, t, par[P_FAULTS]):
         return False
-    # the heading taken from the field again: the low-passed disagreement (its noise averaged
-    # over ``MAG_FAULT_LP_S``, where one sample's would be the first heading's). The heading
-    # read from the field through the filter's tilt: the innovation is H δx + v with
-    # H = (hx, hy, 1, 0, 0, 0) as in ``_mag``, so the yaw error after it is
-    # -(hx δθ_N + hy δθ_E) - v: its variance and its covariances follow from the tilt's
-    # (after a leveling, 2.9° of tilt is 7° of heading through a 68° dip), plus the field's
-    # slowly varying error and the average's noise for v
-    _mul_exp(q, 0.0, 0.0, jump, True)
-    noise = (par[P_MAG] / horiz) ** 2 * min(dt_mag / (2.0 * MAG_FAULT_LP_S), 1.0)
-    for cv, sys in ((p, par[P_MAGSYS]), (pb, par[P_BMAG])):
-        for j in range(6):
-            if j != 2:
-                cv[2, j] = -(hx * cv[0, j] + hy_ * cv[1, j])
-                cv[j, 2] = cv[2, j]
-        cv[2, 2] = hx * hx * cv[0, 0] + 2.0 * hx * hy_ * cv[0, 1] + hy_ * hy_ * cv[1, 1] + sys * sys + noise
+    # the heading taken from the field again: the low-passed disagreement, its noise averaged
+    # over ``MAG_FAULT_LP_S`` (where one sample's would be the first heading's); its variance
+    # through the tilt's as for a first heading (``_heading_taken``: after a leveling, 2.9° of
+    # tilt is 7° of heading through a 68° dip)
+    _heading_taken(par, q, p, pb, jump, mn, horiz, (par[P_MAG] / horiz) ** 2 * min(dt_mag / (2.0 * MAG_FAULT_LP_S), 1.0))
     _reopen_bias(par, p, pb)
     _heading_afresh(sc)
     sc[HEAD_FAULTS] += 1.0
@@ -752,12 +773,8 @@ def _mag(
     if sc[YAW_KNOWN] > 0 and par[P_FAULTS] > 0.0 and _heading_check(par, sc, q, p, pb, t, y[0], mn, horiz, dt_mag):
         return True  # this sample's innovation was against the heading before
     if sc[YAW_KNOWN] == 0:
-        # first heading: take it as it is, with the variance of one measurement
-        _mul_exp(q, 0.0, 0.0, y[0], True)
-        for cv, v in ((p, r / white), (pb, rb / white)):
-            cv[2, :] = 0.0
-            cv[:, 2] = 0.0
-            cv[2, 2] = v
+        # first heading: take it as it is, with the variance of one measurement through the tilt's
+        _heading_taken(par, q, p, pb, y[0], mn, horiz, (par[P_MAG] / horiz) ** 2)
         sc[YAW_KNOWN] = 1.0
         _heading_afresh(sc)
         return True
