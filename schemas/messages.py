@@ -233,6 +233,8 @@ class DeviceState(Message):
     batches: int
     rejected: int
     gaps: int
+    heading_resets: int = 0  # addition: mekf's heading and level checks since the last (re)start
+    level_resets: int = 0
 
 
 class CalibrationRecord(Message):

@@ -483,14 +483,21 @@ def test_an_undetected_heading_error_tilts_roll_and_pitch_by_little() -> None:
 @dataclass
 class _Run:
     """One stream of ``_glitch_runs``: row times from the start (s), true heading and tilt error
-    (°), published covariance, statuses, and the device (its estimator's counts and its notes)."""
+    (°), published covariance, statuses, whether the row's batch read ``flags.attitude_reset``,
+    and the device (its estimator's counts and its notes)."""
 
     t: np.ndarray
     heading_deg: np.ndarray
     tilt_deg: np.ndarray
     cov: np.ndarray
     status: list[str]
+    reset: np.ndarray
     dev: Device
+
+    def reset_batches(self) -> list[tuple[float, float]]:
+        """The first and the last row time of each run of rows whose batch read ``attitude_reset``."""
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], self.reset.astype(np.int8), [0]])))
+        return [(float(self.t[a]), float(self.t[b - 1])) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
 
 def _glitch_runs(script: str, seed: int, length_s: float, without: MekfParams) -> dict[str, _Run]:
@@ -501,10 +508,11 @@ def _glitch_runs(script: str, seed: int, length_s: float, without: MekfParams) -
     runs = {}
     for label, r, params in (("check", knocked, MekfParams()), ("no check", knocked, without), ("clean", rec, MekfParams())):
         dev = calibrated_device(S5, params)
-        t, q, cov, status, _ = stream(dev, r)
+        t, q, cov, status, flags = stream(dev, r)
         heading, tilt = heading_and_tilt(quat_multiply(q, quat_conjugate(r.truth_q)))
         assert isinstance(dev.filter, Mekf)
-        runs[label] = _Run(t - t[0], np.degrees(np.abs(heading)), np.degrees(np.abs(tilt)), cov, status, dev)
+        reset = np.array([f["attitude_reset"] for f in flags])
+        runs[label] = _Run(t - t[0], np.degrees(np.abs(heading)), np.degrees(np.abs(tilt)), cov, status, reset, dev)
     return runs
 
 
@@ -533,6 +541,13 @@ def test_a_heading_the_gyro_carried_wrong_is_taken_from_the_field_again() -> Non
     assert len(told) == 1 and not any("heading" in n for n in notes["clean"] + notes["no check"]), notes
     jump = float(told[0].split(" by ")[1].split("°")[0])
     assert 25.0 < jump < 60.0, told
+    # the batch in which the published heading jumps says so (flags.attitude_reset), and no other
+    check = raw["check"]
+    ((first, last),) = check.reset_batches()
+    assert 16.0 < first and last - first < 0.1, check.reset_batches()  # one batch of 10 rows, at 100 Hz
+    before, after = check.heading_deg[check.t < first][-1], check.heading_deg[check.t > last][0]
+    assert before > 20.0 and after < 5.0, (before, after)
+    assert raw["clean"].reset_batches() == [] and raw["no check"].reset_batches() == []
     later = t > 20.0
     assert err[later].max() < 2.0, err[later].max()
     assert status[-1] == "aligned"
@@ -570,6 +585,16 @@ def test_a_vertical_the_gyro_carried_wrong_in_motion_is_leveled_again() -> None:
     assert runs["clean"][1][runs["clean"][0] > 5.0].max() < 0.5
     told = [n for n in notes["check"] if "leveled to the accelerometer again" in n]
     assert len(told) == 1 and not any("leveled" in n for n in notes["clean"] + notes["no check"]), notes
+    # the batch in which the published tilt jumps says so (flags.attitude_reset): the leveling's,
+    # then the heading check's (the field, its heading read through the wrong tilt till then)
+    for label, run in raw.items():
+        assert isinstance(run.dev.filter, Mekf)
+        assert len(run.reset_batches()) == run.dev.filter.level_resets[0] + run.dev.filter.heading_resets[0], (label, run.reset_batches())
+    check = raw["check"]
+    first, last = check.reset_batches()[0]
+    before, after = check.tilt_deg[check.t < first][-1], check.tilt_deg[check.t > last][0]
+    assert before > 8.0 and after < 3.0, (before, after)
+    assert raw["clean"].reset_batches() == []
 
 
 @pytest.mark.parametrize("first_field_row", [0, 4], ids=["field on the first row", "field from the fifth row"])

@@ -125,7 +125,8 @@ def check_run(out: dict[str, Any], device: str, filter_: str | None, rpy_deg: tu
     prov = out["provisioned_state"]
     assert prov["samples"] == prov["batches"] == prov["rejected"] == prov["gaps"] == 0 and prov["status"] == "initializing"
     assert all(prov[k] is None for k in ("t", "q", "rpy", "cov", "gyro_bias", "gyro_bias_sigma", "aligned_at", "time_to_align_s")), prov
-    assert prov["flags"] == {name: name == "mag_calibrated" for name in FLAG_NAMES}, "a provisioned device's state says it holds a calibration"
+    # the protocol's flags (and the additions, flags.attitude_reset): all false but that a provisioned device's state holds a calibration
+    assert FLAG_NAMES <= set(prov["flags"]) and prov["flags"] == {name: name == "mag_calibrated" for name in prov["flags"]}, prov["flags"]
 
     # streaming: initializing/aligning, then aligned, never degraded; within the time to align
     assert out["statuses"][-1] == "aligned" and "degraded" not in out["statuses"], out["statuses"]

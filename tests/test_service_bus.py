@@ -442,7 +442,7 @@ def test_calibration_on_a_rotating_device_survives_kill_9(tmp_path: Path) -> Non
         # a device known from the store alone has the empty state, which says it holds a calibration
         ((_, ok, empty),) = get_replies(session, "imu/provisioned/state")
         assert ok and empty["t"] is None and empty["samples"] == 0 and empty["status"] == "initializing", empty
-        assert empty["flags"] == {"mag_calibrated": True, "mag_used": False, "at_rest": False, "accel_disturbed": False, "mag_disturbed": False}
+        assert empty["flags"] == {"mag_calibrated": True, "mag_used": False, "at_rest": False, "accel_disturbed": False, "mag_disturbed": False, "attitude_reset": False}
         # the calibration applies to the stream after the restart
         _stream(session, "tumbler", simulate(phone, 1.0, "static", seed=9))
         wait_for(lambda: get_replies(session, "imu/tumbler/state")[0][2]["flags"]["mag_calibrated"], 10, what="calibrated stream")
@@ -1666,4 +1666,12 @@ def test_a_knocked_phone_is_leveled_and_headed_again_and_the_log_says_so(service
     assert yaw_err[(t > 15.1) & (t < 16.0)].min() > 20.0  # the glitch turned the published heading
     assert yaw_err[t > 20.0].max() < 2.0, yaw_err[t > 20.0].max()
     assert batches[-1]["status"] == "aligned"
+    # the one batch in which the published heading jumps says so, and the state counts it
+    jumped = [b for b in batches if b["flags"]["attitude_reset"]]
+    assert len(jumped) == 1 and all("attitude_reset" in b["flags"] for b in batches), [b["seq"] for b in jumped]
+    i = batches.index(jumped[0])
+    before = np.degrees(abs(np.angle(np.exp(1j * (batches[i - 1]["rpy"][-1][2] - true_yaw[10 * i - 1])))))
+    assert before > 20.0 and yaw_err[10 * i + 9] < 5.0, (before, yaw_err[10 * i + 9])
+    ((_, ok, state),) = get_replies(client, "imu/knocked/state")
+    assert ok and state["heading_resets"] == 1 and state["level_resets"] == 0 and not state["flags"]["attitude_reset"], state
     wait_for(lambda: "device knocked: its heading was taken from the magnetometer again" in service.output(), 5, what="the log line")

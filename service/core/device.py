@@ -74,7 +74,7 @@ def _thread_buffer() -> NDArray[np.uint8]:
 # most 4 statuses × 32 flag sets × the estimators (a dict's item is set atomically, so the
 # threads that encode may share it)
 _WIRE_TAILS: dict[tuple[str, tuple[bool, ...], str], bytes] = {}
-_FLAG_NAMES = ("mag_calibrated", "mag_used", "at_rest", "accel_disturbed", "mag_disturbed")
+_FLAG_NAMES = ("mag_calibrated", "mag_used", "at_rest", "accel_disturbed", "mag_disturbed", "attitude_reset")
 
 FloatArray = NDArray[np.float64]
 FILTERS = ("paper", "mekf")
@@ -443,9 +443,6 @@ class Device:
         self.notes: list[str] = []
         self.acc_told = False
         self.field_told = False
-        # the estimator's counts of headings taken from the field again and of levelings to the
-        # accelerometer (``Mekf.heading_resets``, ``level_resets``), as last told
-        self.resets_told = (0, 0)
         # the last gyro bias known well for this device (FRD, rad/s: bias, 1-σ), from this run or
         # the store: every start of a ``mekf`` filter begins from it (``Mekf.start_from_bias``)
         self.remembered_bias: tuple[FloatArray, FloatArray] | None = None
@@ -483,7 +480,10 @@ class Device:
         self._summary = np.zeros(N_SUMMARY)
         self._last_row = np.zeros(N_ROW)
         self.status = "initializing"
-        self._flag_bits: tuple[bool, ...] = (False,) * 5
+        self._flag_bits: tuple[bool, ...] = (False,) * len(_FLAG_NAMES)
+        # the estimator's counts of headings taken from the field again and of levelings to the
+        # accelerometer since its (re)start (``Mekf.heading_resets``, ``level_resets``), as last told
+        self.resets_told = (0, 0)
 
     # ----- configuration -------------------------------------------------------------
     def apply_info(self, info: DeviceInfo) -> None:
@@ -675,11 +675,10 @@ class Device:
         self.streamed = True
         self.status = STATUS_NAMES[status]
         summary = self._summary
-        self._flag_bits = (mag_calibrated, bool(summary[SUM_ANY_MAGU]), self.filter.at_rest, bool(summary[SUM_ANY_ACCD]), self.filter.mag_disturbed)
+        reset = isinstance(self.filter, Mekf) and self._note_resets(self.filter, t1)
+        self._flag_bits = (mag_calibrated, bool(summary[SUM_ANY_MAGU]), self.filter.at_rest, bool(summary[SUM_ANY_ACCD]), self.filter.mag_disturbed, reset)
         if self._flag_bits[4] and not self.field_told:
             self._note_field()
-        if isinstance(self.filter, Mekf):
-            self._note_resets(self.filter, t1)
 
     def _note_field(self) -> None:
         """The first disturbed batch since the device's calibration changed: when its last field
@@ -701,10 +700,11 @@ class Device:
             why = "is it in µT? a raw phone field carries a hard-iron offset of up to hundreds of µT until the device is calibrated"
         self.notes.append(f"its magnetic field reads {strength:.1f} µT, which no Earth field has ({lo:.0f}-{hi:.0f} µT): it is not used for heading (flags.mag_disturbed); {why}")
 
-    def _note_resets(self, est: Mekf, t: float) -> None:
-        """When ``est`` has leveled its attitude to the accelerometer or taken its heading from
-        the field again since the last batch (its fault checks, ``service.core.mekf``),
-        ``notes`` says so for the service's log: the published attitude jumps."""
+    def _note_resets(self, est: Mekf, t: float) -> bool:
+        """Whether ``est`` has leveled its attitude to the accelerometer or taken its heading
+        from the field again since the last batch (its fault checks, ``service.core.mekf``):
+        the published attitude jumps in this batch (``flags.attitude_reset``), and ``notes``
+        says so for the service's log."""
         (heading, heading_rad), (level, level_rad) = est.heading_resets, est.level_resets
         why = "(a knock or a drop beyond the gyro's range, or a rate glitch)"
         if level > self.resets_told[1]:
@@ -717,7 +717,9 @@ class Device:
                 f"its heading was taken from the magnetometer again at t={t:.3f} s: the field, steady in strength and dip,"
                 f" disagreed with the heading the gyro carried by {math.degrees(heading_rad):.1f}° for {est.params.mag_fault_s:g} s {why}; the published yaw jumps by about that much"
             )
+        reset = heading > self.resets_told[0] or level > self.resets_told[1]
         self.resets_told = (heading, level)
+        return reset
 
     def _note_acc(self, acc: FloatArray) -> None:
         """The device's first batch: when its specific force's median magnitude is not within
@@ -795,6 +797,8 @@ class Device:
                 arrays[f.name] = _shaped(snap["estimator"][f.name], getattr(fresh, f.name).shape)
             align, summary, last_row = _shaped(snap["align"], self._align.shape), _shaped(snap["summary"], self._summary.shape), _shaped(snap["last_row"], self._last_row.shape)
             status, flag_bits = str(snap["status"]), tuple(bool(b) for b in snap["flag_bits"])
+            if len(flag_bits) == len(self._flag_bits) - 1:
+                flag_bits += (False,)  # from an aligner before flags.attitude_reset
             if status not in STATUS_NAMES or len(flag_bits) != len(self._flag_bits):
                 return "its status or flags are not this version's"
             first_t, last_t, last_seq = float(snap["first_t"]), float(snap["last_t"]), int(snap["last_seq"])
@@ -1003,4 +1007,6 @@ class Device:
             "batches": self.batches,
             "rejected": self.rejected,
             "gaps": self.gaps,
+            "heading_resets": self.resets_told[0],
+            "level_resets": self.resets_told[1],
         }
