@@ -597,6 +597,20 @@ def test_a_vertical_the_gyro_carried_wrong_in_motion_is_leveled_again() -> None:
     assert raw["clean"].reset_batches() == []
 
 
+def test_a_device_knocked_again_after_a_restart_is_told_again() -> None:
+    """The heading check's counts start again with the filter (``seq`` 0 restarts it): the same
+    knock after a restart flags its batch and is logged again, and the state counts it from 0."""
+    rec = glitched(simulate(S5, 21.0, "static", seed=8), 15.0)
+    dev = calibrated_device(S5)
+    for run in (1, 2):
+        _, _, _, _, flags = stream(dev, rec)  # seq from 0 each time: the second run is a restart
+        assert sum(f["attitude_reset"] for f in flags) == 10, (run, sum(f["attitude_reset"] for f in flags))  # one batch of 10 rows
+        state = dev.state()
+        assert state["heading_resets"] == 1 and state["level_resets"] == 0, (run, state)
+        told = [n for n in dev.notes if "heading was taken from the magnetometer again" in n]
+        assert len(told) == run, dev.notes
+
+
 @pytest.mark.parametrize("first_field_row", [0, 4], ids=["field on the first row", "field from the fifth row"])
 def test_a_first_heading_read_through_a_pushed_tilt_is_corrected_as_the_tilt_is(first_field_row: int) -> None:
     """A static, calibrated phone pushed by 0.4 m/s² along one axis for its first 3 samples (a
