@@ -101,7 +101,7 @@ Noise by evidence, not by fixed thresholds alone:
   follow. The bias variance reopens to ``bias_repeatability_rad_s`` (the bias learned while
   the attitude was wrong is as suspect: on a waving phone the glitch moved it by 0.26 / 0.57
   °/s at σ 0.05 / 0.15 °/s); rest or the field teach it again. That phone: yaw 1.2° off at σ
-  0.79° 5 s after the glitch, 0.8° after 15 s (without the check 29.0° and 17.4° at σ 1.25°
+  0.79° 5 s after the glitch, 0.8° after 15 s (without the check 29.2° and 17.8° at σ 1.24°
   and 0.88°, reading aligned). The 25° floor is above what the field itself does wrong, with
   a margin: at 7.5° the check fires once on the tyrex walk with Android's hard-iron offset, at
   10° on no recording (a first version, which did not start afresh after a disturbed field,
@@ -117,8 +117,8 @@ Noise by evidence, not by fixed thresholds alone:
   reopens as above. What tells this from a linear acceleration is the strength: a horizontal
   one that tilts the specific force by d makes it g / cos d (3.5 % at 15°, 10 % at 25°), a
   vertical the gyro carried wrong leaves it g. That phone: tilt 2.3° off 3 s after the glitch;
-  from 10 s after it, tilt and yaw at most 0.96° and 2.60°, every error within 2σ (without the
-  two checks 5.1° and 11.6°, none of the tilt errors within 2σ). It fires on no recording, at
+  from 10 s after it, tilt and yaw at most 0.83° and 2.44°, every error within 2σ (without the
+  two checks 5.4° and 11.7°, none of the tilt errors within 2σ). It fires on no recording, at
   half its angle and twice its strength tolerance (7.5°, 10 %) on none either; at 3.75° it
   fires on BROAD 10 (the slow translation), at 5° nowhere.
 - While either check's gate is exceeded and it has not yet acted, the published covariance
