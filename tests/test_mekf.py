@@ -244,14 +244,16 @@ def test_a_walkers_phone_regression() -> None:
     accelerometer, bounded by a hand-held device's velocity, reads part of it as tilt; at the
     field's 68° dip a tilt error is 2.5 times as large a heading error. Reached when written:
     tilt RMS 1.83° and heading RMS 3.44° with the field, tilt 2.15° without (docs/CONSISTENCY.md,
-    "Checked in session 18", for what was tried); the thresholds are 1.1 × these."""
+    "Checked in session 18", for what was tried); since session 21's dip gate, which no longer
+    calls the field read through the walker's tilt error disturbed, 1.79° and 3.73° with it.
+    The thresholds are 1.1 × these."""
     from clients.simulation import walking
 
     phone = replace(S5, acc_noise_m_s2=0.03, gyr_noise_rad_s=0.002, gyro_bias_rad_s=np.radians([0.5, -0.3, 3.0]))
     attitude, acceleration = walking()
     rec = simulate(phone, 90.0, attitude=attitude, acceleration_ned=acceleration, seed=1)
     later = rec.t_s > 10.0
-    for label, mag, tilt_max, heading_max in (("field", to_frd(rec.mag_uT - phone.hard_iron_uT, rec.frame), 1.1 * 1.83, 1.1 * 3.44), ("no field", None, 1.1 * 2.15, None)):
+    for label, mag, tilt_max, heading_max in (("field", to_frd(rec.mag_uT - phone.hard_iron_uT, rec.frame), 1.1 * 1.79, 1.1 * 3.73), ("no field", None, 1.1 * 2.15, None)):
         out = Mekf().process(rec.t_s, to_frd(rec.acc_m_s2, rec.frame), to_frd(rec.gyr_rad_s, rec.frame), mag)
         assert out.q is not None
         err = quat_multiply(out.q, quat_conjugate(rec.truth_q))[later]
@@ -260,6 +262,38 @@ def test_a_walkers_phone_regression() -> None:
         assert rms[0] < tilt_max, (label, rms)
         if heading_max is not None:
             assert rms[1] < heading_max, (label, rms)
+
+
+def test_the_dip_gate_tells_a_tilt_still_uncertain_from_a_disturbed_field() -> None:
+    """The disturbance detector reads the field's dip through the filter's tilt, so its gate
+    widens by ``mag_dip_sigmas`` σ of what the tilt's published error makes of the dip. A
+    walker's phone from a cold start, whose field is never disturbed: flagged ``mag_disturbed``
+    on 5.7-9.0 % of its rows (56-62 % of its first 5 s before the widening, 19-20 % of all).
+    A still phone whose field's dip alone changes by 12° for 10 s (a steel beam; its strength
+    the same): flagged on that whole stretch, its heading held meanwhile, and the field used
+    again once it is back."""
+    from clients.simulation import walking
+
+    for seed in (1, 2, 3):
+        attitude, acceleration = walking()
+        rec = simulate(S5, 30.0, seed=seed, attitude=attitude, acceleration_ned=acceleration)
+        _, _, _, _, flags = stream(calibrated_device(S5), rec)
+        flagged = np.array([f["mag_disturbed"] for f in flags])
+        assert flagged.mean() < 0.12 and flagged[:500].mean() < 0.3, (seed, flagged.mean(), flagged[:500].mean())
+    dip = math.radians(68.0 - 12.0)
+    beam = replace(S5, field_ned_uT=50.0 * np.array([math.cos(dip), 0.0, math.sin(dip)]))
+    rec, bent = simulate(S5, 30.0, "static", seed=4), simulate(beam, 30.0, "static", seed=4)
+    t = rec.t_s - rec.t_s[0]
+    during = (t >= 10.0) & (t < 20.0)
+    rec.mag_uT[during] = bent.mag_uT[during]
+    t_out, q, _, _, flags = stream(calibrated_device(S5), rec)
+    flagged = np.array([f["mag_disturbed"] for f in flags])
+    used = np.array([f["mag_used"] for f in flags])
+    t_out = t_out - t_out[0]
+    assert flagged[(t_out > 10.1) & (t_out < 20.0)].all() and not flagged[(t_out > 3.0) & (t_out < 10.0)].any()
+    assert not flagged[t_out > 20.2].any() and used[t_out > 20.2].all()
+    heading, _ = heading_and_tilt(quat_multiply(q, quat_conjugate(rec.truth_q)))
+    assert np.degrees(np.abs(heading[t_out > 3.0])).max() < 2.0, np.degrees(np.abs(heading[t_out > 3.0])).max()
 
 
 def test_a_disturbed_field_never_tilts_roll_and_pitch() -> None:
@@ -808,23 +842,23 @@ TYREX = DATA / "tyrex" / "Thibaud_Nexus5_NoDist_Texting"
 def test_tyrex_texting_regression_cold_and_from_a_remembered_bias() -> None:
     """The tyrex texting trial scored as benchmarks/accuracy.py does (raw gyro, one phone → marker
     rotation fitted on the first 10 s): the total RMSE stays below 1.1 × what we reached, from a
-    cold start (8.98° since the first heading's variance carries the tilt's, session 21; 9.73°
-    before) and from the gyro bias Android started from (6.00°, 5.42° before; below Android's
-    own fusion at 6.77°); and from a cold start with the field calibrated by the service's own
-    fit of the same phone's calibration recording instead of Android's starting offset (4.37°,
-    4.84° before; the fit the evidence picks there is the ellipsoid)."""
+    cold start (8.14° since session 21's first heading and dip gate; 9.73° before) and from the
+    gyro bias Android started from (6.07°, 5.42° before; below Android's own fusion at 6.77°);
+    and from a cold start with the field calibrated by the service's own fit of the same
+    phone's calibration recording instead of Android's starting offset (4.16°, 4.84° before;
+    the fit the evidence picks there is the ellipsoid)."""
     from benchmarks.accuracy import load_trials, own_calibration, run_ours, score, with_own_calibration
     from clients.recordings import android_gyro_bias_rad_s
 
     (t,) = [x for x in load_trials(Path(DATA), quick=True) if x.name == "tyrex_texting"]
     cold = score(t, *run_ours("mekf", t.log)[:2])
     warm = score(t, *run_ours("mekf", t.log, android_gyro_bias_rad_s(TYREX)[0])[:2])
-    assert cold["total"] < 1.1 * 8.98, cold
-    assert warm["total"] < 1.1 * 6.00 and warm["total"] < 6.77, warm
+    assert cold["total"] < 1.1 * 8.14, cold
+    assert warm["total"] < 1.1 * 6.07 and warm["total"] < 6.77, warm
     cal, _ = own_calibration(Path(DATA))
     assert cal.model == "ellipsoid", cal
     own = score(t, *run_ours("mekf", with_own_calibration(Path(DATA), t, cal).log, mag_ref_norm_uT=cal.field_uT)[:2])
-    assert own["total"] < 1.1 * 4.37 and own["total"] < 6.77, own
+    assert own["total"] < 1.1 * 4.16 and own["total"] < 6.77, own
 
 
 @pytest.mark.skipif(not BROAD.exists(), reason="../shared/data is not beside the project")

@@ -72,7 +72,15 @@ Noise by evidence, not by fixed thresholds alone:
   is never used nor learned as the reference: a raw phone magnetometer's hard-iron offset can
   be hundreds of µT, and its field, turning with the phone, would read as a heading that
   hardly moves and teach the gyro bias that (a simulated phone with the tyrex Nexus 5's
-  420 µT: tilt RMS 1.13° → 0.44°, z bias error 0.58 °/s at σ 0.04 °/s → 0.04 °/s).
+  420 µT: tilt RMS 1.13° → 0.44°, z bias error 0.58 °/s at σ 0.04 °/s → 0.04 °/s). The dip
+  is read through the filter's tilt, so its limit widens by ``mag_dip_sigmas`` (3) σ of what the
+  tilt's published error makes of it (about the horizontal axis across the field): a device
+  whose tilt is still uncertain does not take its own tilt error for a disturbed field. A
+  simulated walker's undisturbed field was flagged on 19-20 % of its rows (56-62 % of its first
+  5 s), now 5.7-9.0 %; tyrex from a cold start 8.98° → 8.14°, with the service's calibration
+  4.37° → 4.16°, from Android's gyro bias 6.00° → 6.07°; the BROAD figures are unchanged to
+  0.01° (the sensor's tilt is known there when its field is disturbed). Without a dip gate at
+  all tyrex would score 7.74° from a cold start, but BROAD 32 (the magnet) 5.24° against 1.79°.
 - The first heading: the field's heading read through the tilt as it stands then, which on
   the first sample is one accelerometer sample's (σ 2.9°, allowing 0.5 m/s² of motion). So
   its variance is the field's own error plus what the tilt's error makes of it through the
@@ -118,7 +126,7 @@ Noise by evidence, not by fixed thresholds alone:
   one that tilts the specific force by d makes it g / cos d (3.5 % at 15°, 10 % at 25°), a
   vertical the gyro carried wrong leaves it g. That phone: tilt 2.3° off 3 s after the glitch;
   from 10 s after it, tilt and yaw at most 0.83° and 2.44°, every error within 2σ (without the
-  two checks 5.4° and 11.7°, none of the tilt errors within 2σ). It fires on no recording, at
+  two checks 5.3° and 8.3°, none of the tilt errors within 2σ). It fires on no recording, at
   half its angle and twice its strength tolerance (7.5°, 10 %) on none either; at 3.75° it
   fires on BROAD 10 (the slow translation), at 5° nowhere.
 - While either check's gate is exceeded and it has not yet acted, the published covariance
@@ -213,6 +221,9 @@ class MekfParams(SensorParams):
             gravity's strength whose direction disagrees with the filter's vertical by more
             than this many σ and at least this angle (rad) for this long (s) has the attitude
             leveled to it; ``level_fault_s`` 0 turns the check off.
+        mag_dip_sigmas: the dip gate of the disturbance detector widens by this many 1-σ of
+            what the tilt's published error makes of the dip (the dip is read through the
+            filter's tilt): ``mag_dip_limit_rad`` + this × σ_dip.
     """
 
     gyr_scale_error: float = 0.03
@@ -245,6 +256,7 @@ class MekfParams(SensorParams):
     level_fault_min_rad: float = math.radians(15.0)
     level_fault_s: float = 1.0
     level_fault_norm: float = 0.05
+    mag_dip_sigmas: float = 3.0
 
 
 @dataclass(slots=True)

@@ -120,6 +120,7 @@ PARAMS = (
     "level_fault_s",
     "level_fault_norm",
     "bias_repeatability_rad_s",
+    "mag_dip_sigmas",
 )
 (
     P_ACC,
@@ -160,6 +161,7 @@ PARAMS = (
     P_LFS,
     P_LFNORM,
     P_BREPEAT,
+    P_MAGDIPSIG,
 ) = range(len(PARAMS))
 
 
@@ -749,7 +751,12 @@ def _mag(
         if sc[FIXED_REF] <= 0:
             sc[MAG_REF_NORM] += (norm - sc[MAG_REF_NORM]) / sc[MAG_REF_N]
         sc[MAG_REF_DIP] += (dip - sc[MAG_REF_DIP]) / sc[MAG_REF_N]
-    disturbed = abs(norm - sc[MAG_REF_NORM]) > par[P_MAGNORM] * sc[MAG_REF_NORM] or abs(dip - sc[MAG_REF_DIP]) > par[P_MAGDIP]
+    # the dip is read through the filter's tilt, so its gate widens by what the tilt's error
+    # (about the horizontal axis across the field, u) can make of it
+    u0, u1 = -mn[1] / horiz if horiz > 1e-9 else 0.0, mn[0] / horiz if horiz > 1e-9 else 0.0
+    var_dip = u0 * u0 * pb[0, 0] + 2.0 * u0 * u1 * pb[0, 1] + u1 * u1 * pb[1, 1]
+    dip_gate = par[P_MAGDIP] + par[P_MAGDIPSIG] * math.sqrt(max(var_dip, 0.0))
+    disturbed = abs(norm - sc[MAG_REF_NORM]) > par[P_MAGNORM] * sc[MAG_REF_NORM] or abs(dip - sc[MAG_REF_DIP]) > dip_gate
     if disturbed:
         # a new field that stays steady long enough becomes the reference
         steady = not math.isnan(sc[MAG_CAND_SINCE]) and abs(norm - sc[MAG_CAND_NORM]) < 0.5 * par[P_MAGNORM] * sc[MAG_CAND_NORM] and abs(dip - sc[MAG_CAND_DIP]) < 0.5 * par[P_MAGDIP]
