@@ -353,8 +353,9 @@ class Mekf(BatchEstimator):
         """The field the device reports changed (a new calibration, or none any more): the
         disturbance detector learns its reference afresh from the next samples (the strength is
         the calibration's, ``mag_ref_norm_uT``, when there is one), and with ``heading`` the next
-        field's heading is taken as it is, with the variance of one measurement (a heading read
-        through no calibration can be off by anything, however certain the filter was of it),
+        field's heading is taken as it is, as a first heading (one measurement's variance through
+        the tilt's, ``mekf_kernel._heading_taken``; a heading read through no calibration can be
+        off by anything, however certain the filter was of it),
         and the bias variance reopens to the cold prior: the bias learned from that heading is
         as wrong, and the accelerometer, the field and rest teach it again."""
         s = self.state
