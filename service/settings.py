@@ -8,6 +8,7 @@ import os
 import re
 import socket
 import tomllib
+from dataclasses import fields as dataclass_fields
 from pathlib import Path
 from typing import Literal
 
@@ -16,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from service.core.device import AlignmentThresholds, CalibrationGates, DeviceDefaults
 from service.core.mekf import MekfParams
 from service.core.paper_filter import PaperFilterParams
+from service.core.params import SensorParams
 from service.zenoh_config import DEFAULT_MAX_DEVICES
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
@@ -61,6 +63,17 @@ class FilterSettings(BaseModel):
     # rows per second each device's AttitudeBatches carry at most (0: every input sample's row);
     # the estimator still runs on every sample, and every batch carries at least its last row
     publish_rate_hz: float = Field(0.0, ge=0, allow_inf_nan=False)
+
+
+# ``[mekf]``: any of ``MekfParams``' own settings (not the device's noise, bias and gap, which
+# ``[filter]`` sets for every estimator, nor the plausible field range, ``[calibration]``'s), in
+# its units (SI, angles in rad). These may be 0: the two checks' durations (0: the check is off),
+# the magnetometer's delay and its σ (σ 0: the delay is held at ``mag_delay_s``), the error
+# budget's three terms (0: left out of the published covariance) and ``mag_dip_sigmas`` (0: the
+# dip gate is ``mag_dip_limit_rad`` alone); every other value must be above 0
+_DEVICE_SETTINGS = {f.name for f in dataclass_fields(SensorParams)} - {"mag_norm_limit", "mag_dip_limit_rad"}
+MEKF_SETTINGS = tuple(f.name for f in dataclass_fields(MekfParams) if f.name not in _DEVICE_SETTINGS)
+MEKF_MAY_BE_ZERO = frozenset({"mag_fault_s", "level_fault_s", "mag_delay_s", "mag_delay_sigma_s", "budget_gyr_scale_error", "budget_rotation_walk", "budget_mag_heading_rad", "mag_dip_sigmas"})
 
 
 class CalibrationSettings(BaseModel):
@@ -111,6 +124,17 @@ class ServiceSettings(BaseModel):
     max_devices: int = Field(DEFAULT_MAX_DEVICES, ge=1)
     filter: FilterSettings = Field(default_factory=FilterSettings)
     calibration: CalibrationSettings = Field(default_factory=CalibrationSettings)
+    mekf: dict[str, float] = Field(default_factory=dict)  # MEKF_SETTINGS: MekfParams' defaults otherwise
+
+    @field_validator("mekf")
+    @classmethod
+    def _mekf(cls, value: dict[str, float]) -> dict[str, float]:
+        for name, v in value.items():
+            if name not in MEKF_SETTINGS:
+                raise ValueError(f"[mekf] {name!r} is not a setting of mekf; it has {', '.join(MEKF_SETTINGS)} (service/core/mekf.py, MekfParams)")
+            if not math.isfinite(v) or v < 0 or (v == 0 and name not in MEKF_MAY_BE_ZERO):
+                raise ValueError(f"[mekf] {name} = {v!r}: needs a finite value above 0" + (" (or 0)" if name in MEKF_MAY_BE_ZERO else ""))
+        return value
 
     @field_validator("shard")
     @classmethod
@@ -153,8 +177,9 @@ class ServiceSettings(BaseModel):
                 accel_disturbance_m_s2=f.accel_disturbance_m_s2,
             ),
             # the sensor noise and the gap are the device's, whichever estimator runs; the rest
-            # of mekf's settings are its own defaults (service.core.mekf.MekfParams)
-            mekf_params=MekfParams(**sensor),
+            # of mekf's settings are its own defaults (service.core.mekf.MekfParams) but where
+            # the settings' [mekf] says otherwise
+            mekf_params=MekfParams(**sensor, **self.mekf),
             thresholds=AlignmentThresholds(
                 roll_pitch_sigma_deg=f.aligned_roll_pitch_sigma_deg,
                 yaw_sigma_deg=f.aligned_yaw_sigma_deg,

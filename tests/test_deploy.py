@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from service.settings import ServiceSettings
+from service.settings import MEKF_SETTINGS, ServiceSettings
 from service.zenoh_config import DEFAULT_MAX_DEVICES, TX_DATA_BATCHES, ZENOH_SESSION_LIMITS, apply_embedded_defaults, make_config, raise_session_limits, sessions_for
 from tests.conftest import ROOT
 from tests.zenohd import Zenohd
@@ -70,6 +70,8 @@ def test_example_settings_are_the_defaults() -> None:
     default = ServiceSettings()
     assert loaded.filter == default.filter and loaded.calibration == default.calibration
     assert loaded.listen == default.listen and loaded.queue_batches == default.queue_batches
+    # its [mekf] table names every setting mekf has, at its default
+    assert set(loaded.mekf) == set(MEKF_SETTINGS) and loaded.device_defaults().mekf_params == default.device_defaults().mekf_params
 
 
 def test_systemd_unit_runs_serve_with_a_config_file() -> None:

@@ -23,9 +23,11 @@ import zenoh
 from benchmarks.faults import glitched
 from clients.publish import device_info, raw_batches, simulated_phone
 from clients.simulation import simulate
-from schemas.codec import encode
-from schemas.messages import AttitudeBatch, CalibrationRecord, DeviceState, ErrorMessage, ServiceStatus
+from schemas.codec import encode, validate
+from schemas.messages import AttitudeBatch, CalibrationRecord, DeviceState, ErrorMessage, RawBatch, ServiceStatus
 from service.bus import _LogBudget
+from service.core.calibration import MagCalibration
+from service.core.device import Device, DeviceDefaults, StoredCalibration
 from tests.conftest import ROOT, Collector, ServiceProcess, client_config, free_port, get_replies, readme_blocks, wait_for
 
 ENC = zenoh.Encoding("application/msgpack")
@@ -379,6 +381,41 @@ def test_an_aligner_whose_hard_limit_of_open_files_is_below_its_sessions_says_so
     finally:
         session.close()
         svc.stop()
+
+
+def test_mekfs_own_settings_come_from_the_settings_file(tmp_path: Path) -> None:
+    """``[mekf]`` in ``serve --settings`` sets mekf's own settings for every device: with
+    ``rest_min_s = 2`` a still, provisioned phone is aligned only after 2 s of rest, where the
+    defaults align it within 1 s (the same stream through a ``Device`` with them). A name mekf
+    does not have, or a value it cannot take, ends ``serve`` at once naming it."""
+    settings = tmp_path / "settings.toml"
+    settings.write_text("[mekf]\nrest_min_s = 2.0\n", encoding="utf-8")
+    phone = simulated_phone(0, 100.0)
+    rec = simulate(phone, 4.0, "static", seed=3)
+    field = float(np.linalg.norm(phone.field_ned_uT))
+    default = Device("still", DeviceDefaults())
+    default.set_calibration(StoredCalibration(MagCalibration("hard_iron", phone.hard_iron_uT.copy(), np.eye(3), field), 1, 0.0), 1)
+    for msg in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10):
+        default.process(validate(RawBatch, msg))
+    assert default.state()["time_to_align_s"] < 1.0, default.state()
+    svc = ServiceProcess(tmp_path, extra=["--settings", str(settings)]).start()
+    session = zenoh.open(client_config(svc.endpoint))
+    try:
+        _ready(session)
+        ok, body = _command(session, "still", {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": phone.hard_iron_uT.tolist(), "field_uT": field})
+        assert ok and body["status"] == "calibrated", body
+        _stream(session, "still", rec)
+        wait_for(lambda: get_replies(session, "imu/still/state")[0][2].get("samples") == len(rec.t_s), 20, what="every sample of the still phone")
+        ((_, ok, state),) = get_replies(session, "imu/still/state")
+        assert ok and state["status"] == "aligned" and 2.0 <= state["time_to_align_s"] < 3.0, state
+    finally:
+        session.close()
+        svc.stop()
+    for table, words in (("nonsense = 1.0", "'nonsense' is not a setting of mekf"), ("acc_lp_tau_s = 0.0", "acc_lp_tau_s = 0.0: needs a finite value above 0")):
+        settings.write_text(f"[mekf]\n{table}\n", encoding="utf-8")
+        cmd = [sys.executable, "-m", "service.cli", "serve", "--store", str(tmp_path / "c.sqlite3"), "--settings", str(settings)]
+        res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=30, check=False)
+        assert res.returncode == 2 and words in res.stderr and "Traceback" not in res.stderr, res.stderr
 
 
 def test_a_state_query_right_after_a_first_batch_waits_for_it_behind_a_backlog(service: ServiceProcess, client: zenoh.Session) -> None:
