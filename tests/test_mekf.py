@@ -933,6 +933,7 @@ def test_a_device_resumed_from_its_handover_state_goes_on_bit_for_bit(estimator:
     taker = Device("d", defaults)  # has heard no DeviceInfo: it comes with the state
     taker.set_calibration(cal, 1)
     assert taker.resume(snap) is None
+    taker_flags_at_resume = taker.flags
     assert taker.filter_name == estimator and taker.collect_n == 3
     assert _batches(taker, rec, half, n) == ref[half // 10 :]
     assert taker.samples == n and taker.batches == len(ref)
@@ -942,6 +943,14 @@ def test_a_device_resumed_from_its_handover_state_goes_on_bit_for_bit(estimator:
         return [buffer, dev.auto_new, None if dev.auto_centre is None else dev.auto_centre.tolist(), dev.auto_live_residual, dev.auto_misfit_since]
 
     assert stay.auto_buffer and auto_state(taker) == auto_state(stay)  # the automatic calibration went on too
+
+    # from an aligner of the version before flags.attitude_reset (five flags): resumed, the sixth false
+    older = Device("d", defaults)
+    older.set_calibration(cal, 1)
+    assert older.resume({**snap, "flag_bits": snap["flag_bits"][:5]}) is None
+    assert older.flags == {**taker_flags_at_resume, "attitude_reset": False}
+    assert _batches(older, rec, half, n) == ref[half // 10 :]
+    assert "flags" in str(device().resume({**snap, "flag_bits": snap["flag_bits"][:4]}))
 
     other = device()
     other.set_calibration(StoredCalibration(cal.calibration, 2, 0.0), 2)
