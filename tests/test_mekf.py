@@ -14,12 +14,12 @@ import pytest
 
 from benchmarks.accuracy import held_mag  # a sample-and-hold magnetometer: every nil row repeats the last sample
 from benchmarks.faults import calibrated_device, glitched, stream
-from clients.simulation import Recording, SimulatedPhone, simulate
+from clients.simulation import Recording, SimulatedPhone, script_attitude, simulate
 from schemas.messages import DeviceInfo, RawBatch
 from service.core.calibration import MagCalibration
 from service.core.device import Device, DeviceDefaults, StoredCalibration
 from service.core.mekf import Mekf, MekfParams
-from service.core.rotations import euler_to_quat, heading_and_tilt, quat_angle, quat_conjugate, quat_multiply, quat_to_matrix, to_frd
+from service.core.rotations import euler_to_quat, from_frd, heading_and_tilt, quat_angle, quat_conjugate, quat_multiply, quat_to_euler, quat_to_matrix, to_frd, wrap_angle
 from tests.conftest import DATA
 
 S5 = SimulatedPhone()
@@ -643,6 +643,34 @@ def test_a_device_knocked_again_after_a_restart_is_told_again() -> None:
         assert state["heading_resets"] == 1 and state["level_resets"] == 0, (run, state)
         told = [n for n in dev.notes if "heading was taken from the magnetometer again" in n]
         assert len(told) == run, dev.notes
+
+
+@pytest.mark.parametrize("pitch_deg", [0.0, 60.0, 80.0])
+def test_a_first_tilt_is_as_uncertain_about_every_horizontal_axis_whatever_the_attitude(pitch_deg: float) -> None:
+    """One accelerometer sample's vertical is off by a rotation about a horizontal axis, the
+    same about North and East whatever the attitude; so is the first tilt's variance. Built in
+    the Euler angles (before session 21), a phone held upright got nearly none about one axis
+    (0.5° instead of 2.9° at 80° of pitch): 40 phones pushed by 0.4 m/s² for their first 3
+    samples, at 80° of pitch, had 35 % of their first roll/pitch errors within the 2-D 95 %
+    bound (NEES 10.9, ideal 2). Now as many as level phones."""
+    inside = []
+    for n in range(40):
+        rng = np.random.default_rng(n)
+        rec = simulate(S5, 1.0, seed=n, attitude=script_attitude("static", 0.5, (rng.uniform(-20, 20), pitch_deg, rng.uniform(-180, 180))))
+        a = rng.uniform(0.0, 2.0 * math.pi)
+        push_frd = quat_to_matrix(rec.truth_q[0]).T @ (0.4 * np.array([math.cos(a), math.sin(a), 0.0]))  # horizontal, m/s²
+        rec.acc_m_s2[:3] += from_frd(push_frd[None], rec.frame)[0]
+        rec.mag_uT[:] = np.nan  # the tilt alone
+        dev = calibrated_device(S5)
+        _, q, cov, _, _ = stream(dev, rec, size=1)
+        assert isinstance(dev.filter, Mekf)
+        if n == 0:  # right after the first sample, about North and East (NED), 1-σ 2.9°
+            first = Mekf()
+            first.process(rec.t_s[:1], to_frd(rec.acc_m_s2[:1], rec.frame), to_frd(rec.gyr_rad_s[:1], rec.frame), None)
+            assert np.degrees(np.sqrt(np.diag(first.state.pb)[:2])) == pytest.approx([2.92, 2.92], abs=0.01), np.diag(first.state.pb)
+        e = np.asarray(wrap_angle(quat_to_euler(q[1:2]) - quat_to_euler(rec.truth_q[1:2])))[0, :2]
+        inside.append(float(e @ np.linalg.solve(cov[1, :2, :2], e)) <= 6.18)  # χ²₂ 95 %
+    assert np.mean(inside) >= 0.9, np.mean(inside)
 
 
 @pytest.mark.parametrize("first_field_row", [0, 4], ids=["field on the first row", "field from the fifth row"])

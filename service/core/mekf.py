@@ -90,7 +90,11 @@ Noise by evidence, not by fixed thresholds alone:
   measurement's variance and no correlation: a static phone pushed by 0.4 m/s² for its first
   3 samples kept a heading 5° off at σ 0.77°, reading ``aligned``, and lost it only at the
   field's τ; now it is within 1° of the unpushed phone's at 2 s
-  (``test_a_first_heading_read_through_a_pushed_tilt_is_corrected_as_the_tilt_is``). Phones
+  (``test_a_first_heading_read_through_a_pushed_tilt_is_corrected_as_the_tilt_is``). The first
+  tilt's variance is the same about North and East whatever the attitude (one sample's vertical
+  is off by a rotation about a horizontal axis); built in the Euler angles until session 21, a
+  phone held upright got nearly none about one axis (0.5° instead of 2.9° at 80° of pitch)
+  (``test_a_first_tilt_is_as_uncertain_about_every_horizontal_axis_whatever_the_attitude``). Phones
   in a hand from the first sample (60 simulated, 0.1-0.5 m/s² of hand motion): 83 % of the
   first heading's errors within 2σ before, 100 % now. Tyrex from a cold start 9.73° → 8.98°,
   with the service's calibration 4.84° → 4.37°, from Android's gyro bias 5.42° → 6.00°

@@ -173,20 +173,6 @@ def new_scalars() -> np.ndarray:
 
 
 @njit(cache=True)
-def _mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a @ b for small matrices (loops: numba's ``@`` would need SciPy's BLAS)."""
-    n, m, k = a.shape[0], b.shape[1], a.shape[1]
-    out = np.zeros((n, m))
-    for i in range(n):
-        for j in range(m):
-            acc = 0.0
-            for m_ in range(k):
-                acc += a[i, m_] * b[m_, j]
-            out[i, j] = acc
-    return out
-
-
-@njit(cache=True)
 def _mv(a: np.ndarray, v: np.ndarray) -> np.ndarray:
     """a @ v for a small matrix and a vector."""
     out = np.zeros(a.shape[0])
@@ -261,21 +247,6 @@ def _rotate_by(v: np.ndarray, d0: float, d1: float, d2: float) -> None:
     v[0] = (1 - 2 * (y * y + z * z)) * v0 + 2 * (x * y - w * z) * v1 + 2 * (x * z + w * y) * v2
     v[1] = 2 * (x * y + w * z) * v0 + (1 - 2 * (x * x + z * z)) * v1 + 2 * (y * z - w * x) * v2
     v[2] = 2 * (x * z - w * y) * v0 + 2 * (y * z + w * x) * v1 + (1 - 2 * (x * x + y * y)) * v2
-
-
-@njit(cache=True)
-def euler_e(q: np.ndarray) -> np.ndarray:
-    """E with ω_NED = E (φ̇, θ̇, ψ̇) for ZYX Euler angles; J = ∂(φ, θ, ψ)/∂δθ = E⁻¹."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    sp = max(-1.0, min(1.0, 2.0 * (w * y - z * x)))
-    cp = math.sqrt(max(1.0 - sp * sp, 0.0))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    e = np.zeros((3, 3))
-    e[0, 0], e[0, 1] = cy * cp, -sy
-    e[1, 0], e[1, 1] = sy * cp, cy
-    e[2, 0], e[2, 2] = -sp, 1.0
-    return e
 
 
 @njit(cache=True)
@@ -439,13 +410,15 @@ def _initialise(
     cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
     cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
     q[0], q[1], q[2], q[3] = cr * cp, sr * cp, cr * sp, -sr * sp  # yaw 0: ZYX with ψ = 0
-    var_tilt = (par[P_ACC] ** 2 + 0.25) / GRAVITY_M_S2**2  # one sample, allowing 0.5 m/s² of motion
-    e = euler_e(q)
-    d = np.zeros((3, 3))
-    d[0, 0], d[1, 1], d[2, 2] = var_tilt, var_tilt, math.pi**2
+    # one sample's vertical, allowing 0.5 m/s² of motion: its error is a rotation about a
+    # horizontal axis, the same about North and East whatever the attitude (built in the Euler
+    # angles, as before session 21, a phone held upright got the variance of its pitch about
+    # one axis and nearly none about the other: 0.5° instead of 2.9° at 80° of pitch); the
+    # heading unknown until the field gives one
+    var_tilt = (par[P_ACC] ** 2 + 0.25) / GRAVITY_M_S2**2
     pbb = p[3:, 3:].copy()
     p[:, :] = 0.0
-    p[:3, :3] = _mm(_mm(e, d), e.T.copy())
+    p[0, 0], p[1, 1], p[2, 2] = var_tilt, var_tilt, math.pi**2
     if sc[KEEP_BIAS] > 0:
         p[3:, 3:] = pbb
     else:
