@@ -645,6 +645,28 @@ def test_a_device_knocked_again_after_a_restart_is_told_again() -> None:
         assert len(told) == run, dev.notes
 
 
+def test_a_phone_turned_slowly_in_a_hand_from_a_cold_start_is_not_taken_for_at_rest() -> None:
+    """30 calibrated phones from a cold start, turned slowly and smoothly in a hand for 10 s
+    (``benchmarks/first_heading.py``'s hand without its linear acceleration: up to 3° of tilt
+    and 6° of yaw at 0.9-3.6 rad/s, a few °/s). The gyro is steady and its mean within 3σ of a
+    bias still unknown (5 °/s), so the rest detector once read some as at rest and the filter
+    took their rate for its bias at once: two phones' tilt beyond 3° (3.04° and 8.48°; in
+    another draw of the same 30, up to 12.5° at σ 0.6°). The specific force turning by more
+    than ``rest_turn_rad`` now tells the turn from rest, and the turn it does show beyond its
+    noise weighs the gyro's reading at rest down: every phone's tilt within 4° (2.91° at most
+    when written)."""
+    from benchmarks.first_heading import _motion
+
+    worst = []
+    for n in range(30):
+        attitude, _ = _motion(np.random.default_rng(100 + n), True)
+        rec = simulate(S5, 10.0, seed=n, attitude=attitude)
+        _, q, _, _, _ = stream(calibrated_device(S5), rec)
+        _, tilt = heading_and_tilt(quat_multiply(q, quat_conjugate(rec.truth_q)))
+        worst.append(float(np.degrees(np.abs(tilt)).max()))
+    assert max(worst) < 4.0, sorted(worst)[-5:]
+
+
 @pytest.mark.parametrize("pitch_deg", [0.0, 60.0, 80.0])
 def test_a_first_tilt_is_as_uncertain_about_every_horizontal_axis_whatever_the_attitude(pitch_deg: float) -> None:
     """One accelerometer sample's vertical is off by a rotation about a horizontal axis, the
@@ -680,7 +702,7 @@ def test_a_first_heading_read_through_a_pushed_tilt_is_corrected_as_the_tilt_is(
     that tilt 4-6° off (through the 68° dip). The first heading's variance and its covariance
     with the tilt come from the tilt's (``mekf_kernel._heading_taken``), so the accelerometer,
     as it levels the tilt within a second, corrects the heading too: at 2 s the yaw is where
-    the same phone's is without the push, to 1°, and within 2σ. Before (a first heading with
+    the same phone's is without the push, to 1.5°, and within 2σ. Before (a first heading with
     one measurement's variance, uncorrelated) it stayed 4.5-5° off at σ 0.77°, reading
     ``aligned``, and came back only at the field's τ (10 s)."""
     for seed in (3, 5):
@@ -698,7 +720,9 @@ def test_a_first_heading_read_through_a_pushed_tilt_is_corrected_as_the_tilt_is(
                 assert abs(heading[i]) < 2.0 * math.sqrt(cov[i, 2, 2]), (seed, push, np.degrees(heading[i]), np.degrees(math.sqrt(cov[i, 2, 2])))
             assert np.degrees(abs(tilt[i])) < 0.05 and status[-1] == "aligned"
             yaw_at_2s[push] = np.degrees(heading[i])
-        assert abs(yaw_at_2s[0.4] - yaw_at_2s[0.0]) < 1.0 and abs(yaw_at_2s[-0.4] - yaw_at_2s[0.0]) < 1.0, (seed, yaw_at_2s)
+        # (0.24-0.48° apart when written; 0.6-1.25° since the rest detector's turn test, which
+        # holds rest back until the push's transient is gone, 0.1-0.3 s)
+        assert abs(yaw_at_2s[0.4] - yaw_at_2s[0.0]) < 1.5 and abs(yaw_at_2s[-0.4] - yaw_at_2s[0.0]) < 1.5, (seed, yaw_at_2s)
 
 
 @pytest.mark.parametrize("estimator", ["mekf", "paper"])
@@ -972,10 +996,12 @@ def test_a_device_resumed_from_its_handover_state_goes_on_bit_for_bit(estimator:
 
     assert stay.auto_buffer and auto_state(taker) == auto_state(stay)  # the automatic calibration went on too
 
-    # from an aligner of the version before flags.attitude_reset (five flags): resumed, the sixth false
+    # from an aligner of the version before flags.attitude_reset (five flags) and the rest
+    # detector's turn test (40 scalars): resumed, the sixth flag false, the slots appended since fresh
     older = Device("d", defaults)
     older.set_calibration(cal, 1)
-    assert older.resume({**snap, "flag_bits": snap["flag_bits"][:5]}) is None
+    old_estimator = {**snap["estimator"], "sc": snap["estimator"]["sc"][:40]} if estimator == "mekf" else snap["estimator"]
+    assert older.resume({**snap, "flag_bits": snap["flag_bits"][:5], "estimator": old_estimator}) is None
     assert older.flags == {**taker_flags_at_resume, "attitude_reset": False}
     assert _batches(older, rec, half, n) == ref[half // 10 :]
     assert "flags" in str(device().resume({**snap, "flag_bits": snap["flag_bits"][:4]}))

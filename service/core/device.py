@@ -792,9 +792,10 @@ class Device:
                 if snap[name] != mine:
                     return f"its {name} {snap[name]!r} is not this device's {mine!r}"
             fresh = type(self.filter.state)()
+            estimator = Mekf.upgrade_snapshot(snap["estimator"]) if isinstance(self.filter, Mekf) else snap["estimator"]
             arrays = {}
             for f in dataclass_fields(fresh):
-                arrays[f.name] = _shaped(snap["estimator"][f.name], getattr(fresh, f.name).shape)
+                arrays[f.name] = _shaped(estimator[f.name], getattr(fresh, f.name).shape)
             align, summary, last_row = _shaped(snap["align"], self._align.shape), _shaped(snap["summary"], self._summary.shape), _shaped(snap["last_row"], self._last_row.shape)
             status, flag_bits = str(snap["status"]), tuple(bool(b) for b in snap["flag_bits"])
             if len(flag_bits) == len(self._flag_bits) - 1:

@@ -141,7 +141,18 @@ Noise by evidence, not by fixed thresholds alone:
   at once), ends a check's wait. On every recording the gates are never exceeded: the
   published covariance there is as before, to the bit (``benchmarks/consistency.py``).
 - Rest: the gyro deviates from its own low-pass by less than ``rest_gyr_rad_s`` and the
-  accelerometer from its low-pass by less than ``rest_acc_m_s2`` for ``rest_min_s``.
+  accelerometer from its low-pass by less than ``rest_acc_m_s2`` for ``rest_min_s``, the gyro's
+  low-pass is within ``rest_rate_rad_s`` + 3σ of the bias, and the specific force (low-passed
+  over 0.05 s) turns by less than ``rest_turn_rad`` (0.5°) meanwhile. The last is since session
+  21: from a cold start the bias's 3σ is 15 °/s, and a phone turning slowly and smoothly in a
+  hand (a few °/s) passed the other tests, so the filter took the rate for its bias at once
+  (the at-rest update trusts the gyro to its noise) and carried a tilt 12° off at σ 0.6° 3 s
+  later. At rest the gyro's reading also carries, beyond its noise, the mean rate of whatever
+  turn the specific force shows since the rest began (beyond 2σ of its own noise). What still
+  passes: a slow turn about the vertical alone, which the specific force does not see, and the
+  pause at either end of a slow turn back and forth (a phone rocked by ±6° at 0.5 rad/s reads
+  at rest for 0.5 s at each end, learns 0.4 °/s of its rate as bias at σ 0.03 °/s, and its
+  tilt drifts 2.4° before the next end; without rest detection it stays within 0.94°).
 
 The published covariance is the error budget ``Pb``, not the design covariance ``P``:
 - ``P`` is what the gains are computed from; its Q treats the gyro's scale error as white
@@ -170,6 +181,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -180,6 +192,8 @@ from service.core.params import GRAVITY_M_S2, SensorParams
 
 FloatArray = NDArray[np.float64]
 _NAN_ROWS: dict[int, FloatArray] = {}
+# the lengths the scalar block had in earlier versions (``Mekf.upgrade_snapshot``)
+OLDER_SCALAR_LENGTHS = (30, 40)
 _PARAM_ARRAYS: dict[tuple[float, ...], FloatArray] = {}
 
 
@@ -228,6 +242,8 @@ class MekfParams(SensorParams):
         mag_dip_sigmas: the dip gate of the disturbance detector widens by this many 1-σ of
             what the tilt's published error makes of the dip (the dip is read through the
             filter's tilt): ``mag_dip_limit_rad`` + this × σ_dip.
+        rest_turn_rad: the most the specific force (low-passed over 0.05 s, body) may turn from
+            where it pointed when the device began to read steady for it to be at rest, rad.
     """
 
     gyr_scale_error: float = 0.03
@@ -261,6 +277,7 @@ class MekfParams(SensorParams):
     level_fault_s: float = 1.0
     level_fault_norm: float = 0.05
     mag_dip_sigmas: float = 3.0
+    rest_turn_rad: float = math.radians(0.5)
 
 
 @dataclass(slots=True)
@@ -352,6 +369,23 @@ class Mekf(BatchEstimator):
         sc = self.state.sc
         sc[kernel.MAG_DELAY] = sc[kernel.MAG_HP_Y] = math.nan
         sc[kernel.MAG_SGG] = sc[kernel.MAG_SGY] = 0.0
+
+    @staticmethod
+    def upgrade_snapshot(estimator: dict[str, Any]) -> dict[str, Any]:
+        """A handover snapshot's estimator arrays (``MekfState`` as lists) from an aligner of an
+        earlier scalar layout, in this one's: slots were only ever appended (30 before the fault
+        checks, session 20; 40 before the rest detector's turn test, session 21), and those
+        appended since take a fresh block's values (checks that never fired), but the rest
+        detector's fast low-pass, which takes the slow one's (the same specific force, body).
+        Any other snapshot is returned as it is (``Device.resume`` judges its shapes)."""
+        sc = estimator.get("sc") if isinstance(estimator, dict) else None
+        if not isinstance(sc, list) or len(sc) not in OLDER_SCALAR_LENGTHS:
+            return estimator
+        grown = list(sc) + kernel.new_scalars()[len(sc) :].tolist()
+        acc_lp = estimator.get("acc_lp")
+        if isinstance(acc_lp, list) and len(acc_lp) == 3:
+            grown[kernel.REST_FLP : kernel.REST_FLP + 3] = acc_lp
+        return {**estimator, "sc": grown}
 
     def forget_mag_reference(self, heading: bool) -> None:
         """The field the device reports changed (a new calibration, or none any more): the

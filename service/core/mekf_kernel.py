@@ -48,7 +48,12 @@ LEVEL_SINCE, LEVEL_FAULTS, LEVEL_JUMP = 35, 36, 37
 # while a check's gate is exceeded and it has not yet acted: the disagreement squared (rad²),
 # which the published covariance carries meanwhile (0 otherwise)
 HEAD_PEND, LEVEL_PEND = 38, 39
-N_SCALARS = 40
+# the rest detector: the direction of the low-passed specific force (body) when the device
+# began to read steady, which must hold while it is at rest
+REST_F = 40  # REST_F .. REST_F + 2
+REST_FLP = 43  # REST_FLP .. REST_FLP + 2: the specific force low-passed over REST_DIR_TAU_S (body)
+N_SCALARS = 46
+REST_DIR_TAU_S = 0.05  # fast, so that a push's transient is gone within 0.1 s
 MAG_FAULT_LP_S = 0.5  # the low-pass of the heading disagreement, s
 # the device's, not the attitude's: kept through a restart (``_reset``, ``Mekf.reset``)
 KEPT_ON_RESET = (MAG_REF_NORM, MAG_REF_DIP, MAG_REF_N, FIXED_REF, MAG_DELAY, MAG_SGG, MAG_SGY, DT_NOM)
@@ -121,6 +126,7 @@ PARAMS = (
     "level_fault_norm",
     "bias_repeatability_rad_s",
     "mag_dip_sigmas",
+    "rest_turn_rad",
 )
 (
     P_ACC,
@@ -162,6 +168,7 @@ PARAMS = (
     P_LFNORM,
     P_BREPEAT,
     P_MAGDIPSIG,
+    P_RESTTURN,
 ) = range(len(PARAMS))
 
 
@@ -437,6 +444,7 @@ def _initialise(
             has_m = False
     sc[ACC_VAR] = 0.25
     acc_lp[:] = f
+    sc[REST_FLP], sc[REST_FLP + 1], sc[REST_FLP + 2] = f[0], f[1], f[2]
     acc_lp_n[:] = _mv(_dcm(q), f)
     gyr_lp[:] = 0.0
     sc[INITIALISED] = 1.0
@@ -831,6 +839,7 @@ def run_batch(
     bias_floor = par[P_ACCBIAS] > 0.0
     fl_dirty = False  # ``fl`` holds a pending fault's variance of the last sample
     cos_level_min = math.cos(par[P_LFMIN])
+    cos_rest_turn = math.cos(par[P_RESTTURN])
     gdd = np.empty((3, 3))
     ptb = np.empty((3, 3))
     vec = np.empty(3)
@@ -914,6 +923,24 @@ def run_batch(
                             p[3 + i, 3 + i] = max(p[3 + i, 3 + i], v)  # P + a diagonal ≥ 0: still a covariance
                             pb[3 + i, 3 + i] = max(pb[3 + i, 3 + i], v)
                     sc[WARM] = 0.0
+            a_dir = min(dt / REST_DIR_TAU_S, 1.0)
+            for i in range(3):
+                sc[REST_FLP + i] += a_dir * (f[i] - sc[REST_FLP + i])
+            turn = 0.0  # how far the specific force has turned since the device began to read steady, rad
+            if steady:
+                # the gravity the body sees holds its direction at rest: a slow turn that the
+                # gyro's own steadiness and a still unknown bias cannot tell from rest (a cold
+                # start, |ω| within 3σ of a 5 °/s prior) turns it
+                fl0, fl1, fl2 = sc[REST_FLP], sc[REST_FLP + 1], sc[REST_FLP + 2]
+                la = max(math.sqrt(fl0 * fl0 + fl1 * fl1 + fl2 * fl2), 1e-9)
+                if math.isnan(sc[REST_SINCE]):
+                    sc[REST_F], sc[REST_F + 1], sc[REST_F + 2] = fl0 / la, fl1 / la, fl2 / la
+                else:
+                    cos_turn = (fl0 * sc[REST_F] + fl1 * sc[REST_F + 1] + fl2 * sc[REST_F + 2]) / la
+                    if cos_turn < cos_rest_turn:
+                        steady = False
+                    else:
+                        turn = math.acos(min(cos_turn, 1.0))
             if not steady:
                 sc[REST_SINCE] = math.nan
             elif math.isnan(sc[REST_SINCE]):
@@ -974,10 +1001,16 @@ def run_batch(
             if at_rest:  # each sample levels the filter: the level check has nothing to wait for
                 _fault_clear(sc, LEVEL_SINCE, LEVEL_PEND)
             if at_rest:
+                # the gyro reads its bias, and whatever rotation the specific force's turn since
+                # the rest began allows beyond its noise (2σ of two samples of the 0.05 s
+                # low-pass), as a mean rate: a pause in a slow turn back and forth reads as
+                # rest, and the rate around it would be taken for the bias
+                noise = 2.0 * par[P_ACC] / GRAVITY_M_S2 * math.sqrt(max(dt, 1e-4) / REST_DIR_TAU_S)
+                r_rest = par[P_GYR] ** 2 + (max(turn - noise, 0.0) / max(tk - sc[REST_SINCE], par[P_RESTMIN])) ** 2
                 for i in range(3):
                     vec[i] = w_raw[i] - bias[i]
-                    r3[i] = par[P_GYR] ** 2
-                _update(q, bias, p, h_rest, vec, r3, False, wk, dth, pb, r3)  # the gyro reads its bias
+                    r3[i] = r_rest
+                _update(q, bias, p, h_rest, vec, r3, False, wk, dth, pb, r3)
             if has_mag[k]:
                 flags[k, 3] = _mag(par, sc, q, bias, p, tk, mag[k], w_raw, c, hm, wk, dth, pb)
         _euler_j_into(q, jm)
