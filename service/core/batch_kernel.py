@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -119,6 +120,13 @@ class BatchEstimator:
         """The field the device reports changed (its calibration): learn the disturbance
         reference afresh; ``heading``: the heading read through the old field too."""
         raise NotImplementedError
+
+    @staticmethod
+    def upgrade_snapshot(estimator: dict[str, Any]) -> dict[str, Any]:
+        """A handover snapshot's estimator arrays from an aligner of an earlier state layout, in
+        this one's (``Device.resume`` judges the shapes after it); as it is unless an estimator
+        knows an earlier layout of its own."""
+        return estimator
 
     def run_device(self, t_s: FloatArray, acc_m_s2: FloatArray, gyr_rad_s: FloatArray, mag_uT: FloatArray | None, frame_m: FloatArray, cal: FloatArray, calibrated: bool) -> FloatArray:
         raise NotImplementedError

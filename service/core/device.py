@@ -792,7 +792,7 @@ class Device:
                 if snap[name] != mine:
                     return f"its {name} {snap[name]!r} is not this device's {mine!r}"
             fresh = type(self.filter.state)()
-            estimator = Mekf.upgrade_snapshot(snap["estimator"]) if isinstance(self.filter, Mekf) else snap["estimator"]
+            estimator = self.filter.upgrade_snapshot(snap["estimator"])
             arrays = {}
             for f in dataclass_fields(fresh):
                 arrays[f.name] = _shaped(estimator[f.name], getattr(fresh, f.name).shape)

@@ -417,12 +417,11 @@ def _initialise(
     cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
     cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
     q[0], q[1], q[2], q[3] = cr * cp, sr * cp, cr * sp, -sr * sp  # yaw 0: ZYX with ψ = 0
-    # one sample's vertical, allowing 0.5 m/s² of motion: its error is a rotation about a
-    # horizontal axis, the same about North and East whatever the attitude (built in the Euler
-    # angles, as before session 21, a phone held upright got the variance of its pitch about
-    # one axis and nearly none about the other: 0.5° instead of 2.9° at 80° of pitch); the
-    # heading unknown until the field gives one
-    var_tilt = (par[P_ACC] ** 2 + 0.25) / GRAVITY_M_S2**2
+    # one sample's vertical: its error is a rotation about a horizontal axis, the same about
+    # North and East whatever the attitude (built in the Euler angles, as before session 21, a
+    # phone held upright got the variance of its pitch about one axis and nearly none about the
+    # other: 0.5° instead of 2.9° at 80° of pitch); the heading unknown until the field gives one
+    var_tilt = _one_sample_tilt_var(par)
     pbb = p[3:, 3:].copy()
     p[:, :] = 0.0
     p[0, 0], p[1, 1], p[2, 2] = var_tilt, var_tilt, math.pi**2
@@ -450,6 +449,19 @@ def _initialise(
     sc[INITIALISED] = 1.0
     sc[YAW_KNOWN] = 1.0 if has_m else 0.0
     sc[LAST_T] = t
+
+
+@njit(cache=True)
+def _one_sample_tilt_var(par: np.ndarray) -> float:
+    """The tilt variance one accelerometer sample gives, allowing 0.5 m/s² of motion, rad²
+    (the first tilt, and the level check's act)."""
+    return (par[P_ACC] ** 2 + 0.25) / GRAVITY_M_S2**2
+
+
+@njit(cache=True)
+def _hph(cv: np.ndarray, hx: float, hy: float) -> float:
+    """H P Hᵀ for a heading measurement read through the tilt, H = (hx, hy, 1, 0, 0, 0) (``_mag``)."""
+    return hx * (hx * cv[0, 0] + 2.0 * hy * cv[0, 1] + 2.0 * cv[0, 2]) + hy * (hy * cv[1, 1] + 2.0 * cv[1, 2]) + cv[2, 2]
 
 
 @njit(cache=True)
@@ -584,7 +596,7 @@ def _level_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray, 
     d0, d1 = -v1 * k, v0 * k
     _mul_exp(q, d0, d1, 0.0, True)
     _rotate_by(acc_lp_n, d0, d1, 0.0)
-    var_tilt = (par[P_ACC] ** 2 + 0.25) / GRAVITY_M_S2**2
+    var_tilt = _one_sample_tilt_var(par)
     for cv in (p, pb):
         for i in range(2):
             for j in range(cv.shape[1]):
@@ -651,7 +663,7 @@ def _heading_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray
     dis = abs(jump)
     h2 = horiz * horiz
     hx, hy_ = -mn[0] * mn[2] / h2, -mn[1] * mn[2] / h2
-    v = hx * (hx * pb[0, 0] + 2.0 * hy_ * pb[0, 1] + 2.0 * pb[0, 2]) + hy_ * (hy_ * pb[1, 1] + 2.0 * pb[1, 2]) + pb[2, 2] + par[P_BMAG] ** 2
+    v = _hph(pb, hx, hy_) + par[P_BMAG] ** 2
     if not _fault_wait(sc, HEAD_SINCE, HEAD_PEND, dis > max(par[P_FAULTSIG] * math.sqrt(max(v, 0.0)), par[P_FAULTMIN]), dis, t, par[P_FAULTS]):
         return False
     # the heading taken from the field again: the low-passed disagreement, its noise averaged
@@ -709,8 +721,7 @@ def _mag(
     if sc[YAW_KNOWN] > 0 and h2_0 > 1e-12 and sc[MAG_DISTURBED] == 0:
         # y(0) = -atan2(n1, n0) and g = ∂y/∂Δ = (n1 dn0 - n0 dn1) / h²; the variance of y(0):
         # the sensor noise, the field's short-term heading error and H P Hᵀ (H as below)
-        hx, hy_, hz = -n0 * n2 / h2_0, -n1 * n2 / h2_0, 1.0
-        hph = hx * (hx * p[0, 0] + 2.0 * hy_ * p[0, 1] + 2.0 * hz * p[0, 2]) + hy_ * (hy_ * p[1, 1] + 2.0 * hz * p[1, 2]) + hz * hz * p[2, 2]
+        hph = _hph(p, -n0 * n2 / h2_0, -n1 * n2 / h2_0)
         var_y = par[P_MAG] ** 2 / h2_0 + par[P_MAGSYS] ** 2 + max(hph, 0.0)
         delay = _mag_delay(par, sc, -math.atan2(n1, n0), (n1 * dn0 - n0 * dn1) / h2_0, max(dt_mag, 1e-3), var_y)
     mn = (n0 + delay * dn0, n1 + delay * dn1, n2 + delay * dn2)  # C (m - Δ ω × m): the field at the stamp
@@ -734,7 +745,7 @@ def _mag(
         sc[MAG_REF_DIP] += (dip - sc[MAG_REF_DIP]) / sc[MAG_REF_N]
     # the dip is read through the filter's tilt, so its gate widens by what the tilt's error
     # (about the horizontal axis across the field, u) can make of it
-    u0, u1 = -mn[1] / horiz if horiz > 1e-9 else 0.0, mn[0] / horiz if horiz > 1e-9 else 0.0
+    u0, u1 = (-mn[1] / horiz, mn[0] / horiz) if horiz > 1e-9 else (0.0, 0.0)
     var_dip = u0 * u0 * pb[0, 0] + 2.0 * u0 * u1 * pb[0, 1] + u1 * u1 * pb[1, 1]
     dip_gate = par[P_MAGDIP] + par[P_MAGDIPSIG] * math.sqrt(max(var_dip, 0.0))
     disturbed = abs(norm - sc[MAG_REF_NORM]) > par[P_MAGNORM] * sc[MAG_REF_NORM] or abs(dip - sc[MAG_REF_DIP]) > dip_gate
