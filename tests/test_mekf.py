@@ -667,6 +667,36 @@ def test_a_phone_turned_slowly_in_a_hand_from_a_cold_start_is_not_taken_for_at_r
     assert max(worst) < 4.0, sorted(worst)[-5:]
 
 
+@pytest.mark.parametrize("axis", ["roll", "pitch"])
+def test_a_phone_rocked_slowly_back_and_forth_is_not_aligned_on_the_bias_its_pauses_taught(axis: str) -> None:
+    """A calibrated phone from a cold start, rocked by ±6° at 0.5 rad/s (3 °/s at most) about a
+    horizontal axis. Near either end the specific force turns by less than ``rest_turn_rad``
+    for about a second, so the device reads at rest, and the at-rest updates take the gyro's
+    mean there, up to 0.5 °/s of the turn, for the bias at σ 0.03 °/s. Before, the tilt then
+    drifted up to 3.12° (3 seeds) at σ 0.2°, and 7-83 rows read ``aligned`` with the tilt more
+    than 1° off. The turn the specific force shows since the device came to be at rest, as a
+    mean rate, is now a floor on the bias's variance about the turn's axis when the rest ends
+    (``mekf_kernel._bias_floor_along``), in the gains and in what is published, so the
+    accelerometer teaches the bias again: the tilt within 0.88° (when written) and no row
+    ``aligned`` with it beyond 1°."""
+    worst, bad = [], 0
+    for seed in range(3):
+
+        def attitude(t: np.ndarray) -> np.ndarray:
+            a = math.radians(6.0) * np.sin(0.5 * np.asarray(t, dtype=np.float64))
+            base = np.radians([0.3, 0.46, 25.0])
+            return euler_to_quat(base[0] + (a if axis == "roll" else 0.0), base[1] + (a if axis == "pitch" else 0.0), np.full_like(a, base[2]))
+
+        rec = simulate(S5, 20.0, seed=seed, attitude=attitude)
+        _, q, _, status, _ = stream(calibrated_device(S5), rec)
+        _, tilt = heading_and_tilt(quat_multiply(q, quat_conjugate(rec.truth_q)))
+        tilt_deg = np.degrees(np.abs(tilt))
+        worst.append(float(tilt_deg.max()))
+        bad += int(sum(s == "aligned" and e > 1.0 for s, e in zip(status, tilt_deg, strict=True)))
+    assert max(worst) < 1.2, worst
+    assert bad == 0
+
+
 @pytest.mark.parametrize("pitch_deg", [0.0, 60.0, 80.0])
 def test_a_first_tilt_is_as_uncertain_about_every_horizontal_axis_whatever_the_attitude(pitch_deg: float) -> None:
     """One accelerometer sample's vertical is off by a rotation about a horizontal axis, the
@@ -827,14 +857,15 @@ BROAD = DATA / "broad"
 # to pass the 2σ share fails the lower bound, an overconfident one the upper).
 # Since the magnetometer's exact repeats (29 % of BROAD's rows) are read as nil rows
 # (``batch_kernel.to_frd``); before, as new samples: 1.42, 3.69, 0.80, 1.98, 1.26, 1.81° and
-# 97.2, 93.6, 99.8, 97.8, 99.4, 99.7 %.
+# 97.2, 93.6, 99.8, 97.8, 99.4, 99.7 %. Before session 22's bias floor after a rest whose
+# specific force turned, 32 read (1.76°, 99.5 %, 1.27).
 REACHED = {
     "01_undisturbed_slow_rotation_A": (1.43, 96.7, 3.36),
     "06_undisturbed_fast_rotation_A": (3.73, 92.9, 4.58),
     "10_undisturbed_slow_translation_A": (0.79, 99.8, 0.84),
     "21_undisturbed_fast_combined": (2.03, 97.8, 2.38),
     "24_disturbed_tapping_A": (1.23, 99.4, 1.19),
-    "32_disturbed_attached_magnet_1cm": (1.76, 99.5, 1.27),
+    "32_disturbed_attached_magnet_1cm": (1.69, 99.6, 1.17),
 }
 # The same trials decimated to a phone's rates, 48 Hz with the magnetometer at 24 Hz
 # (benchmarks/sample_rates.py): total RMSE (°) and share within 2σ (%) reached when written.
@@ -997,13 +1028,15 @@ def test_a_device_resumed_from_its_handover_state_goes_on_bit_for_bit(estimator:
     assert stay.auto_buffer and auto_state(taker) == auto_state(stay)  # the automatic calibration went on too
 
     # from an aligner of the version before flags.attitude_reset (five flags) and the rest
-    # detector's turn test (40 scalars): resumed, the sixth flag false, the slots appended since fresh
-    older = Device("d", defaults)
-    older.set_calibration(cal, 1)
-    old_estimator = {**snap["estimator"], "sc": snap["estimator"]["sc"][:40]} if estimator == "mekf" else snap["estimator"]
-    assert older.resume({**snap, "flag_bits": snap["flag_bits"][:5], "estimator": old_estimator}) is None
-    assert older.flags == {**taker_flags_at_resume, "attitude_reset": False}
-    assert _batches(older, rec, half, n) == ref[half // 10 :]
+    # detector's turn test (40 scalars), and of the one before the bias floor a rest's turn sets
+    # (46): resumed, the sixth flag false, the slots appended since fresh
+    for scalars, flag_bits in ((40, 5), (46, 6)):
+        older = Device("d", defaults)
+        older.set_calibration(cal, 1)
+        old_estimator = {**snap["estimator"], "sc": snap["estimator"]["sc"][:scalars]} if estimator == "mekf" else snap["estimator"]
+        assert older.resume({**snap, "flag_bits": snap["flag_bits"][:flag_bits], "estimator": old_estimator}) is None
+        assert older.flags == ({**taker_flags_at_resume, "attitude_reset": False} if flag_bits == 5 else taker_flags_at_resume)
+        assert _batches(older, rec, half, n) == ref[half // 10 :]
     assert "flags" in str(device().resume({**snap, "flag_bits": snap["flag_bits"][:4]}))
 
     other = device()

@@ -150,9 +150,21 @@ Noise by evidence, not by fixed thresholds alone:
   later. At rest the gyro's reading also carries, beyond its noise, the mean rate of whatever
   turn the specific force shows since the rest began (beyond 2σ of its own noise). What still
   passes: a slow turn about the vertical alone, which the specific force does not see, and the
-  pause at either end of a slow turn back and forth (a phone rocked by ±6° at 0.5 rad/s reads
-  at rest for 0.5 s at each end, learns 0.4 °/s of its rate as bias at σ 0.03 °/s, and its
-  tilt drifts 2.4° before the next end; without rest detection it stays within 0.94°).
+  pause at either end of a slow turn back and forth: a phone rocked by ±6° at 0.5 rad/s reads
+  at rest for about a second near each end, and the specific force turns away from where it
+  was when the rest began and back through it, so the turn test sees little. The at-rest
+  updates took up to 0.5 °/s of its rate for the bias at σ 0.03 °/s, and its tilt drifted by
+  2.1-3.1° at σ 0.2° before the next end, reading ``aligned`` more than 1° off (session 21).
+  Since session 22, when a rest ends, the turn the specific force shows since the device came
+  to be at rest (beyond 2σ of its noise, over the time since) is a mean rate that the bias
+  took, and the bias took it in the share w of its information that the rest gave (1 from a
+  cold start, about 0 after a long rest before); (w × that rate)² is a floor on the bias's
+  variance about the turn's axis, in ``p`` and ``pb`` (``mekf_kernel._bias_floor_along``):
+  that error is common to every sample of the rest, which white noise in each sample's R
+  cannot carry. The same phone's tilt stays within 0.9°,
+  and it reads ``aligned`` with no tilt beyond 1°. Within the rest nothing changes. Only about
+  the horizontal axis of the turn: a bias reopened about the vertical lets the heading drift
+  where the field is rejected (BROAD 32 4.71° instead of 1.69°).
 
 The published covariance is the error budget ``Pb``, not the design covariance ``P``:
 - ``P`` is what the gains are computed from; its Q treats the gyro's scale error as white
@@ -193,7 +205,7 @@ from service.core.params import GRAVITY_M_S2, SensorParams
 FloatArray = NDArray[np.float64]
 _NAN_ROWS: dict[int, FloatArray] = {}
 # the lengths the scalar block had in earlier versions (``Mekf.upgrade_snapshot``)
-OLDER_SCALAR_LENGTHS = (30, 40)
+OLDER_SCALAR_LENGTHS = (30, 40, 46)
 _PARAM_ARRAYS: dict[tuple[float, ...], FloatArray] = {}
 
 
@@ -374,7 +386,8 @@ class Mekf(BatchEstimator):
     def upgrade_snapshot(estimator: dict[str, Any]) -> dict[str, Any]:
         """A handover snapshot's estimator arrays (``MekfState`` as lists) from an aligner of an
         earlier scalar layout, in this one's: slots were only ever appended (30 before the fault
-        checks, session 20; 40 before the rest detector's turn test, session 21), and those
+        checks, session 20; 40 before the rest detector's turn test, session 21; 46 before the
+        bias floor a rest's turn sets, session 22), and those
         appended since take a fresh block's values (checks that never fired), but the rest
         detector's fast low-pass, which takes the slow one's (the same specific force, body).
         Any other snapshot is returned as it is (``Device.resume`` judges its shapes)."""

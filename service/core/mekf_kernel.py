@@ -52,7 +52,14 @@ HEAD_PEND, LEVEL_PEND = 38, 39
 # began to read steady, which must hold while it is at rest
 REST_F = 40  # REST_F .. REST_F + 2
 REST_FLP = 43  # REST_FLP .. REST_FLP + 2: the specific force low-passed over REST_DIR_TAU_S (body)
-N_SCALARS = 46
+# the direction of that low-pass (body) when the device came to be at rest: its turn since, over
+# the time since, is the mean rate the at-rest updates took for the bias
+REST_F_AT = 46  # REST_F_AT .. REST_F_AT + 2
+REST_AT_SINCE = 49  # since when the device has been at rest (NaN: not at rest)
+REST_U = 50  # that mean rate's square beyond the turn's noise, rad²/s², at the last sample at rest
+REST_AXIS = 51  # REST_AXIS .. REST_AXIS + 2: and the turn's axis (body, unit)
+REST_P0 = 54  # the trace of the bias's variance (``p``) when the device came to be at rest, rad²/s²
+N_SCALARS = 55
 REST_DIR_TAU_S = 0.05  # fast, so that a push's transient is gone within 0.1 s
 MAG_FAULT_LP_S = 0.5  # the low-pass of the heading disagreement, s
 # the device's, not the attitude's: kept through a restart (``_reset``, ``Mekf.reset``)
@@ -71,6 +78,7 @@ NONE_WHEN_FRESH = (
     MAG_CAND_SINCE,
     MAG_LAST_T,
     STILL_SINCE,
+    REST_AT_SINCE,
     MAG_DELAY,
     MAG_HP_Y,
     DT_NOM,
@@ -465,6 +473,40 @@ def _hph(cv: np.ndarray, hx: float, hy: float) -> float:
 
 
 @njit(cache=True)
+def _unit_into(sc: np.ndarray, to: int, frm: int) -> None:
+    """sc[to : to + 3] = the unit vector of sc[frm : frm + 3]."""
+    n = max(math.sqrt(sc[frm] ** 2 + sc[frm + 1] ** 2 + sc[frm + 2] ** 2), 1e-9)
+    for i in range(3):
+        sc[to + i] = sc[frm + i] / n
+
+
+@njit(cache=True)
+def _turn_from(sc: np.ndarray, unit: int, vec: int) -> float:
+    """The angle between the unit vector sc[unit : unit + 3] and sc[vec : vec + 3], rad."""
+    n = max(math.sqrt(sc[vec] ** 2 + sc[vec + 1] ** 2 + sc[vec + 2] ** 2), 1e-9)
+    c = (sc[vec] * sc[unit] + sc[vec + 1] * sc[unit + 1] + sc[vec + 2] * sc[unit + 2]) / n
+    return math.acos(max(min(c, 1.0), -1.0))
+
+
+@njit(cache=True)
+def _bias_floor_along(cv: np.ndarray, sc: np.ndarray, axis: int, var: float) -> None:
+    """The bias block of ``cv`` with at least ``var`` along the unit vector sc[axis : axis + 3]
+    (body): cv + (var - eᵀ Cbb e) e eᵀ when that is positive, still a covariance."""
+    e0, e1, e2 = sc[axis], sc[axis + 1], sc[axis + 2]
+    have = 0.0
+    for i in range(3):
+        ei = e0 if i == 0 else (e1 if i == 1 else e2)
+        for j in range(3):
+            have += ei * cv[3 + i, 3 + j] * (e0 if j == 0 else (e1 if j == 1 else e2))
+    add = var - have
+    if add > 0.0:
+        for i in range(3):
+            ei = e0 if i == 0 else (e1 if i == 1 else e2)
+            for j in range(3):
+                cv[3 + i, 3 + j] += add * ei * (e0 if j == 0 else (e1 if j == 1 else e2))
+
+
+@njit(cache=True)
 def _reset(sc: np.ndarray, q: np.ndarray, bias: np.ndarray, p: np.ndarray, pb: np.ndarray, keep_drift: bool) -> None:
     keep = keep_drift and sc[INITIALISED] > 0
     for i in range(len(sc)):
@@ -850,7 +892,6 @@ def run_batch(
     bias_floor = par[P_ACCBIAS] > 0.0
     fl_dirty = False  # ``fl`` holds a pending fault's variance of the last sample
     cos_level_min = math.cos(par[P_LFMIN])
-    cos_rest_turn = math.cos(par[P_RESTTURN])
     gdd = np.empty((3, 3))
     ptb = np.empty((3, 3))
     vec = np.empty(3)
@@ -938,25 +979,52 @@ def run_batch(
             for i in range(3):
                 sc[REST_FLP + i] += a_dir * (f[i] - sc[REST_FLP + i])
             turn = 0.0  # how far the specific force has turned since the device began to read steady, rad
-            if steady:
+            # 2σ of that turn's noise (two samples of the 0.05 s low-pass, each σ_acc/g √(dt/τ))
+            turn_noise = 2.0 * par[P_ACC] / GRAVITY_M_S2 * math.sqrt(max(dt, 1e-4) / REST_DIR_TAU_S)
+            if not math.isnan(sc[REST_SINCE]):
                 # the gravity the body sees holds its direction at rest: a slow turn that the
                 # gyro's own steadiness and a still unknown bias cannot tell from rest (a cold
                 # start, |ω| within 3σ of a 5 °/s prior) turns it
-                fl0, fl1, fl2 = sc[REST_FLP], sc[REST_FLP + 1], sc[REST_FLP + 2]
-                la = max(math.sqrt(fl0 * fl0 + fl1 * fl1 + fl2 * fl2), 1e-9)
-                if math.isnan(sc[REST_SINCE]):
-                    sc[REST_F], sc[REST_F + 1], sc[REST_F + 2] = fl0 / la, fl1 / la, fl2 / la
-                else:
-                    cos_turn = (fl0 * sc[REST_F] + fl1 * sc[REST_F + 1] + fl2 * sc[REST_F + 2]) / la
-                    if cos_turn < cos_rest_turn:
-                        steady = False
-                    else:
-                        turn = math.acos(min(cos_turn, 1.0))
+                turn = _turn_from(sc, REST_F, REST_FLP)
+                if turn > par[P_RESTTURN]:
+                    steady = False
             if not steady:
                 sc[REST_SINCE] = math.nan
             elif math.isnan(sc[REST_SINCE]):
                 sc[REST_SINCE] = tk
+                _unit_into(sc, REST_F, REST_FLP)
             at_rest = not math.isnan(sc[REST_SINCE]) and tk - sc[REST_SINCE] >= par[P_RESTMIN]
+            if at_rest and math.isnan(sc[REST_AT_SINCE]):
+                sc[REST_AT_SINCE] = tk
+                sc[REST_U] = 0.0
+                sc[REST_P0] = p[3, 3] + p[4, 4] + p[5, 5]
+                _unit_into(sc, REST_F_AT, REST_FLP)
+            elif not math.isnan(sc[REST_AT_SINCE]):
+                # the at-rest updates take the gyro's mean since the device came to be at rest for
+                # its bias. A turn the specific force shows since then, beyond its noise, is a
+                # mean rate of turn / T in that mean, common to every sample: white noise is
+                # averaged down, this is not. So when the rest ends, the bias's variance about
+                # that turn's axis is at least the square of the share of it the bias took, in the
+                # gains and in what is published, and the accelerometer teaches the bias again (the pause at the end
+                # of a slow turn back and forth, whose specific force turns away from where it was
+                # when the device began to read steady and back through it: the turn test above
+                # sees little of it). Within the rest nothing changes: each sample levels.
+                if at_rest:  # (the sample that ends the rest may carry the push that ends it)
+                    # the turn's axis (body): the rate's component the specific force sees
+                    t0 = sc[REST_F_AT + 1] * sc[REST_FLP + 2] - sc[REST_F_AT + 2] * sc[REST_FLP + 1]
+                    t1 = sc[REST_F_AT + 2] * sc[REST_FLP] - sc[REST_F_AT] * sc[REST_FLP + 2]
+                    t2 = sc[REST_F_AT] * sc[REST_FLP + 1] - sc[REST_F_AT + 1] * sc[REST_FLP]
+                    tn = max(math.sqrt(t0 * t0 + t1 * t1 + t2 * t2), 1e-12)
+                    sc[REST_AXIS], sc[REST_AXIS + 1], sc[REST_AXIS + 2] = t0 / tn, t1 / tn, t2 / tn
+                    sc[REST_U] = (max(_turn_from(sc, REST_F_AT, REST_FLP) - turn_noise, 0.0) / max(tk - sc[REST_AT_SINCE], par[P_RESTMIN])) ** 2
+                if not at_rest:
+                    # the bias is (1 - w) what it was and w the rest's mean, w the share of its
+                    # information the rest gave: a bias already known (a long rest before) takes
+                    # little of this rest's error
+                    w = max(1.0 - (p[3, 3] + p[4, 4] + p[5, 5]) / max(sc[REST_P0], 1e-30), 0.0)
+                    sc[REST_AT_SINCE] = math.nan
+                    _bias_floor_along(pb, sc, REST_AXIS, w * w * sc[REST_U])
+                    _bias_floor_along(p, sc, REST_AXIS, w * w * sc[REST_U])
             sc[AT_REST] = 1.0 if at_rest else 0.0
             # ---- accelerometer, in the attitude half a step back: the prediction turned ``q`` by
             # the rate of the whole step (t_{k-1}, t_k], whose middle is where that rate belongs
@@ -1016,8 +1084,7 @@ def run_batch(
                 # the rest began allows beyond its noise (2σ of two samples of the 0.05 s
                 # low-pass), as a mean rate: a pause in a slow turn back and forth reads as
                 # rest, and the rate around it would be taken for the bias
-                noise = 2.0 * par[P_ACC] / GRAVITY_M_S2 * math.sqrt(max(dt, 1e-4) / REST_DIR_TAU_S)
-                r_rest = par[P_GYR] ** 2 + (max(turn - noise, 0.0) / max(tk - sc[REST_SINCE], par[P_RESTMIN])) ** 2
+                r_rest = par[P_GYR] ** 2 + (max(turn - turn_noise, 0.0) / max(tk - sc[REST_SINCE], par[P_RESTMIN])) ** 2
                 for i in range(3):
                     vec[i] = w_raw[i] - bias[i]
                     r3[i] = r_rest
