@@ -679,15 +679,11 @@ def test_a_phone_rocked_slowly_back_and_forth_is_not_aligned_on_the_bias_its_pau
     (``mekf_kernel._bias_floor_along``), in the gains and in what is published, so the
     accelerometer teaches the bias again: the tilt within 0.88° (when written) and no row
     ``aligned`` with it beyond 1°."""
+    from benchmarks.slow_turns import attitude
+
     worst, bad = [], 0
     for seed in range(3):
-
-        def attitude(t: np.ndarray) -> np.ndarray:
-            a = math.radians(6.0) * np.sin(0.5 * np.asarray(t, dtype=np.float64))
-            base = np.radians([0.3, 0.46, 25.0])
-            return euler_to_quat(base[0] + (a if axis == "roll" else 0.0), base[1] + (a if axis == "pitch" else 0.0), np.full_like(a, base[2]))
-
-        rec = simulate(S5, 20.0, seed=seed, attitude=attitude)
+        rec = simulate(S5, 20.0, seed=seed, attitude=attitude(f"rocked {axis}"))
         _, q, _, status, _ = stream(calibrated_device(S5), rec)
         _, tilt = heading_and_tilt(quat_multiply(q, quat_conjugate(rec.truth_q)))
         tilt_deg = np.degrees(np.abs(tilt))

@@ -149,8 +149,12 @@ Noise by evidence, not by fixed thresholds alone:
   (the at-rest update trusts the gyro to its noise) and carried a tilt 12° off at σ 0.6° 3 s
   later. At rest the gyro's reading also carries, beyond its noise, the mean rate of whatever
   turn the specific force shows since the rest began (beyond 2σ of its own noise). What still
-  passes: a slow turn about the vertical alone, which the specific force does not see, and the
-  pause at either end of a slow turn back and forth: a phone rocked by ±6° at 0.5 rad/s reads
+  passes: a slow turn about the vertical alone, which the specific force does not see (open:
+  a calibrated phone turning at 0.5 or 2 °/s from a cold start reads at rest on 98 % of its
+  rows and ``aligned`` with the yaw 8.4° or 26° off at its end, ``benchmarks/slow_turns.py``;
+  the field is too noisy to see such a turn within the second a rest takes, and a test on it
+  and a floor from it, tried in session 22, changed nothing), and the pause at either end of a
+  slow turn back and forth: a phone rocked by ±6° at 0.5 rad/s reads
   at rest for about a second near each end, and the specific force turns away from where it
   was when the rest began and back through it, so the turn test sees little. The at-rest
   updates took up to 0.5 °/s of its rate for the bias at σ 0.03 °/s, and its tilt drifted by
