@@ -492,18 +492,14 @@ def _turn_from(sc: np.ndarray, unit: int, vec: int) -> float:
 def _bias_floor_along(cv: np.ndarray, sc: np.ndarray, axis: int, var: float) -> None:
     """The bias block of ``cv`` with at least ``var`` along the unit vector sc[axis : axis + 3]
     (body): cv + (var - eᵀ Cbb e) e eᵀ when that is positive, still a covariance."""
-    e0, e1, e2 = sc[axis], sc[axis + 1], sc[axis + 2]
-    have = 0.0
+    add = var
     for i in range(3):
-        ei = e0 if i == 0 else (e1 if i == 1 else e2)
         for j in range(3):
-            have += ei * cv[3 + i, 3 + j] * (e0 if j == 0 else (e1 if j == 1 else e2))
-    add = var - have
+            add -= sc[axis + i] * cv[3 + i, 3 + j] * sc[axis + j]
     if add > 0.0:
         for i in range(3):
-            ei = e0 if i == 0 else (e1 if i == 1 else e2)
             for j in range(3):
-                cv[3 + i, 3 + j] += add * ei * (e0 if j == 0 else (e1 if j == 1 else e2))
+                cv[3 + i, 3 + j] += add * sc[axis + i] * sc[axis + j]
 
 
 @njit(cache=True)
