@@ -154,8 +154,8 @@ Noise by evidence, not by fixed thresholds alone:
   rows and ``aligned`` with the yaw 8.4° or 26° off at its end, ``benchmarks/slow_turns.py``;
   the field is too noisy to see such a turn within the second a rest takes, and a test on it
   and a floor from it, tried in session 22, changed nothing), and the pause at either end of a
-  slow turn back and forth: a phone rocked by ±6° at 0.5 rad/s reads
-  at rest for about a second near each end, and the specific force turns away from where it
+  slow turn back and forth: a phone rocked by ±6° at 0.5 rad/s reads at rest for about a
+  second near each end, and the specific force turns away from where it
   was when the rest began and back through it, so the turn test sees little. The at-rest
   updates took up to 0.5 °/s of its rate for the bias at σ 0.03 °/s, and its tilt drifted by
   2.1-3.1° at σ 0.2° before the next end, reading ``aligned`` more than 1° off (session 21).
@@ -165,8 +165,8 @@ Noise by evidence, not by fixed thresholds alone:
   cold start, about 0 after a long rest before); (w × that rate)² is a floor on the bias's
   variance about the turn's axis, in ``p`` and ``pb`` (``mekf_kernel._bias_floor_along``):
   that error is common to every sample of the rest, which white noise in each sample's R
-  cannot carry. The same phone's tilt stays within 0.9°,
-  and it reads ``aligned`` with no tilt beyond 1°. Within the rest nothing changes. Only about
+  cannot carry. The same phone's tilt stays within 0.9°, and it reads ``aligned`` with no
+  tilt beyond 1°. Within the rest nothing changes. Only about
   the horizontal axis of the turn: a bias reopened about the vertical lets the heading drift
   where the field is rejected (BROAD 32 4.71° instead of 1.69°).
 

@@ -56,10 +56,10 @@ REST_FLP = 43  # REST_FLP .. REST_FLP + 2: the specific force low-passed over RE
 # the time since, is the mean rate the at-rest updates took for the bias
 REST_F_AT = 46  # REST_F_AT .. REST_F_AT + 2
 REST_AT_SINCE = 49  # since when the device has been at rest (NaN: not at rest)
-REST_U = 50  # that mean rate's square beyond the turn's noise, rad²/s², at the last sample at rest
-REST_AXIS = 51  # REST_AXIS .. REST_AXIS + 2: and the turn's axis (body, unit)
-REST_P0 = 54  # the trace of the bias's variance (``p``) when the device came to be at rest, rad²/s²
-N_SCALARS = 55
+# the low-pass at the last sample at rest (the sample that ends a rest may carry the push that ends it)
+REST_F_LAST = 50  # REST_F_LAST .. REST_F_LAST + 2
+REST_P0 = 53  # the trace of the bias's variance (``p``) when the device came to be at rest, rad²/s²
+N_SCALARS = 54
 REST_DIR_TAU_S = 0.05  # fast, so that a push's transient is gone within 0.1 s
 MAG_FAULT_LP_S = 0.5  # the low-pass of the heading disagreement, s
 # the device's, not the attitude's: kept through a restart (``_reset``, ``Mekf.reset``)
@@ -489,17 +489,18 @@ def _turn_from(sc: np.ndarray, unit: int, vec: int) -> float:
 
 
 @njit(cache=True)
-def _bias_floor_along(cv: np.ndarray, sc: np.ndarray, axis: int, var: float) -> None:
-    """The bias block of ``cv`` with at least ``var`` along the unit vector sc[axis : axis + 3]
-    (body): cv + (var - eᵀ Cbb e) e eᵀ when that is positive, still a covariance."""
+def _bias_floor_along(cv: np.ndarray, e0: float, e1: float, e2: float, var: float) -> None:
+    """The bias block of ``cv`` with at least ``var`` along the unit vector e (body):
+    cv + (var - eᵀ Cbb e) e eᵀ when that is positive, still a covariance."""
+    e = (e0, e1, e2)
     add = var
     for i in range(3):
         for j in range(3):
-            add -= sc[axis + i] * cv[3 + i, 3 + j] * sc[axis + j]
+            add -= e[i] * cv[3 + i, 3 + j] * e[j]
     if add > 0.0:
         for i in range(3):
             for j in range(3):
-                cv[3 + i, 3 + j] += add * sc[axis + i] * sc[axis + j]
+                cv[3 + i, 3 + j] += add * e[i] * e[j]
 
 
 @njit(cache=True)
@@ -992,35 +993,35 @@ def run_batch(
             at_rest = not math.isnan(sc[REST_SINCE]) and tk - sc[REST_SINCE] >= par[P_RESTMIN]
             if at_rest and math.isnan(sc[REST_AT_SINCE]):
                 sc[REST_AT_SINCE] = tk
-                sc[REST_U] = 0.0
                 sc[REST_P0] = p[3, 3] + p[4, 4] + p[5, 5]
                 _unit_into(sc, REST_F_AT, REST_FLP)
+            if at_rest:
+                for i in range(3):
+                    sc[REST_F_LAST + i] = sc[REST_FLP + i]
             elif not math.isnan(sc[REST_AT_SINCE]):
-                # the at-rest updates take the gyro's mean since the device came to be at rest for
-                # its bias. A turn the specific force shows since then, beyond its noise, is a
-                # mean rate of turn / T in that mean, common to every sample: white noise is
-                # averaged down, this is not. So when the rest ends, the bias's variance about
-                # that turn's axis is at least the square of the share of it the bias took, in the
-                # gains and in what is published, and the accelerometer teaches the bias again (the pause at the end
-                # of a slow turn back and forth, whose specific force turns away from where it was
-                # when the device began to read steady and back through it: the turn test above
-                # sees little of it). Within the rest nothing changes: each sample levels.
-                if at_rest:  # (the sample that ends the rest may carry the push that ends it)
-                    # the turn's axis (body): the rate's component the specific force sees
-                    t0 = sc[REST_F_AT + 1] * sc[REST_FLP + 2] - sc[REST_F_AT + 2] * sc[REST_FLP + 1]
-                    t1 = sc[REST_F_AT + 2] * sc[REST_FLP] - sc[REST_F_AT] * sc[REST_FLP + 2]
-                    t2 = sc[REST_F_AT] * sc[REST_FLP + 1] - sc[REST_F_AT + 1] * sc[REST_FLP]
-                    tn = max(math.sqrt(t0 * t0 + t1 * t1 + t2 * t2), 1e-12)
-                    sc[REST_AXIS], sc[REST_AXIS + 1], sc[REST_AXIS + 2] = t0 / tn, t1 / tn, t2 / tn
-                    sc[REST_U] = (max(_turn_from(sc, REST_F_AT, REST_FLP) - turn_noise, 0.0) / max(tk - sc[REST_AT_SINCE], par[P_RESTMIN])) ** 2
-                if not at_rest:
-                    # the bias is (1 - w) what it was and w the rest's mean, w the share of its
-                    # information the rest gave: a bias already known (a long rest before) takes
-                    # little of this rest's error
-                    w = max(1.0 - (p[3, 3] + p[4, 4] + p[5, 5]) / max(sc[REST_P0], 1e-30), 0.0)
-                    sc[REST_AT_SINCE] = math.nan
-                    _bias_floor_along(pb, sc, REST_AXIS, w * w * sc[REST_U])
-                    _bias_floor_along(p, sc, REST_AXIS, w * w * sc[REST_U])
+                # the rest is over. Its at-rest updates took the gyro's mean over it for the bias;
+                # a turn the specific force showed over it, beyond its noise, is a mean rate of
+                # turn / T in that mean, common to every sample: white noise is averaged down,
+                # this is not (the pause at the end of a slow turn back and forth, whose specific
+                # force turns away from where it was when the device began to read steady and
+                # back through it: the turn test above sees little of it). The bias is (1 - w)
+                # what it was and w the rest's mean, w the share of its information the rest gave
+                # (a bias already known from a long rest before takes little of this one's error);
+                # so its variance about the turn's axis is at least (w × that rate)², in the gains
+                # and in what is published, and the accelerometer teaches the bias again. Within
+                # the rest nothing changed: each sample levels.
+                t_rest = max(tk - dt - sc[REST_AT_SINCE], par[P_RESTMIN])  # to the last sample at rest
+                rate = max(_turn_from(sc, REST_F_AT, REST_F_LAST) - turn_noise, 0.0) / t_rest
+                w = max(1.0 - (p[3, 3] + p[4, 4] + p[5, 5]) / max(sc[REST_P0], 1e-30), 0.0)
+                # the turn's axis (body): the rate's component the specific force sees
+                a0 = sc[REST_F_AT + 1] * sc[REST_F_LAST + 2] - sc[REST_F_AT + 2] * sc[REST_F_LAST + 1]
+                a1 = sc[REST_F_AT + 2] * sc[REST_F_LAST] - sc[REST_F_AT] * sc[REST_F_LAST + 2]
+                a2 = sc[REST_F_AT] * sc[REST_F_LAST + 1] - sc[REST_F_AT + 1] * sc[REST_F_LAST]
+                an = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+                if rate > 0.0 and w > 0.0 and an > 1e-12:
+                    for cv in (pb, p):
+                        _bias_floor_along(cv, a0 / an, a1 / an, a2 / an, (w * rate) ** 2)
+                sc[REST_AT_SINCE] = math.nan
             sc[AT_REST] = 1.0 if at_rest else 0.0
             # ---- accelerometer, in the attitude half a step back: the prediction turned ``q`` by
             # the rate of the whole step (t_{k-1}, t_k], whose middle is where that rate belongs
