@@ -224,7 +224,8 @@ def cmd_wait(args: argparse.Namespace) -> int:
     command started (a device that is not streaming is not aligned, whatever its last state
     said); 1 at the timeout, naming each device still waiting, the status it last had and the
     1-σ its last row published (what the aligner's thresholds are compared with); 2 for a name
-    that is not a device name."""
+    that is not a device name. One line on stderr says when its subscriptions are declared,
+    after which no attitude published is missed."""
     from schemas.errors import ProtocolError
     from schemas.messages import valid_device
 
@@ -258,6 +259,9 @@ def cmd_wait(args: argparse.Namespace) -> int:
     deadline = time.monotonic() + args.timeout if args.timeout > 0 else math.inf
     with _client_session(args) as session:
         subs = [session.declare_subscriber(f"{args.prefix}/{d}/attitude", on_sample) for d in args.devices]
+        # what a script (or a test) that starts the devices after this command can wait for
+        limit = f"up to {args.timeout:g} s" if args.timeout > 0 else "without a timeout"
+        print(f"imu-aligner wait: listening for {', '.join(args.devices)} on {args.prefix}/<device>/attitude, {limit}", file=sys.stderr, flush=True)
         try:
             while not stop.is_set():
                 with lock:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -58,6 +59,17 @@ def wait_for(predicate: Callable[[], Any], timeout_s: float = 10.0, interval_s: 
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
         time.sleep(interval_s)
+
+
+def wait_listening(proc: subprocess.Popen[str], timeout_s: float = 60.0) -> str:
+    """The first stderr line of an ``imu-aligner wait`` started with text pipes: the one that
+    says its subscriptions are declared (so what is published from now on reaches it)."""
+    assert proc.stderr is not None
+    ready = select.select([proc.stderr], [], [], timeout_s)[0]
+    assert ready, f"imu-aligner wait said nothing on stderr in {timeout_s} s"
+    line = proc.stderr.readline()
+    assert line.startswith("imu-aligner wait: listening for "), line
+    return line
 
 
 def client_config(endpoint: str) -> zenoh.Config:

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from clients.recordings import android_mag_bias_uT, load_recording
-from tests.conftest import DATA, ROOT, ServiceProcess, free_port, get_replies, readme_blocks, wait_for
+from tests.conftest import DATA, ROOT, ServiceProcess, free_port, get_replies, readme_blocks, wait_for, wait_listening
 
 CLI = [sys.executable, "-m", "service.cli"]
 TYREX_CALIB = DATA / "tyrex" / "calib_mag_Nexus5_d1"
@@ -229,7 +229,8 @@ def test_wait_returns_once_every_device_streams_aligned(service: ServiceProcess)
     ep = service.endpoint
     with subprocess.Popen([*CLI, "wait", "sim0", "sim1", "--timeout", "90", "--connect", ep], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as waiter:
         try:
-            time.sleep(1.0)  # its subscribers are declared before the phones stream
+            line = wait_listening(waiter)  # its subscribers are declared before the phones stream
+            assert "sim0, sim1 on imu/<device>/attitude, up to 90 s" in line, line
             assert waiter.poll() is None  # nothing streams yet: still waiting
             sim = run_cli("simulate", "--connect", ep, "--devices", "2", "--rate", "100", "--duration", "3", "--script", "static")
             assert sim.returncode == 0, sim.stderr

@@ -28,7 +28,7 @@ from schemas.messages import AttitudeBatch, CalibrationRecord, DeviceState, Erro
 from service.bus import _LogBudget
 from service.core.calibration import MagCalibration
 from service.core.device import Device, DeviceDefaults, StoredCalibration
-from tests.conftest import ROOT, Collector, ServiceProcess, client_config, free_port, get_replies, readme_blocks, wait_for
+from tests.conftest import ROOT, Collector, ServiceProcess, client_config, free_port, get_replies, readme_blocks, wait_for, wait_listening
 
 ENC = zenoh.Encoding("application/msgpack")
 BLOCK = zenoh.CongestionControl.BLOCK  # a plain put drops under load; the tests must not
@@ -1637,7 +1637,7 @@ def test_an_accelerometer_bias_declared_in_device_info_is_in_the_published_tilt(
         waiter = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "wait", "by-default", "--timeout", "4", "--connect", svc.endpoint], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
         )
-        time.sleep(1.0)  # its subscriber is declared before the phones stream
+        wait_listening(waiter)  # its subscriber is declared before the phones stream
         att = Collector(session, "imu/*/attitude")
         rec = simulate(simulated_phone(0, 100.0), 4.0, "static", seed=4)
         msgs = list(raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10))
