@@ -121,8 +121,10 @@ def run_simulated_fleet(
     stop: StopRequest,
     name_prefix: str = "sim",
     step_time_s: float = 10.0,
+    speed: float = 1.0,
 ) -> None:
-    """Stream ``devices`` simulated phones in real time until ``stop`` or ``duration_s``.
+    """Stream ``devices`` simulated phones until ``stop`` or ``duration_s`` (of their data), in
+    real time or ``speed`` times faster (the same samples and stamps, sent sooner).
 
     Data are generated in 2 s chunks that continue one trajectory per device.
     """
@@ -146,7 +148,7 @@ def run_simulated_fleet(
                 if stop.is_set():
                     return
                 sl = slice(start, start + batch_size)
-                due = recs[0].t_s[min(start + batch_size, n) - 1] - 0.0
+                due = recs[0].t_s[min(start + batch_size, n) - 1] / speed
                 wait = due - (time.monotonic() - wall0)
                 if wait > 0:
                     stop.wait(wait)

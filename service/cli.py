@@ -42,6 +42,17 @@ def _add_client_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--prefix", default="imu", help="device key prefix (default imu)")
 
 
+def _positive(text: str) -> float:
+    """A speed factor: a finite number above 0 (argparse's one-line error otherwise)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (0.0 < value < math.inf):
+        raise argparse.ArgumentTypeError(f"not a number above 0: {text!r}")
+    return value
+
+
 def _fix_client(args: argparse.Namespace) -> None:
     if args.connect is None and args.zenoh_config is None:
         args.connect = [DEFAULT_LISTEN]
@@ -145,7 +156,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     stop = _stop_on_signals()
     with _client_session(args) as session:
         time.sleep(0.3)  # let the session learn its subscribers before the first put
-        run_simulated_fleet(session, args.prefix, args.devices, args.rate, args.batch, args.script, args.duration, stop, args.name_prefix, args.step_at)
+        run_simulated_fleet(session, args.prefix, args.devices, args.rate, args.batch, args.script, args.duration, stop, args.name_prefix, args.step_at, args.speed)
     return 0
 
 
@@ -444,13 +455,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--step-at", type=float, default=10.0, help="time of the scripted step, s (default 10)")
     p.add_argument("--duration", type=float, default=None, help="seconds to stream (default: until interrupted)")
     p.add_argument("--name-prefix", default="sim", help="device names are PREFIX0, PREFIX1, ... (default sim)")
+    p.add_argument("--speed", type=_positive, default=1.0, help="stream this many times faster than real time, the same samples (default 1)")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("replay", help="publish a real recording", description="Publish a BROAD .npz, a tyrex folder or an x-io .csv as RawBatches.")
     _add_client_options(p)
     p.add_argument("path", type=Path, help="recording path")
     p.add_argument("--device", default=None, help="device name (default: from the file name)")
-    p.add_argument("--speed", type=float, default=1.0, help="replay speed factor (default 1 = real time)")
+    p.add_argument("--speed", type=_positive, default=1.0, help="replay speed factor (default 1 = real time)")
     p.add_argument("--as-fast-as-possible", action="store_true", help="do not pace by sample time")
     p.add_argument("--batch", type=int, default=10, help="samples per batch (default 10)")
     p.set_defaults(func=cmd_replay)

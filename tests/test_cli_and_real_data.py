@@ -332,8 +332,9 @@ def test_the_readmes_calibration_example_runs_beside_the_first_commands_aligner(
     starts (``serve --simulate 3``): the tumbling phone's calibration is stored, and the
     aligner's own simulated phones lose no batch to it. (The example once calibrated ``sim0``
     with a second ``sim0`` streaming: the two streams rejected each other's batches
-    ``out_of_order`` and the fit failed for coverage.) As written: a tumble of 20 s instead
-    of its 60 covers 0.42 of the sphere, short of the 0.60 the quality gate asks."""
+    ``out_of_order`` and the fit failed for coverage.) As written, but for ``--speed 6`` on the
+    tumble: a tumble of 20 s instead of its 60 covers 0.42 of the sphere, short of the 0.60
+    the quality gate asks."""
     bash = readme_blocks("bash")
     block = next(b for b in bash if "calibrate" in b and "simulate" in b)
     lines = [shlex.split(x, comments=True) for x in block.strip().splitlines()]
@@ -344,7 +345,8 @@ def test_the_readmes_calibration_example_runs_beside_the_first_commands_aligner(
         replies = []
         for words in lines:
             args = words[1:]
-            res = run_cli(*args, "--connect", svc.endpoint, timeout=120)
+            # the tumble's 60 s of data at 6 times real time: the same samples, 10 s of the test's time
+            res = run_cli(*args, *(["--speed", "6"] if args[0] == "simulate" else []), "--connect", svc.endpoint, timeout=120)
             assert res.returncode == 0, (args, res.stdout, res.stderr)
             replies.append([json.loads(x) for x in res.stdout.splitlines()] if args[0] != "simulate" else [])
         device = lines[0][2]
