@@ -693,6 +693,35 @@ def test_a_phone_rocked_slowly_back_and_forth_is_not_aligned_on_the_bias_its_pau
     assert bad == 0
 
 
+@pytest.mark.parametrize("rate_deg_s", [0.5, 2.0])
+def test_a_phone_turning_slowly_about_the_vertical_does_not_publish_its_lagging_yaw_as_right(rate_deg_s: float) -> None:
+    """A calibrated phone from a cold start turning about the vertical at 0.5 or 2 °/s: the
+    specific force does not see the turn, the device reads at rest, and the at-rest updates
+    take the rate for the z bias (open: ``benchmarks/slow_turns.py``). The field pulls the
+    heading back only at its τ, so the yaw lags 5-8° (0.5 °/s) or up to 25° (2 °/s; then the
+    heading check acts). Before, the published yaw σ stayed below 2°: 5-13 % of the yaw errors
+    within 2σ, 2077 / 2535 rows (of 2700, 3 seeds, 30 s) read ``aligned`` with the yaw more than
+    3σ and 1° off. The low-passed disagreement with the field beyond 2σ of what the covariance
+    explains is now carried in the published yaw variance (``heading_excess_sigmas``): no row
+    aligned wrongly at 0.5 °/s, 39-46 in the 0.4 s after the heading check acts at 2 °/s, and
+    91-96 % of the yaw errors within 2σ (when written; 20 s here)."""
+    from benchmarks.slow_turns import attitude
+
+    inside, bad, rows = [], 0, 0
+    for seed in range(3):
+        rec = simulate(S5, 20.0, seed=seed, attitude=attitude(f"turning yaw {rate_deg_s:g}"))
+        t, q, cov, status, _ = stream(calibrated_device(S5), rec)
+        yaw, _ = heading_and_tilt(quat_multiply(q, quat_conjugate(rec.truth_q)))
+        err, sigma = np.degrees(np.abs(yaw)), np.degrees(np.sqrt(cov[:, 2, 2]))
+        late = t - t[0] >= 3.0
+        inside.append(float(np.mean(err[late] <= 2.0 * sigma[late])))
+        bad += int(sum(s == "aligned" and e > max(3.0 * sg, 1.0) for s, e, sg in zip(status, err, sigma, strict=True)))
+        rows += len(t)
+        assert err[late].max() > 4.0  # the lag is there: what the covariance must carry
+    assert min(inside) > 0.85, inside
+    assert bad <= (0 if rate_deg_s < 1.0 else 0.02 * rows), bad
+
+
 @pytest.mark.parametrize("pitch_deg", [0.0, 60.0, 80.0])
 def test_a_first_tilt_is_as_uncertain_about_every_horizontal_axis_whatever_the_attitude(pitch_deg: float) -> None:
     """One accelerometer sample's vertical is off by a rotation about a horizontal axis, the

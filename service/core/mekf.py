@@ -138,8 +138,18 @@ Noise by evidence, not by fixed thresholds alone:
   about down for the heading check), so the device reads ``aligning`` for that second instead
   of ``aligned`` with a heading 33.5° off at σ 1.38° (the static phone above); a disagreement
   that ends before ``*_fault_s`` takes it away again. A disturbed field, or rest (which levels
-  at once), ends a check's wait. On every recording the gates are never exceeded: the
-  published covariance there is as before, to the bit (``benchmarks/consistency.py``).
+  at once), ends a check's wait. On every recording the gates are never exceeded.
+- A heading held wrong, within the heading check's gate: the field's low-passed heading
+  disagrees with the filter's by d, and d² beyond ``heading_excess_sigmas``² (4) times what the
+  published covariance and the field's slowly varying error allow is added to the published yaw
+  variance, until the disagreement is explained again (session 23). The estimate does not move;
+  what the covariance explains at 2σ is left alone. A calibrated phone turning at 0.5 or 2 °/s
+  about the vertical from a cold start reads at rest, takes the rate for its z bias, and its
+  heading lags the field by 5-8° or up to 25°; it read ``aligned`` there with its yaw beyond 3σ
+  on 2,077 / 2,535 of 2,700 rows (3 seeds), and now on 0 / 39-46, the latter in the 0.4 s after
+  the heading check acts (``benchmarks/slow_turns.py``). On the recordings only the yaw σ moves
+  (tyrex's yaw within 2σ 6.3 → 43.3 %; BROAD's figures move by at most 0.1 point,
+  docs/CONSISTENCY.md "Session 23").
 - Rest: the gyro deviates from its own low-pass by less than ``rest_gyr_rad_s`` and the
   accelerometer from its low-pass by less than ``rest_acc_m_s2`` for ``rest_min_s``, the gyro's
   low-pass is within ``rest_rate_rad_s`` + 3σ of the bias, and the specific force (low-passed
@@ -151,9 +161,10 @@ Noise by evidence, not by fixed thresholds alone:
   turn the specific force shows since the rest began (beyond 2σ of its own noise). What still
   passes: a slow turn about the vertical alone, which the specific force does not see (open:
   a calibrated phone turning at 0.5 or 2 °/s from a cold start reads at rest on 98 % of its
-  rows and ``aligned`` with the yaw 8.4° or 26° off at its end, ``benchmarks/slow_turns.py``;
-  the field is too noisy to see such a turn within the second a rest takes, and a test on it
-  and a floor from it, tried in session 22, changed nothing), and the pause at either end of a
+  rows, its yaw 8.4° or 26° off at its end, ``benchmarks/slow_turns.py``; the field is too
+  noisy to see such a turn within the second a rest takes, and a test on it and a floor from
+  it, tried in session 22, changed nothing; since session 23 the published yaw σ carries the
+  lag, "A heading held wrong" above), and the pause at either end of a
   slow turn back and forth: a phone rocked by ±6° at 0.5 rad/s reads at rest for about a
   second near each end, and the specific force turns away from where it
   was when the rest began and back through it, so the turn test sees little. The at-rest
@@ -260,6 +271,10 @@ class MekfParams(SensorParams):
             filter's tilt): ``mag_dip_limit_rad`` + this × σ_dip.
         rest_turn_rad: the most the specific force (low-passed over 0.05 s, body) may turn from
             where it pointed when the device began to read steady for it to be at rest, rad.
+        heading_excess_sigmas: within the heading check's gate, the low-passed heading
+            disagreement's square beyond this many σ (squared) of what the published covariance
+            and the field's slowly varying error allow is added to the published yaw variance
+            (module docstring, "A heading held wrong"); 0 turns it off.
     """
 
     gyr_scale_error: float = 0.03
@@ -294,6 +309,7 @@ class MekfParams(SensorParams):
     level_fault_norm: float = 0.05
     mag_dip_sigmas: float = 3.0
     rest_turn_rad: float = math.radians(0.5)
+    heading_excess_sigmas: float = 2.0
 
 
 @dataclass(slots=True)

@@ -46,7 +46,8 @@ HEAD_C, HEAD_S, HEAD_SINCE, HEAD_FAULTS, HEAD_JUMP = 30, 31, 32, 33, 34
 # the filter's vertical beyond the gate, how often the filter has been leveled again, and by how much
 LEVEL_SINCE, LEVEL_FAULTS, LEVEL_JUMP = 35, 36, 37
 # while a check's gate is exceeded and it has not yet acted: the disagreement squared (rad²),
-# which the published covariance carries meanwhile (0 otherwise)
+# which the published covariance carries meanwhile; within the heading check's gate, the heading
+# disagreement's excess over ``heading_excess_sigmas`` σ (0 otherwise)
 HEAD_PEND, LEVEL_PEND = 38, 39
 # the rest detector: the direction of the low-passed specific force (body) when the device
 # began to read steady, which must hold while it is at rest
@@ -135,6 +136,7 @@ PARAMS = (
     "bias_repeatability_rad_s",
     "mag_dip_sigmas",
     "rest_turn_rad",
+    "heading_excess_sigmas",
 )
 (
     P_ACC,
@@ -177,6 +179,7 @@ PARAMS = (
     P_BREPEAT,
     P_MAGDIPSIG,
     P_RESTTURN,
+    P_HEADEXCESS,
 ) = range(len(PARAMS))
 
 
@@ -691,7 +694,10 @@ def _heading_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray
     gyro's range, a rate glitch) is then taken from the field again (the low-passed heading,
     whose variance is the field's slowly varying error and the average's noise), instead of
     being followed at the field's τ while the published σ claims it is right; returns whether
-    it was. While the gate is exceeded, ``HEAD_PEND`` holds the disagreement squared."""
+    it was. While the gate is exceeded, ``HEAD_PEND`` holds the disagreement squared; within
+    it, what the disagreement squared exceeds ``heading_excess_sigmas``² times that variance by
+    (the published yaw variance carries it: a heading the filter holds wrong by less than the
+    gate, a z bias a slow turn about the vertical taught at rest, is not published as right)."""
     a = min(dt_mag / MAG_FAULT_LP_S, 1.0)
     if sc[HEAD_C] == 0.0 and sc[HEAD_S] == 0.0:
         sc[HEAD_C], sc[HEAD_S] = math.cos(y), math.sin(y)
@@ -703,7 +709,13 @@ def _heading_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray
     h2 = horiz * horiz
     hx, hy_ = -mn[0] * mn[2] / h2, -mn[1] * mn[2] / h2
     v = _hph(pb, hx, hy_) + par[P_BMAG] ** 2
-    if not _fault_wait(sc, HEAD_SINCE, HEAD_PEND, dis > max(par[P_FAULTSIG] * math.sqrt(max(v, 0.0)), par[P_FAULTMIN]), dis, t, par[P_FAULTS]):
+    v = max(v, 0.0)
+    beyond = dis > max(par[P_FAULTSIG] * math.sqrt(v), par[P_FAULTMIN])
+    acted = _fault_wait(sc, HEAD_SINCE, HEAD_PEND, beyond, dis, t, par[P_FAULTS])
+    if not beyond and par[P_HEADEXCESS] > 0.0:
+        # within the gate: what the covariance does not explain at ``heading_excess_sigmas`` σ
+        sc[HEAD_PEND] = max(dis * dis - par[P_HEADEXCESS] ** 2 * v, 0.0)
+    if not acted:
         return False
     # the heading taken from the field again: the low-passed disagreement, its noise averaged
     # over ``MAG_FAULT_LP_S`` (where one sample's would be the first heading's); its variance
