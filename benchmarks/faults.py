@@ -14,8 +14,9 @@ few times, from 10 s after the glitch on the largest errors and the share within
 rows that read ``aligned`` with the tilt more than 1° or the yaw more than 5° off. Part
 2 counts how often each check fires on every recording (BROAD, tyrex with Android's starting
 offset and with the service's own calibration), at the defaults and at half their angles (and
-twice the level check's strength tolerance): a check that fired there would change the
-accuracy table, which it does not.
+twice the level check's strength tolerance), and how often the field showed a rest turning
+about the vertical (``mekf_kernel._rest_yaw``; at defaults and at half its σ and rate): a check
+that fired there would change the accuracy table, which it does not.
 """
 
 from __future__ import annotations
@@ -104,7 +105,15 @@ def glitch_rows(rate_rad_s: float, duration_s: float) -> list[str]:
 def recording_rows(data: Path) -> list[str]:
     trials = load_trials(data, False)
     trials.append(replace(with_own_calibration(data, trials[-1], own_calibration(data)[0]), name="tyrex_texting·cal"))
-    half = MekfParams(level_fault_sigmas=3.0, level_fault_min_rad=math.radians(7.5), level_fault_norm=0.1, mag_fault_sigmas=3.0, mag_fault_min_rad=math.radians(12.5))
+    half = MekfParams(
+        level_fault_sigmas=3.0,
+        level_fault_min_rad=math.radians(7.5),
+        level_fault_norm=0.1,
+        mag_fault_sigmas=3.0,
+        mag_fault_min_rad=math.radians(12.5),
+        rest_yaw_sigmas=2.5,
+        rest_yaw_rate_rad_s=math.radians(0.05),
+    )
     rows = []
     for trial in trials:
         m = FRD_FROM_FRAME[trial.log.frame]
@@ -113,7 +122,7 @@ def recording_rows(data: Path) -> list[str]:
             est = make_filter("mekf", DeviceDefaults(mekf_params=params))
             assert isinstance(est, Mekf)
             est.process(trial.log.t_s, trial.log.acc_m_s2 @ m.T, trial.log.gyr_rad_s @ m.T, trial.log.mag_uT @ m.T)
-            counts.append(f"{est.level_resets[0]:3d} {est.heading_resets[0]:3d}")
+            counts.append(f"{est.level_resets[0]:3d} {est.heading_resets[0]:3d} {est.yaw_turns[0]:3d}")
         rows.append(f"{trial.name:24s} {counts[0]:>14s}   {counts[1]:>14s}")
     return rows
 
@@ -126,7 +135,10 @@ def main() -> None:
     args = parser.parse_args()
     print(f"a gyro glitch of {args.glitch_rad_s:g} rad/s on every axis for {args.glitch_ms:g} ms at {GLITCH_AT_S:g} s; per time: tilt error / tilt 1-σ, yaw error / yaw 1-σ (°), status")
     print("\n".join(glitch_rows(args.glitch_rad_s, args.glitch_ms / 1000.0)), flush=True)
-    print("\nhow often each check fires per recording (leveled, heading taken): at the defaults (15° and 6σ, 5 %; 25° and 6σ), at half (7.5° and 3σ, 10 %; 12.5° and 3σ)")
+    print(
+        "\nhow often each check fires per recording (leveled, heading taken, a rest turning about the vertical):"
+        " at the defaults (15° and 6σ, 5 %; 25° and 6σ; 5σ and 0.1 °/s), at half (7.5° and 3σ, 10 %; 12.5° and 3σ; 2.5σ and 0.05 °/s)"
+    )
     print("\n".join(recording_rows(args.data)))
 
 

@@ -16,9 +16,10 @@ Session 22 fixed the rocked roll and pitch (a rest's turn as a floor on the bias
 ``service.core.mekf``, "Rest"). The turns about the vertical are open: the specific force does
 not see them, the field is too noisy to see a turn of a few °/s within the second a rest takes,
 and the at-rest updates take the rate for the z bias (docs/CONSISTENCY.md, "Session 22").
-Since session 23 the published yaw σ carries the heading's lag behind the field ("A heading
-held wrong"), so those phones read ``aligning`` instead of ``aligned`` with a wrong yaw; the
-yaw errors are what they were.
+Session 23: the published yaw σ carries the heading's lag behind the field ("A heading held
+wrong"), and the field's heading fitted over a rest refutes a rest that turns about the
+vertical ("A rest turning about the vertical"): the turning phones' yaw is within 2.1°. The
+phone rocked about the vertical is still open (its rests are too short for the fit).
 """
 
 from __future__ import annotations

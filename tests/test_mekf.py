@@ -694,32 +694,52 @@ def test_a_phone_rocked_slowly_back_and_forth_is_not_aligned_on_the_bias_its_pau
 
 
 @pytest.mark.parametrize("rate_deg_s", [0.5, 2.0])
-def test_a_phone_turning_slowly_about_the_vertical_does_not_publish_its_lagging_yaw_as_right(rate_deg_s: float) -> None:
+def test_a_phone_turning_slowly_about_the_vertical_is_told_from_rest_by_its_field(rate_deg_s: float) -> None:
     """A calibrated phone from a cold start turning about the vertical at 0.5 or 2 °/s: the
     specific force does not see the turn, the device reads at rest, and the at-rest updates
-    take the rate for the z bias (open: ``benchmarks/slow_turns.py``). The field pulls the
-    heading back only at its τ, so the yaw lags 5-8° (0.5 °/s) or up to 25° (2 °/s; then the
-    heading check acts). Before, the published yaw σ stayed below 2°: 5-13 % of the yaw errors
-    within 2σ, 2077 / 2535 rows (of 2700, 3 seeds, 30 s) read ``aligned`` with the yaw more than
-    3σ and 1° off. The low-passed disagreement with the field beyond 2σ of what the covariance
-    explains is now carried in the published yaw variance (``heading_excess_sigmas``): no row
-    aligned wrongly at 0.5 °/s, 39-46 in the 0.4 s after the heading check acts at 2 °/s, and
-    91-96 % of the yaw errors within 2σ (when written; 20 s here)."""
+    take the rate for the z bias. Before session 23 the field pulled the heading back only at
+    its τ, so the yaw lagged 8.4° (0.5 °/s) or 26° (2 °/s; then the heading check acted), the
+    published yaw σ below 2°: 5-13 % of the yaw errors within 2σ, 2077 / 2535 of 2700 rows (3
+    seeds, 30 s) ``aligned`` with the yaw more than 3σ and 1° off. Now a line fitted to the
+    field's heading over the rest refutes the rest about the vertical once its rate is beyond
+    5σ (``mekf_kernel._rest_yaw``), the bias along the vertical takes the rate out, and while
+    the device turns each longer fit teaches that bias again: the yaw within 2.1° / 0.9° from
+    3 s on (RMS 0.39-0.58° / 0.10-0.34°), every error within 2σ, no row aligned wrongly (when
+    written; 20 s here)."""
     from benchmarks.slow_turns import attitude
 
-    inside, bad, rows = [], 0, 0
+    worst, inside, bad = [], [], 0
     for seed in range(3):
         rec = simulate(S5, 20.0, seed=seed, attitude=attitude(f"turning yaw {rate_deg_s:g}"))
-        t, q, cov, status, _ = stream(calibrated_device(S5), rec)
+        dev = calibrated_device(S5)
+        t, q, cov, status, _ = stream(dev, rec)
         yaw, _ = heading_and_tilt(quat_multiply(q, quat_conjugate(rec.truth_q)))
         err, sigma = np.degrees(np.abs(yaw)), np.degrees(np.sqrt(cov[:, 2, 2]))
         late = t - t[0] >= 3.0
+        worst.append(float(err[late].max()))
         inside.append(float(np.mean(err[late] <= 2.0 * sigma[late])))
         bad += int(sum(s == "aligned" and e > max(3.0 * sg, 1.0) for s, e, sg in zip(status, err, sigma, strict=True)))
-        rows += len(t)
-        assert err[late].max() > 4.0  # the lag is there: what the covariance must carry
-    assert min(inside) > 0.85, inside
-    assert bad <= (0 if rate_deg_s < 1.0 else 0.02 * rows), bad
+        assert isinstance(dev.filter, Mekf)
+        turns, rate = dev.filter.yaw_turns
+        assert turns >= 1 and abs(math.degrees(rate) - rate_deg_s) < 0.25 * rate_deg_s, (turns, math.degrees(rate))
+    assert max(worst) < (3.0 if rate_deg_s < 1.0 else 1.5), worst
+    assert min(inside) > 0.95 and bad == 0, (inside, bad)
+
+
+def test_a_still_phone_is_not_taken_for_a_turning_one() -> None:
+    """The other side of the test above: 20 still phones, calibrated, from a cold start, 60 s
+    each at random attitudes: the field's heading over their rest never refutes it (no turn
+    about the vertical found), and each reads ``aligned`` within 1 s of its data as before."""
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        rec = simulate(S5, 60.0, seed=1000 + seed, attitude=script_attitude("static", 0.5, (rng.uniform(-20, 20), rng.uniform(-20, 20), rng.uniform(-180, 180))))
+        dev = calibrated_device(S5)
+        t, _, _, status, flags = stream(dev, rec)
+        assert isinstance(dev.filter, Mekf)
+        assert dev.filter.yaw_turns[0] == 0, (seed, dev.filter.yaw_turns)
+        first = next(i for i, s in enumerate(status) if s == "aligned")
+        assert t[first] - t[0] < 1.0 and all(s == "aligned" for s in status[first + 100 :]), seed
+        assert all(f["at_rest"] for f in flags[first:])
 
 
 @pytest.mark.parametrize("pitch_deg", [0.0, 60.0, 80.0])
@@ -1053,9 +1073,10 @@ def test_a_device_resumed_from_its_handover_state_goes_on_bit_for_bit(estimator:
     assert stay.auto_buffer and auto_state(taker) == auto_state(stay)  # the automatic calibration went on too
 
     # from an aligner of the version before flags.attitude_reset (five flags) and the rest
-    # detector's turn test (40 scalars), and of the one before the bias floor a rest's turn sets
-    # (46): resumed, the sixth flag false, the slots appended since fresh
-    for scalars, flag_bits in ((40, 5), (46, 6)):
+    # detector's turn test (40 scalars), of the one before the bias floor a rest's turn sets
+    # (46) and of the one before the field's heading over a rest (54): resumed, the sixth flag
+    # false, the slots appended since fresh
+    for scalars, flag_bits in ((40, 5), (46, 6), (54, 6)):
         older = Device("d", defaults)
         older.set_calibration(cal, 1)
         old_estimator = {**snap["estimator"], "sc": snap["estimator"]["sc"][:scalars]} if estimator == "mekf" else snap["estimator"]

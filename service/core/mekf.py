@@ -146,8 +146,9 @@ Noise by evidence, not by fixed thresholds alone:
   what the covariance explains at 2σ is left alone. A calibrated phone turning at 0.5 or 2 °/s
   about the vertical from a cold start reads at rest, takes the rate for its z bias, and its
   heading lags the field by 5-8° or up to 25°; it read ``aligned`` there with its yaw beyond 3σ
-  on 2,077 / 2,535 of 2,700 rows (3 seeds), and now on 0 / 39-46, the latter in the 0.4 s after
-  the heading check acts (``benchmarks/slow_turns.py``). On the recordings only the yaw σ moves
+  on 2,077 / 2,535 of 2,700 rows (3 seeds), and with this alone on 0 / 39-46, the latter in the
+  0.4 s after the heading check acts (``benchmarks/slow_turns.py``; the field's heading over a
+  rest, "Rest" below, now removes most of that lag). On the recordings only the yaw σ moves
   (tyrex's yaw within 2σ 6.3 → 43.3 %; BROAD's figures move by at most 0.1 point,
   docs/CONSISTENCY.md "Session 23").
 - Rest: the gyro deviates from its own low-pass by less than ``rest_gyr_rad_s`` and the
@@ -159,12 +160,8 @@ Noise by evidence, not by fixed thresholds alone:
   (the at-rest update trusts the gyro to its noise) and carried a tilt 12° off at σ 0.6° 3 s
   later. At rest the gyro's reading also carries, beyond its noise, the mean rate of whatever
   turn the specific force shows since the rest began (beyond 2σ of its own noise). What still
-  passes: a slow turn about the vertical alone, which the specific force does not see (open:
-  a calibrated phone turning at 0.5 or 2 °/s from a cold start reads at rest on 98 % of its
-  rows, its yaw 8.4° or 26° off at its end, ``benchmarks/slow_turns.py``; the field is too
-  noisy to see such a turn within the second a rest takes, and a test on it and a floor from
-  it, tried in session 22, changed nothing; since session 23 the published yaw σ carries the
-  lag, "A heading held wrong" above), and the pause at either end of a
+  passes: a slow turn about the vertical alone, which the specific force does not see (the
+  field's heading over the rest tells it, below), and the pause at either end of a
   slow turn back and forth: a phone rocked by ±6° at 0.5 rad/s reads at rest for about a
   second near each end, and the specific force turns away from where it
   was when the rest began and back through it, so the turn test sees little. The at-rest
@@ -180,6 +177,33 @@ Noise by evidence, not by fixed thresholds alone:
   tilt beyond 1°. Within the rest nothing changes. Only about
   the horizontal axis of the turn: a bias reopened about the vertical lets the heading drift
   where the field is rejected (BROAD 32 4.71° instead of 1.69°).
+- A rest turning about the vertical (session 23; ``mekf_kernel._rest_yaw``). A calibrated
+  phone turning at 0.5 or 2 °/s about the vertical from a cold start (a turntable, a slow
+  vehicle, a phone turned slowly on a table) passes every test above: the at-rest updates took
+  the rate for the z bias and held the heading still while the field turned, which pulled it
+  back only at its τ, so the yaw lagged by 8.4° or 26° (``benchmarks/slow_turns.py``). Within
+  the second a rest takes to count, the field cannot tell such a turn (σ 0.5 µT on a 19 µT
+  horizontal field is 1.5° of heading per sample, a rate to about 0.7 °/s over a second), but
+  over the rest it can: the field's heading (the heading innovation plus the filter's own turn
+  about the vertical since the fit began) is fitted with a line against time, once the tilt's
+  error makes less of the heading than one sample's noise. Its rate beyond ``rest_yaw_sigmas``
+  (5) σ and ``rest_yaw_rate_rad_s`` (0.1 °/s), after at least 1 s, refutes the rest about the
+  vertical: the bias along the body's vertical takes out what the filter's own rate lacks of
+  the line's, with the line's variance along it at least, the heading is taken from the line,
+  and the device is not at rest until the filter's rate about the vertical is within 3σ of
+  none (or it moves otherwise). While it turns, each fit as long as the last and more
+  (doubling) is a measurement of that bias. σ counts at most 50 independent field samples a
+  second: the BROAD sensor's field, 200 samples a second, low-passed and held, read a 0.4 s
+  rest at its start as a turn of 10 °/s at 5.2σ with every sample counted. The field's slowly
+  varying error is a function of the attitude and the place, both fixed at rest, so only its
+  white noise enters. The fit starts afresh after a disturbed field, a new calibration or a
+  heading taken again. The phones above: yaw within 2.1° / 0.9° from 3 s on (RMS 0.39-0.58° /
+  0.10-0.34°, against 5.4° / 15.3°), no row ``aligned`` wrongly. On every recording it never
+  fires (``benchmarks/faults.py``; the largest rate there reaches 4.1σ at 0.08 °/s, and at half
+  the σ and rate it fires once, on BROAD 06), and 20 still phones of 60 s never fire it
+  (``tests/test_mekf.py``), so every figure of the accuracy table is the same. Still open: the
+  phone rocked by ±6° about the vertical (rests of about a second, too short for the field):
+  yaw up to 7-27° off, 87-93 % of it within 2σ, 0-12 rows of 3,000 ``aligned`` wrongly.
 
 The published covariance is the error budget ``Pb``, not the design covariance ``P``:
 - ``P`` is what the gains are computed from; its Q treats the gyro's scale error as white
@@ -220,7 +244,7 @@ from service.core.params import GRAVITY_M_S2, SensorParams
 FloatArray = NDArray[np.float64]
 _NAN_ROWS: dict[int, FloatArray] = {}
 # the lengths the scalar block had in earlier versions (``Mekf.upgrade_snapshot``)
-OLDER_SCALAR_LENGTHS = (30, 40, 46)
+OLDER_SCALAR_LENGTHS = (30, 40, 46, 54)
 _PARAM_ARRAYS: dict[tuple[float, ...], FloatArray] = {}
 
 
@@ -275,6 +299,9 @@ class MekfParams(SensorParams):
             disagreement's square beyond this many σ (squared) of what the published covariance
             and the field's slowly varying error allow is added to the published yaw variance
             (module docstring, "A heading held wrong"); 0 turns it off.
+        rest_yaw_sigmas, rest_yaw_rate_rad_s: at rest, a line fitted to the field's heading
+            whose rate is beyond this many σ and this rate (rad/s) refutes the rest about the
+            vertical (module docstring, "Rest"; ``mekf_kernel._rest_yaw``); 0 σ turns it off.
     """
 
     gyr_scale_error: float = 0.03
@@ -310,6 +337,8 @@ class MekfParams(SensorParams):
     mag_dip_sigmas: float = 3.0
     rest_turn_rad: float = math.radians(0.5)
     heading_excess_sigmas: float = 2.0
+    rest_yaw_sigmas: float = 5.0
+    rest_yaw_rate_rad_s: float = math.radians(0.1)
 
 
 @dataclass(slots=True)
@@ -382,6 +411,13 @@ class Mekf(BatchEstimator):
         return int(sc[kernel.HEAD_FAULTS]), float(sc[kernel.HEAD_JUMP])
 
     @property
+    def yaw_turns(self) -> tuple[int, float]:
+        """How often since the last (re)start the field has shown a rest turning about the
+        vertical (``mekf_kernel._rest_yaw``), and the rate it showed the last time, rad/s."""
+        sc = self.state.sc
+        return int(sc[kernel.YAW_TURNS]), float(sc[kernel.YAW_TURN_RATE])
+
+    @property
     def level_resets(self) -> tuple[int, float]:
         """How often since the last (re)start the level check has leveled the attitude to the
         specific force (module docstring), and by how much the last time, rad."""
@@ -407,9 +443,11 @@ class Mekf(BatchEstimator):
         """A handover snapshot's estimator arrays (``MekfState`` as lists) from an aligner of an
         earlier scalar layout, in this one's: slots were only ever appended (30 before the fault
         checks, session 20; 40 before the rest detector's turn test, session 21; 46 before the
-        bias floor a rest's turn sets, session 22), and those
-        appended since take a fresh block's values (checks that never fired), but the rest
-        detector's fast low-pass, which takes the slow one's (the same specific force, body).
+        bias floor a rest's turn sets, session 22; 54 before the field's heading over a rest,
+        session 23), and those appended since take a fresh block's values (checks that never
+        fired), but the rest detector's fast low-pass, which takes the slow one's (the same
+        specific force, body); a rest under way has the field's heading fitted from the
+        handover on.
         Any other snapshot is returned as it is (``Device.resume`` judges its shapes)."""
         sc = estimator.get("sc") if isinstance(estimator, dict) else None
         if not isinstance(sc, list) or len(sc) not in OLDER_SCALAR_LENGTHS:
@@ -433,6 +471,7 @@ class Mekf(BatchEstimator):
         s.sc[kernel.MAG_REF_N] = s.sc[kernel.MAG_REF_NORM] = s.sc[kernel.MAG_REF_DIP] = 0.0
         s.sc[kernel.MAG_CAND_SINCE] = math.nan
         s.sc[kernel.MAG_DISTURBED] = 0.0
+        s.sc[kernel.REST_YT0] = math.nan  # the field's heading over a rest is fitted afresh
         if heading and s.initialised:
             s.sc[kernel.YAW_KNOWN] = 0.0
             v = self.params.bias_prior_rad_s**2

@@ -60,9 +60,19 @@ REST_AT_SINCE = 49  # since when the device has been at rest (NaN: not at rest)
 # the low-pass at the last sample at rest (the sample that ends a rest may carry the push that ends it)
 REST_F_LAST = 50  # REST_F_LAST .. REST_F_LAST + 2
 REST_P0 = 53  # the trace of the bias's variance (``p``) when the device came to be at rest, rad²/s²
-N_SCALARS = 54
+# the field's heading over a rest (``_rest_yaw``): the attitude and the time the fit is against,
+# the sums of the line fitted to the field's heading against the time since, of the filter's own
+# rate about the body's vertical at each of its samples, and (while turning) the fit's length due
+REST_Q0 = 54  # REST_Q0 .. REST_Q0 + 3
+REST_YN, REST_YT, REST_YTT, REST_YP, REST_YTP, REST_YPP, REST_Y0, REST_YT0, REST_YR, REST_YW = range(58, 68)
+# the field showed the rest turning about the vertical: not at rest until the filter's own rate
+# about the vertical, with the bias corrected, is within 3σ of none; how often, the last rate (rad/s)
+YAW_TURNING, YAW_TURNS, YAW_TURN_RATE = 68, 69, 70
+N_SCALARS = 71
 REST_DIR_TAU_S = 0.05  # fast, so that a push's transient is gone within 0.1 s
 MAG_FAULT_LP_S = 0.5  # the low-pass of the heading disagreement, s
+MAG_WHITE_HZ = 50.0  # at most this many independent field samples a second (``_rest_yaw``)
+YAW_FIT_MIN_S = 1.0  # the shortest line fitted to the field's heading that is judged, s
 # the device's, not the attitude's: kept through a restart (``_reset``, ``Mekf.reset``)
 KEPT_ON_RESET = (MAG_REF_NORM, MAG_REF_DIP, MAG_REF_N, FIXED_REF, MAG_DELAY, MAG_SGG, MAG_SGY, DT_NOM)
 # one odd step (a stamp 10 µs after the last, a gap) moves the median by 2 %, and a device that
@@ -80,6 +90,7 @@ NONE_WHEN_FRESH = (
     MAG_LAST_T,
     STILL_SINCE,
     REST_AT_SINCE,
+    REST_YT0,
     MAG_DELAY,
     MAG_HP_Y,
     DT_NOM,
@@ -137,6 +148,8 @@ PARAMS = (
     "mag_dip_sigmas",
     "rest_turn_rad",
     "heading_excess_sigmas",
+    "rest_yaw_sigmas",
+    "rest_yaw_rate_rad_s",
 )
 (
     P_ACC,
@@ -180,6 +193,8 @@ PARAMS = (
     P_MAGDIPSIG,
     P_RESTTURN,
     P_HEADEXCESS,
+    P_RESTYAWSIG,
+    P_RESTYAWRATE,
 ) = range(len(PARAMS))
 
 
@@ -591,9 +606,12 @@ def _fault_clear(sc: np.ndarray, since: int, pend: int) -> None:
 @njit(cache=True)
 def _heading_afresh(sc: np.ndarray) -> None:
     """The heading check starts afresh: its wait ends and its low-pass forgets (the next
-    undisturbed sample starts it), after a disturbed field, a first heading or its own act."""
+    undisturbed sample starts it), after a disturbed field, a first heading or its own act;
+    so does the line fitted to the field's heading over a rest (``_rest_yaw``): a field that
+    comes back from a disturbance need not come back to the same heading."""
     _fault_clear(sc, HEAD_SINCE, HEAD_PEND)
     sc[HEAD_C], sc[HEAD_S] = 0.0, 0.0
+    sc[REST_YT0] = math.nan
 
 
 @njit(cache=True)
@@ -730,6 +748,138 @@ def _heading_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray
 
 
 @njit(cache=True)
+def _wrap(a: float) -> float:
+    """An angle in [-π, π), rad."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@njit(cache=True)
+def _yaw_fit_start(sc: np.ndarray, q: np.ndarray, t: float) -> None:
+    """The line fitted to the field's heading starts afresh at ``t``, against the attitude now
+    (``REST_YT0`` NaN: at the next undisturbed field sample)."""
+    for i in range(4):
+        sc[REST_Q0 + i] = q[i]
+    for i in (REST_YN, REST_YT, REST_YTT, REST_YP, REST_YTP, REST_YPP, REST_Y0, REST_YR):
+        sc[i] = 0.0
+    sc[REST_YT0] = t
+
+
+@njit(cache=True)
+def _rest_yaw(
+    par: np.ndarray,
+    sc: np.ndarray,
+    q: np.ndarray,
+    bias: np.ndarray,
+    p: np.ndarray,
+    pb: np.ndarray,
+    t: float,
+    y: float,
+    mn: tuple[float, float, float],
+    horiz: float,
+    w_raw: np.ndarray,
+    hm: np.ndarray,
+    wk: np.ndarray,
+    dth: np.ndarray,
+) -> bool:
+    """At rest, whether the field shows the device turning about the vertical all the same (it
+    then corrects the bias and the heading and returns True); while so, what the field says of
+    the bias about the vertical.
+
+    The specific force does not see a turn about the vertical, and from a cold start the
+    bias's 3σ (15 °/s) explains any slow one: the at-rest updates take its rate for the bias
+    and hold the heading still while the field turns (a turntable, a slow vehicle, a phone
+    turned slowly on a table). The field's heading, ``y`` (the filter's heading error, rad)
+    plus how far the filter itself has turned about the vertical since the fit began (the
+    twist of q ⊗ q0* about down), is the true heading up to noise. A line fitted to it against
+    time gives the true rate r about the vertical; its noise, from the field's own (or the
+    fit's residual, if larger), gives σ_r = σ_ψ / √Σ(t - t̄)². The field's slowly varying error
+    (calibration residue, local fields) is a function of the attitude and the place, both fixed
+    at rest, so only its white noise enters σ_r. Against r: the filter's own mean rate about the
+    body's vertical u over the same samples, ω̄_u; e = r - ω̄_u is what the bias along u has
+    wrong (b_u less e would make the filter turn as the field does).
+    - At rest, |r| beyond ``rest_yaw_sigmas`` σ_r and ``rest_yaw_rate_rad_s`` refutes the rest
+      about the vertical: what the rest taught the bias along u is void, so the bias takes e
+      out along u (b ← b - e u) with variance σ_r² along u at least, the heading is taken from
+      the line at t (through the tilt as in ``_heading_taken``), and the device is not at rest
+      (``YAW_TURNING``) until the filter's rate about u is within 3σ of none.
+    - While turning, each fit as long as the last one and more (doubling) is a measurement of
+      the bias along u, b_u - e with variance σ_r², a Kalman update (the tilt frozen)."""
+    # the field's heading is read through the filter's tilt (``_mag``): while the tilt is still
+    # settling (a rest's first samples from a cold start) its change would read as a turn, so
+    # the fit begins once what the tilt's error makes of the heading is below one sample's noise
+    h2 = horiz * horiz
+    hx, hy = -mn[0] * mn[2] / h2, -mn[1] * mn[2] / h2
+    if math.isnan(sc[REST_YT0]) or hx * hx * p[0, 0] + 2.0 * hx * hy * p[0, 1] + hy * hy * p[1, 1] > (par[P_MAG] / horiz) ** 2:
+        _yaw_fit_start(sc, q, t)
+        return False
+    q0w, q0x, q0y, q0z = sc[REST_Q0], -sc[REST_Q0 + 1], -sc[REST_Q0 + 2], -sc[REST_Q0 + 3]
+    # q ⊗ q0*: the filter's turn since the fit began (NED); its twist about down
+    rw = q[0] * q0w - q[1] * q0x - q[2] * q0y - q[3] * q0z
+    rz = q[0] * q0z + q[1] * q0y - q[2] * q0x + q[3] * q0w
+    turned = 2.0 * math.atan2(rz, rw)
+    if sc[REST_YN] == 0.0:
+        sc[REST_Y0] = y + turned
+    psi = _wrap(y + turned - sc[REST_Y0])
+    # the body's vertical, u = Cᵀ e_down, and the filter's rate about it
+    u0 = 2.0 * (q[1] * q[3] - q[0] * q[2])
+    u1 = 2.0 * (q[2] * q[3] + q[0] * q[1])
+    u2 = q[0] * q[0] - q[1] * q[1] - q[2] * q[2] + q[3] * q[3]
+    tt = t - sc[REST_YT0]
+    sc[REST_YN] += 1.0
+    sc[REST_YT] += tt
+    sc[REST_YTT] += tt * tt
+    sc[REST_YP] += psi
+    sc[REST_YTP] += tt * psi
+    sc[REST_YPP] += psi * psi
+    sc[REST_YR] += u0 * (w_raw[0] - bias[0]) + u1 * (w_raw[1] - bias[1]) + u2 * (w_raw[2] - bias[2])
+    n = sc[REST_YN]
+    turning = sc[YAW_TURNING] > 0
+    if n < 10.0 or tt < YAW_FIT_MIN_S or (turning and tt < sc[REST_YW]):
+        return False
+    stt = sc[REST_YTT] - sc[REST_YT] * sc[REST_YT] / n
+    if stt <= 0.0:
+        return False
+    stp = sc[REST_YTP] - sc[REST_YT] * sc[REST_YP] / n
+    spp = sc[REST_YPP] - sc[REST_YP] * sc[REST_YP] / n
+    rate = stp / stt
+    var_psi = max((par[P_MAG] / horiz) ** 2, max(spp - rate * stp, 0.0) / (n - 2.0))
+    # a magnetometer's noise is not white at its own rate (its low-pass; a sample held and
+    # repeated): no more than MAG_WHITE_HZ independent samples a second
+    var_rate = var_psi / stt * max(n / (MAG_WHITE_HZ * max(tt, 1e-3)), 1.0)
+    e = rate - sc[REST_YR] / n
+    if turning:
+        # the fit as a measurement of the bias along u: z = b_u - e, H = (0, uᵀ), R = σ_r²
+        h = hm[0:1, :]
+        h[0, 0], h[0, 1], h[0, 2], h[0, 3], h[0, 4], h[0, 5] = 0.0, 0.0, 0.0, u0, u1, u2
+        yy = hm[1, 0:1]
+        yy[0] = -e
+        rr = hm[2, 0:1]
+        rr[0] = var_rate
+        _update(q, bias, p, h, yy, rr, True, wk, dth, pb, rr)
+        sc[YAW_TURN_RATE] = rate
+        sc[REST_YW] *= 2.0
+        _yaw_fit_start(sc, q, t)
+        return False
+    if abs(rate) <= max(par[P_RESTYAWSIG] * math.sqrt(var_rate), par[P_RESTYAWRATE]):
+        return False
+    bias[0] -= e * u0
+    bias[1] -= e * u1
+    bias[2] -= e * u2
+    for cv in (p, pb):
+        _bias_floor_along(cv, u0, u1, u2, var_rate)
+    # the heading on the line, now: its variance var_psi (1/n + (t - t̄)²/Σ(t - t̄)²)
+    t_mean = sc[REST_YT] / n
+    line = sc[REST_YP] / n + rate * (tt - t_mean)
+    jump = _wrap(line - (psi - y))
+    _heading_taken(par, q, p, pb, jump, mn, horiz, var_psi * (1.0 / n + (tt - t_mean) ** 2 / stt))
+    sc[YAW_TURNING] = 1.0
+    sc[YAW_TURNS] += 1.0
+    sc[YAW_TURN_RATE] = rate
+    sc[REST_YW] = max(tt, YAW_FIT_MIN_S)
+    return True  # and the fit starts afresh (``_heading_afresh``)
+
+
+@njit(cache=True)
 def _mag(
     par: np.ndarray,
     sc: np.ndarray,
@@ -826,6 +976,9 @@ def _mag(
         # first heading: take it as it is, with the variance of one measurement through the tilt's
         _heading_taken(par, q, p, pb, y[0], mn, horiz, (par[P_MAG] / horiz) ** 2)
         sc[YAW_KNOWN] = 1.0
+        _heading_afresh(sc)
+        return True
+    if (sc[AT_REST] > 0 or sc[YAW_TURNING] > 0) and par[P_RESTYAWSIG] > 0.0 and _rest_yaw(par, sc, q, bias, p, pb, t, y[0], mn, horiz, w_raw, hm, wk, dth):
         _heading_afresh(sc)
         return True
     # dψ = δθ_z - (m_N δθ_x + m_E δθ_y) m_D / h²: the tilt uncertainty enters S, but the gain
@@ -1002,11 +1155,24 @@ def run_batch(
             elif math.isnan(sc[REST_SINCE]):
                 sc[REST_SINCE] = tk
                 _unit_into(sc, REST_F, REST_FLP)
-            at_rest = not math.isnan(sc[REST_SINCE]) and tk - sc[REST_SINCE] >= par[P_RESTMIN]
+            if sc[YAW_TURNING] > 0:
+                # the field showed this rest turning about the vertical (``_rest_yaw``): that
+                # ends when the device moves otherwise, or once the filter's rate about the
+                # body's vertical, with the bias the field corrected, is within 3σ of none
+                u0, u1, u2 = c[2, 0], c[2, 1], c[2, 2]
+                var_u = 0.0
+                for i in range(3):
+                    for j in range(3):
+                        var_u += c[2, i] * p[3 + i, 3 + j] * c[2, j]
+                rate_u = u0 * (gyr_lp[0] - bias[0]) + u1 * (gyr_lp[1] - bias[1]) + u2 * (gyr_lp[2] - bias[2])
+                if not still or abs(rate_u) < 3.0 * math.sqrt(max(var_u, 0.0)):
+                    sc[YAW_TURNING] = 0.0
+            at_rest = not math.isnan(sc[REST_SINCE]) and tk - sc[REST_SINCE] >= par[P_RESTMIN] and sc[YAW_TURNING] == 0
             if at_rest and math.isnan(sc[REST_AT_SINCE]):
                 sc[REST_AT_SINCE] = tk
                 sc[REST_P0] = p[3, 3] + p[4, 4] + p[5, 5]
                 _unit_into(sc, REST_F_AT, REST_FLP)
+                sc[REST_YT0] = math.nan  # the field's heading is fitted from its next sample
             if at_rest:
                 for i in range(3):
                     sc[REST_F_LAST + i] = sc[REST_FLP + i]
