@@ -235,6 +235,7 @@ class DeviceState(Message):
     gaps: int
     heading_resets: int = 0  # addition: mekf's heading and level checks since the last (re)start
     level_resets: int = 0
+    rest_turns: int = 0  # addition: mekf's rests the field showed turning about the vertical since then
 
 
 class CalibrationRecord(Message):

@@ -1677,6 +1677,38 @@ def test_an_accelerometer_bias_declared_in_device_info_is_in_the_published_tilt(
         svc.stop()
 
 
+def test_a_phone_turning_slowly_on_a_table_is_told_from_rest_and_the_log_says_so(service: ServiceProcess, client: zenoh.Session) -> None:
+    """A calibrated phone (``set``) from a cold start turning at 0.5 °/s about the vertical, which
+    the specific force does not see: through the running aligner, the field's heading over the
+    rest refutes it (``mekf``'s test of the same phone), the batch in which the bias and the
+    heading are corrected says ``attitude_reset``, DeviceState counts one ``rest_turns``, the log
+    names the device and the rate, and the published yaw is within 2.5° of the truth from 3 s on
+    (8.4° off before session 23)."""
+    from benchmarks.slow_turns import attitude
+
+    _ready(client)
+    phone = simulated_phone(0, 100.0)
+    rec = simulate(phone, 12.0, seed=1, attitude=attitude("turning yaw 0.5"))
+    ok, body = _command(client, "turner", {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": phone.hard_iron_uT.tolist(), "field_uT": float(np.linalg.norm(phone.field_ned_uT))})
+    assert ok and body["status"] == "calibrated", body
+    att = Collector(client, "imu/turner/attitude")
+    client.put("imu/turner/info", encode({**device_info(phone), "filter": "mekf"}), encoding=ENC, congestion_control=BLOCK)
+    for msg in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10):
+        client.put("imu/turner/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
+    wait_for(lambda: att.rows("imu/turner/attitude") == len(rec.t_s), 20, what="every batch of the turning phone")
+    batches = att.messages["imu/turner/attitude"]
+    att.close()
+    t = np.concatenate([b["t"] for b in batches]) - rec.t_s[0]
+    yaw = np.concatenate([b["rpy"] for b in batches])[:, 2]
+    yaw_err = np.degrees(np.abs(np.angle(np.exp(1j * (yaw - rec.truth_rpy_rad[:, 2])))))
+    assert yaw_err[t > 3.0].max() < 2.5, yaw_err[t > 3.0].max()
+    assert len([b for b in batches if b["flags"]["attitude_reset"]]) == 1
+    ((_, ok, state),) = get_replies(client, "imu/turner/state")
+    assert ok and state["rest_turns"] == 1 and state["heading_resets"] == 0, state
+    DeviceState.model_validate(state)
+    wait_for(lambda: "device turner: its field showed it turning about the vertical at 0." in service.output(), 5, what="the log line")
+
+
 def test_a_knocked_phone_is_leveled_and_headed_again_and_the_log_says_so(service: ServiceProcess, client: zenoh.Session) -> None:
     """A phone provisioned with its own calibration (``set``) streams still, but its gyro reads
     30 rad/s too much on every axis for 20 ms at 15 s (``benchmarks/faults.py``'s glitch).

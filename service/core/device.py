@@ -408,7 +408,7 @@ class Device:
         "auto", "auto_buffer", "auto_centre", "auto_flushed", "auto_last_t", "auto_live_residual", "auto_misfit_since", "auto_new",
         "batches", "calibration", "collect", "collect_n", "defaults", "field_told", "filter", "filter_name", "first_t",
         "frame", "gaps", "info", "last_seq", "last_t", "name", "notes", "pending_auto", "rejected",
-        "remembered_bias", "resets_told", "revision", "samples", "status", "streamed",
+        "remembered_bias", "resets_told", "revision", "samples", "status", "streamed", "turns_told",
     )  # fmt: skip
 
     def __init__(self, name: str, defaults: DeviceDefaults) -> None:
@@ -484,6 +484,8 @@ class Device:
         # the estimator's counts of headings taken from the field again and of levelings to the
         # accelerometer since its (re)start (``Mekf.heading_resets``, ``level_resets``), as last told
         self.resets_told = (0, 0)
+        # and of rests the field showed turning about the vertical (``Mekf.yaw_turns``), as last told
+        self.turns_told = 0
 
     # ----- configuration -------------------------------------------------------------
     def apply_info(self, info: DeviceInfo) -> None:
@@ -717,8 +719,14 @@ class Device:
                 f"its heading was taken from the magnetometer again at t={t:.3f} s: the field, steady in strength and dip,"
                 f" disagreed with the heading the gyro carried by {math.degrees(heading_rad):.1f}° for {est.params.mag_fault_s:g} s {why}; the published yaw jumps by about that much"
             )
-        reset = heading > self.resets_told[0] or level > self.resets_told[1]
-        self.resets_told = (heading, level)
+        turns, rate = est.yaw_turns
+        if turns > self.turns_told:
+            self.notes.append(
+                f"its field showed it turning about the vertical at {math.degrees(rate):.2f} °/s at t={t:.3f} s while it otherwise read at rest"
+                " (a turntable, a slow vehicle, a phone turned slowly on a table): its gyro bias about the vertical was corrected by that and its heading taken from the field again"
+            )
+        reset = heading > self.resets_told[0] or level > self.resets_told[1] or turns > self.turns_told
+        self.resets_told, self.turns_told = (heading, level), turns
         return reset
 
     def _note_acc(self, acc: FloatArray) -> None:
@@ -820,6 +828,7 @@ class Device:
         self.filter.state = fresh
         if isinstance(self.filter, Mekf):
             self.resets_told = (self.filter.heading_resets[0], self.filter.level_resets[0])  # what the other aligner has told already
+            self.turns_told = self.filter.yaw_turns[0]
         self._apply_reference()  # the field reference of this device's calibration
         self._align, self._summary, self._last_row = align, summary, last_row
         self.status, self._flag_bits = status, flag_bits
@@ -1010,4 +1019,5 @@ class Device:
             "gaps": self.gaps,
             "heading_resets": self.resets_told[0],
             "level_resets": self.resets_told[1],
+            "rest_turns": self.turns_told,
         }
