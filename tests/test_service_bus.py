@@ -22,7 +22,7 @@ import zenoh
 
 from benchmarks.faults import glitched
 from clients.publish import device_info, raw_batches, simulated_phone
-from clients.simulation import simulate
+from clients.simulation import Recording, SimulatedPhone, simulate
 from schemas.codec import encode, validate
 from schemas.messages import AttitudeBatch, CalibrationRecord, DeviceState, ErrorMessage, RawBatch, ServiceStatus
 from service.bus import _LogBudget
@@ -1677,6 +1677,21 @@ def test_an_accelerometer_bias_declared_in_device_info_is_in_the_published_tilt(
         svc.stop()
 
 
+def _stream_calibrated(client: zenoh.Session, device: str, phone: SimulatedPhone, rec: Recording) -> list[dict[str, Any]]:
+    """``phone`` provisioned with its own calibration (``set``), then ``rec`` streamed as
+    ``device`` (``mekf``) in batches of 10: every AttitudeBatch the aligner published for it."""
+    _ready(client)
+    ok, body = _command(client, device, {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": phone.hard_iron_uT.tolist(), "field_uT": float(np.linalg.norm(phone.field_ned_uT))})
+    assert ok and body["status"] == "calibrated", body
+    att = Collector(client, f"imu/{device}/attitude")
+    client.put(f"imu/{device}/info", encode({**device_info(phone), "filter": "mekf"}), encoding=ENC, congestion_control=BLOCK)
+    for msg in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10):
+        client.put(f"imu/{device}/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
+    wait_for(lambda: att.rows(f"imu/{device}/attitude") == len(rec.t_s), 20, what=f"every batch of {device}")
+    att.close()
+    return att.messages[f"imu/{device}/attitude"]
+
+
 def test_a_phone_turning_slowly_on_a_table_is_told_from_rest_and_the_log_says_so(service: ServiceProcess, client: zenoh.Session) -> None:
     """A calibrated phone (``set``) from a cold start turning at 0.5 °/s about the vertical, which
     the specific force does not see: through the running aligner, the field's heading over the
@@ -1686,18 +1701,9 @@ def test_a_phone_turning_slowly_on_a_table_is_told_from_rest_and_the_log_says_so
     (8.4° off before session 23)."""
     from benchmarks.slow_turns import attitude
 
-    _ready(client)
     phone = simulated_phone(0, 100.0)
     rec = simulate(phone, 12.0, seed=1, attitude=attitude("turning yaw 0.5"))
-    ok, body = _command(client, "turner", {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": phone.hard_iron_uT.tolist(), "field_uT": float(np.linalg.norm(phone.field_ned_uT))})
-    assert ok and body["status"] == "calibrated", body
-    att = Collector(client, "imu/turner/attitude")
-    client.put("imu/turner/info", encode({**device_info(phone), "filter": "mekf"}), encoding=ENC, congestion_control=BLOCK)
-    for msg in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10):
-        client.put("imu/turner/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
-    wait_for(lambda: att.rows("imu/turner/attitude") == len(rec.t_s), 20, what="every batch of the turning phone")
-    batches = att.messages["imu/turner/attitude"]
-    att.close()
+    batches = _stream_calibrated(client, "turner", phone, rec)
     t = np.concatenate([b["t"] for b in batches]) - rec.t_s[0]
     yaw = np.concatenate([b["rpy"] for b in batches])[:, 2]
     yaw_err = np.degrees(np.abs(np.angle(np.exp(1j * (yaw - rec.truth_rpy_rad[:, 2])))))
@@ -1715,19 +1721,9 @@ def test_a_knocked_phone_is_leveled_and_headed_again_and_the_log_says_so(service
     Through the running aligner, the published yaw is back within 2° of the truth by 20 s,
     which without the heading check would still be 29° off (``mekf``'s test of the same
     glitch), and the service's log names the device and the heading taken from the field."""
-    _ready(client)
     phone = simulated_phone(0, 100.0)
     rec = glitched(simulate(phone, 25.0, "static", seed=8), 15.0)
-    field = float(np.linalg.norm(phone.field_ned_uT))
-    ok, body = _command(client, "knocked", {"v": 1, "action": "set", "model": "hard_iron", "hard_iron_uT": phone.hard_iron_uT.tolist(), "field_uT": field})
-    assert ok and body["status"] == "calibrated", body
-    att = Collector(client, "imu/knocked/attitude")
-    client.put("imu/knocked/info", encode({**device_info(phone), "filter": "mekf"}), encoding=ENC, congestion_control=BLOCK)
-    for msg in raw_batches(rec.t_s, rec.acc_m_s2, rec.gyr_rad_s, rec.mag_uT, 10):
-        client.put("imu/knocked/raw", encode(msg), encoding=ENC, congestion_control=BLOCK)
-    wait_for(lambda: att.rows("imu/knocked/attitude") == len(rec.t_s), 20, what="every batch of the knocked phone")
-    batches = att.messages["imu/knocked/attitude"]
-    att.close()
+    batches = _stream_calibrated(client, "knocked", phone, rec)
     t = np.concatenate([b["t"] for b in batches]) - rec.t_s[0]
     rpy = np.concatenate([b["rpy"] for b in batches])
     true_yaw = rec.truth_rpy_rad[:, 2]
