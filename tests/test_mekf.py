@@ -703,8 +703,8 @@ def test_a_phone_turning_slowly_about_the_vertical_is_told_from_rest_by_its_fiel
     seeds, 30 s) ``aligned`` with the yaw more than 3σ and 1° off. Now a line fitted to the
     field's heading over the rest refutes the rest about the vertical once its rate is beyond
     5σ (``mekf_kernel._rest_yaw``), the bias along the vertical takes the rate out, and while
-    the device turns each longer fit teaches that bias again: the yaw within 2.1° / 0.9° from
-    3 s on (RMS 0.39-0.58° / 0.10-0.34°), every error within 2σ, no row aligned wrongly (when
+    the device turns each longer fit teaches that bias again: the yaw within 2.1° / 2.3° from
+    3 s on (RMS 0.39-0.58° / 0.10-0.81°), every error within 2σ, no row aligned wrongly (when
     written; 20 s here)."""
     from benchmarks.slow_turns import attitude
 
@@ -724,6 +724,31 @@ def test_a_phone_turning_slowly_about_the_vertical_is_told_from_rest_by_its_fiel
         assert turns >= 1 and abs(math.degrees(rate) - rate_deg_s) < 0.25 * rate_deg_s, (turns, math.degrees(rate))
     assert max(worst) < (3.0 if rate_deg_s < 1.0 else 1.5), worst
     assert min(inside) > 0.95 and bad == 0, (inside, bad)
+
+
+@pytest.mark.parametrize("step_deg", [2.0, 5.0])
+def test_a_field_that_steps_at_rest_is_not_taken_for_a_turn(step_deg: float) -> None:
+    """A still phone whose field turns by 2° or 5° about its z axis at 15 s and stays so (a
+    magnet or a current switched on near it; strength and dip as before, so not ``mag_disturbed``):
+    a line fitted across the step would read a turn beyond 5σ, but two lines, before and after
+    the fit's split, explain it better than one by far more than noise does (the Chow test in
+    ``mekf_kernel._rest_yaw``), so the rest stands and the z bias stays where the rest put it.
+    Without that test 3 of 5 phones at 2° took 0.11-0.16 °/s of bias from the step, and every
+    one at 5°."""
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        rec = simulate(S5, 40.0, seed=2000 + seed, attitude=script_attitude("static", 0.5, (rng.uniform(-20, 20), rng.uniform(-20, 20), rng.uniform(-180, 180))))
+        a = math.radians(step_deg)
+        turn = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        after = (rec.t_s - rec.t_s[0] >= 15.0) & ~np.isnan(rec.mag_uT[:, 0])
+        rec.mag_uT[after] = (rec.mag_uT[after] - S5.hard_iron_uT) @ turn.T + S5.hard_iron_uT
+        dev = calibrated_device(S5)
+        _, _, _, _, flags = stream(dev, rec)
+        assert isinstance(dev.filter, Mekf)
+        assert dev.filter.yaw_turns[0] == 0, (seed, dev.filter.yaw_turns)
+        true_bias = to_frd(S5.gyro_bias_rad_s[None], rec.frame)[0]
+        assert np.abs(dev.filter.state.bias - true_bias).max() < math.radians(0.02), (seed, np.degrees(dev.filter.state.bias - true_bias))
+        assert all(f["at_rest"] for f in flags[-2000:])  # still at rest, through the step
 
 
 def test_a_still_phone_is_not_taken_for_a_turning_one() -> None:
@@ -1074,9 +1099,9 @@ def test_a_device_resumed_from_its_handover_state_goes_on_bit_for_bit(estimator:
 
     # from an aligner of the version before flags.attitude_reset (five flags) and the rest
     # detector's turn test (40 scalars), of the one before the bias floor a rest's turn sets
-    # (46) and of the one before the field's heading over a rest (54): resumed, the sixth flag
-    # false, the slots appended since fresh
-    for scalars, flag_bits in ((40, 5), (46, 6), (54, 6)):
+    # (46) and of the ones before the field's heading over a rest (54) and its split (71):
+    # resumed, the sixth flag false, the slots appended since fresh
+    for scalars, flag_bits in ((40, 5), (46, 6), (54, 6), (71, 6)):
         older = Device("d", defaults)
         older.set_calibration(cal, 1)
         old_estimator = {**snap["estimator"], "sc": snap["estimator"]["sc"][:scalars]} if estimator == "mekf" else snap["estimator"]

@@ -196,14 +196,22 @@ Noise by evidence, not by fixed thresholds alone:
   second: the BROAD sensor's field, 200 samples a second, low-passed and held, read a 0.4 s
   rest at its start as a turn of 10 °/s at 5.2σ with every sample counted. The field's slowly
   varying error is a function of the attitude and the place, both fixed at rest, so only its
-  white noise enters. The fit starts afresh after a disturbed field, a new calibration or a
-  heading taken again. The phones above: yaw within 2.1° / 0.9° from 3 s on (RMS 0.39-0.58° /
-  0.10-0.34°, against 5.4° / 15.3°), no row ``aligned`` wrongly. On every recording it never
+  white noise enters. A turn at a steady rate is one line through the fit; a field that steps
+  at rest (a magnet, a current switched on near the device, within the disturbance detector's
+  limits) is not, though a line across the step reads a turn beyond 5σ (a still phone whose
+  field turned by 2° at 15 s took 0.11-0.16 °/s of bias from it on 3 of 5 seeds, at 5° on
+  every one): the fit's early part (to its last split, each split twice as late as the one
+  before) and its late part fitted apart must not explain it better than the one line by more
+  than noise would (a Chow test, χ² with 2 degrees of freedom beyond 11.8), or the fit starts
+  afresh. The fit also starts afresh after a disturbed field, a new calibration or a heading
+  taken again. The phones above: yaw within 2.1° / 2.3° from 3 s on (RMS 0.39-0.58° /
+  0.10-0.81°, against 5.4° / 15.3°), no row ``aligned`` wrongly. On every recording it never
   fires (``benchmarks/faults.py``; the largest rate there reaches 4.1σ at 0.08 °/s, and at half
   the σ and rate it fires once, on BROAD 06), and 20 still phones of 60 s never fire it
   (``tests/test_mekf.py``), so every figure of the accuracy table is the same. Still open: the
-  phone rocked by ±6° about the vertical (rests of about a second, too short for the field):
-  yaw up to 7-27° off, 87-93 % of it within 2σ, 0-12 rows of 3,000 ``aligned`` wrongly.
+  phone rocked by ±6° about the vertical (rests of about a second, too short for the field, and
+  no steady turn): yaw up to 22-27° off, 93-96 % of it within 2σ, 0-14 rows of 3,000
+  ``aligned`` wrongly.
 
 The published covariance is the error budget ``Pb``, not the design covariance ``P``:
 - ``P`` is what the gains are computed from; its Q treats the gyro's scale error as white
@@ -244,7 +252,7 @@ from service.core.params import GRAVITY_M_S2, SensorParams
 FloatArray = NDArray[np.float64]
 _NAN_ROWS: dict[int, FloatArray] = {}
 # the lengths the scalar block had in earlier versions (``Mekf.upgrade_snapshot``)
-OLDER_SCALAR_LENGTHS = (30, 40, 46, 54)
+OLDER_SCALAR_LENGTHS = (30, 40, 46, 54, 71)
 _PARAM_ARRAYS: dict[tuple[float, ...], FloatArray] = {}
 
 
@@ -443,12 +451,12 @@ class Mekf(BatchEstimator):
         """A handover snapshot's estimator arrays (``MekfState`` as lists) from an aligner of an
         earlier scalar layout, in this one's: slots were only ever appended (30 before the fault
         checks, session 20; 40 before the rest detector's turn test, session 21; 46 before the
-        bias floor a rest's turn sets, session 22; 54 before the field's heading over a rest,
-        session 23), and those appended since take a fresh block's values (checks that never
-        fired), but the rest detector's fast low-pass, which takes the slow one's (the same
-        specific force, body); a rest under way has the field's heading fitted from the
-        handover on.
-        Any other snapshot is returned as it is (``Device.resume`` judges its shapes)."""
+        bias floor a rest's turn sets, session 22; 54 before the field's heading over a rest and
+        71 before its split, session 23), and those appended since take a fresh block's values
+        (checks that never fired), but the rest detector's fast low-pass, which takes the slow
+        one's (the same specific force, body); a rest under way has the field's heading fitted
+        from the handover on. Any other snapshot is returned as it is (``Device.resume`` judges
+        its shapes)."""
         sc = estimator.get("sc") if isinstance(estimator, dict) else None
         if not isinstance(sc, list) or len(sc) not in OLDER_SCALAR_LENGTHS:
             return estimator

@@ -68,11 +68,15 @@ REST_YN, REST_YT, REST_YTT, REST_YP, REST_YTP, REST_YPP, REST_Y0, REST_YT0, REST
 # the field showed the rest turning about the vertical: not at rest until the filter's own rate
 # about the vertical, with the bias corrected, is within 3σ of none; how often, the last rate (rad/s)
 YAW_TURNING, YAW_TURNS, YAW_TURN_RATE = 68, 69, 70
-N_SCALARS = 71
+# the fit's sums as they were at its last split (the fit's early part), and when the next split is due
+REST_YE = 71  # REST_YE .. REST_YE + 5: n, Σt, Σt², Σψ, Σtψ, Σψ² of the early part
+REST_YSPLIT = 77
+N_SCALARS = 78
 REST_DIR_TAU_S = 0.05  # fast, so that a push's transient is gone within 0.1 s
 MAG_FAULT_LP_S = 0.5  # the low-pass of the heading disagreement, s
 MAG_WHITE_HZ = 50.0  # at most this many independent field samples a second (``_rest_yaw``)
 YAW_FIT_MIN_S = 1.0  # the shortest line fitted to the field's heading that is judged, s
+YAW_FIT_CHI2 = 11.8  # χ² with 2 degrees of freedom beyond which two lines fit it better than one (p 0.27 %)
 # the device's, not the attitude's: kept through a restart (``_reset``, ``Mekf.reset``)
 KEPT_ON_RESET = (MAG_REF_NORM, MAG_REF_DIP, MAG_REF_N, FIXED_REF, MAG_DELAY, MAG_SGG, MAG_SGY, DT_NOM)
 # one odd step (a stamp 10 µs after the last, a gap) moves the median by 2 %, and a device that
@@ -761,7 +765,24 @@ def _yaw_fit_start(sc: np.ndarray, q: np.ndarray, t: float) -> None:
         sc[REST_Q0 + i] = q[i]
     for i in (REST_YN, REST_YT, REST_YTT, REST_YP, REST_YTP, REST_YPP, REST_Y0, REST_YR):
         sc[i] = 0.0
+    for i in range(6):
+        sc[REST_YE + i] = 0.0
     sc[REST_YT0] = t
+    sc[REST_YSPLIT] = YAW_FIT_MIN_S / 2.0
+
+
+@njit(cache=True)
+def _line(n: float, st: float, stt: float, sp: float, stp: float, spp: float) -> tuple[float, float, float]:
+    """A line ψ = a + r t fitted to n samples from their sums (Σt, Σt², Σψ, Σtψ, Σψ²): the rate r,
+    Σ(t - t̄)² and the residual variance (0, 0, 0 when the samples do not fix a line)."""
+    if n < 3.0:
+        return 0.0, 0.0, 0.0
+    s_tt = stt - st * st / n
+    if s_tt <= 0.0:
+        return 0.0, 0.0, 0.0
+    s_tp = stp - st * sp / n
+    r = s_tp / s_tt
+    return r, s_tt, max(spp - sp * sp / n - r * s_tp, 0.0) / (n - 2.0)
 
 
 @njit(cache=True)
@@ -833,20 +854,39 @@ def _rest_yaw(
     sc[REST_YPP] += psi * psi
     sc[REST_YR] += u0 * (w_raw[0] - bias[0]) + u1 * (w_raw[1] - bias[1]) + u2 * (w_raw[2] - bias[2])
     n = sc[REST_YN]
+    if tt >= sc[REST_YSPLIT]:
+        # the fit so far becomes its early part; the next split when it is twice as long
+        for i in range(6):
+            sc[REST_YE + i] = sc[REST_YN + i]
+        sc[REST_YSPLIT] = 2.0 * tt
     turning = sc[YAW_TURNING] > 0
     if n < 10.0 or tt < YAW_FIT_MIN_S or (turning and tt < sc[REST_YW]):
         return False
-    stt = sc[REST_YTT] - sc[REST_YT] * sc[REST_YT] / n
+    rate, stt, resid = _line(n, sc[REST_YT], sc[REST_YTT], sc[REST_YP], sc[REST_YTP], sc[REST_YPP])
     if stt <= 0.0:
         return False
-    stp = sc[REST_YTP] - sc[REST_YT] * sc[REST_YP] / n
-    spp = sc[REST_YPP] - sc[REST_YP] * sc[REST_YP] / n
-    rate = stp / stt
-    var_psi = max((par[P_MAG] / horiz) ** 2, max(spp - rate * stp, 0.0) / (n - 2.0))
+    var_psi = max((par[P_MAG] / horiz) ** 2, resid)
     # a magnetometer's noise is not white at its own rate (its low-pass; a sample held and
     # repeated): no more than MAG_WHITE_HZ independent samples a second
-    var_rate = var_psi / stt * max(n / (MAG_WHITE_HZ * max(tt, 1e-3)), 1.0)
+    white = max(n / (MAG_WHITE_HZ * max(tt, 1e-3)), 1.0)
+    var_rate = var_psi / stt * white
     e = rate - sc[REST_YR] / n
+    if not turning and abs(rate) <= max(par[P_RESTYAWSIG] * math.sqrt(var_rate), par[P_RESTYAWRATE]):
+        return False
+    # a turn at a steady rate turns the field's heading along one line through the fit; a field
+    # that steps (a magnet, a current switched on near the device) or wanders does not: the
+    # early part (to the last split) and the late part fitted apart must not explain it better
+    # than the one line does by more than noise would (a Chow test: the residual sum saved by
+    # two lines, in units of the noise, is χ² with 2 degrees of freedom for a steady turn)
+    ne = sc[REST_YE]
+    _, stt_e, res_e = _line(ne, sc[REST_YE + 1], sc[REST_YE + 2], sc[REST_YE + 3], sc[REST_YE + 4], sc[REST_YE + 5])
+    _, stt_l, res_l = _line(n - ne, sc[REST_YT] - sc[REST_YE + 1], sc[REST_YTT] - sc[REST_YE + 2], sc[REST_YP] - sc[REST_YE + 3], sc[REST_YTP] - sc[REST_YE + 4], sc[REST_YPP] - sc[REST_YE + 5])
+    if stt_e <= 0.0 or stt_l <= 0.0 or tt - 0.5 * sc[REST_YSPLIT] < tt / 3.0:
+        return False  # judged once the late part spans a third of the fit at least
+    saved = resid * (n - 2.0) - res_e * (ne - 2.0) - res_l * (n - ne - 2.0)
+    if saved > YAW_FIT_CHI2 * var_psi * white:
+        _yaw_fit_start(sc, q, t)  # not a steady turn: fitted afresh from here
+        return False
     if turning:
         # the fit as a measurement of the bias along u: z = b_u - e, H = (0, uᵀ), R = σ_r²
         h = hm[0:1, :]
@@ -859,8 +899,6 @@ def _rest_yaw(
         sc[YAW_TURN_RATE] = rate
         sc[REST_YW] *= 2.0
         _yaw_fit_start(sc, q, t)
-        return False
-    if abs(rate) <= max(par[P_RESTYAWSIG] * math.sqrt(var_rate), par[P_RESTYAWRATE]):
         return False
     bias[0] -= e * u0
     bias[1] -= e * u1
