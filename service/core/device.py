@@ -408,7 +408,7 @@ class Device:
         "auto", "auto_buffer", "auto_centre", "auto_flushed", "auto_last_t", "auto_live_residual", "auto_misfit_since", "auto_new",
         "batches", "calibration", "collect", "collect_n", "defaults", "field_told", "filter", "filter_name", "first_t",
         "frame", "gaps", "info", "last_seq", "last_t", "name", "notes", "pending_auto", "rejected",
-        "remembered_bias", "resets_told", "revision", "samples", "status", "streamed", "turns_told",
+        "remembered_bias", "resets_told", "revision", "samples", "status", "streamed",
     )  # fmt: skip
 
     def __init__(self, name: str, defaults: DeviceDefaults) -> None:
@@ -481,11 +481,10 @@ class Device:
         self._last_row = np.zeros(N_ROW)
         self.status = "initializing"
         self._flag_bits: tuple[bool, ...] = (False,) * len(_FLAG_NAMES)
-        # the estimator's counts of headings taken from the field again and of levelings to the
-        # accelerometer since its (re)start (``Mekf.heading_resets``, ``level_resets``), as last told
-        self.resets_told = (0, 0)
-        # and of rests the field showed turning about the vertical (``Mekf.yaw_turns``), as last told
-        self.turns_told = 0
+        # the estimator's counts of headings taken from the field again, of levelings to the
+        # accelerometer and of rests the field showed turning about the vertical since its
+        # (re)start (``Mekf.heading_resets``, ``level_resets``, ``yaw_turns``), as last told
+        self.resets_told = (0, 0, 0)
 
     # ----- configuration -------------------------------------------------------------
     def apply_info(self, info: DeviceInfo) -> None:
@@ -703,11 +702,12 @@ class Device:
         self.notes.append(f"its magnetic field reads {strength:.1f} µT, which no Earth field has ({lo:.0f}-{hi:.0f} µT): it is not used for heading (flags.mag_disturbed); {why}")
 
     def _note_resets(self, est: Mekf, t: float) -> bool:
-        """Whether ``est`` has leveled its attitude to the accelerometer or taken its heading
-        from the field again since the last batch (its fault checks, ``service.core.mekf``):
+        """Whether ``est`` has leveled its attitude to the accelerometer, taken its heading
+        from the field again (its fault checks, ``service.core.mekf``) or found a rest turning
+        about the vertical since the last batch:
         the published attitude jumps in this batch (``flags.attitude_reset``), and ``notes``
         says so for the service's log."""
-        (heading, heading_rad), (level, level_rad) = est.heading_resets, est.level_resets
+        (heading, heading_rad), (level, level_rad), (turns, rate) = est.heading_resets, est.level_resets, est.yaw_turns
         why = "(a knock or a drop beyond the gyro's range, or a rate glitch)"
         if level > self.resets_told[1]:
             self.notes.append(
@@ -719,14 +719,13 @@ class Device:
                 f"its heading was taken from the magnetometer again at t={t:.3f} s: the field, steady in strength and dip,"
                 f" disagreed with the heading the gyro carried by {math.degrees(heading_rad):.1f}° for {est.params.mag_fault_s:g} s {why}; the published yaw jumps by about that much"
             )
-        turns, rate = est.yaw_turns
-        if turns > self.turns_told:
+        if turns > self.resets_told[2]:
             self.notes.append(
                 f"its field showed it turning about the vertical at {math.degrees(rate):.2f} °/s at t={t:.3f} s while it otherwise read at rest"
                 " (a turntable, a slow vehicle, a phone turned slowly on a table): its gyro bias about the vertical was corrected by that and its heading taken from the field again"
             )
-        reset = heading > self.resets_told[0] or level > self.resets_told[1] or turns > self.turns_told
-        self.resets_told, self.turns_told = (heading, level), turns
+        reset = heading > self.resets_told[0] or level > self.resets_told[1] or turns > self.resets_told[2]
+        self.resets_told = (heading, level, turns)
         return reset
 
     def _note_acc(self, acc: FloatArray) -> None:
@@ -827,8 +826,7 @@ class Device:
             setattr(fresh, name, value)
         self.filter.state = fresh
         if isinstance(self.filter, Mekf):
-            self.resets_told = (self.filter.heading_resets[0], self.filter.level_resets[0])  # what the other aligner has told already
-            self.turns_told = self.filter.yaw_turns[0]
+            self.resets_told = (self.filter.heading_resets[0], self.filter.level_resets[0], self.filter.yaw_turns[0])  # what the other aligner has told already
         self._apply_reference()  # the field reference of this device's calibration
         self._align, self._summary, self._last_row = align, summary, last_row
         self.status, self._flag_bits = status, flag_bits
@@ -1019,5 +1017,5 @@ class Device:
             "gaps": self.gaps,
             "heading_resets": self.resets_told[0],
             "level_resets": self.resets_told[1],
-            "rest_turns": self.turns_told,
+            "rest_turns": self.resets_told[2],
         }

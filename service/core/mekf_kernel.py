@@ -489,6 +489,14 @@ def _one_sample_tilt_var(par: np.ndarray) -> float:
 
 
 @njit(cache=True)
+def _heading_h(mn: tuple[float, float, float], horiz: float) -> tuple[float, float]:
+    """(hx, hy): how the heading read from the field ``mn`` (NED, µT; ``horiz`` its horizontal
+    strength) moves with a tilt error about North and East (``_mag``)."""
+    h2 = horiz * horiz
+    return -mn[0] * mn[2] / h2, -mn[1] * mn[2] / h2
+
+
+@njit(cache=True)
 def _hph(cv: np.ndarray, hx: float, hy: float) -> float:
     """H P Hᵀ for a heading measurement read through the tilt, H = (hx, hy, 1, 0, 0, 0) (``_mag``)."""
     return hx * (hx * cv[0, 0] + 2.0 * hy * cv[0, 1] + 2.0 * cv[0, 2]) + hy * (hy * cv[1, 1] + 2.0 * cv[1, 2]) + cv[2, 2]
@@ -511,14 +519,22 @@ def _turn_from(sc: np.ndarray, unit: int, vec: int) -> float:
 
 
 @njit(cache=True)
+def _bias_var_along(cv: np.ndarray, e0: float, e1: float, e2: float) -> float:
+    """eᵀ Cbb e: the variance of the bias block of ``cv`` along the unit vector e (body)."""
+    e = (e0, e1, e2)
+    v = 0.0
+    for i in range(3):
+        for j in range(3):
+            v += e[i] * cv[3 + i, 3 + j] * e[j]
+    return v
+
+
+@njit(cache=True)
 def _bias_floor_along(cv: np.ndarray, e0: float, e1: float, e2: float, var: float) -> None:
     """The bias block of ``cv`` with at least ``var`` along the unit vector e (body):
     cv + (var - eᵀ Cbb e) e eᵀ when that is positive, still a covariance."""
     e = (e0, e1, e2)
-    add = var
-    for i in range(3):
-        for j in range(3):
-            add -= e[i] * cv[3 + i, 3 + j] * e[j]
+    add = var - _bias_var_along(cv, e0, e1, e2)
     if add > 0.0:
         for i in range(3):
             for j in range(3):
@@ -728,8 +744,7 @@ def _heading_check(par: np.ndarray, sc: np.ndarray, q: np.ndarray, p: np.ndarray
         sc[HEAD_S] += a * (math.sin(y) - sc[HEAD_S])
     jump = math.atan2(sc[HEAD_S], sc[HEAD_C])  # the low-passed disagreement, signed as y
     dis = abs(jump)
-    h2 = horiz * horiz
-    hx, hy_ = -mn[0] * mn[2] / h2, -mn[1] * mn[2] / h2
+    hx, hy_ = _heading_h(mn, horiz)
     v = _hph(pb, hx, hy_) + par[P_BMAG] ** 2
     v = max(v, 0.0)
     beyond = dis > max(par[P_FAULTSIG] * math.sqrt(v), par[P_FAULTMIN])
@@ -798,6 +813,7 @@ def _rest_yaw(
     mn: tuple[float, float, float],
     horiz: float,
     w_raw: np.ndarray,
+    c: np.ndarray,
     hm: np.ndarray,
     wk: np.ndarray,
     dth: np.ndarray,
@@ -828,8 +844,7 @@ def _rest_yaw(
     # the field's heading is read through the filter's tilt (``_mag``): while the tilt is still
     # settling (a rest's first samples from a cold start) its change would read as a turn, so
     # the fit begins once what the tilt's error makes of the heading is below one sample's noise
-    h2 = horiz * horiz
-    hx, hy = -mn[0] * mn[2] / h2, -mn[1] * mn[2] / h2
+    hx, hy = _heading_h(mn, horiz)
     if math.isnan(sc[REST_YT0]) or hx * hx * p[0, 0] + 2.0 * hx * hy * p[0, 1] + hy * hy * p[1, 1] > (par[P_MAG] / horiz) ** 2:
         _yaw_fit_start(sc, q, t)
         return False
@@ -841,10 +856,8 @@ def _rest_yaw(
     if sc[REST_YN] == 0.0:
         sc[REST_Y0] = y + turned
     psi = _wrap(y + turned - sc[REST_Y0])
-    # the body's vertical, u = Cᵀ e_down, and the filter's rate about it
-    u0 = 2.0 * (q[1] * q[3] - q[0] * q[2])
-    u1 = 2.0 * (q[2] * q[3] + q[0] * q[1])
-    u2 = q[0] * q[0] - q[1] * q[1] - q[2] * q[2] + q[3] * q[3]
+    # the body's vertical, u = Cᵀ e_down (``c`` = C(q), ``_mag``'s), and the filter's rate about it
+    u0, u1, u2 = c[2, 0], c[2, 1], c[2, 2]
     tt = t - sc[REST_YT0]
     sc[REST_YN] += 1.0
     sc[REST_YT] += tt
@@ -1016,14 +1029,14 @@ def _mag(
         sc[YAW_KNOWN] = 1.0
         _heading_afresh(sc)
         return True
-    if (sc[AT_REST] > 0 or sc[YAW_TURNING] > 0) and par[P_RESTYAWSIG] > 0.0 and _rest_yaw(par, sc, q, bias, p, pb, t, y[0], mn, horiz, w_raw, hm, wk, dth):
+    if (sc[AT_REST] > 0 or sc[YAW_TURNING] > 0) and par[P_RESTYAWSIG] > 0.0 and _rest_yaw(par, sc, q, bias, p, pb, t, y[0], mn, horiz, w_raw, c, hm, wk, dth):
         _heading_afresh(sc)
         return True
     # dψ = δθ_z - (m_N δθ_x + m_E δθ_y) m_D / h²: the tilt uncertainty enters S, but the gain
     # on tilt is frozen: a field never tilts roll and pitch
-    h2 = horiz * horiz
+    hx, hy = _heading_h(mn, horiz)
     h = hm[0:1, :]
-    h[0, 0], h[0, 1], h[0, 2], h[0, 3], h[0, 4], h[0, 5] = -mn[0] * mn[2] / h2, -mn[1] * mn[2] / h2, 1.0, 0.0, 0.0, 0.0
+    h[0, 0], h[0, 1], h[0, 2], h[0, 3], h[0, 4], h[0, 5] = hx, hy, 1.0, 0.0, 0.0, 0.0
     rr = hm[2, 0:1]
     rr[0] = r
     rrb = hm[2, 1:2]
@@ -1198,10 +1211,7 @@ def run_batch(
                 # ends when the device moves otherwise, or once the filter's rate about the
                 # body's vertical, with the bias the field corrected, is within 3σ of none
                 u0, u1, u2 = c[2, 0], c[2, 1], c[2, 2]
-                var_u = 0.0
-                for i in range(3):
-                    for j in range(3):
-                        var_u += c[2, i] * p[3 + i, 3 + j] * c[2, j]
+                var_u = _bias_var_along(p, u0, u1, u2)
                 rate_u = u0 * (gyr_lp[0] - bias[0]) + u1 * (gyr_lp[1] - bias[1]) + u2 * (gyr_lp[2] - bias[2])
                 if not still or abs(rate_u) < 3.0 * math.sqrt(max(var_u, 0.0)):
                     sc[YAW_TURNING] = 0.0
