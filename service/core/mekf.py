@@ -229,6 +229,26 @@ The published covariance is the error budget ``Pb``, not the design covariance `
   (ideal 3); the design ``P`` had 52-98 %. ``budget_gyr_scale_error`` went from 0.6 % to
   0.55 % when the accelerometer's half-step timing error, which the budget had covered, was
   removed (trial 21 would otherwise sit at 98.4 %, just above the 90-98 % band).
+- A walker's turns (session 24). The gains bound what the low-passed specific force carries of
+  linear acceleration by a hand-held device's velocity (``acc_lp_velocity_m_s`` over
+  ``acc_lp_tau_s``: 0.1 m/s²). A device carried by a walker at v who turns at ψ̇ is accelerated
+  by v ψ̇ toward the turn's centre for as long as the turn lasts (1.8 m/s², 10° of apparent
+  tilt, at 1.4 m/s and 72 °/s), which the low-pass does not remove and the gains take for tilt.
+  A device reads as carried by a walker (``mekf_kernel._gait``) while its specific force's
+  strength, read at 50 Hz over 2.5 s, is periodic at a step's or a stride's lag (0.3-0.8 s,
+  autocorrelation beyond 0.5), by more than 0.5 m/s² RMS, and it turns about the horizontal by
+  less than 60 °/s RMS (a hand that shakes a device periodically turns it fast: BROAD 21 shakes
+  at 5 m/s² and turns at 320 °/s); it holds for 2.5 s after the last window that read so. Then
+  ``Pb``'s accelerometer noise carries (``walk_speed_m_s`` × ψ̇)², ψ̇ the rate about the
+  vertical low-passed over ``acc_lp_tau_s``, within what the accelerometer shows of linear
+  acceleration. The gains stay as they are: with the term in them too the simulated walker's
+  tilt halves (1.79° → 0.83-0.89°), but the tyrex walk gets worse (from its cold start 8.14° →
+  10.27° at 0.7 m/s, 11.83° at 1.4 m/s; its tilt spread after the fit better, its heading's
+  offset worse) (docs/CONSISTENCY.md, "Session 24"). The published tilt σ on that walk was
+  0.5° at an error of 2° (pitch 12.5 % within 2σ), and it is now 2.2° (95.0 %); the dip gate,
+  which reads the field's dip through that σ, rejects the field less where the tilt is honestly
+  uncertain, which took its cold start from 8.14° to 7.74°. No BROAD trial reads as walking
+  but for 0.3 % of its windows, and none of their figures moved.
 - The accelerometer's bias, which neither ``P`` nor ``Pb`` models (at rest a tilt and a bias
   look the same), is added to the published covariance when the device declares it
   (``SensorParams.acc_bias_m_s2``; ``mekf_kernel._acc_bias_floor``): its tilt about North and
@@ -252,7 +272,7 @@ from service.core.params import GRAVITY_M_S2, SensorParams
 FloatArray = NDArray[np.float64]
 _NAN_ROWS: dict[int, FloatArray] = {}
 # the lengths the scalar block had in earlier versions (``Mekf.upgrade_snapshot``)
-OLDER_SCALAR_LENGTHS = (30, 40, 46, 54, 71)
+OLDER_SCALAR_LENGTHS = (30, 40, 46, 54, 71, 78)
 _PARAM_ARRAYS: dict[tuple[float, ...], FloatArray] = {}
 
 
@@ -310,6 +330,10 @@ class MekfParams(SensorParams):
         rest_yaw_sigmas, rest_yaw_rate_rad_s: at rest, a line fitted to the field's heading
             whose rate is beyond this many σ and this rate (rad/s) refutes the rest about the
             vertical (module docstring, "Rest"; ``mekf_kernel._rest_yaw``); 0 σ turns it off.
+        walk_speed_m_s: the speed of a walker who carries the device, m/s: while the device
+            reads as carried by one (``mekf_kernel._gait``), the published covariance's
+            accelerometer noise carries the acceleration of the walker's turns, this × the rate
+            about the vertical (module docstring, "A walker's turns"); 0 turns it off.
     """
 
     gyr_scale_error: float = 0.03
@@ -347,6 +371,7 @@ class MekfParams(SensorParams):
     heading_excess_sigmas: float = 2.0
     rest_yaw_sigmas: float = 5.0
     rest_yaw_rate_rad_s: float = math.radians(0.1)
+    walk_speed_m_s: float = 1.4
 
 
 @dataclass(slots=True)
@@ -426,6 +451,14 @@ class Mekf(BatchEstimator):
         return int(sc[kernel.YAW_TURNS]), float(sc[kernel.YAW_TURN_RATE])
 
     @property
+    def walking(self) -> tuple[bool, float]:
+        """Whether the device reads as carried by a walker at its last sample
+        (``mekf_kernel._gait``), and for how long it has since the last (re)start, s."""
+        sc = self.state.sc
+        last = float(sc[kernel.GAIT_LAST])
+        return (not math.isnan(last) and float(sc[kernel.LAST_T]) - last <= kernel.GAIT_HOLD_S), float(sc[kernel.GAIT_WALK_S])
+
+    @property
     def level_resets(self) -> tuple[int, float]:
         """How often since the last (re)start the level check has leveled the attitude to the
         specific force (module docstring), and by how much the last time, rad."""
@@ -452,7 +485,8 @@ class Mekf(BatchEstimator):
         earlier scalar layout, in this one's: slots were only ever appended (30 before the fault
         checks, session 20; 40 before the rest detector's turn test, session 21; 46 before the
         bias floor a rest's turn sets, session 22; 54 before the field's heading over a rest and
-        71 before its split, session 23), and those appended since take a fresh block's values
+        71 before its split, session 23; 78 before the gait, session 24), and those appended
+        since take a fresh block's values
         (checks that never fired), but the rest detector's fast low-pass, which takes the slow
         one's (the same specific force, body); a rest under way has the field's heading fitted
         from the handover on. Any other snapshot is returned as it is (``Device.resume`` judges

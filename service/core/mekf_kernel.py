@@ -71,7 +71,22 @@ YAW_TURNING, YAW_TURNS, YAW_TURN_RATE = 68, 69, 70
 # the fit's sums as they were at its last split (the fit's early part), and when the next split is due
 REST_YE = 71  # REST_YE .. REST_YE + 5: n, Σt, Σt², Σψ, Σtψ, Σψ² of the early part
 REST_YSPLIT = 77
-N_SCALARS = 78
+# gait (``_gait``): the specific force's strength averaged in bins of GAIT_BIN_S (the bin under
+# way: its start, sum and count), the last GAIT_BINS of them in a ring (how many it holds, where
+# the next goes), the mean square of the rate about the horizontal axes, when the last window
+# read as a walk, the rate about the vertical low-passed over ``acc_lp_tau_s`` (rad/s), the last
+# window's autocorrelation at its step, and how long the device has read as walking (s)
+GAIT_BIN_T, GAIT_BIN_SUM, GAIT_BIN_N, GAIT_FILL, GAIT_POS, GAIT_H2, GAIT_LAST, GAIT_VLP, GAIT_AC, GAIT_WALK_S = range(78, 88)
+GAIT_RING = 88  # GAIT_RING .. GAIT_RING + GAIT_BINS - 1
+GAIT_BINS = 125  # 2.5 s of bins: four steps or more at any walking cadence
+N_SCALARS = GAIT_RING + GAIT_BINS
+GAIT_BIN_S = 0.02  # the strength is read at 50 Hz, whatever the device's rate
+GAIT_HOP = 25  # a window is judged every 0.5 s
+GAIT_LAG_MIN, GAIT_LAG_MAX = 15, 40  # a step (or stride) takes 0.3-0.8 s: cadences of 1.25-3.3 Hz
+GAIT_AC_MIN = 0.5  # the strength's autocorrelation at that lag: a periodic load
+GAIT_SD_MIN = 0.5  # m/s²: the load of a step (a walker's phone: 1-2 m/s² RMS)
+GAIT_SWAY_MAX = math.radians(60.0)  # rad/s RMS about the horizontal: a device carried, not waved or swung
+GAIT_HOLD_S = 2.5  # a walk read holds this long (a turn, a stumble: a window or four that miss)
 REST_DIR_TAU_S = 0.05  # fast, so that a push's transient is gone within 0.1 s
 MAG_FAULT_LP_S = 0.5  # the low-pass of the heading disagreement, s
 MAG_WHITE_HZ = 50.0  # at most this many independent field samples a second (``_rest_yaw``)
@@ -95,6 +110,8 @@ NONE_WHEN_FRESH = (
     STILL_SINCE,
     REST_AT_SINCE,
     REST_YT0,
+    GAIT_BIN_T,
+    GAIT_LAST,
     MAG_DELAY,
     MAG_HP_Y,
     DT_NOM,
@@ -154,6 +171,7 @@ PARAMS = (
     "heading_excess_sigmas",
     "rest_yaw_sigmas",
     "rest_yaw_rate_rad_s",
+    "walk_speed_m_s",
 )
 (
     P_ACC,
@@ -199,6 +217,7 @@ PARAMS = (
     P_HEADEXCESS,
     P_RESTYAWSIG,
     P_RESTYAWRATE,
+    P_WALKSPEED,
 ) = range(len(PARAMS))
 
 
@@ -1066,6 +1085,59 @@ def _acc_bias_floor(par: np.ndarray, sc: np.ndarray, fl: np.ndarray) -> None:
 
 
 @njit(cache=True)
+def _gait(sc: np.ndarray, t: float, fn: float, h2: float, dt: float) -> bool:
+    """Is the device carried by a walker? ``fn`` the specific force's strength (m/s²), ``h2``
+    the squared rate about the horizontal axes (rad²/s², bias removed), at ``t``; ``dt`` the
+    step. A walk loads the device once a step: the strength, read at 50 Hz, is periodic at a
+    step's (or a stride's) lag over 2.5 s (autocorrelation beyond GAIT_AC_MIN at 0.3-0.8 s),
+    by more than GAIT_SD_MIN, while the device turns about the horizontal by less than
+    GAIT_SWAY_MAX RMS (a hand that waves or shakes a device periodically turns it fast). The
+    answer holds for GAIT_HOLD_S after the last window that read so."""
+    a = min(dt / (0.5 * GAIT_BINS * GAIT_BIN_S), 1.0)
+    sc[GAIT_H2] += a * (h2 - sc[GAIT_H2])
+    if math.isnan(sc[GAIT_BIN_T]):
+        sc[GAIT_BIN_T] = t
+    elif t - sc[GAIT_BIN_T] >= GAIT_BIN_S and sc[GAIT_BIN_N] > 0:
+        m = int((t - sc[GAIT_BIN_T]) / GAIT_BIN_S)  # bins ended: a slower device fills several
+        if m > GAIT_HOP:
+            sc[GAIT_FILL] = 0.0  # a gap: the window starts again
+            m = 1
+        v = sc[GAIT_BIN_SUM] / sc[GAIT_BIN_N]
+        for _ in range(m):
+            pos = int(sc[GAIT_POS])
+            sc[GAIT_RING + pos] = v
+            sc[GAIT_POS] = (pos + 1) % GAIT_BINS
+            sc[GAIT_FILL] += 1.0
+            fill = int(sc[GAIT_FILL])
+            if fill >= GAIT_BINS and fill % GAIT_HOP == 0:
+                start = int(sc[GAIT_POS])  # the oldest bin
+                mean = 0.0
+                for i in range(GAIT_BINS):
+                    mean += sc[GAIT_RING + i]
+                mean /= GAIT_BINS
+                s0 = 0.0
+                for i in range(GAIT_BINS):
+                    d = sc[GAIT_RING + i] - mean
+                    s0 += d * d
+                ac = 0.0
+                if s0 / GAIT_BINS > GAIT_SD_MIN**2 and sc[GAIT_H2] < GAIT_SWAY_MAX**2:
+                    for lag in range(GAIT_LAG_MIN, GAIT_LAG_MAX + 1):
+                        s1 = 0.0
+                        for i in range(GAIT_BINS - lag):
+                            s1 += (sc[GAIT_RING + (start + i) % GAIT_BINS] - mean) * (sc[GAIT_RING + (start + i + lag) % GAIT_BINS] - mean)
+                        ac = max(ac, s1 / s0 * GAIT_BINS / (GAIT_BINS - lag))
+                sc[GAIT_AC] = ac
+                if ac > GAIT_AC_MIN:
+                    sc[GAIT_LAST] = t
+        sc[GAIT_BIN_T] += m * GAIT_BIN_S
+        sc[GAIT_BIN_SUM] = 0.0
+        sc[GAIT_BIN_N] = 0.0
+    sc[GAIT_BIN_SUM] += fn
+    sc[GAIT_BIN_N] += 1.0
+    return not math.isnan(sc[GAIT_LAST]) and t - sc[GAIT_LAST] <= GAIT_HOLD_S
+
+
+@njit(cache=True)
 def run_batch(
     par: np.ndarray,
     sc: np.ndarray,
@@ -1109,6 +1181,7 @@ def run_batch(
     ptb = np.empty((3, 3))
     vec = np.empty(3)
     r3 = np.empty(3)
+    rb3 = np.empty(3)
     dth = np.zeros(3)
     f_mid = np.empty(3)
     g2 = GRAVITY_M_S2**2
@@ -1269,6 +1342,11 @@ def run_batch(
             sc[ACC_VAR] = max(e2, sc[ACC_VAR] * release + (1.0 - release) * e2)  # fast attack, slow release
             lin_var = 0.0 if at_rest else max(sc[ACC_VAR] - par[P_ACC] ** 2, 0.0)
             fn = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+            rate_v = c[2, 0] * w0 + c[2, 1] * w1 + c[2, 2] * w2  # about down
+            walking = _gait(sc, tk, fn, max(wn * wn - rate_v * rate_v, 0.0), dt)
+            if walking:
+                sc[GAIT_WALK_S] += dt
+            sc[GAIT_VLP] += min(dt / par[P_LPTAU], 1.0) * (rate_v - sc[GAIT_VLP])
             if at_rest and fn > 1e-3:
                 # no linear acceleration: each sample is a white measurement of the gravity direction
                 for i in range(3):
@@ -1291,13 +1369,19 @@ def run_batch(
                 if par[P_LFS] > 0.0 and _level_check(par, sc, q, p, pb, acc_lp_n, ln, tk, cos_level_min):
                     pass  # leveled again to the low-passed specific force: no update from it this sample
                 elif ln > 1e-3:
-                    lp_var = par[P_ACC] ** 2 * dt / (2.0 * tau) + min(lin_var, (par[P_LPVEL] / tau) ** 2)
-                    r = lp_var / g2 * (2.0 * tau / max(dt, 1e-4))  # coloured → white per sample
+                    bound = (par[P_LPVEL] / tau) ** 2
+                    lp_var = par[P_ACC] ** 2 * dt / (2.0 * tau) + min(lin_var, bound)
+                    white = 2.0 * tau / max(dt, 1e-4) / g2  # coloured → white per sample
+                    # the budget: a walker's turn accelerates the device by v ψ̇ toward its centre
+                    # for as long as it lasts, which the gains' bound does not allow for
+                    walk = (par[P_WALKSPEED] * sc[GAIT_VLP]) ** 2 if walking else 0.0
+                    lp_var_b = par[P_ACC] ** 2 * dt / (2.0 * tau) + min(lin_var, bound + walk)
                     for i in range(3):
                         vec[i] = acc_lp_n[i] / ln
-                        r3[i] = r
+                        r3[i] = lp_var * white
+                        rb3[i] = lp_var_b * white
                     vec[2] += 1.0  # z - e, e = (0, 0, -1)
-                    _update(q, bias, p, h_acc, vec, r3, False, wk, dth, pb, r3)
+                    _update(q, bias, p, h_acc, vec, r3, False, wk, dth, pb, rb3)
                     _rotate_by(acc_lp_n, dth[0], dth[1], dth[2])  # the low-pass lives in the corrected frame
             flags[k, 2] = lin_var > 0.25  # more than 0.5 m/s² of linear acceleration
             if at_rest:  # each sample levels the filter: the level check has nothing to wait for
