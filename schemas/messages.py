@@ -236,6 +236,7 @@ class DeviceState(Message):
     heading_resets: int = 0  # addition: mekf's heading and level checks since the last (re)start
     level_resets: int = 0
     rest_turns: int = 0  # addition: mekf's rests the field showed turning about the vertical since then
+    walking: bool = False  # addition: mekf reads the device as carried by a walker at its latest sample
 
 
 class CalibrationRecord(Message):

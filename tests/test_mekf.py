@@ -15,7 +15,7 @@ import pytest
 from benchmarks.accuracy import held_mag  # a sample-and-hold magnetometer: every nil row repeats the last sample
 from benchmarks.faults import calibrated_device, glitched, stream
 from clients.simulation import Recording, SimulatedPhone, script_attitude, simulate
-from schemas.messages import DeviceInfo, RawBatch
+from schemas.messages import DeviceInfo, DeviceState, RawBatch
 from service.core.calibration import MagCalibration
 from service.core.device import Device, DeviceDefaults, StoredCalibration
 from service.core.mekf import Mekf, MekfParams
@@ -303,6 +303,22 @@ def test_a_walkers_phone_reads_as_walking_and_its_published_tilt_carries_the_tur
         est = Mekf()
         est.process(rec.t_s, to_frd(rec.acc_m_s2, rec.frame), to_frd(rec.gyr_rad_s, rec.frame), to_frd(rec.mag_uT - S5.hard_iron_uT, rec.frame))
         assert est.walking == (False, 0.0), (script, est.walking)
+
+
+def test_device_state_says_whether_the_device_reads_as_walking() -> None:
+    """DeviceState ``walking`` (an addition): true for a walker's phone streamed through a
+    ``Device`` once its first window has been read, false for a still phone, and for ``paper``."""
+    from clients.simulation import walking
+
+    attitude, acceleration = walking()
+    walker = simulate(S5, 8.0, attitude=attitude, acceleration_ned=acceleration, seed=1)
+    for rec, estimator, expected in ((walker, "mekf", True), (simulate(S5, 8.0, "static", seed=1), "mekf", False), (walker, "paper", False)):
+        dev = Device("d", DeviceDefaults(filter=estimator))
+        _calibrate_s5(dev)
+        stream(dev, rec)
+        assert dev.filter_name == estimator
+        state = DeviceState.model_validate(dev.state())
+        assert state.walking is expected, (estimator, state)
 
 
 def test_the_dip_gate_tells_a_tilt_still_uncertain_from_a_disturbed_field() -> None:

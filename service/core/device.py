@@ -1018,4 +1018,5 @@ class Device:
             "heading_resets": self.resets_told[0],
             "level_resets": self.resets_told[1],
             "rest_turns": self.resets_told[2],
+            "walking": isinstance(self.filter, Mekf) and self.filter.walking[0],
         }

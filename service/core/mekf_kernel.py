@@ -74,10 +74,10 @@ REST_YSPLIT = 77
 # gait (``_gait``): the specific force's strength averaged in bins of GAIT_BIN_S (the bin under
 # way: its start, sum and count), the last GAIT_BINS of them in a ring (how many it holds, where
 # the next goes), the mean square of the rate about the horizontal axes, when the last window
-# read as a walk, the rate about the vertical low-passed over ``acc_lp_tau_s`` (rad/s), the last
-# window's autocorrelation at its step, and how long the device has read as walking (s)
-GAIT_BIN_T, GAIT_BIN_SUM, GAIT_BIN_N, GAIT_FILL, GAIT_POS, GAIT_H2, GAIT_LAST, GAIT_VLP, GAIT_AC, GAIT_WALK_S = range(78, 88)
-GAIT_RING = 88  # GAIT_RING .. GAIT_RING + GAIT_BINS - 1
+# read as a walk, the rate about the vertical low-passed over ``acc_lp_tau_s`` (rad/s), and how
+# long the device has read as walking (s)
+GAIT_BIN_T, GAIT_BIN_SUM, GAIT_BIN_N, GAIT_FILL, GAIT_POS, GAIT_H2, GAIT_LAST, GAIT_VLP, GAIT_WALK_S = range(78, 87)
+GAIT_RING = 87  # GAIT_RING .. GAIT_RING + GAIT_BINS - 1
 GAIT_BINS = 125  # 2.5 s of bins: four steps or more at any walking cadence
 N_SCALARS = GAIT_RING + GAIT_BINS
 GAIT_BIN_S = 0.02  # the strength is read at 50 Hz, whatever the device's rate
@@ -1126,7 +1126,6 @@ def _gait(sc: np.ndarray, t: float, fn: float, h2: float, dt: float) -> bool:
                         for i in range(GAIT_BINS - lag):
                             s1 += (sc[GAIT_RING + (start + i) % GAIT_BINS] - mean) * (sc[GAIT_RING + (start + i + lag) % GAIT_BINS] - mean)
                         ac = max(ac, s1 / s0 * GAIT_BINS / (GAIT_BINS - lag))
-                sc[GAIT_AC] = ac
                 if ac > GAIT_AC_MIN:
                     sc[GAIT_LAST] = t
         sc[GAIT_BIN_T] += m * GAIT_BIN_S
