@@ -248,7 +248,8 @@ The published covariance is the error budget ``Pb``, not the design covariance `
   0.5° at an error of 2° (pitch 12.5 % within 2σ), and it is now 2.2° (95.0 %); the dip gate,
   which reads the field's dip through that σ, rejects the field less where the tilt is honestly
   uncertain, which took its cold start from 8.14° to 7.74°. No BROAD trial reads as walking
-  but for 0.3 % of its windows, and none of their figures moved.
+  but BROAD 10 for 1.3 % of its time, and none of their figures moved but 10's NEES (0.83 →
+  0.82) (``python benchmarks/gait.py``).
 - The accelerometer's bias, which neither ``P`` nor ``Pb`` models (at rest a tilt and a bias
   look the same), is added to the published covariance when the device declares it
   (``SensorParams.acc_bias_m_s2``; ``mekf_kernel._acc_bias_floor``): its tilt about North and
