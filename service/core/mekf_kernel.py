@@ -1085,14 +1085,15 @@ def _acc_bias_floor(par: np.ndarray, sc: np.ndarray, fl: np.ndarray) -> None:
 
 
 @njit(cache=True)
-def _gait(sc: np.ndarray, t: float, fn: float, h2: float, dt: float) -> bool:
+def _gait(sc: np.ndarray, t: float, fn: float, h2: float, dt: float, lin: np.ndarray) -> bool:
     """Is the device carried by a walker? ``fn`` the specific force's strength (m/s²), ``h2``
     the squared rate about the horizontal axes (rad²/s², bias removed), at ``t``; ``dt`` the
     step. A walk loads the device once a step: the strength, read at 50 Hz, is periodic at a
     step's (or a stride's) lag over 2.5 s (autocorrelation beyond GAIT_AC_MIN at 0.3-0.8 s),
     by more than GAIT_SD_MIN, while the device turns about the horizontal by less than
     GAIT_SWAY_MAX RMS (a hand that waves or shakes a device periodically turns it fast). The
-    answer holds for GAIT_HOLD_S after the last window that read so."""
+    answer holds for GAIT_HOLD_S after the last window that read so. ``lin`` (GAIT_BINS):
+    scratch for the window, oldest bin first."""
     a = min(dt / (0.5 * GAIT_BINS * GAIT_BIN_S), 1.0)
     sc[GAIT_H2] += a * (h2 - sc[GAIT_H2])
     if math.isnan(sc[GAIT_BIN_T]):
@@ -1113,21 +1114,21 @@ def _gait(sc: np.ndarray, t: float, fn: float, h2: float, dt: float) -> bool:
                 start = int(sc[GAIT_POS])  # the oldest bin
                 mean = 0.0
                 for i in range(GAIT_BINS):
-                    mean += sc[GAIT_RING + i]
+                    lin[i] = sc[GAIT_RING + (start + i) % GAIT_BINS]
+                    mean += lin[i]
                 mean /= GAIT_BINS
                 s0 = 0.0
                 for i in range(GAIT_BINS):
-                    d = sc[GAIT_RING + i] - mean
-                    s0 += d * d
-                ac = 0.0
+                    lin[i] -= mean
+                    s0 += lin[i] * lin[i]
                 if s0 / GAIT_BINS > GAIT_SD_MIN**2 and sc[GAIT_H2] < GAIT_SWAY_MAX**2:
                     for lag in range(GAIT_LAG_MIN, GAIT_LAG_MAX + 1):
                         s1 = 0.0
                         for i in range(GAIT_BINS - lag):
-                            s1 += (sc[GAIT_RING + (start + i) % GAIT_BINS] - mean) * (sc[GAIT_RING + (start + i + lag) % GAIT_BINS] - mean)
-                        ac = max(ac, s1 / s0 * GAIT_BINS / (GAIT_BINS - lag))
-                if ac > GAIT_AC_MIN:
-                    sc[GAIT_LAST] = t
+                            s1 += lin[i] * lin[i + lag]
+                        if s1 / s0 * GAIT_BINS / (GAIT_BINS - lag) > GAIT_AC_MIN:  # one lag is enough
+                            sc[GAIT_LAST] = t
+                            break
         sc[GAIT_BIN_T] += m * GAIT_BIN_S
         sc[GAIT_BIN_SUM] = 0.0
         sc[GAIT_BIN_N] = 0.0
@@ -1181,6 +1182,7 @@ def run_batch(
     vec = np.empty(3)
     r3 = np.empty(3)
     rb3 = np.empty(3)
+    gait_lin = np.empty(GAIT_BINS)
     dth = np.zeros(3)
     f_mid = np.empty(3)
     g2 = GRAVITY_M_S2**2
@@ -1342,7 +1344,7 @@ def run_batch(
             lin_var = 0.0 if at_rest else max(sc[ACC_VAR] - par[P_ACC] ** 2, 0.0)
             fn = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
             rate_v = c[2, 0] * w0 + c[2, 1] * w1 + c[2, 2] * w2  # about down
-            walking = _gait(sc, tk, fn, max(wn * wn - rate_v * rate_v, 0.0), dt)
+            walking = _gait(sc, tk, fn, max(wn * wn - rate_v * rate_v, 0.0), dt, gait_lin)
             if walking:
                 sc[GAIT_WALK_S] += dt
             sc[GAIT_VLP] += min(dt / par[P_LPTAU], 1.0) * (rate_v - sc[GAIT_VLP])
