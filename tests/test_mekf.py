@@ -245,15 +245,17 @@ def test_a_walkers_phone_regression() -> None:
     field's 68° dip a tilt error is 2.5 times as large a heading error. Reached when written:
     tilt RMS 1.83° and heading RMS 3.44° with the field, tilt 2.15° without (docs/CONSISTENCY.md,
     "Checked in session 18", for what was tried); since session 21's dip gate, which no longer
-    calls the field read through the walker's tilt error disturbed, 1.79° and 3.73° with it.
-    The thresholds are 1.1 × these."""
+    calls the field read through the walker's tilt error disturbed, 1.79° and 3.73° with it;
+    since session 24's walker's field (its slowly varying error changes over 2 m, 1.4 s at the
+    walker's speed, so the field is trusted more while walking), 1.52° and 3.05°. The
+    thresholds are 1.1 × these."""
     from clients.simulation import walking
 
     phone = replace(S5, acc_noise_m_s2=0.03, gyr_noise_rad_s=0.002, gyro_bias_rad_s=np.radians([0.5, -0.3, 3.0]))
     attitude, acceleration = walking()
     rec = simulate(phone, 90.0, attitude=attitude, acceleration_ned=acceleration, seed=1)
     later = rec.t_s > 10.0
-    for label, mag, tilt_max, heading_max in (("field", to_frd(rec.mag_uT - phone.hard_iron_uT, rec.frame), 1.1 * 1.79, 1.1 * 3.73), ("no field", None, 1.1 * 2.15, None)):
+    for label, mag, tilt_max, heading_max in (("field", to_frd(rec.mag_uT - phone.hard_iron_uT, rec.frame), 1.1 * 1.52, 1.1 * 3.05), ("no field", None, 1.1 * 2.15, None)):
         out = Mekf().process(rec.t_s, to_frd(rec.acc_m_s2, rec.frame), to_frd(rec.gyr_rad_s, rec.frame), mag)
         assert out.q is not None
         err = quat_multiply(out.q, quat_conjugate(rec.truth_q))[later]
@@ -269,11 +271,12 @@ def test_a_walkers_phone_reads_as_walking_and_its_published_tilt_carries_the_tur
     """A walker accelerates the phone by v ψ̇ through each turn (1.4 m/s at up to 90 °/s: 2.2
     m/s², 13° of apparent tilt), which the gains take partly for tilt. The phone reads as carried
     by a walker (its specific force's strength periodic at the step, ``mekf_kernel._gait``) from
-    its first full window on, at a phone's rates and a slow one's, and the published covariance
-    carries the turns' acceleration: the roll and pitch errors (2.0° RMS) within 2σ on 100 % of
+    its first two windows (3 s) on, at a phone's rates and a slow one's, and the published covariance
+    carries the turns' acceleration: the roll and pitch errors within 2σ on 100 % of
     the rows after 10 s (3 seeds, 60 s, at 25 and 100 Hz), against 33-35 % with
-    ``walk_speed_m_s`` 0, as before the gait was read. The gains are the same either way. A still, a
-    waved and a tumbled phone never read as walking."""
+    ``walk_speed_m_s`` 0, as before the gait was read; with the field trusted more while walking
+    ("A walker's field"), the tilt is 1.70-1.75° RMS against 1.97-2.04°. A still, a waved and a
+    tumbled phone never read as walking."""
     from clients.simulation import walking
 
     phone = replace(S5, rate_hz=rate_hz, acc_noise_m_s2=0.03, gyr_noise_rad_s=0.002, gyro_bias_rad_s=np.radians([0.5, -0.3, 3.0]))
@@ -288,15 +291,14 @@ def test_a_walkers_phone_reads_as_walking_and_its_published_tilt_carries_the_tur
             out = est.process(rec.t_s, to_frd(rec.acc_m_s2, rec.frame), to_frd(rec.gyr_rad_s, rec.frame), mag)
             assert out.q is not None and out.cov_rad2 is not None
             walking_now, walked_s = est.walking
-            assert walking_now and walked_s > 0.9 * 60.0 - 2.5, (seed, est.walking)  # from its first 2.5 s window on
+            assert walking_now and walked_s > 0.9 * 60.0 - 3.0, (seed, est.walking)  # from its first two windows (3 s) on
             e = np.asarray(wrap_angle(quat_to_euler(out.q) - quat_to_euler(rec.truth_q)))[later, :2]
             sigma = np.sqrt(np.stack([out.cov_rad2[:, 0, 0], out.cov_rad2[:, 1, 1]], axis=1))[later]
             within[speed] = float(np.mean(np.abs(e) <= 2.0 * sigma)) * 100.0
             qs[speed] = out.q
-        # the gains are the same; the estimate moves only through the field's dip gate, which reads
-        # the dip through the published tilt σ
+        # the field trusted more while walking (its error changes over metres): the tilt no worse
         tilt = {k: math.sqrt(np.mean(np.degrees(heading_and_tilt(quat_multiply(v, quat_conjugate(rec.truth_q)))[1][later]) ** 2)) for k, v in qs.items()}
-        assert abs(tilt[1.4] - tilt[0.0]) < 0.1 * tilt[0.0], (seed, tilt)
+        assert tilt[1.4] < tilt[0.0], (seed, tilt)
         assert within[1.4] >= 95.0 and within[0.0] < 70.0, (seed, within)
     for script in ("static", "wave", "tumble"):
         rec = simulate(replace(S5, rate_hz=rate_hz), 30.0, script, seed=1)
@@ -1052,34 +1054,35 @@ TYREX = DATA / "tyrex" / "Thibaud_Nexus5_NoDist_Texting"
 def test_tyrex_texting_regression_cold_and_from_a_remembered_bias() -> None:
     """The tyrex texting trial scored as benchmarks/accuracy.py does (raw gyro, one phone → marker
     rotation fitted on the first 10 s): the total RMSE stays below 1.1 × what we reached, from a
-    cold start (7.74° since session 24's walker's turns, through the dip gate; 8.14° since
-    session 21's first heading and dip gate; 9.73° before) and from the gyro bias Android
-    started from (6.08°; 6.07°, 5.42° before; below Android's own fusion at 6.77°); and from a
-    cold start with the field calibrated by the service's own fit of the same phone's
-    calibration recording instead of Android's starting offset (4.16°, 4.84° before; the fit
-    the evidence picks there is the ellipsoid). The share of errors within 2σ stays within 3
-    points of what it reached (cold 82.8 %, warm 87.2 %, calibrated 97.3 %; 36.8 / 46.0 / 47.9 %
-    before session 24), the calibrated one in issue #4's 90-98 % band."""
+    cold start, below Android's own fusion at 6.77° (6.20° since session 24's walker's turns and
+    field; 8.14° since session 21's first heading and dip gate; 9.73° before), from the gyro
+    bias Android started from (5.01°; 6.07°, 5.42° before), and from a cold start with the field
+    calibrated by the service's own fit of the same phone's calibration recording instead of
+    Android's starting offset (3.78°; 4.16°, 4.84° before; the fit the evidence picks there is
+    the ellipsoid). The share of errors within 2σ stays within 3 points of what it reached
+    (cold 84.4 %, warm 90.4 %, calibrated 97.9 %; 36.8 / 46.0 / 47.9 % before session 24), the
+    calibrated one in issue #4's 90-98 % band."""
     from benchmarks.accuracy import load_trials, own_calibration, run_ours, score, with_own_calibration
     from clients.recordings import android_gyro_bias_rad_s
 
     (t,) = [x for x in load_trials(Path(DATA), quick=True) if x.name == "tyrex_texting"]
     cold = score(t, *run_ours("mekf", t.log)[:2])
     warm = score(t, *run_ours("mekf", t.log, android_gyro_bias_rad_s(TYREX)[0])[:2])
-    assert cold["total"] < 1.1 * 7.74 and cold["in2sigma"] >= 82.8 - 3.0, cold
-    assert warm["total"] < 1.1 * 6.08 and warm["total"] < 6.77 and warm["in2sigma"] >= 87.2 - 3.0, warm
+    assert cold["total"] < 6.77 and cold["in2sigma"] >= 84.4 - 3.0, cold  # 6.20°: below Android's own fusion
+    assert warm["total"] < 1.1 * 5.01 and warm["in2sigma"] >= 90.4 - 3.0, warm
     cal, _ = own_calibration(Path(DATA))
     assert cal.model == "ellipsoid", cal
     own = score(t, *run_ours("mekf", with_own_calibration(Path(DATA), t, cal).log, mag_ref_norm_uT=cal.field_uT)[:2])
-    assert own["total"] < 1.1 * 4.16 and own["total"] < 6.77, own
-    assert 97.3 - 3.0 <= own["in2sigma"] <= 98.0, own  # in issue #4's band
+    assert own["total"] < 1.1 * 3.78, own
+    assert 97.9 - 3.0 <= own["in2sigma"] <= 98.0, own  # in issue #4's band
 
 
 @pytest.mark.skipif(not TYREX.exists() or not BROAD.exists(), reason="../shared/data is not beside the project")
 def test_the_tyrex_walk_reads_as_walking_and_no_broad_trial_does() -> None:
     """The gait (``mekf_kernel._gait``) on real recordings: the tyrex texting trial (a walk, 120 s)
-    reads as carried by a walker for 95.8 % of its time; the BROAD trials, a sensor moved,
-    shaken and tapped by hand, for none of theirs but BROAD 10's 1.3 % (its slow translations)."""
+    reads as carried by a walker for 88.8 % of its time; the BROAD trials, a sensor moved,
+    shaken and tapped by hand, for none of theirs (BROAD 10's slow back-and-forth translation
+    for 1.3 % of its time, one window, before a walk took two in a row)."""
     from benchmarks.accuracy import FRD_FROM_FRAME, load_trials
 
     for t in load_trials(Path(DATA), quick=False):
@@ -1087,7 +1090,7 @@ def test_the_tyrex_walk_reads_as_walking_and_no_broad_trial_does() -> None:
         est = Mekf()
         est.process(t.log.t_s, t.log.acc_m_s2 @ m.T, t.log.gyr_rad_s @ m.T, t.log.mag_uT @ m.T)
         share = est.walking[1] / (t.log.t_s[-1] - t.log.t_s[0])
-        assert share > 0.9 if t.name == "tyrex_texting" else share < 0.02, (t.name, share)
+        assert share > 0.85 if t.name == "tyrex_texting" else share == 0.0, (t.name, share)
 
 
 @pytest.mark.skipif(not BROAD.exists(), reason="../shared/data is not beside the project")

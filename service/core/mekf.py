@@ -234,11 +234,12 @@ The published covariance is the error budget ``Pb``, not the design covariance `
   ``acc_lp_tau_s``: 0.1 m/s²). A device carried by a walker at v who turns at ψ̇ is accelerated
   by v ψ̇ toward the turn's centre for as long as the turn lasts (1.8 m/s², 10° of apparent
   tilt, at 1.4 m/s and 72 °/s), which the low-pass does not remove and the gains take for tilt.
-  A device reads as carried by a walker (``mekf_kernel._gait``) while its specific force's
-  strength, read at 50 Hz over 2.5 s, is periodic at a step's or a stride's lag (0.3-0.8 s,
-  autocorrelation beyond 0.5), by more than 0.5 m/s² RMS, and it turns about the horizontal by
-  less than 60 °/s RMS (a hand that shakes a device periodically turns it fast: BROAD 21 shakes
-  at 5 m/s² and turns at 320 °/s); it holds for 2.5 s after the last window that read so. Then
+  A device reads as carried by a walker (``mekf_kernel._gait``) once two windows in a row (3 s)
+  have shown its specific force's strength, read at 50 Hz over 2.5 s, periodic at a step's or
+  a stride's lag (0.3-0.8 s, autocorrelation beyond 0.5), by more than 0.5 m/s² RMS, while it
+  turns about the horizontal by less than 60 °/s RMS (a hand that shakes a device periodically
+  turns it fast: BROAD 21 shakes at 5 m/s² and turns at 320 °/s); it holds for 2.5 s after the
+  last such window. Then
   ``Pb``'s accelerometer noise carries (``walk_speed_m_s`` × ψ̇)², ψ̇ the rate about the
   vertical low-passed over ``acc_lp_tau_s``, within what the accelerometer shows of linear
   acceleration. The gains stay as they are: with the term in them too the simulated walker's
@@ -247,9 +248,23 @@ The published covariance is the error budget ``Pb``, not the design covariance `
   offset worse) (docs/CONSISTENCY.md, "Session 24"). The published tilt σ on that walk was
   0.5° at an error of 2° (pitch 12.5 % within 2σ), and it is now 2.2° (95.0 %); the dip gate,
   which reads the field's dip through that σ, rejects the field less where the tilt is honestly
-  uncertain, which took its cold start from 8.14° to 7.74°. No BROAD trial reads as walking
-  but BROAD 10 for 1.3 % of its time, and none of their figures moved but 10's NEES (0.83 →
-  0.82) (``python benchmarks/gait.py``).
+  uncertain, which took its cold start from 8.14° to 7.74° (before the walker's field, next).
+  No BROAD trial reads as walking (``python benchmarks/gait.py``).
+- A walker's field (session 24). The field's slowly varying heading error (``mag_heading_sys_rad``,
+  its white equivalent per sample ``sys² · 2τ / dt``) has the correlation time ``mag_tau_s``
+  (10 s) of a device moved about one place, where that error is a function of its attitude
+  and of where it is, both of which change slowly. A device carried by a walker moves through
+  the building at v, and an indoor field's anomalies (steel, wiring, furniture) change over a
+  metre or two, so the error decorrelates over ``walk_field_m`` / v (2 m / 1.4 m/s: 1.4 s):
+  while the device reads as walking, τ is the shorter of the two, in the gains and the budget.
+  The tyrex walk from a cold start with Android's starting offset: 7.74° → 6.20° (below
+  Android's own fusion, 6.77°), from Android's bias 6.08° → 5.01°, with the service's
+  calibration 4.16° → 3.78°; at 1 m and 4 m 6.08° and 6.51° from the cold start. The
+  simulated walker's heading RMS 3.70° → 3.0° (its field has no anomaly). A walk is read only
+  after two windows in a row (3 s) have read as one: a single 2.5 s window of a hand's slow
+  back-and-forth translation read so on BROAD 10, and the field trusted more there for 3 s
+  took its total from 0.80° to 0.89°; with two in a row no BROAD trial reads as walking at
+  all, and every BROAD figure is what it was before the gait.
 - The accelerometer's bias, which neither ``P`` nor ``Pb`` models (at rest a tilt and a bias
   look the same), is added to the published covariance when the device declares it
   (``SensorParams.acc_bias_m_s2``; ``mekf_kernel._acc_bias_floor``): its tilt about North and
@@ -335,6 +350,10 @@ class MekfParams(SensorParams):
             reads as carried by one (``mekf_kernel._gait``), the published covariance's
             accelerometer noise carries the acceleration of the walker's turns, this × the rate
             about the vertical (module docstring, "A walker's turns"); 0 turns it off.
+        walk_field_m: the distance over which the field's slowly varying error changes as the
+            device is carried through a building, m: while the device reads as carried by a
+            walker, that error's correlation time is the shorter of ``mag_tau_s`` and this /
+            ``walk_speed_m_s`` (module docstring, "A walker's field").
     """
 
     gyr_scale_error: float = 0.03
@@ -373,6 +392,7 @@ class MekfParams(SensorParams):
     rest_yaw_sigmas: float = 5.0
     rest_yaw_rate_rad_s: float = math.radians(0.1)
     walk_speed_m_s: float = 1.4
+    walk_field_m: float = 2.0
 
 
 @dataclass(slots=True)

@@ -74,10 +74,11 @@ REST_YSPLIT = 77
 # gait (``_gait``): the specific force's strength averaged in bins of GAIT_BIN_S (the bin under
 # way: its start, sum and count), the last GAIT_BINS of them in a ring (how many it holds, where
 # the next goes), the mean square of the rate about the horizontal axes, when the last window
-# read as a walk, the rate about the vertical low-passed over ``acc_lp_tau_s`` (rad/s), and how
-# long the device has read as walking (s)
+# read as a walk, the rate about the vertical low-passed over ``acc_lp_tau_s`` (rad/s), how
+# long the device has read as walking (s), and how many windows in a row have read as a walk
 GAIT_BIN_T, GAIT_BIN_SUM, GAIT_BIN_N, GAIT_FILL, GAIT_POS, GAIT_H2, GAIT_LAST, GAIT_VLP, GAIT_WALK_S = range(78, 87)
-GAIT_RING = 87  # GAIT_RING .. GAIT_RING + GAIT_BINS - 1
+GAIT_RUN = 87
+GAIT_RING = 88  # GAIT_RING .. GAIT_RING + GAIT_BINS - 1
 GAIT_BINS = 125  # 2.5 s of bins: four steps or more at any walking cadence
 N_SCALARS = GAIT_RING + GAIT_BINS
 GAIT_BIN_S = 0.02  # the strength is read at 50 Hz, whatever the device's rate
@@ -87,6 +88,7 @@ GAIT_AC_MIN = 0.5  # the strength's autocorrelation at that lag: a periodic load
 GAIT_SD_MIN = 0.5  # m/s²: the load of a step (a walker's phone: 1-2 m/s² RMS)
 GAIT_SWAY_MAX = math.radians(60.0)  # rad/s RMS about the horizontal: a device carried, not waved or swung
 GAIT_HOLD_S = 2.5  # a walk read holds this long (a turn, a stumble: a window or four that miss)
+GAIT_RUN_MIN = 2  # windows in a row (3 s): a walk is many steps, a hand's few swings are not
 REST_DIR_TAU_S = 0.05  # fast, so that a push's transient is gone within 0.1 s
 MAG_FAULT_LP_S = 0.5  # the low-pass of the heading disagreement, s
 MAG_WHITE_HZ = 50.0  # at most this many independent field samples a second (``_rest_yaw``)
@@ -172,6 +174,7 @@ PARAMS = (
     "rest_yaw_sigmas",
     "rest_yaw_rate_rad_s",
     "walk_speed_m_s",
+    "walk_field_m",
 )
 (
     P_ACC,
@@ -218,6 +221,7 @@ PARAMS = (
     P_RESTYAWSIG,
     P_RESTYAWRATE,
     P_WALKSPEED,
+    P_WALKFIELD,
 ) = range(len(PARAMS))
 
 
@@ -1037,7 +1041,10 @@ def _mag(
         return False
     y = hm[1, 0:1]
     y[0] = -math.atan2(mn[1], mn[0])  # heading of the field in NED is -δθ_z
-    white = 2.0 * par[P_MAGTAU] / max(dt_mag, 1e-3)  # the slowly varying heading error as white noise per sample
+    tau = par[P_MAGTAU]
+    if _walking(sc, t) and par[P_WALKSPEED] > 0.0:
+        tau = min(tau, par[P_WALKFIELD] / par[P_WALKSPEED])
+    white = 2.0 * tau / max(dt_mag, 1e-3)  # the slowly varying heading error as white noise per sample
     r = (par[P_MAG] / horiz) ** 2 + par[P_MAGSYS] ** 2 * white
     rb = (par[P_MAG] / horiz) ** 2 + par[P_BMAG] ** 2 * white
     if sc[YAW_KNOWN] > 0 and par[P_FAULTS] > 0.0 and _heading_check(par, sc, q, p, pb, t, y[0], mn, horiz, dt_mag):
@@ -1091,9 +1098,9 @@ def _gait(sc: np.ndarray, t: float, fn: float, h2: float, dt: float, lin: np.nda
     step. A walk loads the device once a step: the strength, read at 50 Hz, is periodic at a
     step's (or a stride's) lag over 2.5 s (autocorrelation beyond GAIT_AC_MIN at 0.3-0.8 s),
     by more than GAIT_SD_MIN, while the device turns about the horizontal by less than
-    GAIT_SWAY_MAX RMS (a hand that waves or shakes a device periodically turns it fast). The
-    answer holds for GAIT_HOLD_S after the last window that read so. ``lin`` (GAIT_BINS):
-    scratch for the window, oldest bin first."""
+    GAIT_SWAY_MAX RMS (a hand that waves or shakes a device periodically turns it fast), in
+    GAIT_RUN_MIN windows in a row. The answer holds for GAIT_HOLD_S after the last window that
+    read so. ``lin`` (GAIT_BINS): scratch for the window, oldest bin first."""
     a = min(dt / (0.5 * GAIT_BINS * GAIT_BIN_S), 1.0)
     sc[GAIT_H2] += a * (h2 - sc[GAIT_H2])
     if math.isnan(sc[GAIT_BIN_T]):
@@ -1101,7 +1108,7 @@ def _gait(sc: np.ndarray, t: float, fn: float, h2: float, dt: float, lin: np.nda
     elif t - sc[GAIT_BIN_T] >= GAIT_BIN_S and sc[GAIT_BIN_N] > 0:
         m = int((t - sc[GAIT_BIN_T]) / GAIT_BIN_S)  # bins ended: a slower device fills several
         if m > GAIT_HOP:
-            sc[GAIT_FILL] = 0.0  # a gap: the window starts again
+            sc[GAIT_FILL] = sc[GAIT_RUN] = 0.0  # a gap: the window starts again
             m = 1
         v = sc[GAIT_BIN_SUM] / sc[GAIT_BIN_N]
         for _ in range(m):
@@ -1121,19 +1128,29 @@ def _gait(sc: np.ndarray, t: float, fn: float, h2: float, dt: float, lin: np.nda
                 for i in range(GAIT_BINS):
                     lin[i] -= mean
                     s0 += lin[i] * lin[i]
+                periodic = False
                 if s0 / GAIT_BINS > GAIT_SD_MIN**2 and sc[GAIT_H2] < GAIT_SWAY_MAX**2:
                     for lag in range(GAIT_LAG_MIN, GAIT_LAG_MAX + 1):
                         s1 = 0.0
                         for i in range(GAIT_BINS - lag):
                             s1 += lin[i] * lin[i + lag]
                         if s1 / s0 * GAIT_BINS / (GAIT_BINS - lag) > GAIT_AC_MIN:  # one lag is enough
-                            sc[GAIT_LAST] = t
+                            periodic = True
                             break
+                sc[GAIT_RUN] = sc[GAIT_RUN] + 1.0 if periodic else 0.0
+                if sc[GAIT_RUN] >= GAIT_RUN_MIN:
+                    sc[GAIT_LAST] = t
         sc[GAIT_BIN_T] += m * GAIT_BIN_S
         sc[GAIT_BIN_SUM] = 0.0
         sc[GAIT_BIN_N] = 0.0
     sc[GAIT_BIN_SUM] += fn
     sc[GAIT_BIN_N] += 1.0
+    return _walking(sc, t)
+
+
+@njit(cache=True)
+def _walking(sc: np.ndarray, t: float) -> bool:
+    """Does the device read as carried by a walker at ``t`` (``_gait``)?"""
     return not math.isnan(sc[GAIT_LAST]) and t - sc[GAIT_LAST] <= GAIT_HOLD_S
 
 
