@@ -246,7 +246,7 @@ The published covariance is the error budget ``Pb``, not the design covariance `
   tilt halves (1.79° → 0.83-0.89°), but the tyrex walk gets worse (from its cold start 8.14° →
   10.27° at 0.7 m/s, 11.83° at 1.4 m/s; its tilt spread after the fit better, its heading's
   offset worse) (docs/CONSISTENCY.md, "Session 24"). The published tilt σ on that walk was
-  0.5° at an error of 2° (pitch 12.5 % within 2σ), and it is now 2.2° (95.0 %); the dip gate,
+  0.5° at an error of 2° (pitch 12.5 % within 2σ), and it is now 2.1° (89.0 %); the dip gate,
   which reads the field's dip through that σ, rejects the field less where the tilt is honestly
   uncertain, which took its cold start from 8.14° to 7.74° (before the walker's field, next).
   No BROAD trial reads as walking (``python benchmarks/gait.py``).
