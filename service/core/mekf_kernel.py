@@ -1043,6 +1043,8 @@ def _mag(
     y[0] = -math.atan2(mn[1], mn[0])  # heading of the field in NED is -δθ_z
     tau = par[P_MAGTAU]
     if _walking(sc, t) and par[P_WALKSPEED] > 0.0:
+        # carried through a building, the field's error changes with where the device is, over
+        # ``walk_field_m`` at the walker's speed (``service.core.mekf``, "A walker's field")
         tau = min(tau, par[P_WALKFIELD] / par[P_WALKSPEED])
     white = 2.0 * tau / max(dt_mag, 1e-3)  # the slowly varying heading error as white noise per sample
     r = (par[P_MAG] / horiz) ** 2 + par[P_MAGSYS] ** 2 * white
