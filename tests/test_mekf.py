@@ -1136,6 +1136,33 @@ def _batches(dev: Device, rec: object, lo: int, hi: int, every: int = 10) -> lis
     return out
 
 
+def test_a_walk_under_way_is_handed_over_with_the_device() -> None:
+    """The gait's window (``mekf_kernel._gait``) is in the handover state: a walker's phone
+    handed over 6 s into its walk, while it reads as walking, goes on bit for bit in the aligner
+    that takes it, and reads as walking there at once."""
+    import msgpack
+
+    from clients.simulation import walking
+
+    attitude, acceleration = walking()
+    rec = simulate(S5, 10.0, attitude=attitude, acceleration_ned=acceleration, seed=2)
+    defaults = DeviceDefaults(filter="mekf")
+
+    def device() -> Device:
+        dev = Device("d", defaults)
+        _calibrate_s5(dev)
+        return dev
+
+    stay, moved, taker = device(), device(), device()
+    n, half = len(rec.t_s), 600
+    ref = _batches(stay, rec, 0, n)
+    _batches(moved, rec, 0, half)
+    assert moved.state()["walking"]
+    assert taker.resume(msgpack.unpackb(msgpack.packb(moved.handover_state()))) is None
+    assert taker.state()["walking"]
+    assert _batches(taker, rec, half, n) == ref[half // 10 :]
+
+
 @pytest.mark.parametrize("estimator", ["mekf", "paper"])
 def test_a_device_resumed_from_its_handover_state_goes_on_bit_for_bit(estimator: str) -> None:
     """``Device.handover_state`` through MessagePack, ``resume`` in another ``Device``: every
