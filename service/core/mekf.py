@@ -476,8 +476,7 @@ class Mekf(BatchEstimator):
         """Whether the device reads as carried by a walker at its last sample
         (``mekf_kernel._gait``), and for how long it has since the last (re)start, s."""
         sc = self.state.sc
-        last = float(sc[kernel.GAIT_LAST])
-        return (not math.isnan(last) and float(sc[kernel.LAST_T]) - last <= kernel.GAIT_HOLD_S), float(sc[kernel.GAIT_WALK_S])
+        return bool(kernel.is_walking(sc, float(sc[kernel.LAST_T]))), float(sc[kernel.GAIT_WALK_S])
 
     @property
     def level_resets(self) -> tuple[int, float]:

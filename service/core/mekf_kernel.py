@@ -72,13 +72,12 @@ YAW_TURNING, YAW_TURNS, YAW_TURN_RATE = 68, 69, 70
 REST_YE = 71  # REST_YE .. REST_YE + 5: n, Σt, Σt², Σψ, Σtψ, Σψ² of the early part
 REST_YSPLIT = 77
 # gait (``_gait``): the specific force's strength averaged in bins of GAIT_BIN_S (the bin under
-# way: its start, sum and count), the last GAIT_BINS of them in a ring (how many it holds, where
-# the next goes), the mean square of the rate about the horizontal axes, when the last window
+# way: its start, sum and count), the last GAIT_BINS of them in a ring (how many have gone in
+# since the window began: the next goes to that count modulo GAIT_BINS), the mean square of the rate about the horizontal axes, when the last window
 # read as a walk, the rate about the vertical low-passed over ``acc_lp_tau_s`` (rad/s), how
 # long the device has read as walking (s), and how many windows in a row have read as a walk
-GAIT_BIN_T, GAIT_BIN_SUM, GAIT_BIN_N, GAIT_FILL, GAIT_POS, GAIT_H2, GAIT_LAST, GAIT_VLP, GAIT_WALK_S = range(78, 87)
-GAIT_RUN = 87
-GAIT_RING = 88  # GAIT_RING .. GAIT_RING + GAIT_BINS - 1
+GAIT_BIN_T, GAIT_BIN_SUM, GAIT_BIN_N, GAIT_FILL, GAIT_H2, GAIT_LAST, GAIT_VLP, GAIT_WALK_S, GAIT_RUN = range(78, 87)
+GAIT_RING = 87  # GAIT_RING .. GAIT_RING + GAIT_BINS - 1
 GAIT_BINS = 125  # 2.5 s of bins: four steps or more at any walking cadence
 N_SCALARS = GAIT_RING + GAIT_BINS
 GAIT_BIN_S = 0.02  # the strength is read at 50 Hz, whatever the device's rate
@@ -1042,7 +1041,7 @@ def _mag(
     y = hm[1, 0:1]
     y[0] = -math.atan2(mn[1], mn[0])  # heading of the field in NED is -δθ_z
     tau = par[P_MAGTAU]
-    if _walking(sc, t) and par[P_WALKSPEED] > 0.0:
+    if is_walking(sc, t) and par[P_WALKSPEED] > 0.0:
         # carried through a building, the field's error changes with where the device is, over
         # ``walk_field_m`` at the walker's speed (``service.core.mekf``, "A walker's field")
         tau = min(tau, par[P_WALKFIELD] / par[P_WALKSPEED])
@@ -1114,13 +1113,11 @@ def _gait(sc: np.ndarray, t: float, fn: float, h2: float, dt: float, lin: np.nda
             m = 1
         v = sc[GAIT_BIN_SUM] / sc[GAIT_BIN_N]
         for _ in range(m):
-            pos = int(sc[GAIT_POS])
-            sc[GAIT_RING + pos] = v
-            sc[GAIT_POS] = (pos + 1) % GAIT_BINS
+            sc[GAIT_RING + int(sc[GAIT_FILL]) % GAIT_BINS] = v
             sc[GAIT_FILL] += 1.0
             fill = int(sc[GAIT_FILL])
             if fill >= GAIT_BINS and fill % GAIT_HOP == 0:
-                start = int(sc[GAIT_POS])  # the oldest bin
+                start = fill % GAIT_BINS  # the oldest bin
                 mean = 0.0
                 for i in range(GAIT_BINS):
                     lin[i] = sc[GAIT_RING + (start + i) % GAIT_BINS]
@@ -1147,11 +1144,11 @@ def _gait(sc: np.ndarray, t: float, fn: float, h2: float, dt: float, lin: np.nda
         sc[GAIT_BIN_N] = 0.0
     sc[GAIT_BIN_SUM] += fn
     sc[GAIT_BIN_N] += 1.0
-    return _walking(sc, t)
+    return is_walking(sc, t)
 
 
 @njit(cache=True)
-def _walking(sc: np.ndarray, t: float) -> bool:
+def is_walking(sc: np.ndarray, t: float) -> bool:
     """Does the device read as carried by a walker at ``t`` (``_gait``)?"""
     return not math.isnan(sc[GAIT_LAST]) and t - sc[GAIT_LAST] <= GAIT_HOLD_S
 
@@ -1390,12 +1387,13 @@ def run_batch(
                     pass  # leveled again to the low-passed specific force: no update from it this sample
                 elif ln > 1e-3:
                     bound = (par[P_LPVEL] / tau) ** 2
-                    lp_var = par[P_ACC] ** 2 * dt / (2.0 * tau) + min(lin_var, bound)
+                    noise = par[P_ACC] ** 2 * dt / (2.0 * tau)
+                    lp_var = noise + min(lin_var, bound)
                     white = 2.0 * tau / max(dt, 1e-4) / g2  # coloured → white per sample
                     # the budget: a walker's turn accelerates the device by v ψ̇ toward its centre
                     # for as long as it lasts, which the gains' bound does not allow for
                     walk = (par[P_WALKSPEED] * sc[GAIT_VLP]) ** 2 if walking else 0.0
-                    lp_var_b = par[P_ACC] ** 2 * dt / (2.0 * tau) + min(lin_var, bound + walk)
+                    lp_var_b = noise + min(lin_var, bound + walk)
                     for i in range(3):
                         vec[i] = acc_lp_n[i] / ln
                         r3[i] = lp_var * white
