@@ -18,8 +18,11 @@ not see them, the field is too noisy to see a turn of a few °/s within the seco
 and the at-rest updates take the rate for the z bias (docs/CONSISTENCY.md, "Session 22").
 Session 23: the published yaw σ carries the heading's lag behind the field ("A heading held
 wrong"), and the field's heading fitted over a rest refutes a rest that turns about the
-vertical ("A rest turning about the vertical"): the turning phones' yaw is within 2.1°. The
-phone rocked about the vertical is still open (its rests are too short for the fit).
+vertical ("A rest turning about the vertical"): the turning phones' yaw is within 2.1°.
+Session 25: a rest too short for that fit leaves the bias along the vertical as uncertain as
+the field left it, and after a refutation later rests publish it no better than their own fit
+bounds it ("After a rest too short for the field"): the phone rocked about the vertical is
+within 7.8-11.7° (22-27° before), 20-21 of its rows ``aligned`` wrongly.
 """
 
 from __future__ import annotations

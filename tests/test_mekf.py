@@ -785,6 +785,34 @@ def test_a_phone_turning_slowly_about_the_vertical_is_told_from_rest_by_its_fiel
     assert min(inside) > 0.95 and bad == 0, (inside, bad)
 
 
+def test_a_phone_rocked_about_the_vertical_does_not_keep_the_bias_its_short_rests_taught() -> None:
+    """A calibrated phone from a cold start, rocked by ±6° at 0.5 rad/s (3 °/s at most) about
+    the vertical. It reads at rest for about a second at a time, too short for the line fitted
+    to the field's heading at rest to judge, and its first rest took up to 2.75 °/s of the turn
+    for the z bias at σ 0.03 °/s. Before, the yaw then ran 22-27° off (RMS 9.1-15.8°, 3 seeds,
+    30 s) until the heading check acted. Now a rest that gave the bias most of what it knows and
+    was too short for the field to bound a turn to 0.1 °/s leaves the bias along the vertical as
+    uncertain as the field left it (``mekf_kernel.run_batch``, the rest's end), so the field
+    teaches it again, and a longer rest's fit refutes the turn; for 30 s after that, a rest's
+    bias along the vertical is published no better than its own fit bounds it. From 3 s on: the
+    yaw within 7.8-11.7°, RMS 2.7-5.0°, 96.5-97.0 % of it within 2σ, 20-21 of 2,700 rows
+    ``aligned`` with the yaw more than 3σ and 1° off (0-14 before, with the yaw 27° off and
+    published so) (when written)."""
+    from benchmarks.slow_turns import attitude
+
+    for seed in range(3):
+        rec = simulate(S5, 30.0, seed=seed, attitude=attitude("rocked yaw"))
+        dev = calibrated_device(S5)
+        t, q, cov, status, _ = stream(dev, rec)
+        yaw, _ = heading_and_tilt(quat_multiply(q, quat_conjugate(rec.truth_q)))
+        err, sigma = np.degrees(np.abs(yaw)), np.degrees(np.sqrt(cov[:, 2, 2]))
+        late = t - t[0] >= 3.0
+        bad = sum(s == "aligned" and e > max(3.0 * sg, 1.0) for s, e, sg in zip(status, err, sigma, strict=True))
+        inside = float(np.mean(err[late] <= 2.0 * sigma[late]))
+        assert err[late].max() < 15.0 and math.sqrt(np.mean(err[late] ** 2)) < 6.5, (seed, err[late].max())
+        assert inside > 0.93 and bad < 0.015 * late.sum(), (seed, inside, bad)
+
+
 @pytest.mark.parametrize("step_deg", [2.0, 5.0])
 def test_a_field_that_steps_at_rest_is_not_taken_for_a_turn(step_deg: float) -> None:
     """A still phone whose field turns by 2° or 5° about its z axis at 15 s and stays so (a

@@ -208,10 +208,26 @@ Noise by evidence, not by fixed thresholds alone:
   0.10-0.81°, against 5.4° / 15.3°), no row ``aligned`` wrongly. On every recording it never
   fires (``benchmarks/faults.py``; the largest rate there reaches 4.1σ at 0.08 °/s, and at half
   the σ and rate it fires once, on BROAD 06), and 20 still phones of 60 s never fire it
-  (``tests/test_mekf.py``), so every figure of the accuracy table is the same. Still open: the
-  phone rocked by ±6° about the vertical (rests of about a second, too short for the field, and
-  no steady turn): yaw up to 22-27° off, 93-96 % of it within 2σ, 0-14 rows of 3,000
-  ``aligned`` wrongly.
+  (``tests/test_mekf.py``), so every figure of the accuracy table is the same.
+- After a rest too short for the field (session 25). A phone rocked by ±6° about the vertical
+  reads at rest for about a second at a time, too short for the fit above to judge, and its
+  first rest took up to 2.75 °/s of the turn for the z bias at σ 0.03 °/s: the yaw then ran
+  22-27° off until the heading check acted. When a rest ends that gave the bias most of what
+  it knows (the share w of its information, as above, at least a half) and whose fit could not
+  bound a turn to ``rest_yaw_rate_rad_s`` at ``rest_yaw_sigmas`` σ, the bias's variance along
+  the body's vertical is at least w² times the variance of the rate the fit left open (the cold
+  prior at most), in the gains and in what is published, so the field teaches that bias again
+  and a later, longer rest's fit can refute the turn. For ``YAW_DOUBT_S`` (30 s) after a fit has
+  refuted a rest, a rest's bias along the vertical is published no better than its own fit
+  bounds it so far, up to the rate that refutation showed (the gains unchanged), so a rocked
+  device does not read ``aligned`` on the next short rest's word alone. The rocked phone
+  (``benchmarks/slow_turns.py``, 3 seeds, 30 s, from 3 s on): yaw within 7.8-11.7° (RMS
+  2.7-5.0°, against 9.1-15.8°), 96.5-97.0 % of it within 2σ, 20-21 of 2,700 rows ``aligned``
+  with the yaw beyond 3σ and 1° (0-14 before, with the yaw 27° off and published so). A long
+  rest bounds a turn to the floor (BROAD's first rests, a still phone) and a short one after a
+  long one gave the bias little (w), so neither is touched: on the recordings it acted once,
+  on BROAD 32's first rest cut short at 0.6 s, and every figure of the accuracy table,
+  ``faults.py``, ``sample_rates.py`` and the time to ``aligned`` are the same.
 
 The published covariance is the error budget ``Pb``, not the design covariance ``P``:
 - ``P`` is what the gains are computed from; its Q treats the gyro's scale error as white
@@ -288,7 +304,7 @@ from service.core.params import GRAVITY_M_S2, SensorParams
 FloatArray = NDArray[np.float64]
 _NAN_ROWS: dict[int, FloatArray] = {}
 # the lengths the scalar block had in earlier versions (``Mekf.upgrade_snapshot``)
-OLDER_SCALAR_LENGTHS = (30, 40, 46, 54, 71, 78)
+OLDER_SCALAR_LENGTHS = (30, 40, 46, 54, 71, 78, 212)
 _PARAM_ARRAYS: dict[tuple[float, ...], FloatArray] = {}
 
 

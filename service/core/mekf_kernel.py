@@ -79,7 +79,12 @@ REST_YSPLIT = 77
 GAIT_BIN_T, GAIT_BIN_SUM, GAIT_BIN_N, GAIT_FILL, GAIT_H2, GAIT_LAST, GAIT_VLP, GAIT_WALK_S, GAIT_RUN = range(78, 87)
 GAIT_RING = 87  # GAIT_RING .. GAIT_RING + GAIT_BINS - 1
 GAIT_BINS = 125  # 2.5 s of bins: four steps or more at any walking cadence
-N_SCALARS = GAIT_RING + GAIT_BINS
+# the variance of the rate about the vertical that the field's heading fitted over the rest so
+# far allows (``_rest_yaw``; rad²/s², infinite until the fit gives one); until when a device the
+# field has shown turning about the vertical through a rest publishes a later rest's bias along
+# the vertical no better than that rest's own fit bounds it (0: none), and up to what variance
+REST_YVR, YAW_DOUBT, YAW_DOUBT_VAR = GAIT_RING + GAIT_BINS, GAIT_RING + GAIT_BINS + 1, GAIT_RING + GAIT_BINS + 2
+N_SCALARS = YAW_DOUBT_VAR + 1
 GAIT_BIN_S = 0.02  # the strength is read at 50 Hz, whatever the device's rate
 GAIT_HOP = 25  # a window is judged every 0.5 s
 GAIT_LAG_MIN, GAIT_LAG_MAX = 15, 40  # a step (or stride) takes 0.3-0.8 s: cadences of 1.25-3.3 Hz
@@ -92,6 +97,7 @@ REST_DIR_TAU_S = 0.05  # fast, so that a push's transient is gone within 0.1 s
 MAG_FAULT_LP_S = 0.5  # the low-pass of the heading disagreement, s
 MAG_WHITE_HZ = 50.0  # at most this many independent field samples a second (``_rest_yaw``)
 YAW_FIT_MIN_S = 1.0  # the shortest line fitted to the field's heading that is judged, s
+YAW_DOUBT_S = 30.0  # how long a rest the field showed turning makes later rests doubtful, s
 YAW_FIT_CHI2 = 11.8  # χ² with 2 degrees of freedom beyond which two lines fit it better than one (p 0.27 %)
 # the device's, not the attitude's: kept through a restart (``_reset``, ``Mekf.reset``)
 KEPT_ON_RESET = (MAG_REF_NORM, MAG_REF_DIP, MAG_REF_N, FIXED_REF, MAG_DELAY, MAG_SGG, MAG_SGY, DT_NOM)
@@ -806,6 +812,7 @@ def _yaw_fit_start(sc: np.ndarray, q: np.ndarray, t: float) -> None:
         sc[REST_YE + i] = 0.0
     sc[REST_YT0] = t
     sc[REST_YSPLIT] = YAW_FIT_MIN_S / 2.0
+    sc[REST_YVR] = math.inf
 
 
 @njit(cache=True)
@@ -895,8 +902,6 @@ def _rest_yaw(
             sc[REST_YE + i] = sc[REST_YN + i]
         sc[REST_YSPLIT] = 2.0 * tt
     turning = sc[YAW_TURNING] > 0
-    if n < 10.0 or tt < YAW_FIT_MIN_S or (turning and tt < sc[REST_YW]):
-        return False
     rate, stt, resid = _line(n, sc[REST_YT], sc[REST_YTT], sc[REST_YP], sc[REST_YTP], sc[REST_YPP])
     if stt <= 0.0:
         return False
@@ -905,6 +910,14 @@ def _rest_yaw(
     # repeated): no more than MAG_WHITE_HZ independent samples a second
     white = max(n / (MAG_WHITE_HZ * max(tt, 1e-3)), 1.0)
     var_rate = var_psi / stt * white
+    sc[REST_YVR] = var_rate  # what the fit so far bounds a turn to (judged or not)
+    if sc[AT_REST] > 0 and t < sc[YAW_DOUBT]:
+        # a device the field showed turning about the vertical through a rest not long ago:
+        # what this rest teaches the bias along the vertical is published no better than the
+        # field bounds it so far, up to that turn's rate (the estimate's own variance unchanged)
+        _bias_floor_along(pb, u0, u1, u2, min(var_rate, sc[YAW_DOUBT_VAR]))
+    if n < 10.0 or tt < YAW_FIT_MIN_S or (turning and tt < sc[REST_YW]):
+        return False
     e = rate - sc[REST_YR] / n
     if not turning and abs(rate) <= max(par[P_RESTYAWSIG] * math.sqrt(var_rate), par[P_RESTYAWRATE]):
         return False
@@ -945,6 +958,9 @@ def _rest_yaw(
     line = sc[REST_YP] / n + rate * (tt - t_mean)
     jump = _wrap(line - (psi - y))
     _heading_taken(par, q, p, pb, jump, mn, horiz, var_psi * (1.0 / n + (tt - t_mean) ** 2 / stt))
+    # later rests are doubtful for a while: a device that turned through one may through the next
+    sc[YAW_DOUBT_VAR] = max(e * e, sc[YAW_DOUBT_VAR]) if t < sc[YAW_DOUBT] else e * e
+    sc[YAW_DOUBT] = t + YAW_DOUBT_S
     sc[YAW_TURNING] = 1.0
     sc[YAW_TURNS] += 1.0
     sc[YAW_TURN_RATE] = rate
@@ -1311,6 +1327,7 @@ def run_batch(
                 sc[REST_P0] = p[3, 3] + p[4, 4] + p[5, 5]
                 _unit_into(sc, REST_F_AT, REST_FLP)
                 sc[REST_YT0] = math.nan  # the field's heading is fitted from its next sample
+                sc[REST_YVR] = math.inf  # and bounds no turn until it has
             if at_rest:
                 for i in range(3):
                     sc[REST_F_LAST + i] = sc[REST_FLP + i]
@@ -1337,6 +1354,15 @@ def run_batch(
                 if rate > 0.0 and w > 0.0 and an > 1e-12:
                     for cv in (pb, p):
                         _bias_floor_along(cv, a0 / an, a1 / an, a2 / an, (w * rate) ** 2)
+                # about the vertical only the field sees a turn (``_rest_yaw``): a rest that gave
+                # the bias most of what it knows (w at least a half) and was too short for the
+                # field to bound a turn to ``rest_yaw_rate_rad_s`` at ``rest_yaw_sigmas`` σ leaves
+                # the bias along the vertical as uncertain as w times what the field could not
+                # exclude (the cold prior at most), in the gains and in what is published
+                if w >= 0.5 and par[P_RESTYAWSIG] > 0.0 and par[P_RESTYAWSIG] * math.sqrt(sc[REST_YVR]) > par[P_RESTYAWRATE]:
+                    var_u = min(w * w * sc[REST_YVR], par[P_BPRIOR] ** 2)
+                    for cv in (pb, p):
+                        _bias_floor_along(cv, c[2, 0], c[2, 1], c[2, 2], var_u)
                 sc[REST_AT_SINCE] = math.nan
             sc[AT_REST] = 1.0 if at_rest else 0.0
             # ---- accelerometer, in the attitude half a step back: the prediction turned ``q`` by
