@@ -5,10 +5,15 @@
 Per recording (the BROAD trials and tyrex, scored as ``benchmarks/accuracy.py`` scores them):
 the share of samples whose roll, pitch and yaw error lies within 2σ of the published covariance
 (each axis, and all three together: the accuracy table's ``in 2σ %``), the RMS error and the
-RMS published σ per axis, °. ``--set`` replaces ``MekfParams`` settings for this run (floats;
+RMS published σ per axis, °; for tyrex a second row, ``tyrex ·fit 20 s-``, with the phone →
+marker rotation fitted on 20 s to the end instead of the first 10 s: the cold start's own
+errors, which the published σ has to cover as they happen, without the offset the first
+seconds' fit carries into every later sample (docs/CONSISTENCY.md, "Checked in session 25").
+``--set`` replaces ``MekfParams`` settings for this run (floats;
 for example ``--set budget_rotation_walk=0.0015``), so a change to the error budget or to the
 filter can be measured before it is made; the estimate and the table of ``accuracy.py`` are
-unchanged by the budget's settings (``budget_*``), which only shape the published covariance.
+unchanged by the budget's settings (``budget_*``), which only shape the published covariance
+(and, through the dip gate, which reads the field's dip through the published tilt, little else).
 
 ``--field`` adds, per BROAD trial, the heading of the measured field in the *true* NED frame
 (the raw field rotated by the motion-capture attitude): its median over each 20 s, and its
@@ -77,15 +82,27 @@ def parse_sets(items: list[str]) -> MekfParams:
     return replace(MekfParams(), **values)
 
 
-def consistency_row(trial: Trial, defaults: DeviceDefaults) -> str:
+def consistency_rows(trial: Trial, defaults: DeviceDefaults) -> list[str]:
+    """The trial's row; for tyrex a second one with the phone → marker rotation fitted on 20 s
+    to the end instead of the first seconds (``tyrex ·fit 20 s-``): the cold start's own
+    errors against a reference its first seconds do not set (neither is the truth: both fit
+    the filter's output; the first is the issue's)."""
     q, cov, _ = run_ours("mekf", trial.log, defaults=defaults)
     q_t, idx = at_truth(trial, q)
-    e, sig, use = rpy_errors(trial, q_t, cov[idx])
+    rows = [_row(trial.name, *rpy_errors(trial, q_t, cov[idx]))]
+    if trial.fit_first_s is not None:
+        later = (trial.truth_t - trial.truth_t[0]) > 20.0
+        q_l = quat_multiply(q[idx], fit_body_rotation(q[idx], trial.truth_q, later)[None])
+        rows.append(_row("tyrex ·fit 20 s-", *rpy_errors(trial, q_l, cov[idx])))
+    return rows
+
+
+def _row(name: str, e: np.ndarray, sig: np.ndarray, use: np.ndarray) -> str:
     inside = np.abs(e[use]) <= 2.0 * sig[use]
     per_axis = " ".join(f"{v:5.1f}" for v in 100.0 * inside.mean(axis=0))
     err = " ".join(f"{v:5.2f}" for v in np.degrees(np.sqrt(np.mean(e[use] ** 2, axis=0))))
     sigma = " ".join(f"{v:5.2f}" for v in np.degrees(np.sqrt(np.mean(sig[use] ** 2, axis=0))))
-    return f"{trial.name:24s} {100.0 * inside.mean():5.1f}   {per_axis}   {err}   {sigma}"
+    return f"{name:24s} {100.0 * inside.mean():5.1f}   {per_axis}   {err}   {sigma}"
 
 
 def learned_mag_delay_s(trial: Trial) -> float:
@@ -186,7 +203,7 @@ def main() -> None:
         print("settings: " + ", ".join(args.set))
     print(f"{'recording':24s} {'in 2σ %':>7s}   {'roll / pitch / yaw in 2σ %':>17s}   {'RMS error r/p/y °':>17s}   {'RMS σ r/p/y °':>17s}")
     for trial in trials:
-        print(consistency_row(trial, defaults), flush=True)
+        print("\n".join(consistency_rows(trial, defaults)), flush=True)
     if args.field:
         print("the measured field's heading in the true NED frame, °: median per 20 s (from the start), and its spread over the motion phases")
         for trial in trials:
