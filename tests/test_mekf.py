@@ -813,6 +813,27 @@ def test_a_phone_rocked_about_the_vertical_does_not_keep_the_bias_its_short_rest
         assert inside > 0.93 and bad < 0.015 * late.sum(), (seed, inside, bad)
 
 
+def test_a_rest_without_a_field_is_taken_at_its_word_about_the_vertical() -> None:
+    """The same rocked phone without a magnetometer: no field was fitted over its short rests,
+    so nothing could doubt what they taught the bias along the vertical, and a rest's end does
+    not reopen it (with the floor applied, it went back to the cold prior's 5 °/s at each end
+    of a rest, and a 6-axis device's relative heading then drifted as if it had never rested)."""
+    from benchmarks.slow_turns import attitude
+
+    rec = simulate(S5, 20.0, seed=0, attitude=attitude("rocked yaw"))
+    rec = replace(rec, mag_uT=np.full_like(rec.mag_uT, np.nan))
+    dev = calibrated_device(S5)
+    worst = 0.0
+    for i, start in enumerate(range(0, len(rec.t_s), 10)):
+        sl = slice(start, start + 10)
+        dev.process(RawBatch(v=1, seq=i, t=rec.t_s[sl], acc=rec.acc_m_s2[sl], gyr=rec.gyr_rad_s[sl], mag=rec.mag_uT[sl], frame=rec.frame))
+        assert isinstance(dev.filter, Mekf)
+        if rec.t_s[start] - rec.t_s[0] > 3.0:
+            pb = dev.filter.state.pb
+            worst = max(worst, math.degrees(math.sqrt(pb[5, 5])))
+    assert worst < 1.0, worst
+
+
 @pytest.mark.parametrize("step_deg", [2.0, 5.0])
 def test_a_field_that_steps_at_rest_is_not_taken_for_a_turn(step_deg: float) -> None:
     """A still phone whose field turns by 2° or 5° about its z axis at 15 s and stays so (a

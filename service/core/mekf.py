@@ -217,7 +217,8 @@ Noise by evidence, not by fixed thresholds alone:
   bound a turn to ``rest_yaw_rate_rad_s`` at ``rest_yaw_sigmas`` σ, the bias's variance along
   the body's vertical is at least w² times the variance of the rate the fit left open (the cold
   prior at most), in the gains and in what is published, so the field teaches that bias again
-  and a later, longer rest's fit can refute the turn. For ``YAW_DOUBT_S`` (30 s) after a fit has
+  and a later, longer rest's fit can refute the turn. A rest over which no field was fitted
+  (none, or a disturbed one) is taken at its word, as before: nothing could doubt it. For ``YAW_DOUBT_S`` (30 s) after a fit has
   refuted a rest, a rest's bias along the vertical is published no better than its own fit
   bounds it so far, up to the rate that refutation showed (the gains unchanged), so a rocked
   device does not read ``aligned`` on the next short rest's word alone. The rocked phone

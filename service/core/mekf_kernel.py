@@ -1355,12 +1355,14 @@ def run_batch(
                     for cv in (pb, p):
                         _bias_floor_along(cv, a0 / an, a1 / an, a2 / an, (w * rate) ** 2)
                 # about the vertical only the field sees a turn (``_rest_yaw``): a rest that gave
-                # the bias most of what it knows (w at least a half) and was too short for the
-                # field to bound a turn to ``rest_yaw_rate_rad_s`` at ``rest_yaw_sigmas`` σ leaves
-                # the bias along the vertical as uncertain as w times what the field could not
-                # exclude (the cold prior at most), in the gains and in what is published
-                if w >= 0.5 and par[P_RESTYAWSIG] > 0.0 and par[P_RESTYAWSIG] * math.sqrt(sc[REST_YVR]) > par[P_RESTYAWRATE]:
-                    var_u = min(w * w * sc[REST_YVR], par[P_BPRIOR] ** 2)
+                # the bias most of what it knows (w at least a half) and whose field was too short
+                # to bound a turn to ``rest_yaw_rate_rad_s`` at ``rest_yaw_sigmas`` σ leaves the
+                # bias along the vertical as uncertain as w times what the field could not exclude
+                # (the cold prior at most), in the gains and in what is published. A rest with no
+                # field fitted (none, or disturbed) is taken at its word, as before
+                var_yaw_rate = sc[REST_YVR]
+                if w >= 0.5 and par[P_RESTYAWSIG] > 0.0 and math.isfinite(var_yaw_rate) and par[P_RESTYAWSIG] * math.sqrt(var_yaw_rate) > par[P_RESTYAWRATE]:
+                    var_u = min(w * w * var_yaw_rate, par[P_BPRIOR] ** 2)
                     for cv in (pb, p):
                         _bias_floor_along(cv, c[2, 0], c[2, 1], c[2, 2], var_u)
                 sc[REST_AT_SINCE] = math.nan
