@@ -80,9 +80,10 @@ GAIT_BIN_T, GAIT_BIN_SUM, GAIT_BIN_N, GAIT_FILL, GAIT_H2, GAIT_LAST, GAIT_VLP, G
 GAIT_RING = 87  # GAIT_RING .. GAIT_RING + GAIT_BINS - 1
 GAIT_BINS = 125  # 2.5 s of bins: four steps or more at any walking cadence
 # the variance of the rate about the vertical that the field's heading fitted over the rest so
-# far allows (``_rest_yaw``; rad²/s², infinite until the fit gives one); until when a device the
-# field has shown turning about the vertical through a rest publishes a later rest's bias along
-# the vertical no better than that rest's own fit bounds it (0: none), and up to what variance
+# far allows (``_rest_yaw``; rad²/s², infinite from the rest's start until its fit gives one,
+# and while no field is fitted over it); until when a device the field has shown turning about
+# the vertical through a rest publishes a later rest's bias along the vertical no better than
+# that rest's own fit bounds it (0: none), and up to what variance
 REST_YVR, YAW_DOUBT, YAW_DOUBT_VAR = GAIT_RING + GAIT_BINS, GAIT_RING + GAIT_BINS + 1, GAIT_RING + GAIT_BINS + 2
 N_SCALARS = YAW_DOUBT_VAR + 1
 GAIT_BIN_S = 0.02  # the strength is read at 50 Hz, whatever the device's rate
