@@ -91,10 +91,18 @@ def consistency_rows(trial: Trial, defaults: DeviceDefaults) -> list[str]:
     q_t, idx = at_truth(trial, q)
     rows = [_row(trial.name, *rpy_errors(trial, q_t, cov[idx]))]
     if trial.fit_first_s is not None:
-        later = (trial.truth_t - trial.truth_t[0]) > 20.0
-        q_l = quat_multiply(q[idx], fit_body_rotation(q[idx], trial.truth_q, later)[None])
-        rows.append(_row("tyrex ·fit 20 s-", *rpy_errors(trial, q_l, cov[idx])))
+        q_l = quat_multiply(q[idx], later_body_rotation(trial, q[idx])[None])
+        rows.append(_row(f"tyrex ·fit {LATER_FIT_S:.0f} s-", *rpy_errors(trial, q_l, cov[idx])))
     return rows
+
+
+LATER_FIT_S = 20.0  # tyrex's phone → marker rotation fitted from here to the end, after the start in question
+
+
+def later_body_rotation(trial: Trial, q_at_truth: np.ndarray) -> np.ndarray:
+    """The phone → marker rotation of ``q_at_truth`` (the estimate at the truth times) fitted on
+    ``LATER_FIT_S`` to the end, instead of the first seconds as the accuracy benchmark does."""
+    return fit_body_rotation(q_at_truth, trial.truth_q, (trial.truth_t - trial.truth_t[0]) > LATER_FIT_S)
 
 
 def _row(name: str, e: np.ndarray, sig: np.ndarray, use: np.ndarray) -> str:
@@ -143,8 +151,7 @@ def tyrex_field_rows(trial: Trial, start_bias_rad_s: np.ndarray) -> list[str]:
     whose heading is what is in question), so the later mean is near zero by construction and
     the first seconds show how the field's heading moved against the later reference."""
     q, _, _ = run_ours("mekf", trial.log, start_bias_rad_s)
-    later = (trial.truth_t - trial.truth_t[0]) > 20.0
-    c = fit_body_rotation(q[truth_index(trial)], trial.truth_q, later)
+    c = later_body_rotation(trial, q[truth_index(trial)])
     heading, t, _ = field_heading_deg(trial, quat_multiply(trial.truth_q, quat_conjugate(c)[None]))
     per_s = " ".join(f"{np.median(heading[(t >= a) & (t < a + 1)]):+5.1f}" for a in range(12))
     fit_s = trial.fit_first_s or 0.0

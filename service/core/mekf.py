@@ -218,10 +218,11 @@ Noise by evidence, not by fixed thresholds alone:
   the body's vertical is at least w² times the variance of the rate the fit left open (the cold
   prior at most), in the gains and in what is published, so the field teaches that bias again
   and a later, longer rest's fit can refute the turn. A rest over which no field was fitted
-  (none, or a disturbed one) is taken at its word, as before: nothing could doubt it. For ``YAW_DOUBT_S`` (30 s) after a fit has
-  refuted a rest, a rest's bias along the vertical is published no better than its own fit
-  bounds it so far, up to the rate that refutation showed (the gains unchanged), so a rocked
-  device does not read ``aligned`` on the next short rest's word alone. The rocked phone
+  (none, or a disturbed one) is taken at its word, as before: nothing could doubt it. For
+  ``YAW_DOUBT_S`` (30 s) after a fit has refuted a rest, a rest's bias along the vertical is
+  published no better than its own fit bounds it so far, up to the rate that refutation showed
+  (the gains unchanged), so a rocked device does not read ``aligned`` on the next short rest's
+  word alone. The rocked phone
   (``benchmarks/slow_turns.py``, 3 seeds, 30 s, from 3 s on): yaw within 7.8-11.7° (RMS
   2.7-5.0°, against 9.1-15.8°), 96.5-97.0 % of it within 2σ, 20-21 of 2,700 rows ``aligned``
   with the yaw beyond 3σ and 1° (0-14 before, with the yaw 27° off and published so). A long

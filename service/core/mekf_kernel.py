@@ -73,9 +73,10 @@ REST_YE = 71  # REST_YE .. REST_YE + 5: n, Σt, Σt², Σψ, Σtψ, Σψ² of th
 REST_YSPLIT = 77
 # gait (``_gait``): the specific force's strength averaged in bins of GAIT_BIN_S (the bin under
 # way: its start, sum and count), the last GAIT_BINS of them in a ring (how many have gone in
-# since the window began: the next goes to that count modulo GAIT_BINS), the mean square of the rate about the horizontal axes, when the last window
-# read as a walk, the rate about the vertical low-passed over ``acc_lp_tau_s`` (rad/s), how
-# long the device has read as walking (s), and how many windows in a row have read as a walk
+# since the window began: the next goes to that count modulo GAIT_BINS), the mean square of
+# the rate about the horizontal axes, when the last window read as a walk, the rate about the
+# vertical low-passed over ``acc_lp_tau_s`` (rad/s), how long the device has read as walking
+# (s), and how many windows in a row have read as a walk
 GAIT_BIN_T, GAIT_BIN_SUM, GAIT_BIN_N, GAIT_FILL, GAIT_H2, GAIT_LAST, GAIT_VLP, GAIT_WALK_S, GAIT_RUN = range(78, 87)
 GAIT_RING = 87  # GAIT_RING .. GAIT_RING + GAIT_BINS - 1
 GAIT_BINS = 125  # 2.5 s of bins: four steps or more at any walking cadence
@@ -984,10 +985,12 @@ def _mag(
     wk: np.ndarray,
     dth: np.ndarray,
     pb: np.ndarray,
+    walking: bool,
 ) -> bool:
     """Heading from the field, yaw only; returns whether the field was used. ``m_raw`` is the
-    field as sampled, ``w_raw`` the gyro at the same time stamp. ``c`` (3×3), ``hm`` (3×6)
-    and ``wk``, ``dth`` (as ``_update``) are scratch space.
+    field as sampled, ``w_raw`` the gyro at the same time stamp, ``walking`` what the gait
+    (``_gait``) read at this sample. ``c`` (3×3), ``hm`` (3×6) and ``wk``, ``dth`` (as
+    ``_update``) are scratch space.
 
     A magnetometer reads the field late behind the gyro (its own low-pass and read-out): by
     ``Δ`` a body turning at ``ω`` saw it rotated by ``ωΔ``, so the field at the time stamp is
@@ -1058,7 +1061,7 @@ def _mag(
     y = hm[1, 0:1]
     y[0] = -math.atan2(mn[1], mn[0])  # heading of the field in NED is -δθ_z
     tau = par[P_MAGTAU]
-    if is_walking(sc, t) and par[P_WALKSPEED] > 0.0:
+    if walking and par[P_WALKSPEED] > 0.0:
         # carried through a building, the field's error changes with where the device is, over
         # ``walk_field_m`` at the walker's speed (``service.core.mekf``, "A walker's field")
         tau = min(tau, par[P_WALKFIELD] / par[P_WALKSPEED])
@@ -1444,7 +1447,7 @@ def run_batch(
                     r3[i] = r_rest
                 _update(q, bias, p, h_rest, vec, r3, False, wk, dth, pb, r3)
             if has_mag[k]:
-                flags[k, 3] = _mag(par, sc, q, bias, p, tk, mag[k], w_raw, c, hm, wk, dth, pb)
+                flags[k, 3] = _mag(par, sc, q, bias, p, tk, mag[k], w_raw, c, hm, wk, dth, pb, walking)
         _euler_j_into(q, jm)
         if bias_floor:
             _acc_bias_floor(par, sc, fl)
